@@ -1,0 +1,128 @@
+"""The ``mset`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["main"]
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
+    return value
+
+
+def _build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mset", description="M-SET drone-swarm sensing environments")
+    sub = parser.add_subparsers(dest="command", required=True)
+    demo = sub.add_parser("demo", help="fly a mission on the embedded testbed and show the report")
+    demo.add_argument("--drones", type=_positive_int, default=4, help="number of drones (default 4)")
+    demo.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
+    demo.add_argument("--out", type=Path, default=Path("mset-demo"),
+                      help="folder for the animation and report (default ./mset-demo)")
+    demo.add_argument("--no-animation", action="store_true", help="skip the GIF")
+    demo.add_argument("--json", action="store_true", help="print the report as JSON")
+    ids = sub.add_parser("ids", help="list the registered environment ids")
+    ids.add_argument("--gymnasium", action="store_true", help="list the centralised Gymnasium ids")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _build_parser().parse_args(argv)
+    if args.command == "demo":
+        return _demo(args)
+    if args.command == "ids":
+        import mset_env
+
+        for name in (mset_env.gymnasium_ids() if args.gymnasium else mset_env.pettingzoo_ids()):
+            print(name)
+        return 0
+    return 2  # pragma: no cover - argparse enforces the sub-command
+
+
+class SweepScript:
+    """The demo's waypoint script: each drone commits to the unclaimed cell with the most unmet
+    requirement per metre of flight, hovers until that cell is met, and returns to its pad when no
+    cell is left. It reads only the observations and the public mission."""
+
+    def __init__(self, env) -> None:
+        self.env = env
+        self.target: dict[str, int | None] = dict.fromkeys(env.possible_agents)
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> dict[str, int]:
+        env = self.env
+        mission = env.mission
+        m = mission.n_cells
+        xmin, ymin, xmax, ymax = mission.arena
+        half = np.array([(xmax - xmin) / 2, (ymax - ymin) / 2])
+        centre = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
+        actions = {}
+        for a, o in obs.items():
+            sensed = o[11 + m:11 + 2 * m]
+            k = self.target[a]
+            if k is not None and sensed[k] < 1.0:
+                actions[a] = k + 1
+                continue
+            taken = {t for b, t in self.target.items() if b != a and t is not None}
+            free = [c for c in np.flatnonzero(sensed < 1.0) if c not in taken]
+            if not free:
+                self.target[a] = None
+                actions[a] = m + 1
+                continue
+            pos = o[0:2] * half + centre
+            dist = np.linalg.norm(mission.cell_centres[free] - pos, axis=1) + 0.1
+            need = (1.0 - sensed[free]) * mission.requirements[free]
+            k = int(free[int(np.argmax(need / dist))])
+            self.target[a] = k
+            actions[a] = k + 1
+        return actions
+
+
+def _demo(args) -> int:
+    import mset_env
+    from mset_env.render import save_animation
+
+    render_mode = None if args.no_animation else "rgb_array"
+    env = mset_env.parallel_env("testbed", n_drones=args.drones, action_mode="waypoint",
+                                render_mode=render_mode)
+    obs, _ = env.reset(seed=args.seed)
+    script = SweepScript(env)
+    frames = [env.render()] if render_mode else []
+    start = time.perf_counter()
+    report = None
+    while env.agents:
+        obs, _, _, _, infos = env.step(script(obs))
+        if render_mode and env.num_cycles % 5 == 0:
+            frames.append(env.render())
+        for info in infos.values():
+            report = info.get("report", report)
+    elapsed = time.perf_counter() - start
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "report.json").write_text(report.to_json(indent=2))
+    if args.json:
+        print(report.to_json(indent=2))
+    else:
+        print(report.as_table())
+        print(f"\nsimulated {report.duration_s:.1f} s in {elapsed:.2f} s wall time; "
+              f"report in {args.out / 'report.json'}")
+    if frames:
+        path = save_animation(frames, args.out / "demo.gif", fps=20)
+        print(f"animation in {path}")
+    env.close()
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

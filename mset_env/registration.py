@@ -1,0 +1,49 @@
+"""Environment ids, registered with PettingZoo's and Gymnasium's registries on ``import mset_env``.
+
+Ids are generated from one table of scenarios: ``mset/<Scenario>-v0`` (PettingZoo, parallel and AEC)
+and ``mset/<Scenario>Central-v0`` (Gymnasium, one agent controlling the swarm). Every id accepts the
+environment's keyword arguments as overrides, e.g.
+``pettingzoo.make("parallel", "mset/Grid5x5-v0", n_drones=8, action_mode="waypoint")``.
+"""
+
+from __future__ import annotations
+
+import gymnasium
+import pettingzoo
+
+__all__ = ["SCENARIOS", "register_all", "pettingzoo_ids", "gymnasium_ids"]
+
+_GRID_SIZES = ((3, 3), (5, 5), (10, 10))
+_FIELD_SUFFIX = {"random": "", "gaussian": "Gaussian", "traffic": "Traffic", "regular": "Regular"}
+
+
+def _scenarios() -> dict[str, dict]:
+    table = {"Testbed": {"mission": "testbed"}}
+    for rows, cols in _GRID_SIZES:
+        for field, suffix in _FIELD_SUFFIX.items():
+            table[f"Grid{rows}x{cols}{suffix}"] = {"mission": f"grid{rows}x{cols}-{field}"}
+    return table
+
+
+SCENARIOS: dict[str, dict] = _scenarios()
+
+
+def pettingzoo_ids() -> list[str]:
+    return [f"mset/{name}-v0" for name in SCENARIOS]
+
+
+def gymnasium_ids() -> list[str]:
+    return [f"mset/{name}Central-v0" for name in SCENARIOS]
+
+
+def register_all() -> None:
+    """Register every scenario (idempotent: ids already present are left alone)."""
+    for name, kwargs in SCENARIOS.items():
+        pz_id = f"mset/{name}-v0"
+        if pz_id not in pettingzoo.parallel_registry:
+            pettingzoo.register("parallel", pz_id, entry_point="mset_env.env:parallel_env", kwargs=kwargs)
+        if pz_id not in pettingzoo.aec_registry:
+            pettingzoo.register("aec", pz_id, entry_point="mset_env.env:env", kwargs=kwargs)
+        gym_id = f"mset/{name}Central-v0"
+        if gym_id not in gymnasium.registry:
+            gymnasium.register(gym_id, entry_point="mset_env.central:MsetCentralEnv", kwargs=kwargs)

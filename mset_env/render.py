@@ -1,0 +1,207 @@
+"""Rendering: RGB frames drawn with NumPy (headless), a pygame-ce window, GIF/MP4 export.
+
+Frames show the cells (shade = requirement, green fill from the bottom = sensing progress, capped
+at the cell's top; over-sensed cells get a red frame), the bases, each drone with its risk radius
+(red when another drone is inside it), recent trails, and optionally potential-field arrows.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from .missions import Mission
+
+__all__ = ["Renderer", "save_animation"]
+
+_BACKGROUND = np.array([245, 245, 240], np.uint8)
+_WALL = np.array([60, 60, 60], np.uint8)
+_CELL_LOW = np.array([235, 230, 215], np.float64)
+_CELL_HIGH = np.array([250, 190, 120], np.float64)
+_SENSED = np.array([120, 190, 120], np.uint8)
+_OVER = np.array([200, 60, 60], np.uint8)
+_BASE = np.array([70, 70, 160], np.uint8)
+_OBSTACLE = np.array([110, 110, 110], np.uint8)
+_RISK = np.array([220, 40, 40], np.uint8)
+_RING = np.array([150, 150, 150], np.uint8)
+_ARROW = np.array([40, 40, 200], np.uint8)
+_PALETTE = np.array([
+    [31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
+    [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207],
+], np.uint8)
+
+
+class Renderer:
+    """Draws frames of a world on a fixed canvas (``width`` pixels wide, aspect from the arena)."""
+
+    def __init__(self, mission: Mission, width: int = 640, risk_radius_m: float = 0.25) -> None:
+        self.mission = mission
+        xmin, ymin, xmax, ymax = mission.arena
+        self.scale = width / (xmax - xmin)
+        self.width = int(width)
+        self.height = int(round((ymax - ymin) * self.scale))
+        self.origin = (xmin, ymax)
+        self.risk_radius_m = risk_radius_m
+        self._yy, self._xx = np.mgrid[0:self.height, 0:self.width]
+        self._background = self._draw_background()
+        self._window = None
+        self._clock = None
+
+    def to_px(self, xy: np.ndarray) -> np.ndarray:
+        xy = np.asarray(xy, dtype=np.float64)
+        return np.stack([(xy[..., 0] - self.origin[0]) * self.scale,
+                         (self.origin[1] - xy[..., 1]) * self.scale], axis=-1)
+
+    def _rect(self, img, lo, hi, colour, outline: int = 0) -> None:
+        (x0, y1), (x1, y0) = self.to_px(lo), self.to_px(hi)
+        x0, x1 = int(np.clip(round(x0), 0, self.width)), int(np.clip(round(x1), 0, self.width))
+        y0, y1 = int(np.clip(round(y0), 0, self.height)), int(np.clip(round(y1), 0, self.height))
+        if outline:
+            img[y0:y0 + outline, x0:x1] = colour
+            img[max(y1 - outline, 0):y1, x0:x1] = colour
+            img[y0:y1, x0:x0 + outline] = colour
+            img[y0:y1, max(x1 - outline, 0):x1] = colour
+        else:
+            img[y0:y1, x0:x1] = colour
+
+    def _disc(self, img, centre_px, radius_px, colour, ring: float = 0.0) -> None:
+        cx, cy = centre_px
+        r = radius_px + 1
+        x0, x1 = int(max(cx - r, 0)), int(min(cx + r + 1, self.width))
+        y0, y1 = int(max(cy - r, 0)), int(min(cy + r + 1, self.height))
+        if x0 >= x1 or y0 >= y1:
+            return
+        d = np.hypot(self._xx[y0:y1, x0:x1] - cx, self._yy[y0:y1, x0:x1] - cy)
+        mask = np.abs(d - radius_px) <= ring if ring else d <= radius_px
+        img[y0:y1, x0:x1][mask] = colour
+
+    def _draw_background(self) -> np.ndarray:
+        img = np.empty((self.height, self.width, 3), np.uint8)
+        img[:] = _BACKGROUND
+        m = self.mission
+        req = m.requirements
+        level = req / req.max() if req.max() > 0 else np.zeros_like(req)
+        bounds = m.cell_bounds()
+        for (x0, y0, x1, y1), lv in zip(bounds, level):
+            colour = (_CELL_LOW + (_CELL_HIGH - _CELL_LOW) * lv).astype(np.uint8)
+            self._rect(img, (x0, y0), (x1, y1), colour)
+            self._rect(img, (x0, y0), (x1, y1), _RING, outline=1)
+        if m.obstacles:
+            from matplotlib.path import Path as _Path
+
+            pts = np.column_stack([self._xx.ravel() / self.scale + self.origin[0],
+                                   self.origin[1] - self._yy.ravel() / self.scale])
+            for poly in m.obstacles:
+                inside = _Path(poly).contains_points(pts).reshape(self.height, self.width)
+                img[inside] = _OBSTACLE
+        half = 0.04
+        for b in m.bases:
+            self._rect(img, b - half, b + half, _BASE, outline=2)
+        img[:2], img[-2:], img[:, :2], img[:, -2:] = _WALL, _WALL, _WALL, _WALL
+        return img
+
+    def frame(self, world, trails: Sequence[Sequence[tuple[float, float]]] = (),
+              priorities: np.ndarray | None = None,
+              arrows: Iterable[tuple[np.ndarray, np.ndarray]] = ()) -> np.ndarray:
+        """An ``(H, W, 3)`` uint8 frame of the world's current state.
+
+        Args:
+            trails: per drone, recent ``(x, y)`` positions.
+            arrows: optional ``(points (K, 2), vectors (K, 2))`` pairs, e.g. a potential-field grid;
+                vectors are drawn as short segments scaled to 0.05 m per unit.
+        """
+        img = self._background.copy()
+        m = self.mission
+        bounds = m.cell_bounds()
+        sensed = world.sensing_s / m.seconds_per_unit
+        for (x0, y0, x1, y1), s, r in zip(bounds, sensed, m.requirements):
+            if s <= 0:
+                continue
+            frac = min(s / r, 1.0) if r > 0 else 1.0
+            self._rect(img, (x0 + 0.01, y0 + 0.01), (x1 - 0.01, y0 + 0.01 + (y1 - y0 - 0.02) * frac), _SENSED)
+            if r > 0 and s > r * 1.0001:
+                self._rect(img, (x0, y0), (x1, y1), _OVER, outline=2)
+        for k, trail in enumerate(trails):
+            if len(trail) > 1:
+                px = np.round(self.to_px(np.asarray(trail))).astype(int)
+                ok = (px[:, 0] >= 0) & (px[:, 0] < self.width) & (px[:, 1] >= 0) & (px[:, 1] < self.height)
+                px = px[ok]
+                img[px[:, 1], px[:, 0]] = _PALETTE[k % len(_PALETTE)] // 2 + 100
+        for pts, vecs in arrows:
+            self._arrows(img, np.asarray(pts), np.asarray(vecs))
+        at_risk = np.zeros(world.n, bool)
+        nb = world.neighbours
+        close = nb.d < world.config.risk_radius_m
+        at_risk[nb.i[close]] = True
+        at_risk[nb.j[close]] = True
+        radius_px = world.preset.radius_m * self.scale
+        risk_px = self.risk_radius_m * self.scale
+        for i, p in enumerate(self.to_px(world.pos)):
+            if not world.landed[i]:
+                self._disc(img, p, risk_px, _RISK if at_risk[i] else _RING, ring=0.6)
+            colour = _PALETTE[i % len(_PALETTE)]
+            if world.landed[i]:
+                colour = (colour // 2 + 90).astype(np.uint8)
+            self._disc(img, p, max(radius_px, 2.0), colour)
+        return img
+
+    def _arrows(self, img, pts: np.ndarray, vecs: np.ndarray) -> None:
+        steps = np.linspace(0.0, 1.0, 8)
+        for p, v in zip(pts, vecs):
+            seg = p[None] + steps[:, None] * v[None] * 0.05
+            px = np.round(self.to_px(seg)).astype(int)
+            ok = (px[:, 0] >= 0) & (px[:, 0] < self.width) & (px[:, 1] >= 0) & (px[:, 1] < self.height)
+            img[px[ok, 1], px[ok, 0]] = _ARROW
+
+    def show(self, frame: np.ndarray, fps: int = 10) -> None:
+        """Show a frame in a pygame-ce window (the ``render`` extra)."""
+        try:
+            import pygame
+        except ImportError as exc:
+            raise ImportError("render_mode='human' needs pygame-ce: pip install 'mset-env[render]'") from exc
+        if self._window is None:
+            pygame.init()
+            pygame.display.init()
+            self._window = pygame.display.set_mode((self.width, self.height))
+            pygame.display.set_caption(f"mset-env: {self.mission.name}")
+            self._clock = pygame.time.Clock()
+        pygame.event.pump()
+        surface = pygame.surfarray.make_surface(np.ascontiguousarray(frame.swapaxes(0, 1)))
+        self._window.blit(surface, (0, 0))
+        pygame.display.flip()
+        self._clock.tick(fps)
+
+    def close(self) -> None:
+        if self._window is not None:
+            import pygame
+
+            pygame.display.quit()
+            pygame.quit()
+            self._window = None
+
+
+def save_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int = 10) -> Path:
+    """Write frames as a GIF (Pillow, always available) or MP4 (needs imageio with ffmpeg)."""
+    path = Path(path)
+    if not frames:
+        raise ValueError("no frames to save")
+    suffix = path.suffix.lower()
+    if suffix == ".gif":
+        from PIL import Image
+
+        images = [Image.fromarray(np.asarray(f, np.uint8)) for f in frames]
+        images[0].save(path, save_all=True, append_images=images[1:], duration=max(int(1000 / fps), 20),
+                       loop=0, optimize=False)
+        return path
+    if suffix == ".mp4":
+        try:
+            import imageio.v2 as imageio
+        except ImportError as exc:
+            raise ImportError("MP4 export needs imageio and imageio-ffmpeg; use a .gif path "
+                              "or pip install imageio imageio-ffmpeg") from exc
+        imageio.mimsave(path, [np.asarray(f, np.uint8) for f in frames], fps=fps)
+        return path
+    raise ValueError(f"unsupported animation format {suffix!r}; use .gif or .mp4")

@@ -1,0 +1,94 @@
+"""Neighbour search: all pairs of points closer than a radius, without an N^2 scan at scale.
+
+Small swarms use one dense distance matrix (fastest below a few dozen points). Larger swarms hash
+points into square buckets of side ``radius`` and compare each bucket only with itself and four of
+its eight neighbours (the other four see it from their side), so the work is
+``O(N + candidate pairs)``. Both paths return the same pairs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["pairs_within", "DENSE_LIMIT"]
+
+# Below this many points one dense distance matrix beats the bucket bookkeeping.
+DENSE_LIMIT = 48
+
+# Bucket offsets (dx, dy) that visit every neighbouring bucket pair exactly once.
+_HALF_NEIGHBOURHOOD = ((1, -1), (1, 0), (1, 1), (0, 1))
+
+
+def pairs_within(pos: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pairs ``i < j`` with ``|pos[i] - pos[j]| < radius``.
+
+    Args:
+        pos: ``(N, 2)`` positions in metres.
+        radius: search radius in metres (> 0).
+
+    Returns:
+        ``(i, j, d)``: index arrays (int64) and distances, sorted by ``(i, j)``.
+    """
+    n = len(pos)
+    if n < 2:
+        empty = np.empty(0, dtype=np.int64)
+        return empty, empty, np.empty(0)
+    if n <= DENSE_LIMIT:
+        return _dense(pos, radius)
+    return _bucketed(pos, radius)
+
+
+def _dense(pos: np.ndarray, radius: float):
+    diff = pos[:, None, :] - pos[None, :, :]
+    dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+    i, j = np.nonzero(np.triu(dist < radius, k=1))
+    return i, j, dist[i, j]
+
+
+def _bucketed(pos: np.ndarray, radius: float):
+    cell = np.floor(pos / radius).astype(np.int64)
+    cell -= cell.min(axis=0) - 1  # keep every neighbour key non-negative
+    width = int(cell[:, 1].max()) + 2
+    key = cell[:, 0] * width + cell[:, 1]
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    i_parts, j_parts = [], []
+
+    # Same bucket: every pair once.
+    starts = np.searchsorted(sorted_key, sorted_key, side="left")
+    ends = np.searchsorted(sorted_key, sorted_key, side="right")
+    rank = np.arange(len(order))
+    ii, jj = _expand(order, rank + 1, ends, order)  # later members of the same bucket
+    i_parts.append(ii)
+    j_parts.append(jj)
+    del starts
+
+    for dx, dy in _HALF_NEIGHBOURHOOD:
+        target = key + dx * width + dy
+        lo = np.searchsorted(sorted_key, target, side="left")
+        hi = np.searchsorted(sorted_key, target, side="right")
+        ii, jj = _expand(np.arange(len(pos)), lo, hi, order)
+        i_parts.append(ii)
+        j_parts.append(jj)
+
+    i = np.concatenate(i_parts)
+    j = np.concatenate(j_parts)
+    d = np.linalg.norm(pos[i] - pos[j], axis=1)
+    keep = d < radius
+    i, j, d = i[keep], j[keep], d[keep]
+    swap = i > j
+    i[swap], j[swap] = j[swap], i[swap]
+    idx = np.lexsort((j, i))
+    return i[idx], j[idx], d[idx]
+
+
+def _expand(owner: np.ndarray, lo: np.ndarray, hi: np.ndarray, order: np.ndarray):
+    """For each k, pair ``owner[k]`` with ``order[lo[k]:hi[k]]`` (vectorised ranges)."""
+    counts = np.maximum(hi - lo, 0)
+    total = int(counts.sum())
+    if total == 0:
+        empty = np.empty(0, dtype=np.int64)
+        return empty, empty
+    first = np.repeat(lo - np.cumsum(counts) + counts, counts)
+    idx = first + np.arange(total)
+    return np.repeat(owner, counts), order[idx]

@@ -1,0 +1,116 @@
+"""Bad actions give the documented errors; good ones are clipped (SPEC 4)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import mset_env
+
+
+def zeros(env):
+    return {a: np.zeros(2, np.float32) for a in env.agents}
+
+
+@pytest.fixture
+def env():
+    e = mset_env.parallel_env(n_drones=3)
+    e.reset(seed=0)
+    return e
+
+
+@pytest.mark.parametrize("bad, pattern", [
+    (np.array([np.nan, 0.0]), r"'drone_1' is not finite"),
+    (np.array([np.inf, 0.0]), r"'drone_1' is not finite"),
+    (np.array([0.0, -np.inf]), r"'drone_1' is not finite"),
+    (np.zeros(3), r"'drone_1' has shape \(3,\), expected \(2,\)"),
+    (np.zeros((2, 1)), r"'drone_1' has shape \(2, 1\), expected \(2,\)"),
+    (0.5, r"'drone_1' has shape \(\), expected \(2,\)"),
+    ("fast", r"'drone_1' is not numeric"),
+    (None, r"'drone_1' is not numeric"),
+])
+def test_bad_velocity_actions_name_the_agent(env, bad, pattern):
+    acts = zeros(env)
+    acts["drone_1"] = bad
+    before = env.world.pos.copy()
+    with pytest.raises(ValueError, match=pattern):
+        env.step(acts)
+    assert np.array_equal(env.world.pos, before)  # nothing was applied
+    env.step(zeros(env))  # and the env is still usable
+
+
+def test_missing_and_unknown_agents(env):
+    acts = zeros(env)
+    del acts["drone_2"]
+    with pytest.raises(ValueError, match="no action for agent 'drone_2'"):
+        env.step(acts)
+    acts = zeros(env)
+    acts["drone_9"] = np.zeros(2)
+    with pytest.raises(ValueError, match="unknown agent 'drone_9'"):
+        env.step(acts)
+    with pytest.raises(ValueError, match="must be a dict"):
+        env.step([np.zeros(2)] * 3)
+
+
+def test_out_of_range_actions_are_clipped(env):
+    acts = zeros(env)
+    acts["drone_0"] = np.array([50.0, 0.0])
+    for _ in range(30):
+        env.step(acts)
+    speed = np.linalg.norm(env.world.vel[0])
+    assert speed == pytest.approx(env.preset.max_speed_mps, rel=1e-6)
+    acts["drone_0"] = np.array([1.0, 1.0])  # diagonal: scaled back to unit length
+    for _ in range(30):
+        env.step(acts)
+    assert np.linalg.norm(env.world.vel[0]) == pytest.approx(env.preset.max_speed_mps, rel=1e-6)
+
+
+@pytest.mark.parametrize("bad, pattern", [
+    (99, r"'drone_0' is 99, outside 0\.\.7"),
+    (-1, r"'drone_0' is -1, outside 0\.\.7"),
+    (1.5, r"'drone_0' must be an integer waypoint"),
+    (np.nan, r"'drone_0' must be an integer waypoint"),
+    ("home", r"'drone_0' must be an integer waypoint"),
+    (np.array([1, 2]), r"'drone_0' must be an integer waypoint"),
+])
+def test_bad_waypoint_actions(bad, pattern):
+    env = mset_env.parallel_env(n_drones=2, action_mode="waypoint")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=pattern):
+        env.step({"drone_0": bad, "drone_1": 0})
+    env.step({"drone_0": np.int64(3), "drone_1": 2.0})  # integral values of any type are fine
+
+
+def test_step_before_reset_and_after_the_end():
+    env = mset_env.parallel_env(n_drones=1, max_cycles=2)
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step({"drone_0": np.zeros(2)})
+    env.reset(seed=0)
+    env.step(zeros(env))
+    env.step(zeros(env))
+    with pytest.raises(RuntimeError, match="episode is over"):
+        env.step({"drone_0": np.zeros(2)})
+
+
+finite = st.floats(-1e6, 1e6, allow_nan=False)
+anything = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.lists(st.floats(allow_nan=True, allow_infinity=True), max_size=4),
+    st.text(max_size=3), st.none(), st.integers(-10, 10),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.one_of(st.tuples(finite, finite), anything), min_size=3, max_size=3))
+def test_fuzzed_actions_are_applied_or_refused_cleanly(values):
+    env = mset_env.parallel_env(n_drones=3)
+    env.reset(seed=0)
+    acts = dict(zip(env.agents, values))
+    try:
+        obs, *_ = env.step(acts)
+    except ValueError as exc:
+        assert any(a in str(exc) for a in env.agents)
+    else:
+        for a, o in obs.items():
+            assert env.observation_space(a).contains(o)

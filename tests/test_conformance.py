@@ -1,0 +1,115 @@
+"""PettingZoo and Gymnasium conformance for every registered id, action mode and swarm size."""
+
+from __future__ import annotations
+
+import warnings
+
+import gymnasium
+import numpy as np
+import pettingzoo
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from pettingzoo.test import api_test, parallel_api_test
+
+import mset_env
+
+# Warnings we accept while every other warning is an error: (message regex, why). Keep it short.
+ALLOWED_WARNINGS: list[tuple[str, str]] = [
+    # None is needed today; add an entry only with the reason it is harmless.
+]
+
+
+
+
+@pytest.fixture
+def warnings_as_errors():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for pattern, _why in ALLOWED_WARNINGS:
+            warnings.filterwarnings("ignore", message=pattern)
+        yield
+
+
+def test_make_right_after_import():
+    env = pettingzoo.make("parallel", "mset/Testbed-v0")
+    assert isinstance(env, pettingzoo.ParallelEnv)
+    central = gymnasium.make("mset/TestbedCentral-v0")
+    obs, _ = central.reset(seed=0)
+    assert central.observation_space.contains(obs)
+
+
+def test_ids_are_generated_for_each_scenario():
+    ids = mset_env.pettingzoo_ids()
+    assert "mset/Testbed-v0" in ids and "mset/Grid3x3-v0" in ids and "mset/Grid10x10Traffic-v0" in ids
+    assert len(ids) == len(set(ids)) == len(mset_env.gymnasium_ids())
+    for pz_id in ids:
+        assert pz_id in pettingzoo.parallel_registry and pz_id in pettingzoo.aec_registry
+    for gym_id in mset_env.gymnasium_ids():
+        assert gym_id in gymnasium.registry
+
+
+@pytest.mark.parametrize("n_drones", [1, 2, 4, 8])
+@pytest.mark.parametrize("action_mode", ["velocity", "waypoint"])
+@pytest.mark.parametrize("env_id", mset_env.pettingzoo_ids())
+def test_parallel_api(env_id, action_mode, n_drones, warnings_as_errors):
+    env = pettingzoo.make("parallel", env_id, n_drones=n_drones, action_mode=action_mode)
+    parallel_api_test(env, num_cycles=1000)
+
+
+@pytest.mark.parametrize("env_id", mset_env.pettingzoo_ids())
+def test_aec_api(env_id, warnings_as_errors):
+    env = pettingzoo.make("aec", env_id, n_drones=3)
+    api_test(env, num_cycles=200)
+
+
+@pytest.mark.parametrize("action_mode", ["velocity", "waypoint"])
+def test_aec_api_both_modes(action_mode, warnings_as_errors):
+    api_test(mset_env.env(n_drones=4, action_mode=action_mode), num_cycles=500)
+
+
+@pytest.mark.parametrize("env_id", mset_env.gymnasium_ids())
+def test_gymnasium_check_env(env_id, warnings_as_errors):
+    env = gymnasium.make(env_id, n_drones=2)
+    gym_check_env(env.unwrapped, skip_render_check=True)
+
+
+@pytest.mark.parametrize("action_mode", ["velocity", "waypoint"])
+def test_gymnasium_check_env_render(action_mode, warnings_as_errors):
+    env = gymnasium.make("mset/TestbedCentral-v0", action_mode=action_mode, render_mode="rgb_array")
+    gym_check_env(env.unwrapped)
+
+
+@pytest.mark.parametrize("env_id", ["mset/TestbedCentral-v0", "mset/Grid5x5GaussianCentral-v0"])
+def test_sb3_check_env(env_id):
+    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    env = gymnasium.make(env_id, n_drones=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sb3_checker.check_env(env.unwrapped, warn=True)
+
+
+def test_spaces_are_identical_and_cached():
+    env = mset_env.parallel_env(n_drones=3)
+    first = env.observation_space("drone_0")
+    assert all(env.observation_space(a) is first for a in env.possible_agents)
+    assert all(env.action_space(a) is env.action_space("drone_0") for a in env.possible_agents)
+    assert np.all(np.isfinite(first.low)) and np.all(np.isfinite(first.high))
+
+
+def test_state_matches_state_space():
+    env = mset_env.parallel_env(n_drones=4)
+    env.reset(seed=1)
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        state = env.state()
+        assert env.state_space.contains(state)
+        env.step({a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.agents})
+
+
+def test_episode_ends_for_all_at_once():
+    env = mset_env.parallel_env(n_drones=3, max_cycles=30)
+    env.reset(seed=0)
+    for _ in range(30):
+        _, _, terms, truncs, _ = env.step({a: np.zeros(2, np.float32) for a in env.agents})
+    assert env.agents == []
+    assert all(truncs.values()) and not any(terms.values())

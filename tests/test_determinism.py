@@ -1,0 +1,98 @@
+"""Same seed, same actions, same everything: also after pickling and in another process."""
+
+from __future__ import annotations
+
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import mset_env
+
+
+def rollout(env, steps, seed=123, action_seed=7, start=None):
+    """Run ``steps`` steps with seeded random actions, restarting episodes as they end."""
+    rng = np.random.default_rng(action_seed)
+    if start is None:
+        obs, _ = env.reset(seed=seed)
+    trace = []
+    for _ in range(steps):
+        if not env.agents:
+            obs, _ = env.reset()
+        acts = {a: _sample(env, rng) for a in env.agents}
+        obs, rew, terms, truncs, infos = env.step(acts)
+        trace.append((obs, rew, terms, truncs, {a: i.get("report") for a, i in infos.items()},
+                      {a: i["cost"] for a, i in infos.items()}))
+    return trace
+
+
+def _sample(env, rng):
+    if env.action_mode == "velocity":
+        return rng.uniform(-1, 1, 2).astype(np.float32)
+    return int(rng.integers(env.mission.n_cells + 2))
+
+
+def assert_same(t1, t2):
+    assert len(t1) == len(t2)
+    for s1, s2 in zip(t1, t2):
+        obs1, obs2 = s1[0], s2[0]
+        assert obs1.keys() == obs2.keys()
+        for a in obs1:
+            assert np.array_equal(obs1[a], obs2[a])
+        assert s1[1:] == s2[1:]
+
+
+@pytest.mark.parametrize("action_mode", ["velocity", "waypoint"])
+def test_two_thousand_steps_are_identical_for_the_same_seed(action_mode):
+    kwargs = dict(mission="testbed", n_drones=4, action_mode=action_mode, max_cycles=700)
+    t1 = rollout(mset_env.parallel_env(**kwargs), 2000)
+    t2 = rollout(mset_env.parallel_env(**kwargs), 2000)
+    assert_same(t1, t2)
+    reports = [r for step in t1 for r in step[4].values() if r is not None]
+    assert reports, "episodes ended within 2,000 steps, each with a report"
+    t3 = rollout(mset_env.parallel_env(**kwargs), 200, seed=124)
+    assert any(not np.array_equal(a[0]["drone_0"], b[0]["drone_0"]) for a, b in zip(t1, t3))
+
+
+def test_pickled_env_continues_identically():
+    env = mset_env.parallel_env(n_drones=4, max_cycles=700)
+    env.reset(seed=5)
+    rng = np.random.default_rng(0)
+    for _ in range(300):  # well into the episode, with contacts and risk events
+        env.step({a: _sample(env, rng) for a in env.agents})
+    clone = pickle.loads(pickle.dumps(env))
+    t1 = rollout(env, 2000, start=True)
+    t2 = rollout(clone, 2000, start=True)
+    assert_same(t1, t2)
+
+
+def test_env_pickles_before_reset():
+    env = pickle.loads(pickle.dumps(mset_env.parallel_env(n_drones=2)))
+    assert_same(rollout(env, 200), rollout(mset_env.parallel_env(n_drones=2), 200))
+
+
+SCRIPT = """
+import hashlib, numpy as np, mset_env
+env = mset_env.parallel_env(n_drones=4, max_cycles=400)
+obs, _ = env.reset(seed=11)
+rng = np.random.default_rng(3)
+h = hashlib.sha256()
+for _ in range(500):
+    if not env.agents:
+        obs, _ = env.reset()
+    obs, rew, *_ = env.step({a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.agents})
+    for a in sorted(obs):
+        h.update(obs[a].tobytes()); h.update(np.float64(rew[a]).tobytes())
+print(h.hexdigest())
+"""
+
+
+def test_same_result_in_another_process():
+    out = [subprocess.run([sys.executable, "-c", SCRIPT], capture_output=True, text=True, check=True).stdout
+           for _ in range(2)]
+    namespace: dict = {}
+    local = SCRIPT.replace("print(h.hexdigest())", "result = h.hexdigest()")
+    exec(local, namespace)
+    assert out[0].strip() == out[1].strip() == namespace["result"]

@@ -1,0 +1,84 @@
+"""Rendering runs headless; frames show the world; animations are written (SPEC 4)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import mset_env
+from mset_env.render import Renderer, save_animation
+
+
+def test_rgb_array_frames():
+    env = mset_env.parallel_env(n_drones=4, render_mode="rgb_array")
+    env.reset(seed=0)
+    first = env.render()
+    assert first.dtype == np.uint8 and first.ndim == 3 and first.shape[2] == 3
+    for _ in range(30):
+        env.step({a: np.array([1.0, 1.0], np.float32) for a in env.agents})
+    later = env.render()
+    assert later.shape == first.shape and not np.array_equal(first, later)
+    env.close()
+
+
+def test_sensing_progress_is_drawn():
+    from conftest import open_mission
+
+    env = mset_env.parallel_env(open_mission([(0.0, 0.0)], cells=[(0.0, 0.0)], arena=(-1, -1, 1, 1)),
+                                n_drones=1, render_mode="rgb_array")
+    env.reset(seed=0)
+    renderer = Renderer(env.mission)
+    green = np.array([120, 190, 120])
+    before = np.all(renderer.frame(env.world) == green, axis=2).sum()
+    for _ in range(5):
+        env.step({"drone_0": np.zeros(2, np.float32)})
+    after = np.all(renderer.frame(env.world) == green, axis=2).sum()
+    assert before == 0 and after > 0
+
+
+def test_potential_field_arrows_are_drawn():
+    env = mset_env.parallel_env(n_drones=1)
+    env.reset(seed=0)
+    r = Renderer(env.mission)
+    pts = np.array([[0.0, 0.0], [0.2, 0.2]])
+    plain = r.frame(env.world)
+    arrows = r.frame(env.world, arrows=[(pts, np.array([[1.0, 0.0], [0.0, 1.0]]))])
+    assert (plain != arrows).any()
+
+
+def test_gif_export(tmp_path):
+    env = mset_env.parallel_env(n_drones=2, render_mode="rgb_array")
+    env.reset(seed=0)
+    frames = [env.render()]
+    for _ in range(5):
+        env.step({a: np.array([1.0, 0.0], np.float32) for a in env.agents})
+        frames.append(env.render())
+    path = save_animation(frames, tmp_path / "episode.gif")
+    from PIL import Image
+
+    with Image.open(path) as im:
+        assert im.n_frames == 6
+    with pytest.raises(ValueError, match="unsupported animation format"):
+        save_animation(frames, tmp_path / "episode.avi")
+    with pytest.raises(ValueError, match="no frames"):
+        save_animation([], tmp_path / "x.gif")
+
+
+def test_human_mode_runs_headless():
+    pytest.importorskip("pygame")
+    env = mset_env.parallel_env(n_drones=2, render_mode="human")
+    env.reset(seed=0)
+    env.step({a: np.zeros(2, np.float32) for a in env.agents})
+    env.close()
+
+
+def test_render_without_mode_warns_and_returns_none():
+    env = mset_env.parallel_env(n_drones=1)
+    env.reset(seed=0)
+    with pytest.warns(UserWarning, match="render_mode"):
+        assert env.render() is None
+
+
+def test_bad_render_mode():
+    with pytest.raises(ValueError, match="render_mode"):
+        mset_env.parallel_env(render_mode="ascii")
