@@ -39,12 +39,12 @@ Per drone, float32:
 |------------------|------------------------------------------------------------|-----|-----|
 | 0, 1             | own position, scaled so the arena is [-1, 1]^2             | -1  | 1   |
 | 2, 3             | own velocity / top speed                                   | -1  | 1   |
-| 4                | battery fraction left                                      | 0   | 1   |
-| 5                | time fraction of the episode elapsed                       | 0   | 1   |
-| 6                | own priority (rank / N, random per episode)                | 0   | 1   |
-| 7                | at base (within `landing_radius_m` of a base or its pad)   | 0   | 1   |
-| 8                | landed                                                     | 0   | 1   |
-| 9, 10            | vector to own start pad / arena size                       | -1  | 1   |
+| 4, 5             | vector to own start pad / arena size                       | -1  | 1   |
+| 6                | battery fraction left                                      | 0   | 1   |
+| 7                | time fraction of the episode elapsed                       | 0   | 1   |
+| 8                | own priority (rank / N, random per episode)                | 0   | 1   |
+| 9                | at base (within `landing_radius_m` of a base or its pad)   | 0   | 1   |
+| 10               | landed                                                     | 0   | 1   |
 | 11 .. 10+M       | requirement per cell / largest requirement                 | 0   | 1   |
 | 11+M .. 10+2M    | sensed so far / requirement per cell (capped at 2)         | 0   | 2   |
 | then K blocks of 6 | nearest other flying drones within `neighbor_radius_m`: relative position / radius (2), relative velocity / (2 x top speed) (2), priority (1), present (1); absent neighbours are zeros | -1 | 1 |
@@ -156,7 +156,7 @@ class MsetParallelEnv(ParallelEnv):
         self.obs_dim = _OWN + 2 * m + _NEIGHBOUR * self.n_neighbors
         low = np.zeros(self.obs_dim, np.float32)
         high = np.ones(self.obs_dim, np.float32)
-        low[[0, 1, 2, 3, 9, 10]] = -1
+        low[0:6] = -1
         high[_OWN + m:_OWN + 2 * m] = 2
         nb = _OWN + 2 * m
         for k in range(self.n_neighbors):
@@ -187,6 +187,22 @@ class MsetParallelEnv(ParallelEnv):
         self._half = np.array([(xmax - xmin) / 2, (ymax - ymin) / 2])
         self._size = 2 * self._half
         self._req_total = float(req.sum())
+        self._obs_low, self._obs_high = obs_space.low, obs_space.high
+        self._inv_half = 1.0 / self._half
+        self._inv_size = 1.0 / self._size
+        self._inv_speed = 1.0 / self.preset.max_speed_mps
+        self._inv_req_s = 1.0 / self._req_s
+        self._inv_battery_j = 1.0 / self.preset.battery_j
+        affine = np.zeros((4, 6))
+        affine[0, 0], affine[1, 1] = self._inv_half
+        affine[2, 2] = affine[3, 3] = self._inv_speed
+        affine[0, 4], affine[1, 5] = -self._inv_size
+        self._obs_affine = affine
+        self._radius = self.config.neighbor_radius_m
+        # Relative (x, y, vx, vy) of a neighbour -> observation entries.
+        self._neighbour_scale = np.array([1 / self._radius, 1 / self._radius,
+                                          0.5 * self._inv_speed, 0.5 * self._inv_speed])
+        self._rows = np.repeat(np.arange(self.n_drones), self.n_drones).reshape(self.n_drones, -1)
 
     # ------------------------------------------------------------------ spaces
 
@@ -205,7 +221,16 @@ class MsetParallelEnv(ParallelEnv):
         world_seed = int(rng.integers(2**63 - 1))
         self.world = World(self.mission, self.n_drones, self.preset, self.config, seed=world_seed)
         self.priorities = (rng.permutation(self.n_drones) + 1).astype(np.float64)
+        self._priority_norm = self.priorities / self.n_drones
+        m = self.mission.n_cells
+        self._obs_template = np.zeros((self.n_drones, self.obs_dim), np.float32)
+        self._obs_template[:, 8] = self._priority_norm
+        self._obs_template[:, _OWN:_OWN + m] = self._req_norm
+        # Entries 0..5 are affine in (x, y, vx, vy): obs[:, :6] = state @ A + offset.
+        self._obs_template[:, 0:2] = -self._centre * self._inv_half
+        self._obs_template[:, 4:6] = self.world.pads * self._inv_size
         self.agents = list(self.possible_agents)
+        self._agent_set = frozenset(self.agents)
         self.num_cycles = 0
         self._mismatch = self._mismatch_now()
         self._contacts_seen = np.zeros(self.n_drones, np.int64)
@@ -227,7 +252,7 @@ class MsetParallelEnv(ParallelEnv):
             raise RuntimeError("the episode is over; call reset() to start another")
         world = self.world
         cmd = self._commands(actions)
-        before_contacts = world.contacts.by_drone.copy()
+        before_by_drone = self._contacts_seen
         world.step(cmd, auto_land=self.action_mode == "velocity")
         if self.action_mode == "waypoint":
             self._land_returned()
@@ -237,12 +262,20 @@ class MsetParallelEnv(ParallelEnv):
                 trail.append(tuple(p))
                 del trail[:-200]
 
-        new_contacts = world.contacts.by_drone - before_contacts
-        mismatch = self._mismatch_now()
-        improvement = self._mismatch - mismatch
-        self._mismatch = mismatch
+        if world.contacts.step_new:
+            new_contacts = world.contacts.by_drone - before_by_drone
+            self._contacts_seen = world.contacts.by_drone.copy()
+            costs = world.step_risk_m + new_contacts
+        else:
+            new_contacts = world._zeros
+            costs = world.step_risk_m
+        if world.sensed_this_step:
+            mismatch = self._mismatch_now()
+            improvement = self._mismatch - mismatch
+            self._mismatch = mismatch
+        else:
+            improvement = 0.0
         w = self.reward_weights
-        costs = world.step_risk_m + new_contacts
         agents = self.agents
         if self.reward_mode == "team":
             team = (w["mismatch"] * improvement - w["energy"] * world.step_energy_j.sum()
@@ -316,7 +349,7 @@ class MsetParallelEnv(ParallelEnv):
         agents = self.agents
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict {{agent: action}}, got {type(actions).__name__}")
-        if len(actions) != len(agents) or any(a not in actions for a in agents):
+        if actions.keys() != self._agent_set:
             missing = [a for a in agents if a not in actions]
             unknown = [a for a in actions if a not in self._index]
             if missing:
@@ -331,28 +364,36 @@ class MsetParallelEnv(ParallelEnv):
 
     def _velocity_commands(self, actions: dict[str, Any]) -> np.ndarray:
         try:
-            arr = np.asarray([actions[a] for a in self.agents], dtype=np.float64)
+            arr = np.array([actions[a] for a in self.agents], dtype=np.float64)
         except (ValueError, TypeError):
             arr = None
-        if arr is None or arr.shape != (self.n_drones, 2) or arr.dtype != np.float64:
-            for a in self.agents:
-                try:
-                    if actions[a] is None:
-                        raise TypeError
-                    one = np.asarray(actions[a], dtype=np.float64)
-                except (ValueError, TypeError):
-                    raise ValueError(f"action for {a!r} is not numeric: {actions[a]!r}") from None
-                if one.shape != (2,):
-                    raise ValueError(f"action for {a!r} has shape {one.shape}, expected (2,)")
-        if not np.isfinite(arr).all():
-            bad = self.agents[int(np.argmin(np.isfinite(arr).all(axis=1)))]
-            raise ValueError(f"action for {bad!r} is not finite: {actions[bad]!r}")
-        np.clip(arr, -1.0, 1.0, out=arr)
-        norm = np.hypot(arr[:, 0], arr[:, 1])
-        long = norm > 1.0
-        if long.any():
-            arr[long] /= norm[long, None]
-        return arr * self.preset.max_speed_mps
+        if arr is None or arr.shape != (self.n_drones, 2):
+            self._explain_bad_velocity(actions)
+        # One comparison covers the common case; NaN fails it too and is caught below.
+        if not (np.abs(arr) <= 1.0).all():
+            finite = np.isfinite(arr).all(axis=1)
+            if not finite.all():
+                bad = self.agents[int(np.argmin(finite))]
+                raise ValueError(f"action for {bad!r} is not finite: {actions[bad]!r}")
+            np.clip(arr, -1.0, 1.0, out=arr)
+        # Vectors longer than 1 are brought back onto the unit circle.
+        norm2 = np.einsum("ij,ij->i", arr, arr)
+        if norm2.max() > 1.0:
+            arr /= np.sqrt(np.maximum(norm2, 1.0))[:, None]
+        arr *= self.preset.max_speed_mps
+        return arr
+
+    def _explain_bad_velocity(self, actions: dict[str, Any]) -> None:
+        for a in self.agents:
+            try:
+                if actions[a] is None:
+                    raise TypeError
+                one = np.asarray(actions[a], dtype=np.float64)
+            except (ValueError, TypeError):
+                raise ValueError(f"action for {a!r} is not numeric: {actions[a]!r}") from None
+            if one.shape != (2,):
+                raise ValueError(f"action for {a!r} has shape {one.shape}, expected (2,)")
+        raise ValueError(f"actions could not be read as an (N, 2) array: {actions!r}")
 
     def _waypoint_commands(self, actions: dict[str, Any]) -> np.ndarray:
         n_actions = self.mission.n_cells + 2
@@ -417,67 +458,52 @@ class MsetParallelEnv(ParallelEnv):
 
     def _observations(self) -> dict[str, np.ndarray]:
         w = self.world
-        n, m, k = self.n_drones, self.mission.n_cells, self.n_neighbors
-        obs = np.zeros((n, self.obs_dim), np.float32)
-        obs[:, 0:2] = (w.pos - self._centre) / self._half
-        obs[:, 2:4] = w.vel / self.preset.max_speed_mps
-        obs[:, 4] = w.battery_fraction
-        obs[:, 5] = self.num_cycles / max(self.max_cycles, 1)
-        obs[:, 6] = self.priorities / n
-        pad_delta = w.pads - w.pos
-        obs[:, 7] = np.hypot(pad_delta[:, 0], pad_delta[:, 1]) <= w.config.landing_radius_m
-        obs[:, 8] = w.landed
-        obs[:, 9:11] = pad_delta / self._size
-        obs[:, _OWN:_OWN + m] = self._req_norm
-        obs[:, _OWN + m:_OWN + 2 * m] = np.minimum(w.sensing_s / self._req_s, 2.0)
-        if k and n > 1:
+        m = self.mission.n_cells
+        obs = self._obs_template.copy()
+        obs[:, 0:6] += w.state @ self._obs_affine
+        obs[:, 6] = 1.0 - w.energy_j * self._inv_battery_j
+        obs[:, 7] = self.num_cycles / max(self.max_cycles, 1)
+        obs[:, 9] = w.at_spot
+        if w._any_landed:
+            obs[:, 10] = w.landed
+        obs[:, _OWN + m:_OWN + 2 * m] = w.sensing_s * self._inv_req_s
+        if self.n_neighbors and self.n_drones > 1:
             self._neighbour_features(obs[:, _OWN + 2 * m:])
         np.clip(obs, self._obs_low, self._obs_high, out=obs)
         return dict(zip(self.agents, obs))
-
-    @functools.cached_property
-    def _obs_low(self) -> np.ndarray:
-        return self.observation_spaces[self.possible_agents[0]].low
-
-    @functools.cached_property
-    def _obs_high(self) -> np.ndarray:
-        return self.observation_spaces[self.possible_agents[0]].high
 
     def _neighbour_features(self, out: np.ndarray) -> None:
         """Fill ``out`` ((N, 6K) view) with the K nearest flying neighbours of each drone."""
         w = self.world
         n, k = self.n_drones, self.n_neighbors
-        radius = w.config.neighbor_radius_m
         nb = w.neighbours
+        block = out.reshape(n, k, _NEIGHBOUR)
         if nb.dense is not None:
-            dense = nb.dense
+            # Small swarms: every drone's nearest `take` others, masked by range (landed drones
+            # are at infinite distance in the dense matrix, so they are never neighbours).
             take = min(k, n - 1)
-            order = np.argsort(dense, axis=1, kind="stable")[:, :take]
-            dist = np.take_along_axis(dense, order, axis=1)
-            owner = np.repeat(np.arange(n), take).reshape(n, take)
-            valid = dist < radius
-            slot = np.broadcast_to(np.arange(take), (n, take))
-            owner, other, slot = owner[valid], order[valid], slot[valid]
-        else:
-            valid = nb.d < radius
-            i = np.concatenate([nb.i[valid], nb.j[valid]])
-            j = np.concatenate([nb.j[valid], nb.i[valid]])
-            d = np.concatenate([nb.d[valid], nb.d[valid]])
-            idx = np.lexsort((j, d, i))
-            i, j = i[idx], j[idx]
-            start = np.searchsorted(i, np.arange(n))
-            rank = np.arange(len(i)) - start[i]
-            keep = rank < k
-            owner, other, slot = i[keep], j[keep], rank[keep]
-        if self.world.landed.any():
-            live = ~self.world.landed[owner]
-            owner, other, slot = owner[live], other[live], slot[live]
+            order = np.argsort(nb.dense, axis=1)[:, :take]
+            valid = nb.dense[self._rows[:, :take], order] < self._radius
+            rel = (w.state[order] - w.state[:, None, :]) * self._neighbour_scale
+            rel *= valid[..., None]
+            block[:, :take, 0:4] = rel
+            block[:, :take, 4] = self._priority_norm[order] * valid
+            block[:, :take, 5] = valid
+            return
+        valid = nb.d < self._radius
+        i = np.concatenate([nb.i[valid], nb.j[valid]])
+        j = np.concatenate([nb.j[valid], nb.i[valid]])
+        d = np.concatenate([nb.d[valid], nb.d[valid]])
+        idx = np.lexsort((j, d, i))
+        i, j = i[idx], j[idx]
+        start = np.searchsorted(i, np.arange(n))
+        rank = np.arange(len(i)) - start[i]
+        keep = rank < k
+        owner, other, slot = i[keep], j[keep], rank[keep]
         if len(owner) == 0:
             return
-        block = out.reshape(n, k, _NEIGHBOUR)
-        block[owner, slot, 0:2] = (w.pos[other] - w.pos[owner]) / radius
-        block[owner, slot, 2:4] = (w.vel[other] - w.vel[owner]) / (2 * self.preset.max_speed_mps)
-        block[owner, slot, 4] = self.priorities[other] / n
+        block[owner, slot, 0:4] = (w.state[other] - w.state[owner]) * self._neighbour_scale
+        block[owner, slot, 4] = self._priority_norm[other]
         block[owner, slot, 5] = 1.0
 
     def _individual_rewards(self, improvement: float, new_contacts: np.ndarray) -> np.ndarray:
@@ -520,8 +546,6 @@ class MsetParallelEnv(ParallelEnv):
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_renderer"] = None  # windows and surfaces are recreated on demand
-        state.pop("_obs_low", None)
-        state.pop("_obs_high", None)
         return state
 
 

@@ -48,6 +48,7 @@ _LANDED_FILTER_MASK = 0
 _HEAD_ON_COS = math.cos(math.radians(30))
 # Above this many drones, commands are written through pymunk's batch API instead of a loop.
 _BATCH_MIN = 24
+_POS_VEL = pmb.BodyFields.POSITION | pmb.BodyFields.VELOCITY
 
 
 @dataclass(frozen=True)
@@ -148,7 +149,11 @@ class World:
         self.pads = start_positions(mission, self.n, preset.radius_m)
         self._query_radius = max(cfg.risk_radius_m, cfg.near_miss_m, cfg.neighbor_radius_m)
         max_air = 2 * preset.max_speed_mps + np.hypot(*cfg.wind_mps) + 6 * cfg.gust_std_mps + 1.0
-        self._power_v, self._power_w = power_table(preset.power, max_air)
+        self._power_v, power_w = power_table(preset.power, max_air)
+        self._power_w_dt = power_w * cfg.dt_s  # joules per control step at each airspeed
+        self._substep_s = cfg.dt_s / cfg.substeps
+        self._inv_battery_j = 1.0 / preset.battery_j
+        self._sense_step = cfg.dt_s * cfg.quality
         cells = mission.cell_bounds()
         self._cell_lo = cells[:, :2]
         self._cell_hi = cells[:, 2:]
@@ -159,6 +164,9 @@ class World:
         self._landing_spots = np.vstack([mission.bases, self.pads])
         self._wind_on = cfg.gust_std_mps > 0 or tuple(cfg.wind_mps) != (0.0, 0.0)
         self._iu, self._ju = np.triu_indices(self.n, k=1)
+        self._wall_free = self._arena_half - cfg.wall_risk_m
+        self._zeros = np.zeros(self.n)
+        self._zeros.setflags(write=False)
         self._build_space()
         self._reset_state()
 
@@ -216,13 +224,17 @@ class World:
         self._risk_set: set[int] = set()
         self._near_set: set[int] = set()
         self.steps = 0
-        self.pos = self.pads.copy()
-        self.vel = np.zeros((n, 2))
+        self.state = np.hstack([self.pads, np.zeros((n, 2))])
+        self.pos, self.vel = self.state[:, :2], self.state[:, 2:]
         self.landed = np.zeros(n, bool)
+        self.flying = np.ones(n, bool)
+        # Added to the dense distance matrix: inf on the diagonal and for landed drones.
+        self._mask_inf = np.diag(np.full(n, np.inf)) if n <= DENSE_LIMIT else None
         self.landed_at_base = np.zeros(n, bool)
         self.depleted = np.zeros(n, bool)
         self.departed = np.zeros(n, bool)
         self.hovering = np.ones(n, bool)
+        self.at_spot = np.ones(n, bool)
         self.energy_j = np.zeros(n)
         self.usable_j = self.preset.battery_j * (1.0 - self.config.battery_reserve)
         self.distance_m = np.zeros(n)
@@ -230,6 +242,7 @@ class World:
         self.step_distance_m = np.zeros(n)
         self.step_risk_m = np.zeros(n)
         self.step_energy_j = np.zeros(n)
+        self.sensed_this_step = False
         self.sensing_s = np.zeros(m)
         self.sensing_by_drone_s = np.zeros((n, m))
         self.cell_of = np.full(n, -1)
@@ -248,16 +261,12 @@ class World:
     # ------------------------------------------------------------------ public API
 
     @property
-    def flying(self) -> np.ndarray:
-        return ~self.landed
-
-    @property
     def all_landed(self) -> bool:
         return bool(self.landed.all())
 
     @property
     def battery_fraction(self) -> np.ndarray:
-        return np.clip(1.0 - self.energy_j / self.preset.battery_j, 0.0, 1.0)
+        return np.maximum(1.0 - self.energy_j * self._inv_battery_j, 0.0)
 
     @property
     def wind_mps(self) -> np.ndarray:
@@ -282,10 +291,14 @@ class World:
         which = np.asarray(which, bool) & ~self.landed
         if not which.any():
             return
-        near = self._near_landing_spot(self.pos)
+        near = self._spot_distance2() <= self.config.landing_radius_m ** 2
         self.landed_at_base |= which & near & ~self.depleted
         self.landed |= which
+        self.flying = ~self.landed
         self._any_landed = True
+        if self._mask_inf is not None:
+            self._mask_inf[self.landed, :] = np.inf
+            self._mask_inf[:, self.landed] = np.inf
         for i in np.flatnonzero(which):
             self.shapes[i].filter = pymunk.ShapeFilter(group=i + 1, categories=0,
                                                        mask=_LANDED_FILTER_MASK)
@@ -306,68 +319,72 @@ class World:
         cfg = self.config
         any_landed = self._any_landed
         self._command(velocity_cmd)
-        h = cfg.dt_s / cfg.substeps
         self.contacts.step_new = 0
+        step = self.space.step
+        h = self._substep_s
         for _ in range(cfg.substeps):
             if self._wind_on:
                 self._apply_wind(h)
-            self.space.step(h)
+            step(h)
         prev = self.pos
-        state = self._read_state()
-        pos, vel = state[:, :2], state[:, 2:]
-        if any_landed:
-            pos[self.landed] = prev[self.landed]
-            vel[self.landed] = 0.0
-        self.pos, self.vel = pos, vel
+        state = self._read_state()  # landed drones sit still: zero velocity and no contacts
+        pos = state[:, :2]
+        self.state, self.pos, self.vel = state, pos, state[:, 2:]
         self.time_s += cfg.dt_s
         self.steps += 1
 
-        disp = pos - prev
-        dist = np.hypot(disp[:, 0], disp[:, 1])
-        speed = np.hypot(vel[:, 0], vel[:, 1])
+        # Displacement and velocity side by side: one pass gives distance and speed.
+        motion = np.concatenate((pos - prev, state[:, 2:]), axis=1)
+        motion *= motion
+        norms = np.sqrt(motion[:, 0::2] + motion[:, 1::2])
+        dist, speed = norms[:, 0], norms[:, 1]
         hovering = speed <= cfg.hover_speed_mps
         if any_landed:
-            hovering &= ~self.landed
+            hovering &= self.flying
         self.hovering = hovering
 
         # Energy from the mean air velocity over the step.
         if self._wind_on:
-            air = disp / cfg.dt_s - self.wind_mps
+            air = (pos - prev) / cfg.dt_s - self.wind_mps
             airspeed = np.hypot(air[:, 0], air[:, 1])
         else:
             airspeed = dist / cfg.dt_s
-        energy = np.interp(airspeed, self._power_v, self._power_w) * cfg.dt_s
+        energy = np.interp(airspeed, self._power_v, self._power_w_dt)
         if any_landed:
-            energy[self.landed] = 0.0
+            energy *= self.flying
         self.energy_j += energy
         self.step_energy_j = energy
         self.distance_m += dist
         self.step_distance_m = dist
 
-        if hovering.any():
-            self._sense(hovering)
+        self.sensed_this_step = hovering.any() and self._sense(hovering)
         self.neighbours = self._find_neighbours()
         self._account_risk(dist)
         if self._has_goals:
             self._track_deadlock()
 
-        out = self.energy_j >= self.usable_j
-        if out.any():
-            out &= ~self.landed
+        if (self.energy_j >= self.usable_j).any():
+            out = (self.energy_j >= self.usable_j) & ~self.landed
             self.depleted |= out
             self.land(out)
+        self._update_spots()
         if auto_land:
             self._auto_land()
 
     # ------------------------------------------------------------------ internals
 
     def _command(self, cmd: np.ndarray) -> None:
-        if self._any_landed:
-            cmd = np.where(self.landed[:, None], 0.0, cmd)
         if self.n < _BATCH_MIN:
-            for ctrl, v in zip(self.controls, cmd.tolist()):
-                ctrl.velocity = v
+            rows = cmd.tolist()
+            if self._any_landed:
+                for i in np.flatnonzero(self.flying).tolist():
+                    self.controls[i].velocity = rows[i]
+            else:
+                for ctrl, v in zip(self.controls, rows):
+                    ctrl.velocity = v
             return
+        if self._any_landed:
+            cmd = cmd * self.flying[:, None]
         self._batch_rows()
         buf = self._batch["vel"]
         buf.clear()
@@ -380,12 +397,13 @@ class World:
         pmb.set_space_bodies(self.space, pmb.BodyFields.VELOCITY, out)
 
     def _read_state(self) -> np.ndarray:
-        """``(N, 4)`` rows of ``x, y, vx, vy``."""
+        """``(N, 4)`` rows of ``x, y, vx, vy`` (a fresh array)."""
         rows, _ = self._batch_rows()
         buf = self._batch["state"]
         buf.clear()
-        pmb.get_space_bodies(self.space, pmb.BodyFields.POSITION | pmb.BodyFields.VELOCITY, buf)
-        return np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, 4)[rows]
+        pmb.get_space_bodies(self.space, _POS_VEL, buf)
+        state = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, 4)[rows]
+        return state.copy() if isinstance(rows, slice) else state
 
     def _batch_rows(self):
         """Rows of the drones and control bodies in pymunk's native body order."""
@@ -394,8 +412,12 @@ class World:
             pmb.get_space_bodies(self.space, pmb.BodyFields.BODY_ID, buf)
             ids = list(memoryview(buf.int_buf()).cast("P"))
             row = {bid: k for k, bid in enumerate(ids)}
+            rows = np.array([row[b.id] for b in self.bodies])
+            step = int(rows[1] - rows[0]) if len(rows) > 1 else 1
+            if step > 0 and np.array_equal(rows, rows[0] + step * np.arange(len(rows))):
+                rows = slice(int(rows[0]), int(rows[-1]) + 1, step)  # a view; copied by the caller
             self._batch = {
-                "rows": np.array([row[b.id] for b in self.bodies]),
+                "rows": rows,
                 "ctrl_rows": np.array([row[c.id] for c in self.controls]),
                 "vel": pmb.Buffer(), "state": pmb.Buffer(), "set": pmb.Buffer(), "force": pmb.Buffer(),
                 "n_rows": len(ids),
@@ -420,25 +442,23 @@ class World:
         buf.set_float_buf(self._batch["force_arr"])
         pmb.set_space_bodies(self.space, pmb.BodyFields.FORCE, buf)
 
-    def _sense(self, hovering: np.ndarray) -> None:
-        idx = np.flatnonzero(hovering)
-        p = self.pos[idx, None, :]
-        inside = ((p > self._cell_lo) & (p < self._cell_hi)).all(axis=2)
-        found = inside.any(axis=1)
-        if not found.any():
-            return
-        idx, cell = idx[found], inside[found].argmax(axis=1)
-        amount = self.config.dt_s * self.config.quality
-        self.sensing_by_drone_s[idx, cell] += amount
-        np.add.at(self.sensing_s, cell, amount)
+    def _sense(self, hovering: np.ndarray) -> bool:
+        """Accrue sensing for hovering drones inside a cell; True when any did."""
+        p = self.pos[:, None, :]
+        inside = (p > self._cell_lo) & (p < self._cell_hi)
+        inside = inside[..., 0] & inside[..., 1] & hovering[:, None]
+        if not inside.any():
+            return False
+        drone, cell = np.nonzero(inside)  # cells do not overlap: at most one per drone
+        self.sensing_by_drone_s[drone, cell] += self._sense_step
+        self.sensing_s += np.bincount(cell, minlength=len(self.sensing_s)) * self._sense_step
+        return True
 
     def _find_neighbours(self) -> Neighbours:
         if self.n <= DENSE_LIMIT:
             x, y = self.pos[:, 0], self.pos[:, 1]
             dense = np.hypot(x[:, None] - x, y[:, None] - y)
-            if self._any_landed:
-                dense[self.landed, :] = np.inf
-                dense[:, self.landed] = np.inf
+            dense += self._mask_inf
             d = dense[self._iu, self._ju]
             close = d < self._query_radius
             return Neighbours(self._iu[close], self._ju[close], d[close], dense)
@@ -450,43 +470,49 @@ class World:
         cfg = self.config
         nb = self.neighbours
         risky = self._near_wall()
-        if len(nb.d):
-            self.min_separation_m = min(self.min_separation_m, nb.d.min())
+        closest = float(nb.d.min()) if nb.d.size else math.inf
+        if closest < self.min_separation_m:
+            self.min_separation_m = closest
+        if closest < cfg.risk_radius_m:
             close = nb.d < cfg.risk_radius_m
-            if close.any():
-                ri, rj = nb.i[close], nb.j[close]
-                risky[ri] = True
-                risky[rj] = True
-                keys = set((ri * self.n + rj).tolist())
-                new = keys - self._risk_set
-                if new:
-                    self._classify(sorted(new), ri, rj)
-                self._risk_set = keys
-            else:
-                self._risk_set = set()
-            near = nb.d < cfg.near_miss_m
-            if near.any():
-                keys = set((nb.i[near] * self.n + nb.j[near]).tolist())
-                self.near_misses += len(keys - self._near_set)
-                self._near_set = keys
-            else:
-                self._near_set = set()
-        else:
+            ri, rj = nb.i[close], nb.j[close]
+            if risky is None:
+                risky = np.zeros(self.n, bool)
+            risky[ri] = True
+            risky[rj] = True
+            keys = set((ri * self.n + rj).tolist())
+            new = keys - self._risk_set
+            if new:
+                self._classify(sorted(new), ri, rj)
+            self._risk_set = keys
+        elif self._risk_set:
             self._risk_set = set()
+        if closest < cfg.near_miss_m:
+            near = nb.d < cfg.near_miss_m
+            keys = set((nb.i[near] * self.n + nb.j[near]).tolist())
+            self.near_misses += len(keys - self._near_set)
+            self._near_set = keys
+        elif self._near_set:
             self._near_set = set()
-            if self.n > 1 and (self.n - int(self.landed.sum())) > 1:
-                self.min_separation_m = min(self.min_separation_m, self._query_radius)
+        if not nb.d.size and self.n - int(self.landed.sum()) > 1:
+            # Every pair is further apart than the search radius: that is all we know.
+            self.min_separation_m = min(self.min_separation_m, self._query_radius)
+        if risky is None:
+            self.step_risk_m = self._zeros
+            return
         if self._any_landed:
-            risky &= ~self.landed
+            risky &= self.flying
         step_risk = dist * risky
         self.risk_distance_m += step_risk
         self.step_risk_m = step_risk
 
-    def _near_wall(self) -> np.ndarray:
-        margin = self.config.wall_risk_m
-        near = (np.abs(self.pos - self._arena_centre) > self._arena_half - margin).any(axis=1)
+    def _near_wall(self) -> np.ndarray | None:
+        """Drones within ``wall_risk_m`` of a wall or obstacle, or None when there is none."""
+        far = np.abs(self.pos - self._arena_centre) > self._wall_free
+        near = far.any(axis=1) if far.any() else None
         if self._obstacle_edges is not None:
-            near |= _distance_to_edges(self.pos, self._obstacle_edges) < margin
+            close = _distance_to_edges(self.pos, self._obstacle_edges) < self.config.wall_risk_m
+            near = close if near is None else near | close
         return near
 
     def _classify(self, new_keys: list[int], ri: np.ndarray, rj: np.ndarray) -> None:
@@ -525,23 +551,27 @@ class World:
         stuck = has_goal & ~at_goal & (self._goal_since >= cfg.deadlock_window_s)
         self.deadlock_s += stuck * cfg.dt_s
 
-    def _near_landing_spot(self, pos: np.ndarray, radius: float | None = None) -> np.ndarray:
-        r = self.config.landing_radius_m if radius is None else radius
-        diff = pos[:, None, :] - self._landing_spots
-        return (np.einsum("nsk,nsk->ns", diff, diff) <= r * r).any(axis=1)
+    def _spot_distance2(self) -> np.ndarray:
+        """``(N,)`` squared distance from each drone to the nearest base or start pad."""
+        dx = self.pos[:, 0:1] - self._landing_spots[:, 0]
+        dy = self.pos[:, 1:2] - self._landing_spots[:, 1]
+        return (dx * dx + dy * dy).min(axis=1)
 
-    def _auto_land(self) -> None:
+    def _update_spots(self) -> None:
+        d2 = self._spot_distance2()
+        r2 = self.config.landing_radius_m ** 2
+        self.at_spot = d2 <= r2
         if not self._all_departed:
-            away = ~self._near_landing_spot(self.pos, 2 * self.config.landing_radius_m)
+            away = d2 > 4 * r2
             if self._any_landed:
-                away &= ~self.landed
+                away &= self.flying
             self.departed |= away
             self._all_departed = bool(self.departed.all())
-        ready = self.departed & self.hovering
-        if ready.any():
-            home = ready & self._near_landing_spot(self.pos)
-            if home.any():
-                self.land(home)
+
+    def _auto_land(self) -> None:
+        home = self.departed & self.hovering & self.at_spot
+        if home.any():
+            self.land(home)
 
     # ------------------------------------------------------------------ pickling
 
