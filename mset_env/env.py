@@ -490,10 +490,10 @@ class MsetParallelEnv(ParallelEnv):
             block[:, :take, 4] = self._priority_norm[order] * valid
             block[:, :take, 5] = valid
             return
-        valid = nb.d < self._radius
-        i = np.concatenate([nb.i[valid], nb.j[valid]])
-        j = np.concatenate([nb.j[valid], nb.i[valid]])
-        d = np.concatenate([nb.d[valid], nb.d[valid]])
+        pi, pj, pd = nb.within(self._radius)
+        i = np.concatenate([pi, pj])
+        j = np.concatenate([pj, pi])
+        d = np.concatenate([pd, pd])
         idx = np.lexsort((j, d, i))
         i, j = i[idx], j[idx]
         start = np.searchsorted(i, np.arange(n))

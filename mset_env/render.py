@@ -133,10 +133,9 @@ class Renderer:
         for pts, vecs in arrows:
             self._arrows(img, np.asarray(pts), np.asarray(vecs))
         at_risk = np.zeros(world.n, bool)
-        nb = world.neighbours
-        close = nb.d < world.config.risk_radius_m
-        at_risk[nb.i[close]] = True
-        at_risk[nb.j[close]] = True
+        ri, rj, _ = world.neighbours.within(world.config.risk_radius_m)
+        at_risk[ri] = True
+        at_risk[rj] = True
         radius_px = world.preset.radius_m * self.scale
         risk_px = self.risk_radius_m * self.scale
         for i, p in enumerate(self.to_px(world.pos)):

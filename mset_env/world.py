@@ -27,7 +27,7 @@ exactly one of the two is hovering, else ``parallel`` if they fly head-on along 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pymunk
@@ -113,14 +113,33 @@ class _ContactLog:
         self.step_new += 1
 
 
-@dataclass
 class Neighbours:
-    """Pairs of flying drones within the search radius after the last step (``i < j``)."""
+    """Flying drones near each other after the last step.
 
-    i: np.ndarray
-    j: np.ndarray
-    d: np.ndarray
-    dense: np.ndarray | None = field(default=None, repr=False)  # (N, N) distances, small swarms
+    ``closest`` is the smallest pairwise distance (inf when no pair is within the search radius);
+    ``dense`` is the full ``(N, N)`` distance matrix for small swarms (inf on the diagonal and for
+    landed drones), None for large ones; :meth:`within` lists the pairs closer than a radius.
+    """
+
+    __slots__ = ("closest", "dense", "_pairs", "_triu")
+
+    def __init__(self, closest: float, dense: np.ndarray | None = None,
+                 pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                 triu: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        self.closest = closest
+        self.dense = dense
+        self._pairs = pairs
+        self._triu = triu
+
+    def within(self, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pairs ``(i, j, d)`` with ``i < j`` and ``d < radius`` (up to the search radius)."""
+        if self.dense is not None:
+            iu, ju = self._triu
+            d = self.dense[iu, ju]
+        else:
+            iu, ju, d = self._pairs
+        keep = d < radius
+        return iu[keep], ju[keep], d[keep]
 
 
 class World:
@@ -459,23 +478,20 @@ class World:
             x, y = self.pos[:, 0], self.pos[:, 1]
             dense = np.hypot(x[:, None] - x, y[:, None] - y)
             dense += self._mask_inf
-            d = dense[self._iu, self._ju]
-            close = d < self._query_radius
-            return Neighbours(self._iu[close], self._ju[close], d[close], dense)
-        idx = np.flatnonzero(~self.landed)
+            return Neighbours(float(dense.min()), dense=dense, triu=(self._iu, self._ju))
+        idx = np.flatnonzero(self.flying)
         i, j, d = pairs_within(self.pos[idx], self._query_radius)
-        return Neighbours(idx[i], idx[j], d)
+        return Neighbours(float(d.min()) if d.size else math.inf, pairs=(idx[i], idx[j], d))
 
     def _account_risk(self, dist: np.ndarray) -> None:
         cfg = self.config
         nb = self.neighbours
         risky = self._near_wall()
-        closest = float(nb.d.min()) if nb.d.size else math.inf
+        closest = nb.closest
         if closest < self.min_separation_m:
             self.min_separation_m = closest
         if closest < cfg.risk_radius_m:
-            close = nb.d < cfg.risk_radius_m
-            ri, rj = nb.i[close], nb.j[close]
+            ri, rj, _ = nb.within(cfg.risk_radius_m)
             if risky is None:
                 risky = np.zeros(self.n, bool)
             risky[ri] = True
@@ -488,15 +504,12 @@ class World:
         elif self._risk_set:
             self._risk_set = set()
         if closest < cfg.near_miss_m:
-            near = nb.d < cfg.near_miss_m
-            keys = set((nb.i[near] * self.n + nb.j[near]).tolist())
+            ni, nj, _ = nb.within(cfg.near_miss_m)
+            keys = set((ni * self.n + nj).tolist())
             self.near_misses += len(keys - self._near_set)
             self._near_set = keys
         elif self._near_set:
             self._near_set = set()
-        if not nb.d.size and self.n - int(self.landed.sum()) > 1:
-            # Every pair is further apart than the search radius: that is all we know.
-            self.min_separation_m = min(self.min_separation_m, self._query_radius)
         if risky is None:
             self.step_risk_m = self._zeros
             return
