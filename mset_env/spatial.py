@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["pairs_within", "DENSE_LIMIT"]
+__all__ = ["pairs_within", "DENSE_LIMIT", "CellIndex"]
 
 # Below this many points one dense distance matrix beats the bucket bookkeeping.
 DENSE_LIMIT = 48
@@ -92,3 +92,47 @@ def _expand(owner: np.ndarray, lo: np.ndarray, hi: np.ndarray, order: np.ndarray
     first = np.repeat(lo - np.cumsum(counts) + counts, counts)
     idx = first + np.arange(total)
     return np.repeat(owner, counts), order[idx]
+
+
+class CellIndex:
+    """Which cell (axis-aligned, non-overlapping rectangles) contains each point.
+
+    Cells are hashed once into square buckets the size of the largest cell, so a query tests each
+    point against the few cells of its bucket (``O(N)``, not ``O(N M)``). Points on a cell's edge
+    are outside it (interiors only), so a point lies in at most one cell.
+    """
+
+    def __init__(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        self.lo = np.asarray(lo, dtype=np.float64)
+        self.hi = np.asarray(hi, dtype=np.float64)
+        self.side = float(np.max(self.hi - self.lo))
+        self.origin = self.lo.min(axis=0)
+        extent = self.hi.max(axis=0) - self.origin
+        self.shape = np.maximum(np.ceil(extent / self.side).astype(int), 1)
+        buckets: dict[tuple[int, int], list[int]] = {}
+        first = np.floor((self.lo - self.origin) / self.side).astype(int)
+        last = np.minimum(np.floor((self.hi - self.origin) / self.side).astype(int), self.shape - 1)
+        for c in range(len(self.lo)):
+            for bx in range(first[c, 0], last[c, 0] + 1):
+                for by in range(first[c, 1], last[c, 1] + 1):
+                    buckets.setdefault((bx, by), []).append(c)
+        width = max(len(v) for v in buckets.values())
+        # One extra bucket row and column of "no cell" catches points outside the grid.
+        table = np.full((self.shape[0] + 1, self.shape[1] + 1, width), -1, dtype=np.int64)
+        for (bx, by), cells in buckets.items():
+            table[bx, by, :len(cells)] = cells
+        self.table = table
+        # A sentinel cell that contains nothing, for the -1 entries.
+        self._lo = np.vstack([self.lo, [np.inf, np.inf]])
+        self._hi = np.vstack([self.hi, [-np.inf, -np.inf]])
+
+    def locate(self, pos: np.ndarray) -> np.ndarray:
+        """``(N,)`` cell index per point, -1 where the point is in no cell."""
+        b = np.floor((pos - self.origin) / self.side).astype(np.int64)
+        outside = (b < 0).any(axis=1) | (b >= self.shape).any(axis=1)
+        b[outside] = self.shape  # the "no cell" bucket
+        cand = self.table[b[:, 0], b[:, 1]]  # (N, C)
+        p = pos[:, None, :]
+        inside = ((p > self._lo[cand]) & (p < self._hi[cand])).all(axis=2)
+        hit = inside.any(axis=1)
+        return np.where(hit, cand[np.arange(len(pos)), inside.argmax(axis=1)], -1)

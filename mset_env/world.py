@@ -35,7 +35,7 @@ import pymunk.batch as pmb
 
 from .energy import CRAZYFLIE_2_1, DronePreset, power_table
 from .missions import Mission
-from .spatial import DENSE_LIMIT, pairs_within
+from .spatial import DENSE_LIMIT, CellIndex, pairs_within
 
 __all__ = ["WorldConfig", "World", "RISK_TYPES"]
 
@@ -176,11 +176,12 @@ class World:
         cells = mission.cell_bounds()
         self._cell_lo = cells[:, :2]
         self._cell_hi = cells[:, 2:]
+        # Few cells: one comparison against all of them is cheapest; many: a bucket index.
+        self._cell_index = CellIndex(self._cell_lo, self._cell_hi) if mission.n_cells > 16 else None
         self._obstacle_edges = _polygon_edges(mission.obstacles)
         xmin, ymin, xmax, ymax = mission.arena
         self._arena_centre = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
         self._arena_half = np.array([(xmax - xmin) / 2, (ymax - ymin) / 2])
-        self._landing_spots = np.vstack([mission.bases, self.pads])
         self._wind_on = cfg.gust_std_mps > 0 or tuple(cfg.wind_mps) != (0.0, 0.0)
         self._iu, self._ju = np.triu_indices(self.n, k=1)
         self._wall_free = self._arena_half - cfg.wall_risk_m
@@ -463,12 +464,19 @@ class World:
 
     def _sense(self, hovering: np.ndarray) -> bool:
         """Accrue sensing for hovering drones inside a cell; True when any did."""
-        p = self.pos[:, None, :]
-        inside = (p > self._cell_lo) & (p < self._cell_hi)
-        inside = inside[..., 0] & inside[..., 1] & hovering[:, None]
-        if not inside.any():
-            return False
-        drone, cell = np.nonzero(inside)  # cells do not overlap: at most one per drone
+        if self._cell_index is None:
+            p = self.pos[:, None, :]
+            inside = (p > self._cell_lo) & (p < self._cell_hi)
+            inside = inside[..., 0] & inside[..., 1] & hovering[:, None]
+            if not inside.any():
+                return False
+            drone, cell = np.nonzero(inside)  # cells do not overlap: at most one per drone
+        else:
+            drone = np.flatnonzero(hovering)
+            cell = self._cell_index.locate(self.pos[drone])
+            drone, cell = drone[cell >= 0], cell[cell >= 0]
+            if not drone.size:
+                return False
         self.sensing_by_drone_s[drone, cell] += self._sense_step
         self.sensing_s += np.bincount(cell, minlength=len(self.sensing_s)) * self._sense_step
         return True
@@ -565,10 +573,12 @@ class World:
         self.deadlock_s += stuck * cfg.dt_s
 
     def _spot_distance2(self) -> np.ndarray:
-        """``(N,)`` squared distance from each drone to the nearest base or start pad."""
-        dx = self.pos[:, 0:1] - self._landing_spots[:, 0]
-        dy = self.pos[:, 1:2] - self._landing_spots[:, 1]
-        return (dx * dx + dy * dy).min(axis=1)
+        """``(N,)`` squared distance from each drone to the nearest base or its own start pad."""
+        bases = self.mission.bases
+        dx = self.pos[:, 0:1] - bases[:, 0]
+        dy = self.pos[:, 1:2] - bases[:, 1]
+        pad = self.pos - self.pads
+        return np.minimum((dx * dx + dy * dy).min(axis=1), (pad * pad).sum(axis=1))
 
     def _update_spots(self) -> None:
         d2 = self._spot_distance2()

@@ -207,3 +207,20 @@ def test_world_config_rejects_nonsense():
         WorldConfig(battery_reserve=1.5)
     with pytest.raises(TypeError, match="unknown argument"):
         mset_env.parallel_env(risk_radius=0.3)
+
+
+def test_sensing_on_a_large_grid_uses_the_cell_index_and_counts_the_right_cell():
+    m = mset_env.grid(6, 6, "random", seed=0)
+    target = 14
+    centre = m.cell_centres[target]
+    from mset_env import Mission
+
+    m = Mission(name="big", cell_centres=m.cell_centres, cell_sizes=m.cell_sizes,
+                requirements=m.requirements, bases=[centre, m.bases[0]], arena=m.arena)
+    env = mset_env.parallel_env(m, n_drones=2)
+    env.reset(seed=0)
+    assert env.world._cell_index is not None
+    fly(env, [(0.0, 0.0), (0.0, 0.0)], 50)
+    sensing = np.array(env.report().sensing)
+    assert sensing[target] == pytest.approx(5.0)
+    assert sensing.sum() == pytest.approx(5.0)

@@ -26,3 +26,21 @@ def test_pairs_within_switches_to_buckets_at_scale():
     assert np.all(i < j) and np.all(d < 0.25)
     brute = np.linalg.norm(pos[:, None] - pos[None], axis=2)
     assert len(i) == (np.triu(brute < 0.25, k=1)).sum()
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.integers(1, 7), st.integers(1, 7), st.floats(0.1, 2.0), st.integers(0, 10**6))
+def test_cell_index_agrees_with_a_scan_of_all_cells(rows, cols, size, seed):
+    import mset_env
+
+    m = mset_env.grid(rows, cols, "regular", cell_size_m=size)
+    bounds = m.cell_bounds()
+    index = spatial.CellIndex(bounds[:, :2], bounds[:, 2:])
+    rng = np.random.default_rng(seed)
+    xmin, ymin, xmax, ymax = m.arena
+    pos = np.column_stack([rng.uniform(xmin, xmax, 200), rng.uniform(ymin, ymax, 200)])
+    pos[:10] = m.cell_centres[rng.integers(m.n_cells, size=10)]  # some exact centres
+    pos[10:20] = bounds[rng.integers(m.n_cells, size=10), :2]  # some exact corners: outside
+    inside = np.all((pos[:, None] > bounds[:, :2]) & (pos[:, None] < bounds[:, 2:]), axis=2)
+    expected = np.where(inside.any(axis=1), inside.argmax(axis=1), -1)
+    assert np.array_equal(index.locate(pos), expected)
