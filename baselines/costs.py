@@ -118,6 +118,66 @@ class GlobalCost:
     def needs_goal(self) -> bool:
         return self.name in _NEEDS_GOAL
 
+    @property
+    def by_moments(self) -> bool:
+        """Whether :meth:`of_sums` may use sums, squared norms and goal products instead of the
+        candidates themselves (every cost but MIN-MAX-scaled RSS, and never in exact mode)."""
+        return not self.exact and not (self.name == "RSS" and self.scaling == "MIN-MAX")
+
+    @property
+    def _weights(self) -> np.ndarray | None:
+        """The vector whose dot product with a response the cost needs."""
+        if self.name == "VAR":
+            return None
+        return self._goal_scaled if self.name == "RSS" else self.goal
+
+    def moments(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(sum, squared norm, dot with the goal)`` of signals ``(..., d)``."""
+        w = self._weights
+        dot = x @ w if w is not None else np.zeros(x.shape[:-1])
+        return x.sum(axis=-1), np.einsum("...i,...i->...", x, x), dot
+
+    def of_sums(self, other: np.ndarray, cands: np.ndarray, cand_moments=None) -> np.ndarray:
+        """Costs of ``other[:, None] + cands``: ``other (m, d)``, ``cands (m, C, d)`` -> ``(m, C)``.
+
+        With :attr:`by_moments`, the cost follows from the moments of the sum, which need one
+        batched dot product ``cands . other`` instead of materialising every candidate sum.
+        """
+        if not self.by_moments:
+            return self(other[:, None, :] + cands)
+        c_sum, c_norm2, c_dot = self.moments(cands) if cand_moments is None else cand_moments
+        o_sum, o_norm2, o_dot = self.moments(other)
+        cross = np.matmul(cands, other[:, :, None])[..., 0]
+        total = o_sum[:, None] + c_sum
+        norm2 = o_norm2[:, None] + 2.0 * cross + c_norm2
+        dot = o_dot[:, None] + c_dot
+        return self.from_moments(total, norm2, dot, other.shape[-1])
+
+    def from_moments(self, total, norm2, dot, d: int) -> np.ndarray:
+        """The cost of signals known by their sum, squared norm and goal product."""
+        mean = total / d
+        var = np.maximum(norm2 / d - mean * mean, 0.0)
+        if self.name == "VAR":
+            return var
+        w = self._weights
+        w_sum, w_norm2 = float(w.sum()), float(w @ w)
+        if self.name == "SQR":
+            return norm2 - 2.0 * dot + w_norm2
+        std = np.sqrt(var)
+        centred_dot = dot - d * mean * self._goal_mean  # sum((x - mean x)(g - mean g))
+        if self.name == "XCORR":
+            return -(centred_dot / (d * self._goal_std * std + 1e-10))
+        if self.name == "RMSE":
+            a = std / (self._goal_std + 1e-10)
+            sq = a * a * d * self._goal_std**2 - 2.0 * a * centred_dot + d * var
+            return np.sqrt(np.maximum(sq, 0.0) / d)
+        # RSS with STD or UNIT-LENGTH scaling
+        if self.scaling == "STD":
+            inv = 1.0 / (std + 1e-10)
+            return d * var * inv * inv - 2.0 * (dot - mean * w_sum) * inv + w_norm2
+        inv = 1.0 / (np.sqrt(norm2) + 1e-10)
+        return norm2 * inv * inv - 2.0 * dot * inv + w_norm2
+
     def __call__(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
         exact = self.exact

@@ -92,7 +92,7 @@ class EposResult:
     unfairness: np.ndarray  # (S, T) population std of the selected plans' local costs
     complex_cost: np.ndarray  # (S, T) (1 - alpha - beta) G + alpha U + beta L
     global_response: np.ndarray  # (S, T, d)
-    termination: np.ndarray  # (S,) 1 + the last iteration whose global cost strictly decreased
+    termination: np.ndarray  # (S,) 1 + the last iteration that improved the best global cost
     mappings: np.ndarray  # (S, N) agent carried by each peer
     best_simulation: int = 0
     config: dict = field(default_factory=dict)
@@ -207,10 +207,12 @@ def solve(plans, target=None, *, local_costs_=None, iterations: int = 40, childr
 
 
 def _termination(global_cost: np.ndarray) -> np.ndarray:
+    """1 + the last iteration that improved on the best global cost so far (per simulation)."""
     out = np.ones(len(global_cost), np.int64)
     for s, costs in enumerate(global_cost):
-        drops = np.flatnonzero(costs[1:] < costs[:-1])
-        out[s] = 1 + (int(drops[-1]) + 1 if len(drops) else 0)
+        best = np.minimum.accumulate(costs)
+        improved = np.flatnonzero(costs[1:] < best[:-1])
+        out[s] = 1 + (int(improved[-1]) + 1 if len(improved) else 0)
     return out
 
 
@@ -257,10 +259,14 @@ class _Run:
             for row in np.flatnonzero(tie):
                 choice[row] = _java_scan(costs[row], rngs[slots[row]])
         else:
-            best = np.min(np.where(np.isnan(costs), np.inf, costs), axis=1, keepdims=True)
-            ties = (costs == best).sum(axis=1) > 1
-            for row in np.flatnonzero(ties):
-                choice[row] = rngs.choice(np.flatnonzero(costs[row] == best[row, 0]))
+            best = costs[np.arange(len(costs)), choice][:, None]
+            tied = costs == best
+            ties = tied.sum(axis=1) > 1
+            if ties.any():
+                # A uniform pick among each row's tied minima: the tied entry with the largest
+                # random key.
+                keys = np.where(tied[ties], rngs.random((int(ties.sum()), costs.shape[1])), -1.0)
+                choice[ties] = np.argmax(keys, axis=1)
         return choice
 
     # -------------------------------------------------------------- one simulation
@@ -272,6 +278,7 @@ class _Run:
         agent_of_slot = mapping[peers]
         plans = self.plans[agent_of_slot]  # (slot, P, d)
         lc = self.lc[agent_of_slot]  # (slot, P)
+        self.plan_moments = self.cost.moments(plans) if self.cost.by_moments else None
         # Java: each peer's own Random, looked up by slot; default: one NumPy generator.
         tie_source = [java_rngs[peer] for peer in peers] if self.java else numpy_rng
 
@@ -382,7 +389,7 @@ class _Run:
                 combo += np.where(take[None, :, None], new_t[rows, j][:, None, :], prev_t[rows, j][:, None, :])
                 combo_s += np.where(take[None, :], new_s[rows, j][:, None], prev_s[rows, j][:, None])
                 combo_q += np.where(take[None, :], new_q[rows, j][:, None], prev_q[rows, j][:, None])
-            g = self.cost(others[:, None, :] + combo)
+            g = self.cost.of_sums(others, combo)
             costs = self._combined(g, others_s[:, None] + combo_s, others_q[:, None] + combo_q,
                                    n_agents[slots[rows]][:, None])
             # Children fill a node left to right, so a node with c < k children has exactly the
@@ -406,7 +413,8 @@ class _Run:
         if it == 0 and not self.java:
             cur_s, cur_q = a_s, a_q
         my_lc = lc[slots]
-        g = self.cost(other[:, None, :] + plans[slots])
+        g = self.cost.of_sums(other, plans[slots],
+                              None if self.plan_moments is None else tuple(m_[slots] for m_ in self.plan_moments))
         costs = self._combined(g, cur_s[:, None] + my_lc, cur_q[:, None] + my_lc * my_lc,
                                n_agents[slots][:, None])
         choice = self._argmin(costs, slots, tie_source)

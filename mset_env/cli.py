@@ -34,6 +34,13 @@ def _build_parser() -> argparse.ArgumentParser:
                       help="folder for the animation and report (default ./mset-demo)")
     demo.add_argument("--no-animation", action="store_true", help="skip the GIF")
     demo.add_argument("--json", action="store_true", help="print the report as JSON")
+    epos = sub.add_parser("epos", help="run I-EPOS on a Java EPOS configuration (drop-in replacement)")
+    epos.add_argument("conf", type=Path, help="an epos.properties file; its dataset folder lies beside it")
+    epos.add_argument("--out", type=Path, default=None,
+                      help="output folder (default: output/ beside the configuration)")
+    epos.add_argument("--numpy-rng", action="store_true",
+                      help="use the default mode (NumPy RNG, documented goal scaling) instead of "
+                           "reproducing the Java program exactly")
     ids = sub.add_parser("ids", help="list the registered environment ids")
     ids.add_argument("--gymnasium", action="store_true", help="list the centralised Gymnasium ids")
     return parser
@@ -43,6 +50,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
     if args.command == "demo":
         return _demo(args)
+    if args.command == "epos":
+        return _epos(args)
     if args.command == "ids":
         import mset_env
 
@@ -88,6 +97,21 @@ class SweepScript:
             self.target[a] = k
             actions[a] = k + 1
         return actions
+
+
+def _epos(args) -> int:
+    from mset_env.baselines.epos_io import EposFileError, run_config
+
+    try:
+        result, out = run_config(args.conf, args.out, java_compat=not args.numpy_rng)
+    except (EposFileError, ValueError) as exc:
+        print(f"mset epos: {exc}", file=sys.stderr)
+        return 2
+    s, t, n = result.selections.shape
+    print(f"I-EPOS: {n} agents, {t} iterations, {s} simulation(s); final global cost "
+          f"{result.global_cost[:, -1].mean():.6g} (mean over simulations)")
+    print(f"outputs in {out}")
+    return 0
 
 
 def _demo(args) -> int:
