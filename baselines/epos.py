@@ -35,7 +35,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .costs import GLOBAL_COSTS, LOCAL_COSTS, SCALINGS, GlobalCost, local_costs
+from .costs import GLOBAL_COSTS, LOCAL_COSTS, SCALINGS, GlobalCost
+from .costs import local_costs as plan_local_costs
 from .javarandom import JavaRandom, java_shuffle
 
 __all__ = ["solve", "EposResult", "Tree"]
@@ -103,17 +104,16 @@ class EposResult:
         return self.global_response[self.best_simulation, -1]
 
 
-def solve(plans, target=None, *, local_costs_=None, iterations: int = 40, children: int = 2,
+def solve(plans, target=None, *, local_costs=None, iterations: int = 40, children: int = 2,
           alpha: float = 0.0, beta: float = 0.0, cost: str = "rss", scaling: str = "unit-length",
           simulations: int = 1, seed: int = 0, java_compat: bool = False, scores=None,
-          local_cost: str = "INDEX", **kwargs) -> EposResult:
+          local_cost: str = "INDEX") -> EposResult:
     """Run I-EPOS.
 
     Args:
         plans: ``(N, P, d)`` possible plans.
         target: ``(d,)`` goal signal for ``RSS``, ``RMSE``, ``XCORR`` and ``SQR``.
         local_costs: ``(N, P)`` local cost of each plan (overrides ``local_cost``/``scores``).
-            Also accepted as ``local_costs=`` (the name in the documentation).
         iterations: learning iterations (iteration 0 is the greedy pass).
         children: tree fan-out k.
         alpha, beta: weights of unfairness and local cost (``alpha + beta <= 1``).
@@ -129,10 +129,6 @@ def solve(plans, target=None, *, local_costs_=None, iterations: int = 40, childr
     Returns:
         An :class:`EposResult`.
     """
-    if "local_costs" in kwargs:
-        local_costs_ = kwargs.pop("local_costs")
-    if kwargs:
-        raise TypeError(f"unexpected argument(s) {sorted(kwargs)}")
     plans = np.asarray(plans, dtype=np.float64)
     if plans.ndim != 3 or 0 in plans.shape:
         raise ValueError(f"plans must be a non-empty (N, P, d) array, got shape {plans.shape}")
@@ -158,12 +154,12 @@ def solve(plans, target=None, *, local_costs_=None, iterations: int = 40, childr
             raise ValueError(f"the target has {len(target)} values but plans have {d} dimensions")
     global_cost = GlobalCost(cost_name, goal=target, scaling=scaling_name, exact=java_compat,
                              goal_scaling="STD" if java_compat else None)
-    if local_costs_ is None:
+    if local_costs is None:
         if local_cost.upper() != "INDEX" and scores is None:
             raise ValueError(f"the {local_cost} local cost needs plan scores")
-        lc = local_costs(local_cost, np.zeros((n, p)) if scores is None else scores)
+        lc = plan_local_costs(local_cost, np.zeros((n, p)) if scores is None else scores)
     else:
-        lc = np.asarray(local_costs_, dtype=np.float64)
+        lc = np.asarray(local_costs, dtype=np.float64)
     if lc.shape != (n, p):
         raise ValueError(f"local costs must have shape {(n, p)}, got {lc.shape}")
     if local_cost.upper() not in LOCAL_COSTS:
@@ -276,9 +272,13 @@ class _Run:
         d = self.plans.shape[2]
         peers = n - 1 - np.arange(n)  # peer at each slot
         agent_of_slot = mapping[peers]
-        plans = self.plans[agent_of_slot]  # (slot, P, d)
+        # Plans stay indexed by agent (no copy per simulation); slots gather them as needed, or
+        # take a view when slot s holds agent N - 1 - s (the unshuffled tree).
+        self.slot_agent = agent_of_slot
+        self.reversed_view = bool(np.array_equal(agent_of_slot, np.arange(n)[::-1]))
         lc = self.lc[agent_of_slot]  # (slot, P)
-        self.plan_moments = self.cost.moments(plans) if self.cost.by_moments else None
+        self.plan_moments = (tuple(m_[agent_of_slot] for m_ in self.cost.moments(self.plans))
+                             if self.cost.by_moments else None)
         # Java: each peer's own Random, looked up by slot; default: one NumPy generator.
         tie_source = [java_rngs[peer] for peer in peers] if self.java else numpy_rng
 
@@ -314,7 +314,7 @@ class _Run:
                 slots, kids = self.levels[depth], self.kids[depth]
                 for lo in range(0, len(slots), chunk):
                     part = slice(lo, lo + chunk)
-                    self._level(it, slots[part], kids[part], plans, lc, n_agents, response, g_sum,
+                    self._level(it, slots[part], kids[part], lc, n_agents, response, g_sum,
                                 g_sq, own_prev, own_prev_lc, agg, agg_sum, agg_sq, subtree,
                                 sub_sum, sub_sq, new_sel, new_sub, new_sub_sum, new_sub_sq,
                                 new_agg, new_agg_sum, new_agg_sq, approvals, tie_source)
@@ -333,7 +333,7 @@ class _Run:
             agg = np.where(keep[:, None], new_agg, agg)
             agg_sum = np.where(keep, new_agg_sum, agg_sum)
             agg_sq = np.where(keep, new_agg_sq, agg_sq)
-            own_prev = plans[np.arange(n), sel]
+            own_prev = self.plans[agent_of_slot, sel]
             own_prev_lc = lc[np.arange(n), sel]
             response = subtree[0].copy()
             g_sum, g_sq = float(sub_sum[0]), float(sub_sq[0])
@@ -353,12 +353,12 @@ class _Run:
         cands = max(self.plans.shape[1], 2**k)
         return max(1, _CHUNK_ELEMENTS // (cands * d))
 
-    def _level(self, it, slots, kids, plans, lc, n_agents, response, g_sum, g_sq, own_prev,
+    def _level(self, it, slots, kids, lc, n_agents, response, g_sum, g_sq, own_prev,
                own_prev_lc, agg, agg_sum, agg_sq, subtree, sub_sum, sub_sq, new_sel, new_sub,
                new_sub_sum, new_sub_sq, new_agg, new_agg_sum, new_agg_sq, approvals, tie_source):
         """Bottom-up work for the slots of one level (their children are already done)."""
         m, k = len(slots), self.tree.children
-        d = plans.shape[2]
+        d = self.plans.shape[2]
         has = kids >= 0
         safe = np.where(has, kids, 0)
         # Children's previous and new subtree responses; missing children contribute zeros.
@@ -413,7 +413,12 @@ class _Run:
         if it == 0 and not self.java:
             cur_s, cur_q = a_s, a_q
         my_lc = lc[slots]
-        g = self.cost.of_sums(other, plans[slots],
+        if self.reversed_view:  # slots of a chunk are contiguous: agents n-1-hi .. n-1-lo
+            n = self.tree.n
+            my_plans = self.plans[n - 1 - slots[-1]:n - slots[0]][::-1]
+        else:
+            my_plans = self.plans[self.slot_agent[slots]]
+        g = self.cost.of_sums(other, my_plans,
                               None if self.plan_moments is None else tuple(m_[slots] for m_ in self.plan_moments))
         costs = self._combined(g, cur_s[:, None] + my_lc, cur_q[:, None] + my_lc * my_lc,
                                n_agents[slots][:, None])
@@ -424,7 +429,7 @@ class _Run:
         new_agg[slots] = a
         new_agg_sum[slots] = a_s
         new_agg_sq[slots] = a_q
-        new_sub[slots] = a + plans[slots, choice]
+        new_sub[slots] = a + my_plans[rows, choice]
         new_sub_sum[slots] = a_s + chosen_lc
         new_sub_sq[slots] = a_q + chosen_lc * chosen_lc
 
