@@ -83,8 +83,8 @@ reward_mode="team", reward_weights=None, **world_config)`
 
 from __future__ import annotations
 
-import functools
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -99,12 +99,52 @@ from .report import MissionReport, report_from_world
 from .world import World, WorldConfig
 
 __all__ = ["MsetParallelEnv", "parallel_env", "env", "raw_env", "DEFAULT_REWARD_WEIGHTS",
-           "ACTION_MODES"]
+           "ACTION_MODES", "ObservationLayout"]
 
 ACTION_MODES = ("velocity", "waypoint")
 DEFAULT_REWARD_WEIGHTS = {"mismatch": 10.0, "energy": 1e-3, "risk": 1.0, "contact": 1.0}
 _OWN = 11  # own-state entries before the per-cell blocks
 _NEIGHBOUR = 6  # entries per neighbour
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Turns observations back into SI quantities (the inverse of the observation table), so
+    policies can run decentralised from their own observation."""
+
+    centre: tuple[float, float]
+    half: tuple[float, float]
+    max_speed_mps: float
+    n_cells: int
+    n_neighbors: int
+    neighbor_radius_m: float
+    n_drones: int
+
+    def decode(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """``obs`` of shape ``(D,)`` or ``(B, D)`` -> position and velocity (m, m/s), vector to the
+        pad (m), battery, time fraction, priority rank (1..N), at-base and landed flags,
+        requirement (normalised), sensed fraction per cell, and neighbours: relative position
+        (m), relative velocity (m/s), priority rank and presence (each ``(..., K)``)."""
+        obs = np.asarray(obs, dtype=np.float64)
+        centre, half = np.asarray(self.centre), np.asarray(self.half)
+        m, k = self.n_cells, self.n_neighbors
+        nb = obs[..., _OWN + 2 * m:].reshape(*obs.shape[:-1], k, _NEIGHBOUR)
+        return {
+            "position": obs[..., 0:2] * half + centre,
+            "velocity": obs[..., 2:4] * self.max_speed_mps,
+            "to_pad": obs[..., 4:6] * 2 * half,
+            "battery": obs[..., 6],
+            "time": obs[..., 7],
+            "priority": obs[..., 8] * self.n_drones,
+            "at_base": obs[..., 9] > 0.5,
+            "landed": obs[..., 10] > 0.5,
+            "requirement": obs[..., _OWN:_OWN + m],
+            "sensed": obs[..., _OWN + m:_OWN + 2 * m],
+            "neighbor_position": nb[..., 0:2] * self.neighbor_radius_m,
+            "neighbor_velocity": nb[..., 2:4] * 2 * self.max_speed_mps,
+            "neighbor_priority": nb[..., 4] * self.n_drones,
+            "neighbor_present": nb[..., 5] > 0.5,
+        }
 
 
 class MsetParallelEnv(ParallelEnv):
@@ -330,7 +370,15 @@ class MsetParallelEnv(ParallelEnv):
         return {"mission": self.mission, "preset": self.preset, "config": self.config,
                 "agents": list(self.possible_agents), "start_positions": w.pads.copy(),
                 "home_base": w.home_base.copy(), "priorities": self.priorities.copy(),
-                "dt_s": self.config.dt_s, "max_cycles": self.max_cycles}
+                "dt_s": self.config.dt_s, "max_cycles": self.max_cycles,
+                "action_mode": self.action_mode, "layout": self.observation_layout()}
+
+    def observation_layout(self) -> ObservationLayout:
+        """The decoder of this environment's observations."""
+        return ObservationLayout(centre=tuple(self._centre), half=tuple(self._half),
+                                 max_speed_mps=self.preset.max_speed_mps,
+                                 n_cells=self.mission.n_cells, n_neighbors=self.n_neighbors,
+                                 neighbor_radius_m=self._radius, n_drones=self.n_drones)
 
     def set_goals(self, goals: dict[str, Any]) -> None:
         """Declare where drones are heading (``{agent: (x, y) or None}``); informational, it only

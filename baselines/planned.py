@@ -1,0 +1,156 @@
+"""Planned flight: plan offline (generated plans + I-EPOS, or given waypoints), then fly them.
+
+:class:`PlannedPolicy` flies straight at cruise speed (the EPOS method); the collision-avoidance
+methods override :meth:`PlannedPolicy.velocity` (potential fields) or :meth:`PlannedPolicy.prepare`
+(offline scheduling). Any of them can fly given waypoint plans instead of planning, including
+M-SET's own plan files (:func:`load_mset_plan_file`).
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .epos import solve
+from .execution import PlanFollower, Waypoint, approach_speed, waypoints_for_route
+from .plans import generate_plans
+from .policy import Policy
+
+__all__ = ["PlannedPolicy", "EposPolicy", "load_mset_plan_file", "MsetPlanError"]
+
+
+class MsetPlanError(ValueError):
+    """An M-SET waypoint plan file could not be read."""
+
+
+def load_mset_plan_file(path: str | os.PathLike) -> list[list[Waypoint]]:
+    """Read an M-SET plan file: one Python literal holding, per drone, a list of
+    ``[[x, y], wait_s]`` waypoints (start at a base, cells with hover times, back to the base).
+
+    Returns per drone the waypoints after the start; a waypoint with a positive wait becomes a
+    timed hover (``cell`` None: it waits wherever it is told to, sensing whatever lies there).
+    """
+    path = Path(path)
+    try:
+        data = ast.literal_eval(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise MsetPlanError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
+    except (SyntaxError, ValueError) as exc:
+        raise MsetPlanError(f"{path}: not a Python literal of waypoint lists ({exc})") from None
+    if not isinstance(data, (list, tuple)) or not data:
+        raise MsetPlanError(f"{path}: expected a non-empty list with one waypoint list per drone")
+    plans = []
+    for i, drone in enumerate(data):
+        if not isinstance(drone, (list, tuple)) or len(drone) < 2:
+            raise MsetPlanError(f"{path}: drone {i}: expected a list of at least two [[x, y], wait] waypoints")
+        wps = []
+        for k, item in enumerate(drone):
+            try:
+                (x, y), wait = item
+                x, y, wait = float(x), float(y), float(wait)
+            except (TypeError, ValueError):
+                raise MsetPlanError(f"{path}: drone {i}, waypoint {k}: expected [[x, y], wait_s], got {item!r}") from None
+            if not all(np.isfinite([x, y, wait])) or wait < 0:
+                raise MsetPlanError(f"{path}: drone {i}, waypoint {k}: coordinates must be finite and wait >= 0")
+            wps.append(Waypoint((x, y), wait, None))
+        plans.append(wps)
+    return plans
+
+
+class PlannedPolicy(Policy):
+    """Plans at reset, then flies each drone's waypoints with :meth:`velocity`.
+
+    Args:
+        n_plans: possible plans per drone.
+        iterations: I-EPOS iterations.
+        plans: fly these instead of planning: a path of an M-SET plan file, or per drone a list of
+            :class:`Waypoint` (without the start; the final one should be the pad).
+        max_cells: most cells in one generated plan.
+    """
+
+    name = "planned"
+    selection = "epos"
+
+    def __init__(self, n_plans: int = 16, iterations: int = 40, plans=None, max_cells: int | None = None) -> None:
+        self.n_plans, self.iterations, self.max_cells = n_plans, iterations, max_cells
+        self.given = plans
+
+    # -------------------------------------------------------------- planning
+
+    def reset(self, env, seed: int | None = None) -> None:
+        self.env = env.unwrapped
+        start = self.env.mission_start()
+        if start["action_mode"] != "velocity":
+            raise ValueError(f"{self.name} flies in the 'velocity' action mode, the env uses {start['action_mode']!r}")
+        self.start = start
+        self.mission = start["mission"]
+        self.agents = start["agents"]
+        self.layout = start["layout"]
+        self.preset = start["preset"]
+        self.config = start["config"]
+        self.dt = start["dt_s"]
+        self.seed = 0 if seed is None else int(seed)
+        self.waypoints = self._waypoints()
+        bounds = self.mission.cell_bounds()
+        self.followers = [PlanFollower(w, bounds, self.dt, self.config.hover_speed_mps) for w in self.waypoints]
+        self.prepare()
+
+    def _waypoints(self) -> list[list[Waypoint]]:
+        n = len(self.agents)
+        if self.given is not None:
+            plans = load_mset_plan_file(self.given) if isinstance(self.given, (str, os.PathLike)) else self.given
+            if len(plans) != n:
+                raise ValueError(f"the plans are for {len(plans)} drones, the environment has {n}")
+            return [list(p) for p in plans]
+        plan_set = generate_plans(self.mission, n, n_plans=self.n_plans, max_cells=self.max_cells,
+                                  preset=self.preset, starts=self.start["start_positions"],
+                                  battery_reserve=self.config.battery_reserve, seed=self.seed)
+        if self.selection == "greedy":
+            chosen = np.argmin(plan_set.costs, axis=1)
+        else:
+            result = solve(plan_set.plans, self.mission.required_s, cost="rss", scaling="unit-length",
+                           iterations=self.iterations, seed=self.seed)
+            chosen = result.selected
+        self.plan_set, self.chosen = plan_set, chosen
+        return [waypoints_for_route(self.mission, r.cells, r.hover_s, self.start["start_positions"][i])
+                for i, r in enumerate(plan_set.routes[k][c] for k, c in enumerate(chosen))]
+
+    def prepare(self) -> None:
+        """Hook for methods that post-process the plans (scheduling)."""
+
+    # -------------------------------------------------------------- flying
+
+    def act(self, observations: dict[str, np.ndarray]) -> dict[str, Any]:
+        agents = list(observations)
+        idx = [self.agents.index(a) for a in agents]
+        state = self.layout.decode(np.stack([observations[a] for a in agents]))
+        speed = np.linalg.norm(state["velocity"], axis=1)
+        goals = np.zeros((len(agents), 2))
+        for row, i in enumerate(idx):
+            f = self.followers[i]
+            f.update(state["position"][row], float(speed[row]))
+            goals[row] = f.goal
+        velocity = self.velocity(np.asarray(idx), state, goals)
+        vmax = self.preset.max_speed_mps
+        actions = velocity / vmax
+        norm = np.linalg.norm(actions, axis=1, keepdims=True)
+        actions = np.where(norm > 1.0, actions / np.maximum(norm, 1e-12), actions)
+        self.env.set_goals({a: goals[r] for r, a in enumerate(agents)})
+        return {a: actions[r].astype(np.float32) for r, a in enumerate(agents)}
+
+    def velocity(self, idx: np.ndarray, state: dict, goals: np.ndarray) -> np.ndarray:
+        """Straight flight to the goals at cruise speed, stopping on them."""
+        delta = goals - state["position"]
+        dist = np.linalg.norm(delta, axis=1)
+        speed = approach_speed(dist, self.preset.cruise_speed_mps, self.preset.accel_limit_mps2, self.dt)
+        return delta * np.divide(speed, dist, out=np.zeros_like(dist), where=dist > 1e-9)[:, None]
+
+
+class EposPolicy(PlannedPolicy):
+    """EPOS: I-EPOS plan selection flown straight, without collision avoidance."""
+
+    name = "epos"
