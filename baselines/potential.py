@@ -133,6 +133,8 @@ class PotentialFieldMixin:
 
     field: PotentialField
     cell_margin_m = 0.1
+    horizon_s = 3.0
+    _directions = np.stack([np.cos(np.arange(16) * np.pi / 8), np.sin(np.arange(16) * np.pi / 8)], axis=1)
 
     def prepare(self) -> None:
         self.field = getattr(self, "field", None) or PotentialField(d_min_m=self.config.risk_radius_m)
@@ -152,24 +154,86 @@ class PotentialFieldMixin:
     def velocity(self, idx, state, goals):
         pos = state["position"]
         goals = self._region_goals(idx, pos, goals)
-        v, va = self.field.vectors(pos, goals, state["priority"], state["neighbor_position"],
-                                   state["neighbor_velocity"], state["neighbor_priority"],
-                                   state["neighbor_present"], self.mission.arena, self._edges)
-        self._track_deadlock(idx, pos, goals)
-        stuck = self._stuck[idx] >= self.field.deadlock_s
-        if stuck.any():
-            # Wait while a higher-priority drone is around, otherwise sidestep off the line.
-            d = np.linalg.norm(state["neighbor_position"], axis=2)
-            higher_near = (state["neighbor_present"] & (state["neighbor_priority"] > state["priority"][:, None])
-                           & (d <= self.field.radius(state["neighbor_priority"]))).any(axis=1)
-            perp = np.stack([-va[:, 1], va[:, 0]], axis=1)
-            v = np.where((stuck & higher_near)[:, None], 0.0, np.where(stuck[:, None], v + perp, v))
+        f = self.field
+        cruise = self.preset.cruise_speed_mps
+        v, va = f.vectors(pos, goals, state["priority"], state["neighbor_position"],
+                          state["neighbor_velocity"], state["neighbor_priority"],
+                          state["neighbor_present"], self.mission.arena, self._edges)
         dist = np.linalg.norm(goals - pos, axis=1)
         norm = np.linalg.norm(v, axis=1)
         # Free flight slows down onto the goal; a drone being repelled moves at cruise speed.
         repelled = np.abs(norm - np.linalg.norm(va, axis=1)) > 1e-9
-        speed = np.where(repelled, self.preset.cruise_speed_mps, approach_speed_for(self, dist))
-        return np.divide(v, norm[:, None], out=np.zeros_like(v), where=norm[:, None] > 1e-9) * speed[:, None]
+        speed = np.where(repelled, cruise, approach_speed_for(self, dist))
+        vel = np.divide(v, norm[:, None], out=np.zeros_like(v), where=norm[:, None] > 1e-9) * speed[:, None]
+        vel = self._yield(pos, state, vel)
+        self._track_deadlock(idx, pos, goals)
+        stuck = self._stuck[idx] >= f.deadlock_s
+        if stuck.any():
+            # A drone stuck away from its goal sidesteps off its line to break the stand-off.
+            perp = np.stack([-va[:, 1], va[:, 0]], axis=1) * cruise
+            vel = np.where(stuck[:, None], 0.5 * vel + perp, vel)
+        return self._keep_off_walls(pos, vel)
+
+    def _escape(self, pos, other, path):
+        """The unit direction (of 16) that best clears a higher-priority drone's way: the one whose
+        point 15 cm ahead lies furthest from that drone's coming path (the next ``horizon_s``),
+        among those that keep clear of the walls' risk zone; zero if none does.
+
+        ``other`` is the drone's position relative to me, ``path`` its velocity."""
+        xmin, ymin, xmax, ymax = self.mission.arena
+        clear = self.config.wall_risk_m + 0.02
+        ahead = pos + self._directions * 0.15
+        ok = ((ahead[:, 0] > xmin + clear) & (ahead[:, 0] < xmax - clear)
+              & (ahead[:, 1] > ymin + clear) & (ahead[:, 1] < ymax - clear))
+        if not ok.any():
+            return np.zeros(2)
+        a = pos + other  # its path: a + path * t, t in [0, horizon]
+        seg = path * self.horizon_s
+        t = np.clip(((ahead - a) @ seg) / max(seg @ seg, 1e-12), 0.0, 1.0)
+        gap = np.linalg.norm(ahead - (a + t[:, None] * seg), axis=1)
+        return self._directions[int(np.argmax(np.where(ok, gap, -np.inf)))]
+
+    def _keep_off_walls(self, pos, vel):
+        """Near a wall (inside its risk margin plus 5 cm), drop the velocity towards it: the drone
+        slides along instead of flying into the wall's risk zone."""
+        xmin, ymin, xmax, ymax = self.mission.arena
+        margin = self.config.wall_risk_m + 0.05
+        out = vel.copy()
+        for axis, lo, hi in ((0, xmin, xmax), (1, ymin, ymax)):
+            toward_lo = (pos[:, axis] - lo < margin) & (out[:, axis] < 0)
+            toward_hi = (hi - pos[:, axis] < margin) & (out[:, axis] > 0)
+            out[toward_lo | toward_hi, axis] = 0.0
+        return out
+
+    def _yield(self, pos, state, vel):
+        """Prioritised yielding on top of the field: a drone whose intended motion would bring it
+        within ``keep_m`` of a moving higher-priority neighbour within ``horizon_s`` waits (a
+        hovering drone accrues no risk distance); one that stands in such a neighbour's way steps
+        out of its path."""
+        f = self.field
+        rel = state["neighbor_position"]  # neighbour minus me
+        their_v = state["neighbor_velocity"] + state["velocity"][:, None, :]  # absolute velocity
+        higher = state["neighbor_present"] & (state["neighbor_priority"] > state["priority"][:, None])
+        moving = np.linalg.norm(their_v, axis=2) > 0.02
+        active = higher & moving
+        if not active.any():
+            return vel
+        out = vel.copy()
+        cruise = self.preset.cruise_speed_mps
+        for b, k in zip(*np.nonzero(active)):
+            p, vj = rel[b, k], their_v[b, k]
+            # Am I in its way (if I stood still)?
+            t_way = np.clip(-(p @ vj) / max(vj @ vj, 1e-12), 0.0, self.horizon_s)
+            miss = p + vj * t_way  # where it passes, relative to me
+            if np.linalg.norm(miss) < f.keep_m and t_way > 0:
+                out[b] = self._escape(pos[b], p, vj) * cruise
+                continue
+            # Would my intended motion bring us too close?
+            dv = vj - vel[b]
+            t_hit = np.clip(-(p @ dv) / max(dv @ dv, 1e-12), 0.0, self.horizon_s)
+            if np.linalg.norm(p + dv * t_hit) < f.keep_m and t_hit > 0:
+                out[b] = 0.0
+        return out
 
     def _region_goals(self, idx, pos, goals):
         """Sensing counts anywhere in a cell: while a drone's waypoint is a cell to hover in, its
