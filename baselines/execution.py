@@ -8,7 +8,7 @@ does not count, so a pushed drone comes back to finish), then moves on.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -46,10 +46,9 @@ class PlanFollower:
     cell_bounds: np.ndarray  # (M, 4) xmin, ymin, xmax, ymax
     dt_s: float
     hover_speed_mps: float
+    reach_m: float = 0.03
     index: int = 0
     hovered_s: float = 0.0
-    arrived: bool = False
-    history: list[float] = field(default_factory=list)
 
     @property
     def done(self) -> bool:
@@ -71,16 +70,28 @@ class PlanFollower:
         return not self.done and wp.cell is not None and wp.hover_s > 0
 
     def update(self, pos: np.ndarray, speed: float) -> None:
-        """Account the last step's hover and advance past finished waypoints."""
+        """Account the last step's hover and advance past finished waypoints.
+
+        A cell waypoint counts hover time while the drone is inside the cell and slow; a point
+        waypoint (no cell) counts once the drone is within ``reach_m`` of it (a wait when it has a
+        hover time, a pass-through point otherwise); the last waypoint is the pad, where the
+        environment lands the drone."""
         while not self.done:
             wp = self.waypoints[self.index]
-            if wp.cell is None:  # the pad: the environment lands the drone on arrival
+            if self.index == len(self.waypoints) - 1 and wp.cell is None:
                 return
-            x0, y0, x1, y1 = self.cell_bounds[wp.cell]
-            inside = x0 < pos[0] < x1 and y0 < pos[1] < y1
-            if inside and speed <= self.hover_speed_mps:
+            slow = speed <= self.hover_speed_mps
+            if wp.cell is not None:
+                x0, y0, x1, y1 = self.cell_bounds[wp.cell]
+                here = x0 < pos[0] < x1 and y0 < pos[1] < y1
+            else:
+                here = float(np.hypot(pos[0] - wp.xy[0], pos[1] - wp.xy[1])) <= self.reach_m
+                if here and wp.hover_s <= 0:
+                    self.index += 1
+                    continue
+            if here and slow:
                 self.hovered_s += self.dt_s
-            if self.hovered_s + 1e-9 >= wp.hover_s:
+            if here and self.hovered_s + 1e-9 >= wp.hover_s:
                 self.index += 1
                 self.hovered_s = 0.0
                 continue

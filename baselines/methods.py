@@ -17,9 +17,11 @@ from __future__ import annotations
 from .planned import EposPolicy
 from .policy import register_policy
 from .potential import EposPfPolicy, GreedyPfPolicy
+from .scheduling import EposCaPolicy
 
-__all__ = ["EposPolicy", "EposPfPolicy", "GreedyPfPolicy"]
+__all__ = ["EposPolicy", "EposPfPolicy", "EposCaPolicy", "GreedyPfPolicy"]
 
 register_policy("epos", EposPolicy)
 register_policy("epos-pf", EposPfPolicy)
+register_policy("epos-ca", EposCaPolicy)
 register_policy("greedy-pf", GreedyPfPolicy)
