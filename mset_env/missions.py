@@ -160,15 +160,15 @@ def _first_overlap(centres: np.ndarray, sizes: np.ndarray) -> tuple[int, int] | 
 
 
 def _default_time_limit(m: Mission) -> float:
-    """Generous episode length: hover all requirements once plus six crossings of the arena's
-    diagonal (room for detours and waits).
+    """Generous episode length: hover all requirements once plus ten crossings of the arena's
+    diagonal (room for detours and for the long waits of scheduling avoidance).
 
     Flight time is counted at the Crazyflie's 0.1 m/s cruise speed, the slowest preset; faster
     drones simply finish early.
     """
     xmin, ymin, xmax, ymax = m.arena
     crossing_s = math.hypot(xmax - xmin, ymax - ymin) / 0.1
-    return float(math.ceil(float(m.required_s.sum()) + 6 * crossing_s))
+    return float(math.ceil(float(m.required_s.sum()) + 10 * crossing_s))
 
 
 def testbed(seed: int | None = None, requirements: Sequence[float] | None = None,

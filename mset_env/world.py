@@ -69,6 +69,7 @@ class WorldConfig:
     gust_std_mps: float = 0.0
     gust_tau_s: float = 2.0
     deadlock_window_s: float = 5.0
+    actuation_noise_mps: float = 0.002
     goal_tolerance_m: float = 0.05
     collision_slop_m: float = 1e-3
     wall_thickness_m: float = 0.01
@@ -84,7 +85,8 @@ class WorldConfig:
             raise ValueError(f"substeps must be an integer >= 1, got {self.substeps!r}")
         if not 0.0 <= self.battery_reserve < 1.0:
             raise ValueError(f"battery_reserve must be in [0, 1), got {self.battery_reserve!r}")
-        for name in ("wall_risk_m", "near_miss_m", "hover_speed_mps", "gust_std_mps", "quality"):
+        for name in ("wall_risk_m", "near_miss_m", "hover_speed_mps", "gust_std_mps", "quality",
+                     "actuation_noise_mps"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
 
@@ -151,7 +153,7 @@ class World:
             share a base are spread on a hexagonal pattern around it).
         preset: the drone type.
         config: simulation settings.
-        seed: seeds the wind gusts (the only randomness in the world).
+        seed: seeds the wind gusts and the actuation noise (the world's only randomness).
     """
 
     def __init__(self, mission: Mission, n_drones: int, preset: DronePreset = CRAZYFLIE_2_1,
@@ -338,6 +340,10 @@ class World:
         """
         cfg = self.config
         any_landed = self._any_landed
+        if cfg.actuation_noise_mps > 0:
+            # No drone holds a commanded velocity exactly; the seeded jitter also keeps perfectly
+            # symmetric stand-offs (two discs pushing head-on) from lasting forever.
+            velocity_cmd = velocity_cmd + self.rng.normal(0.0, cfg.actuation_noise_mps, velocity_cmd.shape)
         self._command(velocity_cmd)
         self.contacts.step_new = 0
         step = self.space.step

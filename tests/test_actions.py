@@ -53,7 +53,9 @@ def test_missing_and_unknown_agents(env):
         env.step([np.zeros(2)] * 3)
 
 
-def test_out_of_range_actions_are_clipped(env):
+def test_out_of_range_actions_are_clipped():
+    env = mset_env.parallel_env(n_drones=3, actuation_noise_mps=0.0)  # ideal actuation: exact speeds
+    env.reset(seed=0)
     acts = zeros(env)
     acts["drone_0"] = np.array([50.0, 0.0])
     for _ in range(30):

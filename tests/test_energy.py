@@ -96,7 +96,7 @@ def test_depleted_drone_lands_where_it_is_and_stops_sensing():
 
 
 def test_env_energy_integrates_the_power_model():
-    env = mset_env.parallel_env(open_mission([(-1.5, 0.0)]), n_drones=1)
+    env = mset_env.parallel_env(open_mission([(-1.5, 0.0)]), n_drones=1, actuation_noise_mps=0.0)
     env.reset(seed=0)
     for _ in range(50):
         env.step({"drone_0": np.array([1.0, 0.0], np.float32)})

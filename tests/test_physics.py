@@ -22,7 +22,7 @@ def fly(env, velocities, steps):
 
 
 def test_drone_at_max_speed_covers_the_expected_distance():
-    env = mset_env.parallel_env(open_mission([(-1.5, 0.0)]), n_drones=1)
+    env = mset_env.parallel_env(open_mission([(-1.5, 0.0)]), n_drones=1, actuation_noise_mps=0.0)
     env.reset(seed=0)
     fly(env, [(1.0, 0.0)], 100)  # 10 s
     w = env.world
@@ -34,7 +34,7 @@ def test_drone_at_max_speed_covers_the_expected_distance():
 
 
 def test_acceleration_is_limited():
-    world = World(open_mission([(0.0, 0.0)]), 1)
+    world = World(open_mission([(0.0, 0.0)]), 1, config=WorldConfig(actuation_noise_mps=0.0))
     world.step(np.array([[0.1, 0.0]]))
     assert world.vel[0, 0] == pytest.approx(0.5 * 0.1, rel=1e-6)  # a_max * dt
 
