@@ -34,6 +34,18 @@ def _build_parser() -> argparse.ArgumentParser:
                       help="folder for the animation and report (default ./mset-demo)")
     demo.add_argument("--no-animation", action="store_true", help="skip the GIF")
     demo.add_argument("--json", action="store_true", help="print the report as JSON")
+    run = sub.add_parser("run", help="fly one mission with a policy and print its report")
+    run.add_argument("--mission", default="testbed",
+                     help="built-in name (testbed, grid5x5, grid5x5-gaussian, ...) or an M-SET mission CSV")
+    run.add_argument("--mission-seed", type=int, default=None, help="seed of generated requirements")
+    run.add_argument("--drones", type=_positive_int, default=4)
+    run.add_argument("--policy", default="epos-pf",
+                     help="epos, epos-ca, epos-pf, greedy-pf, random, module:factory or a model path")
+    run.add_argument("--seed", type=int, default=0, help="episode and planning seed")
+    run.add_argument("--plans", type=Path, default=None, help="fly an M-SET waypoint plan file instead of planning")
+    run.add_argument("--render", type=Path, default=None, help="write an animation (.gif or .mp4)")
+    run.add_argument("--record", type=Path, default=None, help="write the episode trace as JSON")
+    run.add_argument("--json", action="store_true", help="print the report as JSON")
     epos = sub.add_parser("epos", help="run I-EPOS on a Java EPOS configuration (drop-in replacement)")
     epos.add_argument("conf", type=Path, help="an epos.properties file; its dataset folder lies beside it")
     epos.add_argument("--out", type=Path, default=None,
@@ -52,6 +64,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _demo(args)
     if args.command == "epos":
         return _epos(args)
+    if args.command == "run":
+        return _run(args)
     if args.command == "ids":
         import mset_env
 
@@ -97,6 +111,56 @@ class SweepScript:
             self.target[a] = k
             actions[a] = k + 1
         return actions
+
+
+def _run(args) -> int:
+    import mset_env
+    from mset_env.baselines.planned import MsetPlanError
+    from mset_env.baselines.policy import make_policy
+    from mset_env.render import save_animation
+
+    try:
+        env = mset_env.parallel_env(args.mission, n_drones=args.drones, mission_seed=args.mission_seed,
+                                    render_mode="rgb_array" if args.render else None)
+        kwargs = {"plans": str(args.plans)} if args.plans else {}
+        policy = make_policy(args.policy, **kwargs)
+        obs, _ = env.reset(seed=args.seed)
+        policy.reset(env, seed=args.seed)
+    except (ValueError, MsetPlanError, TypeError) as exc:
+        print(f"mset run: {exc}", file=sys.stderr)
+        return 2
+    frames = [env.render()] if args.render else []
+    trace = [] if args.record else None
+    report = None
+    while env.agents:
+        actions = policy.act(obs)
+        if trace is not None:
+            trace.append(_trace_row(env, actions))
+        obs, _, _, _, infos = env.step(actions)
+        if args.render and env.num_cycles % 5 == 0:
+            frames.append(env.render())
+        for info in infos.values():
+            report = info.get("report", report)
+    if args.record:
+        trace.append(_trace_row(env, None))
+        args.record.write_text(json.dumps({"mission": env.mission.name, "dt_s": env.config.dt_s,
+                                           "agents": env.possible_agents, "policy": str(args.policy),
+                                           "seed": args.seed, "steps": trace, "report": report.to_dict()}))
+    print(report.to_json(indent=2) if args.json else report.as_table())
+    if args.render:
+        print(f"animation in {save_animation(frames, args.render, fps=20)}")
+    if args.record:
+        print(f"trace in {args.record}")
+    env.close()
+    return 0
+
+
+def _trace_row(env, actions) -> dict:
+    w = env.unwrapped.world
+    return {"t": round(w.time_s, 6), "position": w.pos.round(6).tolist(), "velocity": w.vel.round(6).tolist(),
+            "landed": w.landed.tolist(), "sensing_s": w.sensing_by_drone_s.round(6).tolist(),
+            "battery": w.battery_fraction.round(6).tolist(),
+            "action": None if actions is None else {a: np.asarray(v).tolist() for a, v in actions.items()}}
 
 
 def _epos(args) -> int:

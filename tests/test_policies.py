@@ -1,0 +1,230 @@
+"""The policy interface and the paper's four methods, on scenarios with known outcomes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import mset_env
+from conftest import MSET_REF, open_mission
+from mset_env.baselines.execution import Waypoint
+from mset_env.baselines.planned import MsetPlanError, load_mset_plan_file
+from mset_env.baselines.plans import route_length
+from mset_env.baselines.policy import Policy, RandomPolicy, ScriptedPolicy, make_policy, run_episode
+
+METHODS = ["epos", "epos-ca", "epos-pf", "greedy-pf"]
+
+
+def _interface_check(policy: Policy, env) -> None:
+    obs, _ = env.reset(seed=3)
+    policy.reset(env, seed=3)
+    for _ in range(60):
+        if not env.agents:
+            break
+        actions = policy.act(obs)
+        assert set(actions) == set(env.agents)
+        for agent, action in actions.items():
+            assert env.action_space(agent).contains(np.asarray(action, dtype=env.action_space(agent).dtype))
+        obs, *_ = env.step(actions)
+
+
+@pytest.mark.parametrize("name", METHODS + ["random"])
+def test_every_policy_passes_the_interface(name):
+    _interface_check(make_policy(name), mset_env.parallel_env("testbed", n_drones=3))
+
+
+def test_scripted_policy_passes_the_interface():
+    policy = ScriptedPolicy(lambda obs: {a: np.array([0.5, -0.5], np.float32) for a in obs})
+    _interface_check(policy, mset_env.parallel_env("testbed", n_drones=2))
+    _interface_check(RandomPolicy(), mset_env.parallel_env("grid3x3", n_drones=2, action_mode="waypoint"))
+
+
+def test_make_policy_errors_name_the_problem(tmp_path):
+    with pytest.raises(ValueError, match="unknown policy 'teleport'"):
+        make_policy("teleport")
+    with pytest.raises(ValueError, match="cannot load policy entry point"):
+        make_policy("no_such_module:factory")
+    model = tmp_path / "model.bin"
+    model.write_bytes(b"junk")
+    with pytest.raises(ValueError, match="not a model file"):
+        make_policy(str(model))
+    assert isinstance(make_policy("mset_env.baselines.policy:RandomPolicy"), RandomPolicy)
+
+
+def test_planned_methods_need_the_velocity_mode():
+    env = mset_env.parallel_env("testbed", n_drones=2, action_mode="waypoint")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="velocity"):
+        make_policy("epos-pf").reset(env, seed=0)
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_methods_are_deterministic_for_a_seed(name):
+    a = run_episode(mset_env.parallel_env("testbed", n_drones=3), make_policy(name), seed=9)
+    b = run_episode(mset_env.parallel_env("testbed", n_drones=3), make_policy(name), seed=9)
+    assert a == b
+
+
+# ----------------------------------------------------------------------------- scenarios
+
+def _swap_env():
+    m = open_mission([(-0.6, 0.0), (0.6, 0.0)], cells=[(0.0, 0.4)], size=0.2, arena=(-1.0, -0.6, 1.0, 0.6))
+    return mset_env.parallel_env(m, n_drones=2)
+
+
+SWAP = [[Waypoint((0.6, 0.0))], [Waypoint((-0.6, 0.0))]]
+
+
+def test_head_on_swap_collides_without_avoidance():
+    report = run_episode(_swap_env(), make_policy("epos", plans=SWAP), seed=0)
+    assert report.contacts >= 1 and report.risk_events["parallel"] >= 1
+
+
+@pytest.mark.parametrize("name", ["epos-pf", "epos-ca"])
+def test_head_on_swap_is_avoided(name):
+    report = run_episode(_swap_env(), make_policy(name, plans=SWAP), seed=0)
+    assert report.contacts == 0 and report.risk_events["parallel"] == 0
+    assert report.completed
+
+
+def test_four_drones_crossing_the_centre_keep_apart_with_potential_fields():
+    bases = [(-0.8, 0.0), (0.8, 0.0), (0.0, -0.8), (0.0, 0.8)]
+    m = open_mission(bases, cells=[(0.9, 0.9)], size=0.2, arena=(-1.2, -1.2, 1.2, 1.2))
+    plans = [[Waypoint(bases[1])], [Waypoint(bases[0])], [Waypoint(bases[3])], [Waypoint(bases[2])]]
+    report = run_episode(mset_env.parallel_env(m, n_drones=4), make_policy("epos-pf", plans=plans), seed=0)
+    assert report.completed and report.contacts == 0
+    assert report.min_separation_m > 2 * mset_env.CRAZYFLIE_2_1.radius_m
+    # No stand-off lasts: the lower-priority drones wait their turn, and all four are home in less
+    # than three times the 16 s a lone crossing takes.
+    assert report.duration_s < 3 * 1.6 / mset_env.CRAZYFLIE_2_1.cruise_speed_mps
+
+
+def _occupied(seed):
+    """Drone 0 hovers 25 s in the only cell; drone 1 arrives to hover there 5 s."""
+    m = open_mission([(-0.4, 0.0), (0.6, 0.0)], cells=[(0.0, 0.0)], size=0.3, arena=(-1.0, -0.7, 1.0, 0.7))
+    plans = [[Waypoint((0.0, 0.0), 25.0, 0), Waypoint((-0.4, 0.0))],
+             [Waypoint((0.0, 0.0), 5.0, 0), Waypoint((0.6, 0.0))]]
+    return mset_env.parallel_env(m, n_drones=2), plans
+
+
+def test_destination_occupied_epos_ca_waits():
+    env, plans = _occupied(0)
+    policy = make_policy("epos-ca", plans=plans)
+    report = run_episode(env, policy, seed=0)
+    assert policy.schedule.waits >= 1
+    arriving_waits = policy.schedule.waypoints[1][0].hover_s > 0 or len(policy.schedule.waypoints[1]) > 2
+    assert arriving_waits
+    assert report.contacts == 0 and report.completed
+
+
+def test_destination_occupied_epos_pf_pushes_and_the_pushed_drone_finishes():
+    seed = next(s for s in range(50) if _priorities(s)[1] > _priorities(s)[0])  # the arriving one ranks higher
+    env, plans = _occupied(seed)
+    policy = make_policy("epos-pf", plans=plans)
+    obs, _ = env.reset(seed=seed)
+    policy.reset(env, seed=seed)
+    left_cell = False
+    while env.agents:
+        obs, *_ = env.step(policy.act(obs))
+        w = env.world
+        if w.sensing_by_drone_s[1, 0] > 0 and not w.landed[1]:
+            x, y = w.pos[0]
+            left_cell |= not (abs(x) < 0.15 and abs(y) < 0.15)
+    report = env.report()
+    assert left_cell, "the lower-priority drone made way"
+    assert env.world.sensing_by_drone_s[0, 0] >= 25.0 - 1e-9  # it came back and finished its hover
+    assert env.world.sensing_by_drone_s[1, 0] >= 5.0 - 1e-9
+    assert report.completed and report.contacts == 0
+
+
+def _priorities(seed):
+    env, _ = _occupied(seed)
+    env.reset(seed=seed)
+    return env.priorities
+
+
+# ----------------------------------------------------------------------------- M-SET's plans
+
+def test_msets_plan_file_format(tmp_path):
+    path = tmp_path / "plan.txt"
+    path.write_text("[[[[0.0, 0.0], 1], [[0.5, 0.0], 2], [[0.0, 0.0], 1]]]")
+    plans = load_mset_plan_file(path)
+    assert [w.xy for w in plans[0]] == [(0.0, 0.0), (0.5, 0.0), (0.0, 0.0)]
+    for text, pattern in [("[[[0, 0], 1]", "not a Python literal"), ("[]", "non-empty list"),
+                          ("[[[[0, 0], 1], [[1, 'a'], 1]]]", "drone 0, waypoint 1"),
+                          ("[[[[0, 0], -1], [[1, 1], 1]]]", "wait >= 0")]:
+        path.write_text(text)
+        with pytest.raises(MsetPlanError, match=pattern):
+            load_mset_plan_file(path)
+
+
+@pytest.mark.skipif(not (MSET_REF / "plans").is_dir(), reason="../shared/reference/mset is absent")
+def test_msets_four_drone_plan_flown_straight_and_with_potential_fields():
+    path = MSET_REF / "plans" / "4drones_no_CA.txt"
+    plans = load_mset_plan_file(path)
+    straight = run_episode(mset_env.parallel_env("testbed", n_drones=4), make_policy("epos", plans=str(path)), seed=0)
+    assert straight.risk_events_total > 0
+    pf = run_episode(mset_env.parallel_env("testbed", n_drones=4), make_policy("epos-pf", plans=str(path)), seed=0)
+    assert pf.risk_events_total == 0 and pf.contacts == 0 and pf.completed
+    nominal = sum(route_length(np.asarray(p[0].xy), np.asarray([w.xy for w in p[1:]])) for p in plans)
+    assert pf.distance_m <= 1.5 * nominal
+
+
+# ----------------------------------------------------------------------------- the paper's table
+
+def test_forty_testbed_maps_reproduce_the_methods_ordering():
+    reports = {m: [run_episode(mset_env.parallel_env("testbed", n_drones=4, mission_seed=s), make_policy(m), seed=s)
+                   for s in range(40)] for m in METHODS}
+
+    def mean(method, key):
+        return float(np.mean([getattr(r, key) for r in reports[method]]))
+
+    assert all(r.completed for rs in reports.values() for r in rs)
+    assert sum(r.contacts for r in reports["epos-pf"]) == 0
+    assert mean("epos-pf", "risk_ratio") < 0.01
+    assert mean("epos-pf", "risk_ratio") < mean("epos-ca", "risk_ratio") < mean("epos", "risk_ratio")
+    assert mean("epos-ca", "mismatch_rss") > mean("epos-pf", "mismatch_rss")
+    assert mean("epos-pf", "distance_m") <= 2 * mean("epos", "distance_m")
+    assert mean("greedy-pf", "energy_j") == min(mean(m, "energy_j") for m in METHODS)
+
+
+def test_potential_field_grid_points_away_from_obstacles_and_to_the_goal():
+    from mset_env.baselines.potential import PotentialField, field_grid
+
+    pts, vecs = field_grid(PotentialField(), centre=(0.0, 0.0), goal=np.array([1.0, 0.0]), own_priority=1,
+                           others=[(0.0, 0.0)], other_priorities=[4], arena=(-2, -2, 2, 2), n=9)
+    assert pts.shape == (81, 2) and vecs.shape == (81, 2)
+    near = np.linalg.norm(pts, axis=1)
+    close = (near > 0.05) & (near < 0.3)
+    assert np.all(np.einsum("ij,ij->i", vecs[close], pts[close]) > 0)  # repelled by the drone at 0
+    far = near > 0.7
+    assert np.mean(vecs[far, 0] > 0) > 0.6  # elsewhere the goal to the right wins
+    env = mset_env.parallel_env("testbed", n_drones=1, render_mode="rgb_array")
+    env.reset(seed=0)
+    from mset_env.render import Renderer
+
+    frame = Renderer(env.mission).frame(env.world, arrows=[(pts * 0.3, vecs)])
+    assert frame.dtype == np.uint8
+
+
+def test_mset_run_cli(tmp_path, capsys):
+    import json
+
+    from mset_env.cli import main
+
+    trace = tmp_path / "trace.json"
+    assert main(["run", "--drones", "2", "--policy", "epos-pf", "--seed", "1", "--json",
+                 "--record", str(trace), "--render", str(tmp_path / "run.gif")]) == 0
+    out = capsys.readouterr().out
+    report = json.loads(out[:out.index("animation in")])
+    assert report["n_drones"] == 2 and report["completed"] is True
+    data = json.loads(trace.read_text())
+    assert data["agents"] == ["drone_0", "drone_1"] and len(data["steps"]) > 10
+    assert data["steps"][-1]["action"] is None and data["report"]["completed"] is True
+    assert (tmp_path / "run.gif").stat().st_size > 0
+    assert main(["run", "--policy", "teleport"]) == 2
+    assert "unknown policy" in capsys.readouterr().err
+    bad = tmp_path / "bad.txt"
+    bad.write_text("not a plan")
+    assert main(["run", "--plans", str(bad), "--policy", "epos"]) == 2
+    assert "bad.txt" in capsys.readouterr().err
