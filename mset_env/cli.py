@@ -27,13 +27,25 @@ def _positive_int(text: str) -> int:
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mset", description="M-SET drone-swarm sensing environments")
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="fly a mission on the embedded testbed and show the report")
-    demo.add_argument("--drones", type=_positive_int, default=4, help="number of drones (default 4)")
-    demo.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
+    demo = sub.add_parser("demo", help="quick benchmark on the embedded testbed: table, figure, animation")
     demo.add_argument("--out", type=Path, default=Path("mset-demo"),
-                      help="folder for the animation and report (default ./mset-demo)")
+                      help="folder for results, figure and animation (default ./mset-demo)")
+    demo.add_argument("--workers", type=_positive_int, default=None, help="processes (default: all cores)")
     demo.add_argument("--no-animation", action="store_true", help="skip the GIF")
-    demo.add_argument("--json", action="store_true", help="print the report as JSON")
+    bench = sub.add_parser("bench", help="the paper's evaluation: methods x drones x maps x seeds")
+    bench.add_argument("--preset", choices=sorted(_presets()), default="paper",
+                       help="paper (testbed, N 1-4, 40 maps, the four methods), quick, large")
+    bench.add_argument("--config", type=Path, default=None, help="a JSON file of sweep settings")
+    bench.add_argument("--methods", nargs="+", default=None,
+                       help="methods (epos epos-ca epos-pf greedy-pf random, a model path, module:factory)")
+    bench.add_argument("--drones", type=_positive_int, nargs="+", default=None)
+    bench.add_argument("--maps", type=_positive_int, default=None, help="number of seeded maps")
+    bench.add_argument("--seeds", type=int, nargs="+", default=None)
+    bench.add_argument("--missions", nargs="+", default=None)
+    bench.add_argument("--out", type=Path, default=Path("mset-bench"))
+    bench.add_argument("--workers", type=_positive_int, default=None, help="local processes (default: all cores)")
+    bench.add_argument("--ray", action="store_true", help="run the sweep as Ray tasks")
+    bench.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
     run = sub.add_parser("run", help="fly one mission with a policy and print its report")
     run.add_argument("--mission", default="testbed",
                      help="built-in name (testbed, grid5x5, grid5x5-gaussian, ...) or an M-SET mission CSV")
@@ -62,6 +74,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
     if args.command == "demo":
         return _demo(args)
+    if args.command == "bench":
+        return _bench(args)
     if args.command == "epos":
         return _epos(args)
     if args.command == "run":
@@ -73,44 +87,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(name)
         return 0
     return 2  # pragma: no cover - argparse enforces the sub-command
-
-
-class SweepScript:
-    """The demo's waypoint script: each drone commits to the unclaimed cell with the most unmet
-    requirement per metre of flight, hovers until that cell is met, and returns to its pad when no
-    cell is left. It reads only the observations and the public mission."""
-
-    def __init__(self, env) -> None:
-        self.env = env
-        self.target: dict[str, int | None] = dict.fromkeys(env.possible_agents)
-
-    def __call__(self, obs: dict[str, np.ndarray]) -> dict[str, int]:
-        env = self.env
-        mission = env.mission
-        m = mission.n_cells
-        xmin, ymin, xmax, ymax = mission.arena
-        half = np.array([(xmax - xmin) / 2, (ymax - ymin) / 2])
-        centre = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
-        actions = {}
-        for a, o in obs.items():
-            sensed = o[11 + m:11 + 2 * m]
-            k = self.target[a]
-            if k is not None and sensed[k] < 1.0:
-                actions[a] = k + 1
-                continue
-            taken = {t for b, t in self.target.items() if b != a and t is not None}
-            free = [c for c in np.flatnonzero(sensed < 1.0) if c not in taken]
-            if not free:
-                self.target[a] = None
-                actions[a] = m + 1
-                continue
-            pos = o[0:2] * half + centre
-            dist = np.linalg.norm(mission.cell_centres[free] - pos, axis=1) + 0.1
-            need = (1.0 - sensed[free]) * mission.requirements[free]
-            k = int(free[int(np.argmax(need / dist))])
-            self.target[a] = k
-            actions[a] = k + 1
-        return actions
 
 
 def _run(args) -> int:
@@ -178,37 +154,90 @@ def _epos(args) -> int:
     return 0
 
 
+def _presets():
+    from mset_env.bench import PRESETS
+
+    return PRESETS
+
+
+def _bench_config(args):
+    from dataclasses import replace
+
+    from mset_env.bench import PRESETS, SweepConfig
+
+    config = PRESETS[args.preset]
+    if args.config is not None:
+        try:
+            data = json.loads(args.config.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"{args.config}: cannot read the sweep settings ({exc})") from None
+        config = SweepConfig.from_dict({**dataclasses_asdict(config), **data})
+    overrides = {k: tuple(v) for k, v in (("methods", args.methods), ("drones", args.drones),
+                                          ("seeds", args.seeds), ("missions", args.missions)) if v}
+    if args.maps:
+        overrides["maps"] = tuple(range(args.maps))
+    return replace(config, **overrides)
+
+
+def dataclasses_asdict(obj):
+    import dataclasses
+
+    return dataclasses.asdict(obj)
+
+
+def _check_methods(methods) -> None:
+    from mset_env.baselines.policy import make_policy
+
+    for m in methods:
+        make_policy(m)  # raises ValueError naming an unknown method before any run starts
+
+
+def _bench(args) -> int:
+    from mset_env import bench
+
+    try:
+        config = _bench_config(args)
+        _check_methods(config.methods)
+    except (ValueError, TypeError) as exc:
+        print(f"mset bench: {exc}", file=sys.stderr)
+        return 2
+    start = time.perf_counter()
+    try:
+        rows = bench.sweep(config, args.out, workers=args.workers, use_ray=args.ray, ray_address=args.address)
+    except RuntimeError as exc:
+        print(f"mset bench: {exc}", file=sys.stderr)
+        return 2
+    _report_sweep(rows, args.out, time.perf_counter() - start)
+    return 0
+
+
+def _report_sweep(rows, out: Path, elapsed: float) -> None:
+    from mset_env import bench
+
+    print(bench.summary_text(rows))
+    (out / "summary.md").write_text(bench.summary_markdown(rows) + "\n")
+    for mission in sorted({r["mission"] for r in rows}):
+        path = bench.plot_figure(rows, out / f"figure-{mission}.png", mission=mission)
+        print(f"figure in {path}")
+    print(f"{len(rows)} runs in {out} ({elapsed:.1f} s this time)")
+
+
 def _demo(args) -> int:
     import mset_env
+    from mset_env import bench
+    from mset_env.baselines.policy import make_policy, run_episode
     from mset_env.render import save_animation
 
-    render_mode = None if args.no_animation else "rgb_array"
-    env = mset_env.parallel_env("testbed", n_drones=args.drones, action_mode="waypoint",
-                                render_mode=render_mode)
-    obs, _ = env.reset(seed=args.seed)
-    script = SweepScript(env)
-    frames = [env.render()] if render_mode else []
     start = time.perf_counter()
-    report = None
-    while env.agents:
-        obs, _, _, _, infos = env.step(script(obs))
-        if render_mode and env.num_cycles % 5 == 0:
-            frames.append(env.render())
-        for info in infos.values():
-            report = info.get("report", report)
-    elapsed = time.perf_counter() - start
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "report.json").write_text(report.to_json(indent=2))
-    if args.json:
-        print(report.to_json(indent=2))
-    else:
-        print(report.as_table())
-        print(f"\nsimulated {report.duration_s:.1f} s in {elapsed:.2f} s wall time; "
-              f"report in {args.out / 'report.json'}")
-    if frames:
-        path = save_animation(frames, args.out / "demo.gif", fps=20)
-        print(f"animation in {path}")
-    env.close()
+    rows = bench.sweep(bench.PRESETS["quick"], args.out, workers=args.workers)
+    _report_sweep(rows, args.out, time.perf_counter() - start)
+    if not args.no_animation:
+        env = mset_env.parallel_env("testbed", n_drones=4, mission_seed=1, render_mode="rgb_array")
+        frames = []
+        run_episode(env, make_policy("epos-pf"), seed=1,
+                    on_step=lambda e: frames.append(e.render()) if e.num_cycles % 5 == 0 else None)
+        print(f"EPOS-PF animation in {save_animation(frames, args.out / 'epos-pf.gif', fps=20)}")
+        env.close()
     return 0
 
 

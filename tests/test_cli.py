@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 
@@ -11,18 +10,16 @@ import pytest
 from mset_env.cli import main
 
 
-def test_demo_prints_a_report_and_writes_files(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path)]) == 0
+def test_demo_runs_the_quick_benchmark_and_writes_table_figure_animation(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path), "--workers", "2"]) == 0
     out = capsys.readouterr().out
-    assert "mismatch" in out and "risk ratio" in out and "demo.gif" in out
-    report = json.loads((tmp_path / "report.json").read_text())
-    assert report["n_drones"] == 4 and report["completed"] is True
-    assert (tmp_path / "demo.gif").stat().st_size > 0
-
-
-def test_demo_json(tmp_path, capsys):
-    assert main(["demo", "--no-animation", "--json", "--drones", "2", "--out", str(tmp_path)]) == 0
-    assert json.loads(capsys.readouterr().out)["n_drones"] == 2
+    for method in ("epos", "epos-ca", "epos-pf", "greedy-pf"):
+        assert method in out
+    assert "risk ratio" in out and "mismatch RSS" in out
+    for name in ("results.csv", "provenance.json", "summary.md", "figure-testbed.png", "epos-pf.gif"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    rows = (tmp_path / "results.csv").read_text().splitlines()
+    assert len(rows) == 1 + 4 * 2 * 5
 
 
 def test_ids(capsys):
@@ -33,8 +30,9 @@ def test_ids(capsys):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["demo", "--drones", "0"], "must be >= 1"),
-    (["demo", "--drones", "four"], "is not an integer"),
+    (["run", "--drones", "0"], "must be >= 1"),
+    (["run", "--drones", "four"], "is not an integer"),
+    (["bench", "--preset", "huge"], "invalid choice"),
     (["fly-to-the-moon"], "invalid choice"),
 ])
 def test_bad_arguments_are_named(argv, message, capsys):
