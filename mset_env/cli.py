@@ -123,6 +123,10 @@ def _run(args) -> int:
                                            "agents": env.possible_agents, "policy": str(args.policy),
                                            "seed": args.seed, "steps": trace, "report": report.to_dict()}))
     print(report.to_json(indent=2) if args.json else report.as_table())
+    schedule = getattr(policy, "schedule", None)
+    if schedule is not None and not args.json:
+        print(f"schedule: {schedule.waits} waits, {schedule.detours} detours, "
+              f"{len(schedule.leftover)} conflict(s) left after {schedule.iterations} iterations")
     if args.render:
         print(f"animation in {save_animation(frames, args.render, fps=20)}")
     if args.record:
