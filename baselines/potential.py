@@ -134,6 +134,7 @@ class PotentialFieldMixin:
     field: PotentialField
     cell_margin_m = 0.1
     horizon_s = 3.0
+    final_approach_m = 0.3
     _directions = np.stack([np.cos(np.arange(16) * np.pi / 8), np.sin(np.arange(16) * np.pi / 8)], axis=1)
 
     def prepare(self) -> None:
@@ -166,8 +167,15 @@ class PotentialFieldMixin:
         speed = np.where(repelled, cruise, approach_speed_for(self, dist))
         vel = np.divide(v, norm[:, None], out=np.zeros_like(v), where=norm[:, None] > 1e-9) * speed[:, None]
         vel = self._yield(pos, state, vel)
+        # On the final approach to its own pad a drone just lands: pads of drones sharing a base
+        # are 2.5 radii apart, collision-free but closer than any keep-out distance.
+        final = np.array([self.followers[i].index >= len(self.followers[i].waypoints) - 1 for i in idx])
+        final &= dist < self.final_approach_m
+        if final.any():
+            straight = PlannedPolicy.velocity(self, idx, state, goals)
+            vel = np.where(final[:, None], straight, vel)
         self._track_deadlock(idx, pos, goals)
-        stuck = self._stuck[idx] >= f.deadlock_s
+        stuck = (self._stuck[idx] >= f.deadlock_s) & ~final
         if stuck.any():
             # A drone stuck away from its goal sidesteps off its line to break the stand-off.
             perp = np.stack([-va[:, 1], va[:, 0]], axis=1) * cruise
