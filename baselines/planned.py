@@ -11,7 +11,7 @@ from __future__ import annotations
 import ast
 import os
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .execution import approach_speed
 from .planned import PlannedPolicy
 
 __all__ = ["PotentialField", "EposPfPolicy", "GreedyPfPolicy", "field_grid"]
@@ -164,7 +165,7 @@ class PotentialFieldMixin:
         norm = np.linalg.norm(v, axis=1)
         # Free flight slows down onto the goal; a drone being repelled moves at cruise speed.
         repelled = np.abs(norm - np.linalg.norm(va, axis=1)) > 1e-9
-        speed = np.where(repelled, cruise, approach_speed_for(self, dist))
+        speed = np.where(repelled, cruise, approach_speed(dist, cruise, self.preset.accel_limit_mps2, self.dt))
         vel = np.divide(v, norm[:, None], out=np.zeros_like(v), where=norm[:, None] > 1e-9) * speed[:, None]
         vel = self._yield(pos, state, vel)
         # On the final approach to its own pad a drone just lands: pads of drones sharing a base
@@ -265,12 +266,6 @@ class PotentialFieldMixin:
         at_goal = dist < 0.02
         self._best[idx] = np.where(improved, dist, self._best[idx])
         self._stuck[idx] = np.where(improved | at_goal, 0.0, self._stuck[idx] + self.dt)
-
-
-def approach_speed_for(policy, dist):
-    from .execution import approach_speed
-
-    return approach_speed(dist, policy.preset.cruise_speed_mps, policy.preset.accel_limit_mps2, policy.dt)
 
 
 class EposPfPolicy(PotentialFieldMixin, PlannedPolicy):

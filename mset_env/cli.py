@@ -165,7 +165,7 @@ def _presets():
 
 
 def _bench_config(args):
-    from dataclasses import replace
+    from dataclasses import asdict, replace
 
     from mset_env.bench import PRESETS, SweepConfig
 
@@ -175,18 +175,12 @@ def _bench_config(args):
             data = json.loads(args.config.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             raise ValueError(f"{args.config}: cannot read the sweep settings ({exc})") from None
-        config = SweepConfig.from_dict({**dataclasses_asdict(config), **data})
+        config = SweepConfig.from_dict({**asdict(config), **data})
     overrides = {k: tuple(v) for k, v in (("methods", args.methods), ("drones", args.drones),
                                           ("seeds", args.seeds), ("missions", args.missions)) if v}
     if args.maps:
         overrides["maps"] = tuple(range(args.maps))
     return replace(config, **overrides)
-
-
-def dataclasses_asdict(obj):
-    import dataclasses
-
-    return dataclasses.asdict(obj)
 
 
 def _check_methods(methods) -> None:
