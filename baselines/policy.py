@@ -111,7 +111,18 @@ def make_policy(spec: str | Policy, **kwargs) -> Policy:
                      f"entry point 'module:factory', or the path of a trained model")
 
 
-_MODEL_LOADERS: list[Callable[..., Policy | None]] = []
+def _sb3_loader(path: str, **kwargs):
+    try:
+        from mset_env.train_sb3 import load_sb3_policy
+    except ImportError:
+        return None
+    try:
+        return load_sb3_policy(path, **kwargs)
+    except ImportError:
+        return None
+
+
+_MODEL_LOADERS: list[Callable[..., Policy | None]] = [_sb3_loader]
 
 
 def _load_builtin_methods() -> None:

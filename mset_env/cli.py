@@ -51,6 +51,8 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="built-in name (testbed, grid5x5, grid5x5-gaussian, ...) or an M-SET mission CSV")
     run.add_argument("--mission-seed", type=int, default=None, help="seed of generated requirements")
     run.add_argument("--drones", type=_positive_int, default=4)
+    run.add_argument("--action-mode", choices=["velocity", "waypoint"], default="velocity",
+                     help="the env's action mode (the paper's methods fly in velocity mode)")
     run.add_argument("--policy", default="epos-pf",
                      help="epos, epos-ca, epos-pf, greedy-pf, random, module:factory or a model path")
     run.add_argument("--seed", type=int, default=0, help="episode and planning seed")
@@ -58,6 +60,19 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--render", type=Path, default=None, help="write an animation (.gif or .mp4)")
     run.add_argument("--record", type=Path, default=None, help="write the episode trace as JSON")
     run.add_argument("--json", action="store_true", help="print the report as JSON")
+    train = sub.add_parser("train", help="train RL agents on the environment")
+    tsub = train.add_subparsers(dest="framework", required=True)
+    sb3 = tsub.add_parser("sb3", help="PPO with parameter sharing (stable-baselines3 + SuperSuit)")
+    sb3.add_argument("--mission", default="testbed")
+    sb3.add_argument("--drones", type=_positive_int, default=2)
+    sb3.add_argument("--action-mode", choices=["waypoint", "velocity"], default="waypoint")
+    sb3.add_argument("--max-cycles", type=_positive_int, default=600)
+    sb3.add_argument("--timesteps", type=_positive_int, default=200_000)
+    sb3.add_argument("--n-envs", type=_positive_int, default=4)
+    sb3.add_argument("--seed", type=int, default=0)
+    sb3.add_argument("--checkpoint-every", type=int, default=0, help="timesteps between checkpoints (0: none)")
+    sb3.add_argument("--log", choices=["csv", "tensorboard"], default="csv")
+    sb3.add_argument("--out", type=Path, default=Path("mset-train"))
     epos = sub.add_parser("epos", help="run I-EPOS on a Java EPOS configuration (drop-in replacement)")
     epos.add_argument("conf", type=Path, help="an epos.properties file; its dataset folder lies beside it")
     epos.add_argument("--out", type=Path, default=None,
@@ -80,6 +95,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _epos(args)
     if args.command == "run":
         return _run(args)
+    if args.command == "train":
+        return _train(args)
     if args.command == "ids":
         import mset_env
 
@@ -87,6 +104,25 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(name)
         return 0
     return 2  # pragma: no cover - argparse enforces the sub-command
+
+
+def _train(args) -> int:
+    try:
+        from mset_env.train_sb3 import SB3Config, train
+    except ImportError as exc:  # pragma: no cover - the rl extra is part of the test install
+        print(f"mset train: {exc}", file=sys.stderr)
+        return 2
+    config = SB3Config(mission=args.mission, n_drones=args.drones, action_mode=args.action_mode,
+                       max_cycles=args.max_cycles, timesteps=args.timesteps, n_envs=args.n_envs,
+                       seed=args.seed, checkpoint_every=args.checkpoint_every, log=args.log)
+    start = time.perf_counter()
+    try:
+        path = train(config, args.out)
+    except (ImportError, ValueError) as exc:
+        print(f"mset train: {exc}", file=sys.stderr)
+        return 2
+    print(f"trained {config.timesteps} timesteps in {time.perf_counter() - start:.1f} s; model in {path}")
+    return 0
 
 
 def _run(args) -> int:
@@ -97,6 +133,7 @@ def _run(args) -> int:
 
     try:
         env = mset_env.parallel_env(args.mission, n_drones=args.drones, mission_seed=args.mission_seed,
+                                    action_mode=args.action_mode,
                                     render_mode="rgb_array" if args.render else None)
         kwargs = {"plans": str(args.plans)} if args.plans else {}
         policy = make_policy(args.policy, **kwargs)

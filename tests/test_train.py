@@ -1,0 +1,62 @@
+"""RL training with stable-baselines3: a model trains, runs as a policy, and reproduces."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+pytest.importorskip("supersuit")
+
+import mset_env  # noqa: E402
+from mset_env.baselines.policy import make_policy, run_episode  # noqa: E402
+from mset_env.cli import main  # noqa: E402
+from mset_env.train_sb3 import SB3Config, make_vec_env, train  # noqa: E402
+
+SMALL = dict(timesteps=2048, n_envs=2, n_steps=256, batch_size=256, n_epochs=2, max_cycles=200)
+
+
+def _params(path):
+    from stable_baselines3 import PPO
+
+    return [p.detach().numpy().copy() for p in PPO.load(path, device="cpu").policy.parameters()]
+
+
+def test_sb3_trains_and_the_saved_model_flies_in_mset_run(tmp_path, capsys):
+    assert main(["train", "sb3", "--timesteps", "2048", "--n-envs", "2", "--max-cycles", "200",
+                 "--out", str(tmp_path / "run")]) == 0
+    model = tmp_path / "run" / "model.zip"
+    assert model.exists() and (tmp_path / "run" / "logs" / "progress.csv").exists()
+    meta = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert meta["config"]["timesteps"] == 2048
+    capsys.readouterr()
+    assert main(["run", "--policy", str(model), "--drones", "2", "--action-mode", "waypoint", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["n_drones"] == 2
+    assert main(["run", "--policy", str(model), "--drones", "2"]) == 2  # a velocity-mode env: refused
+    assert "the model acts in Discrete" in capsys.readouterr().err
+    env = mset_env.parallel_env("testbed", n_drones=2, action_mode="waypoint", max_cycles=200)
+    report = run_episode(env, make_policy(str(model)), seed=1)
+    assert report.n_drones == 2 and report.duration_s > 0
+
+
+def test_seeded_training_is_reproducible(tmp_path):
+    import torch
+
+    torch.set_num_threads(1)
+    a = train(SB3Config(seed=3, **SMALL), tmp_path / "a")
+    b = train(SB3Config(seed=3, **SMALL), tmp_path / "b")
+    c = train(SB3Config(seed=4, **SMALL), tmp_path / "c")
+    pa, pb, pc = _params(a), _params(b), _params(c)
+    assert all(np.array_equal(x, y) for x, y in zip(pa, pb))
+    assert any(not np.array_equal(x, y) for x, y in zip(pa, pc))
+
+
+def test_the_vector_env_can_be_seeded():
+    venv = make_vec_env(SB3Config(n_envs=2, max_cycles=50))
+    assert len(venv.seed(5)) == venv.num_envs
+    first = venv.reset()
+    venv.seed(5)
+    assert np.array_equal(first, venv.reset())
+    venv.close()
