@@ -122,7 +122,18 @@ def _sb3_loader(path: str, **kwargs):
         return None
 
 
-_MODEL_LOADERS: list[Callable[..., Policy | None]] = [_sb3_loader]
+def _rllib_loader(path: str, **kwargs):
+    try:
+        from mset_env.train_rllib import load_rllib_policy
+    except ImportError:
+        return None
+    try:
+        return load_rllib_policy(path, **kwargs)
+    except ImportError:
+        return None
+
+
+_MODEL_LOADERS: list[Callable[..., Policy | None]] = [_sb3_loader, _rllib_loader]
 
 
 def _load_builtin_methods() -> None:

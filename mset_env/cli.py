@@ -73,6 +73,17 @@ def _build_parser() -> argparse.ArgumentParser:
     sb3.add_argument("--checkpoint-every", type=int, default=0, help="timesteps between checkpoints (0: none)")
     sb3.add_argument("--log", choices=["csv", "tensorboard"], default="csv")
     sb3.add_argument("--out", type=Path, default=Path("mset-train"))
+    rl = tsub.add_parser("rllib", help="RLlib multi-agent PPO with a shared policy (local or a Ray cluster)")
+    rl.add_argument("--mission", default="testbed")
+    rl.add_argument("--drones", type=_positive_int, default=2)
+    rl.add_argument("--action-mode", choices=["waypoint", "velocity"], default="waypoint")
+    rl.add_argument("--max-cycles", type=_positive_int, default=600)
+    rl.add_argument("--iterations", type=_positive_int, default=50)
+    rl.add_argument("--train-batch-size", type=_positive_int, default=2000)
+    rl.add_argument("--num-env-runners", type=int, default=0)
+    rl.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
+    rl.add_argument("--seed", type=int, default=0)
+    rl.add_argument("--out", type=Path, default=Path("mset-train-rllib"))
     epos = sub.add_parser("epos", help="run I-EPOS on a Java EPOS configuration (drop-in replacement)")
     epos.add_argument("conf", type=Path, help="an epos.properties file; its dataset folder lies beside it")
     epos.add_argument("--out", type=Path, default=None,
@@ -107,6 +118,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _train(args) -> int:
+    if args.framework == "rllib":
+        return _train_rllib(args)
     try:
         from mset_env.train_sb3 import SB3Config, train
     except ImportError as exc:  # pragma: no cover - the rl extra is part of the test install
@@ -122,6 +135,24 @@ def _train(args) -> int:
         print(f"mset train: {exc}", file=sys.stderr)
         return 2
     print(f"trained {config.timesteps} timesteps in {time.perf_counter() - start:.1f} s; model in {path}")
+    return 0
+
+
+def _train_rllib(args) -> int:
+    from mset_env.train_rllib import RLlibConfig, train
+
+    config = RLlibConfig(mission=args.mission, n_drones=args.drones, action_mode=args.action_mode,
+                         max_cycles=args.max_cycles, iterations=args.iterations,
+                         train_batch_size=args.train_batch_size,
+                         minibatch_size=max(1, min(250, args.train_batch_size // 4)),
+                         num_env_runners=args.num_env_runners, address=args.address, seed=args.seed)
+    start = time.perf_counter()
+    try:
+        path = train(config, args.out)
+    except (ImportError, ValueError) as exc:
+        print(f"mset train: {exc}", file=sys.stderr)
+        return 2
+    print(f"trained {config.iterations} iterations in {time.perf_counter() - start:.1f} s; checkpoint in {path}")
     return 0
 
 

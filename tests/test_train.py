@@ -60,3 +60,19 @@ def test_the_vector_env_can_be_seeded():
     venv.seed(5)
     assert np.array_equal(first, venv.reset())
     venv.close()
+
+
+def test_rllib_trains_one_iteration_and_its_checkpoint_flies(tmp_path, capsys):
+    pytest.importorskip("ray.rllib")
+    assert main(["train", "rllib", "--iterations", "1", "--train-batch-size", "400", "--max-cycles", "200",
+                 "--out", str(tmp_path / "rl")]) == 0
+    checkpoint = tmp_path / "rl" / "checkpoint"
+    assert (checkpoint / "rllib_checkpoint.json").exists()
+    assert (tmp_path / "rl" / "progress.csv").read_text().count("\n") == 2
+    capsys.readouterr()
+    assert main(["run", "--policy", str(checkpoint), "--drones", "2", "--action-mode", "waypoint", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["n_drones"] == 2
+    env = mset_env.parallel_env("testbed", n_drones=2, action_mode="velocity", max_cycles=50)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="acts in"):
+        make_policy(str(checkpoint)).reset(env, seed=0)
