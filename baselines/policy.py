@@ -111,29 +111,20 @@ def make_policy(spec: str | Policy, **kwargs) -> Policy:
                      f"entry point 'module:factory', or the path of a trained model")
 
 
-def _sb3_loader(path: str, **kwargs):
-    try:
-        from mset_env.train_sb3 import load_sb3_policy
-    except ImportError:
-        return None
-    try:
-        return load_sb3_policy(path, **kwargs)
-    except ImportError:
-        return None
+def _loader(module: str, function: str):
+    """A model loader that is skipped when its framework is not installed."""
+
+    def load(path: str, **kwargs):
+        try:
+            return getattr(importlib.import_module(module), function)(path, **kwargs)
+        except ImportError:
+            return None
+
+    return load
 
 
-def _rllib_loader(path: str, **kwargs):
-    try:
-        from mset_env.train_rllib import load_rllib_policy
-    except ImportError:
-        return None
-    try:
-        return load_rllib_policy(path, **kwargs)
-    except ImportError:
-        return None
-
-
-_MODEL_LOADERS: list[Callable[..., Policy | None]] = [_sb3_loader, _rllib_loader]
+_MODEL_LOADERS: list[Callable[..., Policy | None]] = [_loader("mset_env.train_sb3", "load_sb3_policy"),
+                                                      _loader("mset_env.train_rllib", "load_rllib_policy")]
 
 
 def _load_builtin_methods() -> None:

@@ -24,6 +24,14 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _training_env_args(parser: argparse.ArgumentParser) -> None:
+    """The environment a training run uses (shared by every framework)."""
+    parser.add_argument("--mission", default="testbed")
+    parser.add_argument("--drones", type=_positive_int, default=2)
+    parser.add_argument("--action-mode", choices=["waypoint", "velocity"], default="waypoint")
+    parser.add_argument("--max-cycles", type=_positive_int, default=600)
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mset", description="M-SET drone-swarm sensing environments")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -63,10 +71,7 @@ def _build_parser() -> argparse.ArgumentParser:
     train = sub.add_parser("train", help="train RL agents on the environment")
     tsub = train.add_subparsers(dest="framework", required=True)
     sb3 = tsub.add_parser("sb3", help="PPO with parameter sharing (stable-baselines3 + SuperSuit)")
-    sb3.add_argument("--mission", default="testbed")
-    sb3.add_argument("--drones", type=_positive_int, default=2)
-    sb3.add_argument("--action-mode", choices=["waypoint", "velocity"], default="waypoint")
-    sb3.add_argument("--max-cycles", type=_positive_int, default=600)
+    _training_env_args(sb3)
     sb3.add_argument("--timesteps", type=_positive_int, default=200_000)
     sb3.add_argument("--n-envs", type=_positive_int, default=4)
     sb3.add_argument("--seed", type=int, default=0)
@@ -74,10 +79,7 @@ def _build_parser() -> argparse.ArgumentParser:
     sb3.add_argument("--log", choices=["csv", "tensorboard"], default="csv")
     sb3.add_argument("--out", type=Path, default=Path("mset-train"))
     rl = tsub.add_parser("rllib", help="RLlib multi-agent PPO with a shared policy (local or a Ray cluster)")
-    rl.add_argument("--mission", default="testbed")
-    rl.add_argument("--drones", type=_positive_int, default=2)
-    rl.add_argument("--action-mode", choices=["waypoint", "velocity"], default="waypoint")
-    rl.add_argument("--max-cycles", type=_positive_int, default=600)
+    _training_env_args(rl)
     rl.add_argument("--iterations", type=_positive_int, default=50)
     rl.add_argument("--train-batch-size", type=_positive_int, default=2000)
     rl.add_argument("--num-env-runners", type=int, default=0)
