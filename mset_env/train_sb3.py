@@ -67,7 +67,9 @@ def make_vec_env(config: SB3Config):
                                 **config.env_kwargs)
     vec = ss.pettingzoo_env_to_vec_env_v1(par)
     vec = ss.concat_vec_envs_v1(vec, config.n_envs, num_cpus=0, base_class="stable_baselines3")
-    return SeededVecEnv(vec)
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    return VecMonitor(SeededVecEnv(vec))  # episode returns and lengths in the training log
 
 
 def _seeded_wrapper_class():
@@ -84,6 +86,11 @@ def _seeded_wrapper_class():
         def seed(self, seed: int | None = None):
             self._next_seed = seed
             return [None if seed is None else seed + k for k in range(self.num_envs)]
+
+        def get_attr(self, attr_name, indices=None):
+            if attr_name == "render_mode":  # SuperSuit's concatenated env does not answer this one
+                return [self.render_mode] * self.num_envs
+            return super().get_attr(attr_name, indices)
 
         def reset(self, seed=None, options=None):
             seed = self._next_seed if seed is None else seed
