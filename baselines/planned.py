@@ -95,9 +95,12 @@ class PlannedPolicy(Policy):
         self.dt = start["dt_s"]
         self.seed = 0 if seed is None else int(seed)
         self.waypoints = self._waypoints()
-        bounds = self.mission.cell_bounds()
-        self.followers = [PlanFollower(w, bounds, self.dt, self.config.hover_speed_mps) for w in self.waypoints]
+        self.followers = self._followers(self.waypoints)
         self.prepare()
+
+    def _followers(self, waypoints: list[list[Waypoint]]) -> list[PlanFollower]:
+        bounds = self.mission.cell_bounds()
+        return [PlanFollower(w, bounds, self.dt, self.config.hover_speed_mps) for w in waypoints]
 
     def _waypoints(self) -> list[list[Waypoint]]:
         n = len(self.agents)

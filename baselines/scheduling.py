@@ -148,10 +148,7 @@ def _insert_wait(wps: list[Waypoint], k: int, start, wait_s: float) -> None:
         wps.insert(0, Waypoint(tuple(map(float, start)), wait_s, None))
         return
     prev = wps[k - 1]
-    if prev.cell is not None:
-        wps[k - 1] = Waypoint(prev.xy, prev.hover_s + wait_s, prev.cell)
-    else:
-        wps[k - 1] = Waypoint(prev.xy, prev.hover_s + wait_s, None)
+    wps[k - 1] = Waypoint(prev.xy, prev.hover_s + wait_s, prev.cell)
 
 
 def _padded(flights):
@@ -223,5 +220,4 @@ class EposCaPolicy(PlannedPolicy):
                                  dt=self.dt, hover_speed=self.config.hover_speed_mps,
                                  d_min_m=self.config.risk_radius_m)
         self.waypoints = self.schedule.waypoints
-        bounds = self.mission.cell_bounds()
-        self.followers = [PlanFollower(w, bounds, self.dt, self.config.hover_speed_mps) for w in self.waypoints]
+        self.followers = self._followers(self.waypoints)

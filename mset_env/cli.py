@@ -120,41 +120,28 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _train(args) -> int:
-    if args.framework == "rllib":
-        return _train_rllib(args)
+    common = dict(mission=args.mission, n_drones=args.drones, action_mode=args.action_mode,
+                  max_cycles=args.max_cycles, seed=args.seed)
     try:
-        from mset_env.train_sb3 import SB3Config, train
-    except ImportError as exc:  # pragma: no cover - the rl extra is part of the test install
-        print(f"mset train: {exc}", file=sys.stderr)
-        return 2
-    config = SB3Config(mission=args.mission, n_drones=args.drones, action_mode=args.action_mode,
-                       max_cycles=args.max_cycles, timesteps=args.timesteps, n_envs=args.n_envs,
-                       seed=args.seed, checkpoint_every=args.checkpoint_every, log=args.log)
-    start = time.perf_counter()
-    try:
+        if args.framework == "rllib":
+            from mset_env.train_rllib import RLlibConfig, train
+
+            config = RLlibConfig(**common, iterations=args.iterations, train_batch_size=args.train_batch_size,
+                                 minibatch_size=max(1, min(250, args.train_batch_size // 4)),
+                                 num_env_runners=args.num_env_runners, address=args.address)
+            amount = f"{config.iterations} iterations"
+        else:
+            from mset_env.train_sb3 import SB3Config, train
+
+            config = SB3Config(**common, timesteps=args.timesteps, n_envs=args.n_envs,
+                               checkpoint_every=args.checkpoint_every, log=args.log)
+            amount = f"{config.timesteps} timesteps"
+        start = time.perf_counter()
         path = train(config, args.out)
     except (ImportError, ValueError) as exc:
         print(f"mset train: {exc}", file=sys.stderr)
         return 2
-    print(f"trained {config.timesteps} timesteps in {time.perf_counter() - start:.1f} s; model in {path}")
-    return 0
-
-
-def _train_rllib(args) -> int:
-    from mset_env.train_rllib import RLlibConfig, train
-
-    config = RLlibConfig(mission=args.mission, n_drones=args.drones, action_mode=args.action_mode,
-                         max_cycles=args.max_cycles, iterations=args.iterations,
-                         train_batch_size=args.train_batch_size,
-                         minibatch_size=max(1, min(250, args.train_batch_size // 4)),
-                         num_env_runners=args.num_env_runners, address=args.address, seed=args.seed)
-    start = time.perf_counter()
-    try:
-        path = train(config, args.out)
-    except (ImportError, ValueError) as exc:
-        print(f"mset train: {exc}", file=sys.stderr)
-        return 2
-    print(f"trained {config.iterations} iterations in {time.perf_counter() - start:.1f} s; checkpoint in {path}")
+    print(f"trained {amount} in {time.perf_counter() - start:.1f} s; saved to {path}")
     return 0
 
 

@@ -16,7 +16,7 @@ import math
 import os
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -572,9 +572,3 @@ def resolve_mission(mission: "str | os.PathLike | Mission", seed: int | None = N
                            f"grid<R>x<C>[-{'|'.join(GRID_FIELDS)}]) and no such file")
     raise MissionError(f"mission must be a name, a path or a Mission, got {type(mission).__name__}")
 
-
-def iter_builtin_names() -> Iterable[str]:
-    yield "testbed"
-    for size in ("3x3", "5x5", "10x10"):
-        for kind in GRID_FIELDS:
-            yield f"grid{size}-{kind}"
