@@ -86,6 +86,9 @@ class PlannedPolicy(Policy):
         start = self.env.mission_start()
         if start["action_mode"] != "velocity":
             raise ValueError(f"{self.name} flies in the 'velocity' action mode, the env uses {start['action_mode']!r}")
+        if start.get("action_repeat", 1) != 1:
+            raise ValueError(f"{self.name} acts at every world step; the env has action_repeat="
+                             f"{start['action_repeat']}")
         self.start = start
         self.mission = start["mission"]
         self.agents = start["agents"]

@@ -26,7 +26,7 @@ from typing import Iterable
 
 import numpy as np
 
-__all__ = ["SweepConfig", "PRESETS", "Run", "plan_runs", "run_one", "sweep", "load_results",
+__all__ = ["SweepConfig", "PRESETS", "Run", "RunError", "plan_runs", "run_one", "check_config", "sweep", "load_results",
            "summary_rows", "summary_markdown", "plot_figure"]
 
 METHODS = ("epos", "epos-ca", "epos-pf", "greedy-pf")
@@ -42,6 +42,8 @@ class SweepConfig:
     seeds: tuple[int, ...] = (0,)
     missions: tuple[str, ...] = ("testbed",)
     max_cycles: int | None = None
+    action_mode: str = "velocity"
+    env: dict = field(default_factory=dict)  # more keyword arguments of parallel_env
 
     @classmethod
     def from_dict(cls, data: dict) -> "SweepConfig":
@@ -53,7 +55,7 @@ class SweepConfig:
         for key, value in data.items():
             if key == "maps" and isinstance(value, int):
                 value = range(value)
-            out[key] = value if key == "max_cycles" else tuple(value) if not isinstance(value, str) else (value,)
+            out[key] = value if key in ("max_cycles", "action_mode", "env") else tuple(value) if not isinstance(value, str) else (value,)
         return cls(**out)
 
 
@@ -73,10 +75,17 @@ class Run:
     map: int
     seed: int
     max_cycles: int | None = field(default=None, compare=False)
+    action_mode: str = field(default="velocity", compare=False)
+    env: dict = field(default_factory=dict, compare=False)
 
     @property
     def key(self) -> str:
-        return f"{self.method}|{self.mission}|{self.n_drones}|{self.map}|{self.seed}"
+        key = f"{self.method}|{self.mission}|{self.n_drones}|{self.map}|{self.seed}"
+        if self.action_mode != "velocity":
+            key += f"|{self.action_mode}"
+        if self.env:
+            key += "|" + json.dumps(self.env, sort_keys=True)
+        return key
 
     @property
     def episode_seed(self) -> int:
@@ -84,7 +93,7 @@ class Run:
 
 
 def plan_runs(config: SweepConfig) -> list[Run]:
-    return [Run(m, mission, n, k, s, config.max_cycles) for mission in config.missions for n in config.drones
+    return [Run(m, mission, n, k, s, config.max_cycles, config.action_mode, dict(config.env)) for mission in config.missions for n in config.drones
             for m in config.methods for k in config.maps for s in config.seeds]
 
 
@@ -95,11 +104,13 @@ def run_one(run: Run) -> dict:
 
     start = time.perf_counter()
     env = mset_env.parallel_env(run.mission, n_drones=run.n_drones, mission_seed=run.map,
-                                max_cycles=run.max_cycles)
+                                max_cycles=run.max_cycles, action_mode=run.action_mode, **run.env)
     report = run_episode(env, make_policy(run.method), seed=run.episode_seed)
     env.close()
     row = {"key": run.key, "method": run.method, "mission": run.mission, "n_drones": run.n_drones,
-           "map": run.map, "seed": run.seed, "wall_s": round(time.perf_counter() - start, 3)}
+           "map": run.map, "seed": run.seed, "action_mode": run.action_mode,
+           "team_return": round(env.unwrapped.team_return, 6),
+           "wall_s": round(time.perf_counter() - start, 3)}
     flat = report.to_dict()
     flat.pop("n_drones", None)
     row.update({f"report_{k}" if k in row else k: v for k, v in flat.items()})
@@ -173,16 +184,53 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
             if bar:
                 bar.step()
 
-        if use_ray:
-            _run_ray(todo, keep, ray_address)
-        elif (workers or os.cpu_count() or 1) <= 1 or len(todo) <= 1:
-            for run in todo:
-                keep(run_one(run))
-        else:
-            _run_processes(todo, keep, workers or os.cpu_count() or 1)
-    rows = [done[r.key] for r in runs if r.key in done]
-    _write_results(out, rows, config)
+        try:
+            if use_ray:
+                _run_ray(todo, keep, ray_address)
+            elif (workers or os.cpu_count() or 1) <= 1 or len(todo) <= 1:
+                for run in todo:
+                    keep(_run_named(run))
+            else:
+                _run_processes(todo, keep, workers or os.cpu_count() or 1)
+        finally:  # the finished runs are written even when one run fails
+            rows = [done[r.key] for r in runs if r.key in done]
+            _write_results(out, rows, config)
     return rows
+
+
+class RunError(RuntimeError):
+    """A run of the sweep failed; the message names the run."""
+
+
+def _run_named(run: Run) -> dict:
+    try:
+        return run_one(run)
+    except Exception as exc:  # noqa: BLE001 - re-raised with the run's name
+        raise RunError(f"run {run.key} failed: {type(exc).__name__}: {exc}") from exc
+
+
+def check_config(config: SweepConfig) -> None:
+    """Raise ``ValueError`` before any run starts if a method is unknown or cannot fly the sweep's
+    env (e.g. a trained model whose observation or action space differs)."""
+    import mset_env
+    from mset_env.baselines.policy import make_policy
+
+    for mission in config.missions:
+        n = min(config.drones)
+        try:
+            env = mset_env.parallel_env(mission, n_drones=n, mission_seed=config.maps[0] if config.maps else None,
+                                        max_cycles=config.max_cycles, action_mode=config.action_mode, **config.env)
+        except TypeError as exc:
+            raise ValueError(f"sweep env settings {config.env}: {exc}") from None
+        for method in config.methods:
+            policy = make_policy(method)
+            env.reset(seed=0)
+            try:
+                policy.reset(env, seed=0)
+            except ValueError as exc:
+                raise ValueError(f"method {method!r} cannot fly {mission} with {n} drones in "
+                                 f"{config.action_mode} mode: {exc}") from None
+        env.close()
 
 
 def _run_processes(todo, keep, workers: int) -> None:
@@ -191,7 +239,7 @@ def _run_processes(todo, keep, workers: int) -> None:
 
     ctx = multiprocessing.get_context("spawn")
     with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        futures = [pool.submit(run_one, run) for run in todo]
+        futures = [pool.submit(_run_named, run) for run in todo]
         for future in cf.as_completed(futures):
             keep(future.result())
 
@@ -206,7 +254,7 @@ def _run_ray(todo, keep, address: str | None) -> None:
         ray.init(address=address, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
         started = True
     try:
-        task = ray.remote(run_one)
+        task = ray.remote(_run_named)
         pending = [task.remote(run) for run in todo]
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
@@ -273,7 +321,8 @@ def load_results(out_dir: str | os.PathLike) -> list[dict]:
 _SUMMARY = [("energy_j", "energy (J)", "{:.0f}"), ("risk_ratio", "risk ratio", "{:.4f}"),
             ("risk_events_total", "risk events", "{:.1f}"), ("contacts", "contacts", "{:.1f}"),
             ("mismatch_rss", "mismatch RSS", "{:.4f}"), ("mismatch_pct", "mismatch %", "{:.1f}"),
-            ("distance_m", "distance (m)", "{:.2f}"), ("completed", "completed", "{:.0%}")]
+            ("distance_m", "distance (m)", "{:.2f}"), ("team_return", "team return", "{:.2f}"),
+            ("completed", "completed", "{:.0%}")]
 
 
 def summary_rows(rows: Iterable[dict]) -> list[list[str]]:
@@ -285,8 +334,9 @@ def summary_rows(rows: Iterable[dict]) -> list[list[str]]:
     for (mission, method, n), rs in sorted(groups.items(), key=lambda g: (g[0][0], g[0][2], METHODS.index(g[0][1]) if g[0][1] in METHODS else 99, g[0][1])):
         line = [mission, method, str(n), str(len(rs))]
         for key, _, fmt in _SUMMARY:
-            values = np.array([float(r[key]) for r in rs])
-            line.append(fmt.format(values.mean() if key == "completed" else np.median(values)))
+            values = np.array([float(r.get(key, np.nan)) for r in rs])  # older runs lack team_return
+            line.append(fmt.format(values.mean() if key == "completed" else np.nanmedian(values))
+                        if not np.isnan(values).all() else "-")
         table.append(line)
     return table
 

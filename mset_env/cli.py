@@ -24,6 +24,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _key_value(text: str) -> tuple[str, object]:
+    key, sep, value = text.partition("=")
+    if not sep or not key.isidentifier():
+        raise argparse.ArgumentTypeError(f"{text!r} is not KEY=VALUE")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        return key, value  # a plain string
+
+
 def _training_env_args(parser: argparse.ArgumentParser) -> None:
     """The environment a training run uses (shared by every framework)."""
     parser.add_argument("--mission", default="testbed")
@@ -50,6 +60,12 @@ def _build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--maps", type=_positive_int, default=None, help="number of seeded maps")
     bench.add_argument("--seeds", type=int, nargs="+", default=None)
     bench.add_argument("--missions", nargs="+", default=None)
+    bench.add_argument("--action-mode", choices=["velocity", "waypoint"], default=None,
+                       help="the env's action mode (default velocity; trained waypoint models need waypoint)")
+    bench.add_argument("--max-cycles", type=_positive_int, default=None,
+                       help="episode length in steps (default: the mission's time limit)")
+    bench.add_argument("--env", type=_key_value, nargs="+", default=None, metavar="KEY=VALUE",
+                       help="more env arguments, e.g. action_repeat=10 reward_mode=individual")
     bench.add_argument("--out", type=Path, default=Path("mset-bench"))
     bench.add_argument("--workers", type=_positive_int, default=None, help="local processes (default: all cores)")
     bench.add_argument("--ray", action="store_true", help="run the sweep as Ray tasks")
@@ -237,14 +253,13 @@ def _bench_config(args):
                                           ("seeds", args.seeds), ("missions", args.missions)) if v}
     if args.maps:
         overrides["maps"] = tuple(range(args.maps))
+    if args.action_mode:
+        overrides["action_mode"] = args.action_mode
+    if args.max_cycles:
+        overrides["max_cycles"] = args.max_cycles
+    if args.env:
+        overrides["env"] = {**config.env, **dict(args.env)}
     return replace(config, **overrides)
-
-
-def _check_methods(methods) -> None:
-    from mset_env.baselines.policy import make_policy
-
-    for m in methods:
-        make_policy(m)  # raises ValueError naming an unknown method before any run starts
 
 
 def _bench(args) -> int:
@@ -252,7 +267,7 @@ def _bench(args) -> int:
 
     try:
         config = _bench_config(args)
-        _check_methods(config.methods)
+        bench.check_config(config)  # unknown methods and mismatched models fail before any run
     except (ValueError, TypeError) as exc:
         print(f"mset bench: {exc}", file=sys.stderr)
         return 2

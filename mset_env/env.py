@@ -27,6 +27,9 @@ Units are SI throughout.
   to the centre of cell `k - 1` and hover there (sensing it); `M + 1` = return to your start pad and land
   on arrival. The command holds until another is given; the controller decelerates to stop at the
   target.
+- `action_repeat=k` (either mode) makes one `step` a decision held for `k` world steps: rewards and
+  `cost` are summed over them, the waypoint controller keeps steering, and the episode can end
+  inside the decision. `max_cycles` then counts decisions.
 
 Finite out-of-range values are clipped. NaN or infinite values, a wrong shape, a non-integer waypoint,
 a missing or an unknown agent raise `ValueError` naming the agent. Landed drones stay in `agents` until
@@ -56,8 +59,9 @@ w_contact * contacts` summed over the swarm for the step, with `mismatch = sum |
 requirement units. With `reward_mode="individual"` each drone gets its share: the mismatch improvement
 split by how much each drone sensed in the step, and its own energy, risk distance and contacts.
 Weights: `reward_weights={"mismatch": 10.0, "energy": 1e-3, "risk": 1.0, "contact": 1.0}` by default.
-`infos[agent]["cost"]` is the drone's safety cost in the step (its risk distance in metres plus its
-new contacts), for safe RL.
+`env.unwrapped.team_return` is the episode's sum of team rewards so far, in either mode (the
+benchmark's `team_return` column). `infos[agent]["cost"]` is the drone's safety cost in the step
+(its risk distance in metres plus its new contacts), for safe RL.
 
 ## Starting State
 Drones hover over their bases (drone `i` over base `i mod B`, spread out when bases are shared), at
@@ -65,13 +69,13 @@ rest, with full batteries; priorities are a random permutation seeded by `reset(
 
 ## Episode End
 For all drones at once: terminated when every drone has landed (at a base, or where its battery ran
-out); truncated after `max_cycles` steps (default: the mission's time limit / `dt_s`). The last
-`infos[agent]["report"]` holds the `MissionReport`; `env.unwrapped.report()` gives it at any time.
+out); truncated after `max_cycles` steps (default: the mission's time limit / (`dt_s` x
+`action_repeat`)). The last `infos[agent]["report"]` holds the `MissionReport`; `env.unwrapped.report()` gives it at any time.
 
 ## Arguments
 `parallel_env(mission="testbed", n_drones=4, action_mode="velocity", render_mode=None,
 max_cycles=None, *, mission_seed=None, preset=CRAZYFLIE_2_1, max_speed_mps=None, n_neighbors=4,
-reward_mode="team", reward_weights=None, **world_config)`
+reward_mode="team", reward_weights=None, action_repeat=1, **world_config)`
 
 - `mission`: a built-in name (`testbed`, `grid5x5`, `grid5x5-gaussian`, ...), the path of an M-SET CSV
   file, or a `Mission`. `mission_seed` seeds generated requirements (e.g. the testbed's random maps).
@@ -158,7 +162,8 @@ class MsetParallelEnv(ParallelEnv):
                  max_cycles: int | None = None, *, mission_seed: int | None = None,
                  preset: DronePreset = CRAZYFLIE_2_1, max_speed_mps: float | None = None,
                  n_neighbors: int = 4, reward_mode: str = "team",
-                 reward_weights: dict[str, float] | None = None, **world_config: Any) -> None:
+                 reward_weights: dict[str, float] | None = None, action_repeat: int = 1,
+                 **world_config: Any) -> None:
         if action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -168,6 +173,8 @@ class MsetParallelEnv(ParallelEnv):
             raise ValueError(f"reward_mode must be 'team' or 'individual', got {reward_mode!r}")
         if not (isinstance(n_drones, (int, np.integer)) and n_drones >= 1):
             raise ValueError(f"n_drones must be an integer >= 1, got {n_drones!r}")
+        if not (isinstance(action_repeat, (int, np.integer)) and action_repeat >= 1):
+            raise ValueError(f"action_repeat must be an integer >= 1, got {action_repeat!r}")
         if not (isinstance(n_neighbors, (int, np.integer)) and n_neighbors >= 0):
             raise ValueError(f"n_neighbors must be an integer >= 0, got {n_neighbors!r}")
         unknown = set(reward_weights or {}) - set(DEFAULT_REWARD_WEIGHTS)
@@ -187,8 +194,9 @@ class MsetParallelEnv(ParallelEnv):
         self.n_neighbors = int(n_neighbors)
         self.reward_mode = reward_mode
         self.reward_weights = {**DEFAULT_REWARD_WEIGHTS, **(reward_weights or {})}
+        self.action_repeat = int(action_repeat)
         self.max_cycles = (int(max_cycles) if max_cycles is not None
-                           else int(math.ceil(self.mission.time_limit_s / self.config.dt_s)))
+                           else int(math.ceil(self.mission.time_limit_s / (self.config.dt_s * self.action_repeat))))
         self.possible_agents = [f"drone_{i}" for i in range(self.n_drones)]
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
@@ -277,6 +285,7 @@ class MsetParallelEnv(ParallelEnv):
         self._waypoint = np.zeros(self.n_drones, np.int64)
         self._hold = self.world.pos.copy()
         self._final_report: MissionReport | None = None
+        self.team_return = 0.0
         if self.render_mode is not None:
             self._trails = [[tuple(p)] for p in self.world.pos]
         obs = self._observations()
@@ -292,37 +301,22 @@ class MsetParallelEnv(ParallelEnv):
             raise RuntimeError("the episode is over; call reset() to start another")
         world = self.world
         cmd = self._commands(actions)
-        before_by_drone = self._contacts_seen
-        world.step(cmd, auto_land=self.action_mode == "velocity")
-        if self.action_mode == "waypoint":
-            self._land_returned()
+        team, individual, costs = self._world_step(cmd)
+        for _ in range(self.action_repeat - 1):  # the same command for the rest of the decision
+            if world.all_landed:
+                break
+            more = self._world_step(self._steer() if self.action_mode == "waypoint" else cmd)
+            team += more[0]
+            costs = costs + more[2]
+            if individual is not None:
+                individual = individual + more[1]
         self.num_cycles += 1
-        if self.render_mode is not None:
-            for trail, p in zip(self._trails, world.pos.tolist()):
-                trail.append(tuple(p))
-                del trail[:-200]
-
-        if world.contacts.step_new:
-            new_contacts = world.contacts.by_drone - before_by_drone
-            self._contacts_seen = world.contacts.by_drone.copy()
-            costs = world.step_risk_m + new_contacts
-        else:
-            new_contacts = world._zeros
-            costs = world.step_risk_m
-        if world.sensed_this_step:
-            mismatch = self._mismatch_now()
-            improvement = self._mismatch - mismatch
-            self._mismatch = mismatch
-        else:
-            improvement = 0.0
-        w = self.reward_weights
+        self.team_return += team
         agents = self.agents
-        if self.reward_mode == "team":
-            team = (w["mismatch"] * improvement - w["energy"] * world.step_energy_j.sum()
-                    - w["risk"] * world.step_risk_m.sum() - w["contact"] * (world.contacts.step_new))
-            rewards = dict.fromkeys(agents, float(team))
+        if individual is None:
+            rewards = dict.fromkeys(agents, team)
         else:
-            rewards = dict(zip(agents, self._individual_rewards(improvement, new_contacts).tolist()))
+            rewards = dict(zip(agents, individual.tolist()))
         done = world.all_landed
         truncate = not done and self.num_cycles >= self.max_cycles
         terminations = dict.fromkeys(agents, done)
@@ -338,6 +332,37 @@ class MsetParallelEnv(ParallelEnv):
         if self.render_mode == "human":
             self.render()
         return obs, rewards, terminations, truncations, infos
+
+    def _world_step(self, cmd: np.ndarray):
+        """One world step: (team reward, individual rewards or None in team mode, costs per drone)."""
+        world = self.world
+        before_by_drone = self._contacts_seen
+        world.step(cmd, auto_land=self.action_mode == "velocity")
+        if self.action_mode == "waypoint":
+            self._land_returned()
+        if self.render_mode is not None:
+            for trail, p in zip(self._trails, world.pos.tolist()):
+                trail.append(tuple(p))
+                del trail[:-200]
+        if world.contacts.step_new:
+            new_contacts = world.contacts.by_drone - before_by_drone
+            self._contacts_seen = world.contacts.by_drone.copy()
+            costs = world.step_risk_m + new_contacts
+        else:
+            new_contacts = world._zeros
+            costs = world.step_risk_m
+        if world.sensed_this_step:
+            mismatch = self._mismatch_now()
+            improvement = self._mismatch - mismatch
+            self._mismatch = mismatch
+        else:
+            improvement = 0.0
+        w = self.reward_weights
+        team = float(w["mismatch"] * improvement - w["energy"] * world.step_energy_j.sum()
+                     - w["risk"] * world.step_risk_m.sum() - w["contact"] * world.contacts.step_new)
+        individual = (self._individual_rewards(improvement, new_contacts) if self.reward_mode == "individual"
+                      else None)
+        return team, individual, costs
 
     def report(self) -> MissionReport:
         """The mission report so far (the final one once the episode has ended)."""
@@ -371,7 +396,8 @@ class MsetParallelEnv(ParallelEnv):
                 "agents": list(self.possible_agents), "start_positions": w.pads.copy(),
                 "home_base": w.home_base.copy(), "priorities": self.priorities.copy(),
                 "dt_s": self.config.dt_s, "max_cycles": self.max_cycles,
-                "action_mode": self.action_mode, "layout": self.observation_layout()}
+                "action_mode": self.action_mode, "action_repeat": self.action_repeat,
+                "layout": self.observation_layout()}
 
     def observation_layout(self) -> ObservationLayout:
         """The decoder of this environment's observations."""

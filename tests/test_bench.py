@@ -92,3 +92,64 @@ def test_bench_cli_options_and_errors(tmp_path, capsys):
     cfg.write_text(json.dumps({"speed": 3}))
     assert main(["bench", "--config", str(cfg), "--out", str(tmp_path / "y")]) == 2
     assert "unknown sweep setting" in capsys.readouterr().err
+
+
+def test_sweeps_in_waypoint_mode_with_env_settings_and_team_return(tmp_path):
+    cfg = bench.SweepConfig(methods=("random",), drones=(2,), maps=(0, 1), action_mode="waypoint",
+                            max_cycles=30, env={"action_repeat": 5})
+    rows = bench.sweep(cfg, tmp_path, workers=1, progress=False)
+    assert [r["action_mode"] for r in rows] == ["waypoint", "waypoint"]
+    assert all(r["key"].endswith('|waypoint|{"action_repeat": 5}') for r in rows)
+    assert all(r["duration_s"] <= 30 * 5 * 0.1 + 1e-9 for r in rows)
+    # The team return is the episode's sum of rewards: fly the first run again by hand.
+    import mset_env
+    from mset_env.baselines.policy import make_policy, run_episode
+
+    env = mset_env.parallel_env("testbed", n_drones=2, mission_seed=0, max_cycles=30, action_mode="waypoint",
+                                action_repeat=5)
+    run_episode(env, make_policy("random"), seed=0)
+    first = next(r for r in rows if r["map"] == 0)
+    assert first["team_return"] == pytest.approx(env.team_return, abs=1e-6) and first["team_return"] != 0
+    assert "team return" in bench.summary_text(rows)
+
+
+def test_methods_that_cannot_fly_the_sweep_env_fail_before_any_run(tmp_path, capsys):
+    with pytest.raises(ValueError, match="'epos-pf' cannot fly testbed .* waypoint mode"):
+        bench.check_config(bench.SweepConfig(methods=("random", "epos-pf"), action_mode="waypoint"))
+    assert main(["bench", "--methods", "epos", "--drones", "1", "--maps", "1", "--env", "action_repeat=2",
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "action_repeat=2" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    assert main(["bench", "--methods", "random", "--env", "wings=3", "--out", str(tmp_path / "y")]) == 2
+    assert "wings" in capsys.readouterr().err
+
+
+class _FailsOnMap2:
+    """A policy whose run on map 2 fails mid-episode."""
+
+    def __new__(cls):
+        from mset_env.baselines.policy import RandomPolicy
+
+        class Failing(RandomPolicy):
+            def reset(self, env, seed=None):
+                super().reset(env, seed)
+                self.fail = seed == 2
+                self.steps = 0
+
+            def act(self, observations):
+                self.steps += 1
+                if self.fail and self.steps > 5:
+                    raise RuntimeError("motor fault")
+                return super().act(observations)
+
+        return Failing()
+
+
+def test_a_failing_run_is_named_and_the_finished_runs_are_kept(tmp_path):
+    cfg = bench.SweepConfig(methods=("tests.test_bench:_FailsOnMap2",), drones=(1,), maps=(0, 1, 2, 3),
+                            max_cycles=20)
+    with pytest.raises(bench.RunError, match=r"run tests.test_bench:_FailsOnMap2\|testbed\|1\|2\|0 failed: "
+                                             r"RuntimeError: motor fault"):
+        bench.sweep(cfg, tmp_path, workers=1, progress=False)
+    with (tmp_path / "results.csv").open() as handle:
+        assert [int(r["map"]) for r in csv.DictReader(handle)] == [0, 1]
+    assert len((tmp_path / "runs.jsonl").read_text().splitlines()) == 2

@@ -96,3 +96,49 @@ def test_same_result_in_another_process():
     local = SCRIPT.replace("print(h.hexdigest())", "result = h.hexdigest()")
     exec(local, namespace)
     assert out[0].strip() == out[1].strip() == namespace["result"]
+
+
+@pytest.mark.parametrize("action_mode,reward_mode", [("velocity", "team"), ("waypoint", "individual")])
+def test_action_repeat_equals_repeating_the_action(action_mode, reward_mode):
+    """One decision with action_repeat=k is k world steps with the same command, rewards and costs
+    summed; the episode can end inside a decision."""
+    k = 7
+    fine = mset_env.parallel_env("testbed", n_drones=3, action_mode=action_mode, reward_mode=reward_mode,
+                                 max_cycles=10_000)
+    coarse = mset_env.parallel_env("testbed", n_drones=3, action_mode=action_mode, reward_mode=reward_mode,
+                                   action_repeat=k, max_cycles=10_000)
+    fine.reset(seed=4)
+    obs_c, _ = coarse.reset(seed=4)
+    rng = np.random.default_rng(0)
+    for decision in range(40):
+        if action_mode == "velocity":
+            actions = {a: rng.uniform(-1, 1, 2).astype(np.float32) for a in coarse.agents}
+        else:
+            actions = {a: int(rng.integers(1, 8)) for a in coarse.agents}
+        summed = dict.fromkeys(coarse.agents, 0.0)
+        cost = dict.fromkeys(coarse.agents, 0.0)
+        for _ in range(k):
+            obs_f, rew_f, _, _, info_f = fine.step(actions)
+            for a in summed:
+                summed[a] += rew_f[a]
+                cost[a] += info_f[a]["cost"]
+        obs_c, rew_c, _, _, info_c = coarse.step(actions)
+        for a in summed:
+            assert rew_c[a] == pytest.approx(summed[a], abs=1e-12)
+            assert info_c[a]["cost"] == pytest.approx(cost[a], abs=1e-12)
+            np.testing.assert_array_equal(obs_c[a][:7], obs_f[a][:7])  # state; time counts decisions
+    assert fine.report() == coarse.report()
+    assert coarse.num_cycles == 40 and fine.num_cycles == 40 * k
+    assert coarse.team_return == pytest.approx(fine.team_return, abs=1e-9)
+
+
+def test_team_return_is_the_sum_of_team_rewards():
+    env = mset_env.parallel_env("testbed", n_drones=2, action_mode="waypoint", max_cycles=100)
+    env.reset(seed=1)
+    total = 0.0
+    while env.agents:
+        _, rewards, _, _, _ = env.step({"drone_0": 2, "drone_1": 5})
+        total += rewards["drone_0"]
+    assert total > 0 and env.team_return == pytest.approx(total, abs=1e-12)
+    with pytest.raises(ValueError, match="action_repeat"):
+        mset_env.parallel_env("testbed", action_repeat=0)
