@@ -111,6 +111,26 @@ def make_policy(spec: str | Policy, **kwargs) -> Policy:
                      f"entry point 'module:factory', or the path of a trained model")
 
 
+def training_settings(config_json) -> dict:
+    """The training configuration saved beside a model (``config.json``), or {} when absent."""
+    import json
+    from pathlib import Path
+
+    path = Path(config_json)
+    try:
+        return json.loads(path.read_text()).get("config", {}) if path.is_file() else {}
+    except (OSError, ValueError):
+        return {}
+
+
+def check_training_env(settings: dict, env, label) -> None:
+    """Refuse an env whose decision period differs from the one a model was trained with."""
+    repeat = settings.get("action_repeat")
+    if repeat is not None and repeat != env.action_repeat:
+        raise ValueError(f"{label}: the model was trained with action_repeat={repeat}, the environment has "
+                         f"action_repeat={env.action_repeat} (pass --env action_repeat={repeat})")
+
+
 def _loader(module: str, function: str):
     """A model loader that is skipped when its framework is not installed."""
 

@@ -39,7 +39,9 @@ def _training_env_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mission", default="testbed")
     parser.add_argument("--drones", type=_positive_int, default=2)
     parser.add_argument("--action-mode", choices=["waypoint", "velocity"], default="waypoint")
-    parser.add_argument("--max-cycles", type=_positive_int, default=600)
+    parser.add_argument("--max-cycles", type=_positive_int, default=60, help="decisions per episode")
+    parser.add_argument("--action-repeat", type=_positive_int, default=10,
+                        help="world steps each decision is held for (10 = one decision per second)")
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -80,6 +82,10 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--policy", default="epos-pf",
                      help="epos, epos-ca, epos-pf, greedy-pf, random, module:factory or a model path")
     run.add_argument("--seed", type=int, default=0, help="episode and planning seed")
+    run.add_argument("--max-cycles", type=_positive_int, default=None,
+                     help="episode length in steps (default: the mission's time limit)")
+    run.add_argument("--env", type=_key_value, nargs="+", default=None, metavar="KEY=VALUE",
+                     help="more env arguments, e.g. action_repeat=10 (trained models need their training env)")
     run.add_argument("--plans", type=Path, default=None, help="fly an M-SET waypoint plan file instead of planning")
     run.add_argument("--render", type=Path, default=None, help="write an animation (.gif or .mp4)")
     run.add_argument("--record", type=Path, default=None, help="write the episode trace as JSON")
@@ -137,7 +143,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _train(args) -> int:
     common = dict(mission=args.mission, n_drones=args.drones, action_mode=args.action_mode,
-                  max_cycles=args.max_cycles, seed=args.seed)
+                  max_cycles=args.max_cycles, action_repeat=args.action_repeat, seed=args.seed)
     try:
         if args.framework == "rllib":
             from mset_env.train_rllib import RLlibConfig, train
@@ -169,8 +175,8 @@ def _run(args) -> int:
 
     try:
         env = mset_env.parallel_env(args.mission, n_drones=args.drones, mission_seed=args.mission_seed,
-                                    action_mode=args.action_mode,
-                                    render_mode="rgb_array" if args.render else None)
+                                    action_mode=args.action_mode, max_cycles=args.max_cycles,
+                                    render_mode="rgb_array" if args.render else None, **dict(args.env or ()))
         kwargs = {"plans": str(args.plans)} if args.plans else {}
         policy = make_policy(args.policy, **kwargs)
         obs, _ = env.reset(seed=args.seed)

@@ -27,7 +27,8 @@ class RLlibConfig:
     mission: str = "testbed"
     n_drones: int = 2
     action_mode: str = "waypoint"
-    max_cycles: int = 600
+    max_cycles: int = 60
+    action_repeat: int = 10
     env_kwargs: dict = field(default_factory=dict)
     iterations: int = 50
     num_env_runners: int = 0
@@ -56,7 +57,7 @@ def _algo_config(config: RLlibConfig):
         raise ImportError("RLlib training needs the ray extra: pip install 'mset-env[ray]'") from exc
     register_env(ENV_NAME, _env_creator)
     env_config = dict(mission=config.mission, n_drones=config.n_drones, action_mode=config.action_mode,
-                      max_cycles=config.max_cycles, **config.env_kwargs)
+                      max_cycles=config.max_cycles, action_repeat=config.action_repeat, **config.env_kwargs)
     return (PPOConfig()
             .environment(ENV_NAME, env_config=env_config)
             .multi_agent(policies={"shared"}, policy_mapping_fn=_shared)
@@ -117,6 +118,9 @@ class RLlibPolicy:
         if not module_dir.is_dir():
             raise ValueError(f"{self.path}: no 'shared' module in this checkpoint")
         self.module = RLModule.from_checkpoint(module_dir)
+        from .baselines.policy import training_settings
+
+        self.trained_with = training_settings(self.path.parent / "config.json")
 
     def reset(self, env, seed: int | None = None) -> None:
         self.env = env.unwrapped
@@ -127,6 +131,9 @@ class RLlibPolicy:
         if type(self.env.action_space(self.env.possible_agents[0])) is not type(self.module.action_space):
             raise ValueError(f"{self.path}: the module acts in {self.module.action_space}, the environment "
                              f"expects {self.env.action_space(self.env.possible_agents[0])}")
+        from .baselines.policy import check_training_env
+
+        check_training_env(self.trained_with, self.env, self.path)
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, Any]:
         import torch

@@ -23,23 +23,31 @@ __all__ = ["SB3Config", "RECIPE", "SeededVecEnv", "make_vec_env", "train", "SB3P
 
 @dataclass
 class SB3Config:
-    """Hyper-parameters and environment of one training run (the recipe's defaults)."""
+    """Hyper-parameters and environment of one training run; the defaults are the testbed recipe.
+
+    The recipe: waypoint actions (fly to a cell and hover, or go home and land) held for
+    ``action_repeat = 10`` world steps (one decision per second), 60 decisions per episode, two
+    drones, the default team reward (mismatch improvement minus energy, risk and contacts); PPO with
+    short rollouts (128 decisions x 8 drone copies per update), 10 epochs, learning rate 1e-3,
+    ``gamma = 0.98`` (a horizon of about 50 decisions) and a little entropy bonus.
+    """
 
     mission: str = "testbed"
     n_drones: int = 2
     action_mode: str = "waypoint"
-    max_cycles: int = 600
+    max_cycles: int = 60
+    action_repeat: int = 10
     mission_seed: int | None = None
     env_kwargs: dict = field(default_factory=dict)
-    timesteps: int = 200_000
+    timesteps: int = 150_000
     n_envs: int = 4
     seed: int = 0
-    learning_rate: float = 3e-4
-    n_steps: int = 512
-    batch_size: int = 512
-    n_epochs: int = 5
-    gamma: float = 0.995
-    ent_coef: float = 0.01
+    learning_rate: float = 1e-3
+    n_steps: int = 128
+    batch_size: int = 256
+    n_epochs: int = 10
+    gamma: float = 0.98
+    ent_coef: float = 0.005
     checkpoint_every: int = 0
     log: str = "csv"  # "csv" or "tensorboard"
 
@@ -64,7 +72,7 @@ def make_vec_env(config: SB3Config):
 
     par = mset_env.parallel_env(config.mission, n_drones=config.n_drones, action_mode=config.action_mode,
                                 max_cycles=config.max_cycles, mission_seed=config.mission_seed,
-                                **config.env_kwargs)
+                                action_repeat=config.action_repeat, **config.env_kwargs)
     vec = ss.pettingzoo_env_to_vec_env_v1(par)
     vec = ss.concat_vec_envs_v1(vec, config.n_envs, num_cpus=0, base_class="stable_baselines3")
     from stable_baselines3.common.vec_env import VecMonitor
@@ -147,6 +155,9 @@ class SB3Policy:
         self.path = Path(path)
         self.model = PPO.load(self.path, device="cpu")
         self.deterministic = deterministic
+        from .baselines.policy import training_settings
+
+        self.trained_with = training_settings(self.path.with_name("config.json"))
 
     def reset(self, env, seed: int | None = None) -> None:
         self.env = env.unwrapped
@@ -160,6 +171,9 @@ class SB3Policy:
                 or act.shape != mine.shape:
             raise ValueError(f"{self.path}: the model acts in {mine}, the environment expects {act} "
                              f"(action mode {self.env.action_mode!r})")
+        from .baselines.policy import check_training_env
+
+        check_training_env(self.trained_with, self.env, self.path)
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, Any]:
         agents = list(observations)

@@ -246,6 +246,7 @@ class World:
         self._risk_set: set[int] = set()
         self._near_set: set[int] = set()
         self.steps = 0
+        self.last_command = np.zeros((n, 2))
         self.state = np.hstack([self.pads, np.zeros((n, 2))])
         self.pos, self.vel = self.state[:, :2], self.state[:, 2:]
         self.landed = np.zeros(n, bool)
@@ -340,6 +341,7 @@ class World:
         """
         cfg = self.config
         any_landed = self._any_landed
+        self.last_command = velocity_cmd
         if cfg.actuation_noise_mps > 0:
             # No drone holds a commanded velocity exactly; the seeded jitter also keeps perfectly
             # symmetric stand-offs (two discs pushing head-on) from lasting forever.

@@ -25,18 +25,22 @@ def _params(path):
 
 
 def test_sb3_trains_and_the_saved_model_flies_in_mset_run(tmp_path, capsys):
-    assert main(["train", "sb3", "--timesteps", "2048", "--n-envs", "2", "--max-cycles", "200",
+    assert main(["train", "sb3", "--timesteps", "2048", "--n-envs", "2", "--max-cycles", "20",
                  "--out", str(tmp_path / "run")]) == 0
     model = tmp_path / "run" / "model.zip"
     assert model.exists() and (tmp_path / "run" / "logs" / "progress.csv").exists()
     meta = json.loads((tmp_path / "run" / "config.json").read_text())
     assert meta["config"]["timesteps"] == 2048
     capsys.readouterr()
-    assert main(["run", "--policy", str(model), "--drones", "2", "--action-mode", "waypoint", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["n_drones"] == 2
+    assert meta["config"]["action_repeat"] == 10  # the recipe: one decision per second
+    assert main(["run", "--policy", str(model), "--drones", "2", "--action-mode", "waypoint", "--max-cycles", "20",
+                 "--env", "action_repeat=10", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["duration_s"] == pytest.approx(20.0)
     assert main(["run", "--policy", str(model), "--drones", "2"]) == 2  # a velocity-mode env: refused
     assert "the model acts in Discrete" in capsys.readouterr().err
-    env = mset_env.parallel_env("testbed", n_drones=2, action_mode="waypoint", max_cycles=200)
+    assert main(["run", "--policy", str(model), "--drones", "2", "--action-mode", "waypoint"]) == 2
+    assert "trained with action_repeat=10" in capsys.readouterr().err  # another decision period: refused
+    env = mset_env.parallel_env("testbed", n_drones=2, action_mode="waypoint", max_cycles=20, action_repeat=10)
     report = run_episode(env, make_policy(str(model)), seed=1)
     assert report.n_drones == 2 and report.duration_s > 0
 
@@ -64,14 +68,19 @@ def test_the_vector_env_can_be_seeded():
 
 def test_rllib_trains_one_iteration_and_its_checkpoint_flies(tmp_path, capsys):
     pytest.importorskip("ray.rllib")
-    assert main(["train", "rllib", "--iterations", "1", "--train-batch-size", "400", "--max-cycles", "200",
+    assert main(["train", "rllib", "--iterations", "1", "--train-batch-size", "400", "--max-cycles", "20",
                  "--out", str(tmp_path / "rl")]) == 0
     checkpoint = tmp_path / "rl" / "checkpoint"
     assert (checkpoint / "rllib_checkpoint.json").exists()
     assert (tmp_path / "rl" / "progress.csv").read_text().count("\n") == 2
     capsys.readouterr()
-    assert main(["run", "--policy", str(checkpoint), "--drones", "2", "--action-mode", "waypoint", "--json"]) == 0
+    assert main(["run", "--policy", str(checkpoint), "--drones", "2", "--action-mode", "waypoint", "--max-cycles",
+                 "20", "--env", "action_repeat=10", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["n_drones"] == 2
+    env = mset_env.parallel_env("testbed", n_drones=2, action_mode="waypoint", max_cycles=50)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="trained with action_repeat=10"):
+        make_policy(str(checkpoint)).reset(env, seed=0)
     env = mset_env.parallel_env("testbed", n_drones=2, action_mode="velocity", max_cycles=50)
     env.reset(seed=0)
     with pytest.raises(ValueError, match="acts in"):

@@ -1,0 +1,140 @@
+"""Episode traces: what a simulated mission did, step by step, as a file a flight can replay.
+
+A trace holds, per world step, the time, every drone's position and velocity, the velocity it was
+commanded (m/s, before actuation noise), whether it has landed, its sensing so far and its battery
+fraction, plus the mission's arena, the preset's altitude and top speed, the policy and the seeds.
+``mset run --record trace.json`` writes one; :func:`record_episode` does the same from Python.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["TRACE_FORMAT", "Trace", "TraceError", "record_episode", "load_trace"]
+
+TRACE_FORMAT = "mset-trace/1"
+
+
+class TraceError(ValueError):
+    """A trace file that cannot be used; the message names the file and the problem."""
+
+
+@dataclass
+class Trace:
+    mission: str
+    arena: tuple[float, float, float, float]
+    dt_s: float
+    altitude_m: float
+    max_speed_mps: float
+    agents: list[str]
+    times: np.ndarray  # (T,)
+    positions: np.ndarray  # (T, N, 2)
+    velocities: np.ndarray  # (T, N, 2)
+    commands: np.ndarray  # (T, N, 2): the velocity commanded in the step that starts at times[t]
+    landed: np.ndarray  # (T, N) bool
+    sensing_s: np.ndarray  # (T, N)
+    battery: np.ndarray  # (T, N)
+    policy: str = ""
+    seed: int | None = None
+    mission_seed: int | None = None
+    report: dict = field(default_factory=dict)
+
+    @property
+    def n_drones(self) -> int:
+        return len(self.agents)
+
+    def to_json(self) -> dict:
+        steps = [{"t": round(float(t), 6), "position": p.round(6).tolist(), "velocity": v.round(6).tolist(),
+                  "command": c.round(6).tolist(), "landed": l.tolist(), "sensing_s": s.round(6).tolist(),
+                  "battery": b.round(6).tolist()}
+                 for t, p, v, c, l, s, b in zip(self.times, self.positions, self.velocities, self.commands,
+                                                self.landed, self.sensing_s, self.battery)]
+        return {"format": TRACE_FORMAT, "mission": self.mission, "mission_seed": self.mission_seed,
+                "arena": list(self.arena), "dt_s": self.dt_s, "altitude_m": self.altitude_m,
+                "max_speed_mps": self.max_speed_mps, "agents": self.agents, "policy": self.policy,
+                "seed": self.seed, "steps": steps, "report": self.report}
+
+    def save(self, path: str | os.PathLike) -> Path:
+        path = Path(path)
+        path.write_text(json.dumps(self.to_json()))
+        return path
+
+
+def record_episode(env, policy, seed: int | None = None, on_step=None) -> Trace:
+    """Fly one episode of ``env`` with ``policy`` and record it (see the module docstring)."""
+    raw = env.unwrapped
+    obs, _ = env.reset(seed=seed)
+    policy.reset(env, seed=seed)
+    rows, report = [], None
+
+    def snapshot(command):
+        w = raw.world
+        rows.append((w.time_s, w.pos.copy(), w.vel.copy(), command, w.landed.copy(),
+                     w.sensing_by_drone_s.copy(), w.battery_fraction.copy()))
+
+    if raw.action_repeat != 1:
+        raise ValueError("record traces with action_repeat=1 (one row per world step)")
+    while env.agents:
+        actions = policy.act(obs)
+        before = len(rows)
+        snapshot(None)
+        obs, _, _, _, infos = env.step(actions)
+        rows[before] = rows[before][:3] + (raw.world.last_command.copy(),) + rows[before][4:]
+        if on_step is not None:
+            on_step(env)
+        for info in infos.values():
+            report = info.get("report", report)
+    snapshot(np.zeros((raw.n_drones, 2)))
+    t, p, v, c, l, s, b = (np.array(x) for x in zip(*rows))
+    return Trace(mission=raw.mission.name, arena=tuple(float(a) for a in raw.mission.arena), dt_s=raw.config.dt_s,
+                 altitude_m=raw.preset.altitude_m, max_speed_mps=raw.preset.max_speed_mps,
+                 agents=list(raw.possible_agents), times=t, positions=p, velocities=v, commands=c,
+                 landed=l.astype(bool), sensing_s=s, battery=b, policy=str(getattr(policy, "name", policy)),
+                 seed=seed, report=report.to_dict() if report is not None else {})
+
+
+def load_trace(path: str | os.PathLike) -> Trace:
+    """Read a trace file, checking its shape; :class:`TraceError` names what is wrong."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise TraceError(f"{path}: cannot read the trace ({exc.strerror or exc})") from None
+    except json.JSONDecodeError as exc:
+        raise TraceError(f"{path}: not JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(data, dict) or data.get("format") != TRACE_FORMAT:
+        raise TraceError(f"{path}: not an {TRACE_FORMAT} trace (write one with `mset run --record`)")
+    for key in ("arena", "dt_s", "altitude_m", "max_speed_mps", "agents", "steps"):
+        if key not in data:
+            raise TraceError(f"{path}: missing {key!r}")
+    steps, n = data["steps"], len(data["agents"])
+    if len(steps) < 2:
+        raise TraceError(f"{path}: {len(steps)} step(s); a trace needs at least 2")
+    arrays = {}
+    for key, shape in (("position", (n, 2)), ("velocity", (n, 2)), ("command", (n, 2)), ("landed", (n,)),
+                       ("sensing_s", (n,)), ("battery", (n,))):
+        try:
+            arr = np.array([s[key] for s in steps], dtype=np.float64)
+        except (KeyError, TypeError, ValueError):
+            raise TraceError(f"{path}: every step needs {key!r} with one entry per drone") from None
+        if arr.shape[1:] != shape or not np.isfinite(arr).all():
+            bad = next((i for i, s in enumerate(steps) if np.shape(s[key]) != shape
+                        or not np.isfinite(np.asarray(s[key], dtype=np.float64)).all()), 0)
+            raise TraceError(f"{path}: step {bad}: {key!r} must be finite with shape {shape}")
+        arrays[key] = arr
+    times = np.array([s.get("t", np.nan) for s in steps], dtype=np.float64)
+    if not np.isfinite(times).all() or (np.diff(times) <= 0).any():
+        bad = int(np.argmax(~np.isfinite(times))) if not np.isfinite(times).all() else int(np.argmax(np.diff(times) <= 0)) + 1
+        raise TraceError(f"{path}: step {bad}: times must be finite and increasing")
+    return Trace(mission=str(data.get("mission", "")), arena=tuple(float(a) for a in data["arena"]),
+                 dt_s=float(data["dt_s"]), altitude_m=float(data["altitude_m"]),
+                 max_speed_mps=float(data["max_speed_mps"]), agents=list(data["agents"]), times=times,
+                 positions=arrays["position"], velocities=arrays["velocity"], commands=arrays["command"],
+                 landed=arrays["landed"] > 0.5, sensing_s=arrays["sensing_s"], battery=arrays["battery"],
+                 policy=str(data.get("policy", "")), seed=data.get("seed"), mission_seed=data.get("mission_seed"),
+                 report=data.get("report", {}))
