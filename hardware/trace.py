@@ -1,8 +1,8 @@
 """Episode traces: what a simulated mission did, step by step, as a file a flight can replay.
 
-A trace holds, per world step, the time, every drone's position and velocity, the velocity it was
-commanded (m/s, before actuation noise), whether it has landed, its sensing so far and its battery
-fraction, plus the mission's arena, the preset's altitude and top speed, the policy and the seeds.
+A trace holds, per world step, the time, every drone's position and velocity, the action it was
+given and the velocity that commanded (m/s, before actuation noise), whether it has landed, its
+sensing so far and its battery fraction, plus the mission's arena, the preset's altitude and top speed, the policy and the seeds.
 ``mset run --record trace.json`` writes one; :func:`record_episode` does the same from Python.
 """
 
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["TRACE_FORMAT", "Trace", "TraceError", "record_episode", "load_trace"]
+__all__ = ["TRACE_FORMAT", "Trace", "TraceError", "TraceRecorder", "record_episode", "load_trace"]
 
 TRACE_FORMAT = "mset-trace/1"
 
@@ -37,12 +37,13 @@ class Trace:
     velocities: np.ndarray  # (T, N, 2)
     commands: np.ndarray  # (T, N, 2): the velocity commanded in the step that starts at times[t]
     landed: np.ndarray  # (T, N) bool
-    sensing_s: np.ndarray  # (T, N)
+    sensing_s: np.ndarray  # (T, N, M): seconds sensed per drone and cell
     battery: np.ndarray  # (T, N)
     policy: str = ""
     seed: int | None = None
     mission_seed: int | None = None
     report: dict = field(default_factory=dict)
+    actions: list[dict] = field(default_factory=list)  # the raw actions of each step (T - 1 of them)
 
     @property
     def n_drones(self) -> int:
@@ -54,6 +55,8 @@ class Trace:
                   "battery": b.round(6).tolist()}
                  for t, p, v, c, l, s, b in zip(self.times, self.positions, self.velocities, self.commands,
                                                 self.landed, self.sensing_s, self.battery)]
+        for row, action in zip(steps, self.actions):
+            row["action"] = action
         return {"format": TRACE_FORMAT, "mission": self.mission, "mission_seed": self.mission_seed,
                 "arena": list(self.arena), "dt_s": self.dt_s, "altitude_m": self.altitude_m,
                 "max_speed_mps": self.max_speed_mps, "agents": self.agents, "policy": self.policy,
@@ -65,37 +68,51 @@ class Trace:
         return path
 
 
-def record_episode(env, policy, seed: int | None = None, on_step=None) -> Trace:
+class TraceRecorder:
+    """Records an episode step by step: call :meth:`step` with the actions just sent, after each
+    ``env.step``, and :meth:`finish` at the end."""
+
+    def __init__(self, env) -> None:
+        self.raw = env.unwrapped
+        if self.raw.action_repeat != 1:
+            raise ValueError("record traces with action_repeat=1 (one row per world step)")
+        self.rows: list[tuple] = []
+        self.actions: list[dict] = []
+        self._snapshot()
+
+    def _snapshot(self) -> None:
+        w = self.raw.world
+        self.rows.append([w.time_s, w.pos.copy(), w.vel.copy(), np.zeros((self.raw.n_drones, 2)), w.landed.copy(),
+                          w.sensing_by_drone_s.copy(), w.battery_fraction.copy()])
+
+    def step(self, actions: dict) -> None:
+        self.rows[-1][3] = np.asarray(self.raw.world.last_command, dtype=np.float64).copy()
+        self.actions.append({a: np.asarray(v).tolist() for a, v in actions.items()})
+        self._snapshot()
+
+    def finish(self, report=None, policy: str = "", seed: int | None = None,
+               mission_seed: int | None = None) -> Trace:
+        raw = self.raw
+        t, p, v, c, l, s, b = (np.array(x) for x in zip(*self.rows))
+        if report is None:
+            report = raw.report()
+        return Trace(mission=raw.mission.name, arena=tuple(float(a) for a in raw.mission.arena),
+                     dt_s=raw.config.dt_s, altitude_m=raw.preset.altitude_m, max_speed_mps=raw.preset.max_speed_mps,
+                     agents=list(raw.possible_agents), times=t, positions=p, velocities=v, commands=c,
+                     landed=l.astype(bool), sensing_s=s, battery=b, policy=policy, seed=seed,
+                     mission_seed=mission_seed, report=report.to_dict(), actions=self.actions)
+
+
+def record_episode(env, policy, seed: int | None = None, mission_seed: int | None = None) -> Trace:
     """Fly one episode of ``env`` with ``policy`` and record it (see the module docstring)."""
-    raw = env.unwrapped
     obs, _ = env.reset(seed=seed)
     policy.reset(env, seed=seed)
-    rows, report = [], None
-
-    def snapshot(command):
-        w = raw.world
-        rows.append((w.time_s, w.pos.copy(), w.vel.copy(), command, w.landed.copy(),
-                     w.sensing_by_drone_s.copy(), w.battery_fraction.copy()))
-
-    if raw.action_repeat != 1:
-        raise ValueError("record traces with action_repeat=1 (one row per world step)")
+    recorder = TraceRecorder(env)
     while env.agents:
         actions = policy.act(obs)
-        before = len(rows)
-        snapshot(None)
-        obs, _, _, _, infos = env.step(actions)
-        rows[before] = rows[before][:3] + (raw.world.last_command.copy(),) + rows[before][4:]
-        if on_step is not None:
-            on_step(env)
-        for info in infos.values():
-            report = info.get("report", report)
-    snapshot(np.zeros((raw.n_drones, 2)))
-    t, p, v, c, l, s, b = (np.array(x) for x in zip(*rows))
-    return Trace(mission=raw.mission.name, arena=tuple(float(a) for a in raw.mission.arena), dt_s=raw.config.dt_s,
-                 altitude_m=raw.preset.altitude_m, max_speed_mps=raw.preset.max_speed_mps,
-                 agents=list(raw.possible_agents), times=t, positions=p, velocities=v, commands=c,
-                 landed=l.astype(bool), sensing_s=s, battery=b, policy=str(getattr(policy, "name", policy)),
-                 seed=seed, report=report.to_dict() if report is not None else {})
+        obs, _, _, _, _ = env.step(actions)
+        recorder.step(actions)
+    return recorder.finish(policy=str(getattr(policy, "name", policy)), seed=seed, mission_seed=mission_seed)
 
 
 def load_trace(path: str | os.PathLike) -> Trace:
@@ -116,17 +133,19 @@ def load_trace(path: str | os.PathLike) -> Trace:
     if len(steps) < 2:
         raise TraceError(f"{path}: {len(steps)} step(s); a trace needs at least 2")
     arrays = {}
+    first = np.asarray(steps[0].get("sensing_s", []), dtype=np.float64) if isinstance(steps[0], dict) else None
+    sensing_shape = (n,) + (first.shape[1:] if first is not None and first.ndim == 2 else ())
     for key, shape in (("position", (n, 2)), ("velocity", (n, 2)), ("command", (n, 2)), ("landed", (n,)),
-                       ("sensing_s", (n,)), ("battery", (n,))):
-        try:
-            arr = np.array([s[key] for s in steps], dtype=np.float64)
-        except (KeyError, TypeError, ValueError):
-            raise TraceError(f"{path}: every step needs {key!r} with one entry per drone") from None
-        if arr.shape[1:] != shape or not np.isfinite(arr).all():
-            bad = next((i for i, s in enumerate(steps) if np.shape(s[key]) != shape
-                        or not np.isfinite(np.asarray(s[key], dtype=np.float64)).all()), 0)
-            raise TraceError(f"{path}: step {bad}: {key!r} must be finite with shape {shape}")
-        arrays[key] = arr
+                       ("sensing_s", sensing_shape), ("battery", (n,))):
+        for i, step in enumerate(steps):
+            try:
+                value = np.asarray(step[key], dtype=np.float64)
+                ok = value.shape == shape and np.isfinite(value).all()
+            except (KeyError, TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise TraceError(f"{path}: step {i}: {key!r} must be finite with shape {shape} (one entry per drone)")
+        arrays[key] = np.array([step[key] for step in steps], dtype=np.float64)
     times = np.array([s.get("t", np.nan) for s in steps], dtype=np.float64)
     if not np.isfinite(times).all() or (np.diff(times) <= 0).any():
         bad = int(np.argmax(~np.isfinite(times))) if not np.isfinite(times).all() else int(np.argmax(np.diff(times) <= 0)) + 1
@@ -137,4 +156,4 @@ def load_trace(path: str | os.PathLike) -> Trace:
                  positions=arrays["position"], velocities=arrays["velocity"], commands=arrays["command"],
                  landed=arrays["landed"] > 0.5, sensing_s=arrays["sensing_s"], battery=arrays["battery"],
                  policy=str(data.get("policy", "")), seed=data.get("seed"), mission_seed=data.get("mission_seed"),
-                 report=data.get("report", {}))
+                 report=data.get("report", {}), actions=[s["action"] for s in steps if "action" in s])

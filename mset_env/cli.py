@@ -115,6 +115,26 @@ def _build_parser() -> argparse.ArgumentParser:
     epos.add_argument("--numpy-rng", action="store_true",
                       help="use the default mode (NumPy RNG, documented goal scaling) instead of "
                            "reproducing the Java program exactly")
+    fly = sub.add_parser("fly", help="replay a recorded trace on Crazyflies (a dry run unless --live)")
+    fly.add_argument("trace", type=Path, help="a trace written by `mset run --record`")
+    fly.add_argument("--uris", nargs="+", default=None,
+                     help="one Crazyflie link URI per drone, in the trace's drone order (needed with --live)")
+    fly.add_argument("--live", action="store_true", help="fly the real drones (default: a dry run)")
+    fly.add_argument("--mode", choices=["waypoints", "setpoints"], default="waypoints",
+                     help="compressed go_to legs, or the recorded velocity commands as setpoints")
+    fly.add_argument("--tolerance", type=float, default=0.02, help="waypoint compression tolerance (m)")
+    fly.add_argument("--smooth", action="store_true", help="smooth (non-linear) go_to legs")
+    fly.add_argument("--takeoff-s", type=float, default=2.0)
+    fly.add_argument("--land-s", type=float, default=2.0)
+    fly.add_argument("--margin", type=float, default=0.3, help="geofence margin around the arena (m)")
+    fly.add_argument("--min-separation", type=float, default=0.25, help="minimum separation (m)")
+    fly.add_argument("--max-speed", type=float, default=1.0, help="speed limit (m/s)")
+    fly.add_argument("--low-battery-v", type=float, default=3.0, help="land a drone below this vbat (V)")
+    fly.add_argument("--on-link-lost", choices=["land", "continue"], default="land")
+    fly.add_argument("--log", type=Path, default=Path("mset-flight"), help="folder for the flight logs")
+    energy = sub.add_parser("energy", help="energy per drone from a pm.vbat log, against the power model")
+    energy.add_argument("log", type=Path, help="M-SET's executor log or a telemetry.csv of `mset fly`")
+    energy.add_argument("--json", action="store_true")
     ids = sub.add_parser("ids", help="list the registered environment ids")
     ids.add_argument("--gymnasium", action="store_true", help="list the centralised Gymnasium ids")
     return parser
@@ -132,6 +152,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _run(args)
     if args.command == "train":
         return _train(args)
+    if args.command == "fly":
+        return _fly(args)
+    if args.command == "energy":
+        return _energy(args)
     if args.command == "ids":
         import mset_env
 
@@ -185,22 +209,26 @@ def _run(args) -> int:
         print(f"mset run: {exc}", file=sys.stderr)
         return 2
     frames = [env.render()] if args.render else []
-    trace = [] if args.record else None
+    if args.record:
+        from mset_env.hardware.trace import TraceRecorder
+
+        try:
+            recorder = TraceRecorder(env)
+        except ValueError as exc:
+            print(f"mset run: {exc}", file=sys.stderr)
+            return 2
     report = None
     while env.agents:
         actions = policy.act(obs)
-        if trace is not None:
-            trace.append(_trace_row(env, actions))
         obs, _, _, _, infos = env.step(actions)
+        if args.record:
+            recorder.step(actions)
         if args.render and env.num_cycles % 5 == 0:
             frames.append(env.render())
         for info in infos.values():
             report = info.get("report", report)
     if args.record:
-        trace.append(_trace_row(env, None))
-        args.record.write_text(json.dumps({"mission": env.mission.name, "dt_s": env.config.dt_s,
-                                           "agents": env.possible_agents, "policy": str(args.policy),
-                                           "seed": args.seed, "steps": trace, "report": report.to_dict()}))
+        recorder.finish(report, policy=str(args.policy), seed=args.seed, mission_seed=args.mission_seed).save(args.record)
     print(report.to_json(indent=2) if args.json else report.as_table())
     schedule = getattr(policy, "schedule", None)
     if schedule is not None and not args.json:
@@ -214,12 +242,64 @@ def _run(args) -> int:
     return 0
 
 
-def _trace_row(env, actions) -> dict:
-    w = env.unwrapped.world
-    return {"t": round(w.time_s, 6), "position": w.pos.round(6).tolist(), "velocity": w.vel.round(6).tolist(),
-            "landed": w.landed.tolist(), "sensing_s": w.sensing_by_drone_s.round(6).tolist(),
-            "battery": w.battery_fraction.round(6).tolist(),
-            "action": None if actions is None else {a: np.asarray(v).tolist() for a, v in actions.items()}}
+def _fly(args) -> int:
+    from mset_env import hardware as hw
+
+    try:
+        trace = hw.load_trace(args.trace)
+        if args.mode == "waypoints":
+            plan = hw.plan_waypoints(trace, tolerance_m=args.tolerance, takeoff_s=args.takeoff_s,
+                                     land_s=args.land_s, linear=not args.smooth)
+        else:
+            plan = hw.plan_setpoints(trace, takeoff_s=args.takeoff_s, land_s=args.land_s)
+        if args.uris is None:
+            if args.live:
+                raise ValueError("--live needs --uris: one Crazyflie link URI per drone")
+            uris = [f"radio://0/80/2M/E7E7E7E7{i:02X}" for i in range(plan.n_drones)]  # placeholders
+        else:
+            uris = list(args.uris)
+        limits = hw.Limits(margin_m=args.margin, min_separation_m=args.min_separation, max_speed_mps=args.max_speed)
+        hw.check_plan(plan, uris, limits, battery_fraction=list(trace.battery[0]))
+        safety = hw.Safety(low_battery_v=args.low_battery_v, on_link_lost=args.on_link_lost)
+        backend = (hw.CflibBackend(uris) if args.live
+                   else hw.DryRunBackend(uris, [d.start for d in plan.drones], linear=not args.smooth,
+                                         battery_fraction=list(trace.battery[0])))
+    except (ValueError, ImportError) as exc:
+        print(f"mset fly: {exc}", file=sys.stderr)
+        return 2
+    legs = sum(len(d.legs) for d in plan.drones) if plan.mode == "waypoints" else None
+    print(f"{'LIVE flight' if args.live else 'dry run'}: {plan.n_drones} drones, {plan.duration_s:.1f} s, "
+          + (f"{legs} go_to legs" if legs is not None else f"setpoints every {plan.dt_s:g} s") + f"; logs in {args.log}")
+    try:
+        result = hw.fly(plan, backend, args.log, safety)
+    except KeyboardInterrupt:
+        print("mset fly: interrupted; every drone was told to land (see events.csv)", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the drones have been landed; report and exit
+        print(f"mset fly: {type(exc).__name__}: {exc}; every drone was told to land (see {args.log}/events.csv)",
+              file=sys.stderr)
+        return 1
+    print(f"{'completed' if result.completed else 'ended early'} in {result.duration_s:.1f} s"
+          + (f"; landed early: {result.landed_early}" if result.landed_early else "")
+          + (f"; links lost: {result.lost}" if result.lost else ""))
+    if not args.live:
+        from mset_env.hardware.flight import load_telemetry, tracking_error
+
+        for agent, e in tracking_error(trace, plan, load_telemetry(args.log / "telemetry.csv")).items():
+            print(f"  {agent}: RMS {100 * e['rms_m']:.1f} cm from the trace, largest {100 * e['max_m']:.1f} cm")
+    return 0 if result.completed else 1
+
+
+def _energy(args) -> int:
+    from mset_env.hardware.battery import VbatLogError, compare_with_model, estimate_log
+
+    try:
+        comparison = compare_with_model(estimate_log(args.log))
+    except VbatLogError as exc:
+        print(f"mset energy: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(comparison.as_dict(), indent=2) if args.json else comparison.table())
+    return 0
 
 
 def _epos(args) -> int:

@@ -220,7 +220,8 @@ def test_mset_run_cli(tmp_path, capsys):
     assert report["n_drones"] == 2 and report["completed"] is True
     data = json.loads(trace.read_text())
     assert data["agents"] == ["drone_0", "drone_1"] and len(data["steps"]) > 10
-    assert data["steps"][-1]["action"] is None and data["report"]["completed"] is True
+    assert "action" not in data["steps"][-1] and data["report"]["completed"] is True
+    assert data["format"] == "mset-trace/1" and len(data["steps"][0]["action"]["drone_0"]) == 2
     assert (tmp_path / "run.gif").stat().st_size > 0
     assert main(["run", "--policy", "teleport"]) == 2
     assert "unknown policy" in capsys.readouterr().err
