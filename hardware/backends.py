@@ -11,7 +11,7 @@ default) and ``on_link_lost(drone, message)``.
   model, and ``vbat`` is the loaded LiPo voltage of :mod:`mset_env.hardware.battery`. Links can be
   made to fail at given times (``fail_links={drone: t_s}``) to rehearse that case.
 - :class:`CflibBackend` opens a cflib ``Swarm`` (``factory`` and ``swarm_cls`` can be replaced,
-  e.g. by fakes in tests), arms each drone, sends ``HighLevelCommander`` take-off / ``go_to`` /
+  e.g. by fakes in tests), waits for the position estimators to settle, arms each drone, sends ``HighLevelCommander`` take-off / ``go_to`` /
   land, world-frame velocity setpoints, emergency stops, and logs ``pm.vbat`` and the position
   estimate with a ``LogConfig``.
 """
@@ -212,7 +212,7 @@ class CflibBackend(Backend):
     """Real Crazyflies through cflib (needs the ``hardware`` extra)."""
 
     def __init__(self, uris: list[str], factory=None, swarm_cls=None, log_period_ms: int = 100,
-                 cache_dir: str = "./cache", clock: Clock | None = None) -> None:
+                 cache_dir: str = "./cache", clock: Clock | None = None, reset_estimators: bool = True) -> None:
         try:
             from cflib.crazyflie.swarm import CachedCfFactory, Swarm
         except ImportError as exc:
@@ -228,12 +228,15 @@ class CflibBackend(Backend):
         self.swarm = (swarm_cls or Swarm)(self.uris, factory=factory)
         self.scfs = [self.swarm._cfs[u] for u in self.uris]
         self.clock = clock or WallClock()
+        self.reset_estimators = reset_estimators
         self._logs = []
 
     def open(self, on_telemetry, on_link_lost) -> None:
         from cflib.crazyflie.log import LogConfig
 
         self.swarm.open_links()
+        if self.reset_estimators:
+            self.swarm.reset_estimators()  # blocks until every position estimate has settled
         for i, scf in enumerate(self.scfs):
             cf = scf.cf
             cf.connection_lost.add_callback(lambda uri, msg, i=i: on_link_lost(i, f"{uri}: {msg}"))

@@ -75,10 +75,12 @@ out); truncated after `max_cycles` steps (default: the mission's time limit / (`
 ## Arguments
 `parallel_env(mission="testbed", n_drones=4, action_mode="velocity", render_mode=None,
 max_cycles=None, *, mission_seed=None, preset=CRAZYFLIE_2_1, max_speed_mps=None, n_neighbors=4,
-reward_mode="team", reward_weights=None, action_repeat=1, **world_config)`
+reward_mode="team", reward_weights=None, action_repeat=1, resample_mission=False, **world_config)`
 
 - `mission`: a built-in name (`testbed`, `grid5x5`, `grid5x5-gaussian`, ...), the path of an M-SET CSV
-  file, or a `Mission`. `mission_seed` seeds generated requirements (e.g. the testbed's random maps).
+  file, or a `Mission`. `mission_seed` seeds generated requirements (e.g. the testbed's random maps);
+  `resample_mission=True` draws a new requirement map of a built-in mission at every `reset` from
+  the episode's seed (for training policies that generalise over maps).
 - `preset`: the drone type; `max_speed_mps` overrides its top speed.
 - `world_config`: any `WorldConfig` field (`dt_s`, `substeps`, `risk_radius_m`, `hover_speed_mps`,
   `battery_reserve`, `wind_mps`, ...).
@@ -163,7 +165,7 @@ class MsetParallelEnv(ParallelEnv):
                  preset: DronePreset = CRAZYFLIE_2_1, max_speed_mps: float | None = None,
                  n_neighbors: int = 4, reward_mode: str = "team",
                  reward_weights: dict[str, float] | None = None, action_repeat: int = 1,
-                 **world_config: Any) -> None:
+                 resample_mission: bool = False, **world_config: Any) -> None:
         if action_mode not in ACTION_MODES:
             raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
@@ -186,6 +188,12 @@ class MsetParallelEnv(ParallelEnv):
         if bad:
             raise TypeError(f"unknown argument(s) {sorted(bad)}; world settings are {sorted(known)}")
         self.mission = resolve_mission(mission, seed=mission_seed)
+        self.resample_mission = bool(resample_mission)
+        if self.resample_mission and not (isinstance(mission, str) and
+                                          mission.strip().lower().split("-")[0].startswith(("testbed", "grid"))):
+            raise ValueError(f"resample_mission needs a generated built-in mission (testbed, grid...), "
+                             f"got {mission!r}")
+        self._mission_spec = mission
         self.preset = preset if max_speed_mps is None else preset.with_speed(float(max_speed_mps))
         self.config = WorldConfig(**world_config)
         self.n_drones = int(n_drones)
@@ -226,20 +234,15 @@ class MsetParallelEnv(ParallelEnv):
         self._renderer = None
         self._trails: list[list[tuple[float, float]]] = []
         self._frames_hook = None
-        # Static parts of the observation.
-        req = self.mission.requirements
-        self._req_norm = (req / req.max() if req.max() > 0 else np.zeros_like(req)).astype(np.float32)
-        self._req_s = np.maximum(self.mission.required_s, 1e-9)
+        self._set_requirements()
         xmin, ymin, xmax, ymax = self.mission.arena
         self._centre = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
         self._half = np.array([(xmax - xmin) / 2, (ymax - ymin) / 2])
         self._size = 2 * self._half
-        self._req_total = float(req.sum())
         self._obs_low, self._obs_high = obs_space.low, obs_space.high
         self._inv_half = 1.0 / self._half
         self._inv_size = 1.0 / self._size
         self._inv_speed = 1.0 / self.preset.max_speed_mps
-        self._inv_req_s = 1.0 / self._req_s
         self._inv_battery_j = 1.0 / self.preset.battery_j
         affine = np.zeros((4, 6))
         affine[0, 0], affine[1, 1] = self._inv_half
@@ -251,6 +254,14 @@ class MsetParallelEnv(ParallelEnv):
         self._neighbour_scale = np.array([1 / self._radius, 1 / self._radius,
                                           0.5 * self._inv_speed, 0.5 * self._inv_speed])
         self._rows = np.repeat(np.arange(self.n_drones), self.n_drones).reshape(self.n_drones, -1)
+
+    def _set_requirements(self) -> None:
+        """The parts of observations and rewards that depend on the requirement map."""
+        req = self.mission.requirements
+        self._req_norm = (req / req.max() if req.max() > 0 else np.zeros_like(req)).astype(np.float32)
+        self._req_s = np.maximum(self.mission.required_s, 1e-9)
+        self._inv_req_s = 1.0 / self._req_s
+        self._req_total = float(req.sum())
 
     # ------------------------------------------------------------------ spaces
 
@@ -266,6 +277,9 @@ class MsetParallelEnv(ParallelEnv):
         if seed is not None:
             self._np_random, self._seed = seeding.np_random(seed)
         rng = self._np_random
+        if self.resample_mission:  # a new requirement map for every episode, from the episode seed
+            self.mission = resolve_mission(self._mission_spec, seed=int(rng.integers(2**31 - 1)))
+            self._set_requirements()
         world_seed = int(rng.integers(2**63 - 1))
         self.world = World(self.mission, self.n_drones, self.preset, self.config, seed=world_seed)
         self.priorities = (rng.permutation(self.n_drones) + 1).astype(np.float64)
@@ -604,7 +618,9 @@ class MsetParallelEnv(ParallelEnv):
             return None
         from . import render as _render
 
-        if self._renderer is None:
+        if self._renderer is None or self._renderer.mission is not self.mission:  # a resampled map
+            if self._renderer is not None:
+                self._renderer.close()
             self._renderer = _render.Renderer(self.mission, risk_radius_m=self.config.risk_radius_m)
         frame = self._renderer.frame(self._require_world(), self._trails, self.priorities)
         if self.render_mode == "human":

@@ -142,3 +142,20 @@ def test_team_return_is_the_sum_of_team_rewards():
     assert total > 0 and env.team_return == pytest.approx(total, abs=1e-12)
     with pytest.raises(ValueError, match="action_repeat"):
         mset_env.parallel_env("testbed", action_repeat=0)
+
+
+def test_resampled_missions_follow_the_episode_seed():
+    env = mset_env.parallel_env("testbed", n_drones=2, resample_mission=True, max_cycles=5)
+    maps = []
+    for seed in (1, 2, 1):
+        obs, _ = env.reset(seed=seed)
+        maps.append(env.mission.requirements.copy())
+        np.testing.assert_allclose(obs["drone_0"][11:17], maps[-1] / maps[-1].max(), rtol=1e-6)
+    assert not np.array_equal(maps[0], maps[1]) and np.array_equal(maps[0], maps[2])
+    env.reset()  # the generator goes on: yet another map
+    assert not np.array_equal(env.mission.requirements, maps[0])
+    fixed = mset_env.parallel_env("testbed", n_drones=2, max_cycles=5)
+    fixed.reset(seed=1)
+    assert np.array_equal(fixed.mission.requirements, [5, 9, 4, 5, 4, 8])
+    with pytest.raises(ValueError, match="resample_mission needs a generated built-in mission"):
+        mset_env.parallel_env(fixed.mission, resample_mission=True)

@@ -125,7 +125,7 @@ def test_cflib_backend_sends_the_exact_command_sequence(trace, tmp_path):
     factory, made = _fake_factory()
     plan = hw.plan_waypoints(trace)
     clock = hw.SimulatedClock()
-    backend = hw.CflibBackend(URIS, factory=factory, clock=clock)
+    backend = hw.CflibBackend(URIS, factory=factory, clock=clock, reset_estimators=False)
     result = hw.fly(plan, backend, tmp_path / "live", clock=clock)
     assert result.completed
     for uri, d in zip(URIS, plan.drones):
@@ -164,7 +164,7 @@ def test_an_exception_mid_flight_lands_every_drone_and_keeps_the_logs(trace, tmp
     plan = hw.plan_waypoints(trace)
     hlc = made_hlc = None
     clock = hw.SimulatedClock()
-    backend = hw.CflibBackend(URIS, factory=factory, clock=clock)
+    backend = hw.CflibBackend(URIS, factory=factory, clock=clock, reset_estimators=False)
     made_hlc = made[URIS[2]].cf.high_level_commander
     calls = {"n": 0}
 
@@ -340,3 +340,17 @@ def test_bad_voltage_logs_name_the_line(tmp_path, capsys):
         estimate_log(flat)
     with pytest.raises(ValueError, match="at least 3"):
         estimate_energy([0, 1], [3.8, 3.4])
+
+
+def test_live_backend_waits_for_the_position_estimators():
+    pytest.importorskip("cflib")
+    from cflib.crazyflie.swarm import Swarm
+
+    factory, made = _fake_factory()
+    backend = hw.CflibBackend(URIS[:2], factory=factory)
+    with mock.patch.object(Swarm, "reset_estimators", autospec=True) as reset:
+        backend.open(lambda *a: None, lambda *a: None)
+    reset.assert_called_once_with(backend.swarm)
+    made[URIS[0]].cf.connection_lost.add_callback.assert_called_once()
+    backend.close()
+    made[URIS[1]].close_link.assert_called_once_with()
