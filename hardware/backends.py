@@ -25,7 +25,7 @@ from typing import Callable
 import numpy as np
 
 from ..energy import CRAZYFLIE_2_1, DronePreset
-from .battery import ocv, soc_from_ocv
+from .battery import ocv
 from .plan import smoothstep
 
 __all__ = ["Clock", "WallClock", "SimulatedClock", "Backend", "DryRunBackend", "CflibBackend"]

@@ -113,6 +113,12 @@ class FlightPlan:
         return k[idx - 1, 1:] + (k[idx, 1:] - k[idx - 1, 1:]) * s[:, None]
 
 
+def _check_positive(**values: float) -> None:
+    for name, value in values.items():
+        if not (isinstance(value, (int, float)) and np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive number, got {value!r}")
+
+
 def _landing_index(trace: Trace, i: int) -> int:
     landed = trace.landed[:, i]
     return int(np.argmax(landed)) if landed.any() else len(trace.times) - 1
@@ -154,6 +160,7 @@ def _compress(times: np.ndarray, xy: np.ndarray, tolerance_m: float, max_leg_s: 
 def plan_waypoints(trace: Trace, tolerance_m: float = 0.02, takeoff_s: float = 2.0, land_s: float = 2.0,
                    max_leg_s: float = 30.0, linear: bool = True, altitude_m: float | None = None) -> FlightPlan:
     """Compress each drone's recorded path into ``go_to`` legs (see the module docstring)."""
+    _check_positive(tolerance_m=tolerance_m, takeoff_s=takeoff_s, land_s=land_s, max_leg_s=max_leg_s)
     z = trace.altitude_m if altitude_m is None else float(altitude_m)
     drones = []
     for i, agent in enumerate(trace.agents):
@@ -172,6 +179,7 @@ def plan_waypoints(trace: Trace, tolerance_m: float = 0.02, takeoff_s: float = 2
 def plan_setpoints(trace: Trace, takeoff_s: float = 2.0, land_s: float = 2.0,
                    altitude_m: float | None = None) -> FlightPlan:
     """The recorded velocity commands as a setpoint stream, per drone until it lands."""
+    _check_positive(takeoff_s=takeoff_s, land_s=land_s)
     z = trace.altitude_m if altitude_m is None else float(altitude_m)
     drones = []
     for i, agent in enumerate(trace.agents):

@@ -40,6 +40,14 @@ class Limits:
     battery_reserve: float = 0.2
     sample_hz: float = 20.0
 
+    def __post_init__(self) -> None:
+        for name, value in self.__dict__.items():
+            positive = name in ("ceiling_m", "max_speed_mps", "max_accel_mps2", "accel_window_s", "sample_hz")
+            if not np.isfinite(value) or value < 0 or (positive and value == 0):
+                raise ValueError(f"limit {name} must be {'positive' if positive else '>= 0'}, got {value!r}")
+        if self.battery_reserve >= 1:
+            raise ValueError(f"limit battery_reserve must be below 1, got {self.battery_reserve!r}")
+
 
 @dataclass(frozen=True)
 class Violation:

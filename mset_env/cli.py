@@ -9,7 +9,6 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-import numpy as np
 
 __all__ = ["main"]
 
@@ -37,7 +36,8 @@ def _key_value(text: str) -> tuple[str, object]:
 def _training_env_args(parser: argparse.ArgumentParser) -> None:
     """The environment a training run uses (shared by every framework)."""
     parser.add_argument("--mission", default="testbed")
-    parser.add_argument("--drones", type=_positive_int, default=2)
+    parser.add_argument("--drones", type=_positive_int, nargs="+", default=None,
+                        help="drones per env; sb3 takes several counts to train one policy on all of them")
     parser.add_argument("--action-mode", choices=["waypoint", "velocity"], default="waypoint")
     parser.add_argument("--max-cycles", type=_positive_int, default=60, help="decisions per episode")
     parser.add_argument("--action-repeat", type=_positive_int, default=10,
@@ -94,8 +94,8 @@ def _build_parser() -> argparse.ArgumentParser:
     tsub = train.add_subparsers(dest="framework", required=True)
     sb3 = tsub.add_parser("sb3", help="PPO with parameter sharing (stable-baselines3 + SuperSuit)")
     _training_env_args(sb3)
-    sb3.add_argument("--timesteps", type=_positive_int, default=200_000)
-    sb3.add_argument("--n-envs", type=_positive_int, default=4)
+    sb3.add_argument("--timesteps", type=_positive_int, default=None, help="default: the recipe's")
+    sb3.add_argument("--n-envs", type=_positive_int, default=None, help="env copies per drone count")
     sb3.add_argument("--seed", type=int, default=0)
     sb3.add_argument("--checkpoint-every", type=int, default=0, help="timesteps between checkpoints (0: none)")
     sb3.add_argument("--log", choices=["csv", "tensorboard"], default="csv")
@@ -166,8 +166,13 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _train(args) -> int:
-    common = dict(mission=args.mission, n_drones=args.drones, action_mode=args.action_mode,
+    if args.framework == "rllib" and args.drones and len(args.drones) > 1:
+        print("mset train rllib: --drones takes one count", file=sys.stderr)
+        return 2
+    common = dict(mission=args.mission, action_mode=args.action_mode,
                   max_cycles=args.max_cycles, action_repeat=args.action_repeat, seed=args.seed)
+    if args.drones:
+        common["n_drones"] = args.drones[0] if len(args.drones) == 1 else tuple(args.drones)
     try:
         if args.framework == "rllib":
             from mset_env.train_rllib import RLlibConfig, train
@@ -179,8 +184,8 @@ def _train(args) -> int:
         else:
             from mset_env.train_sb3 import SB3Config, train
 
-            config = SB3Config(**common, timesteps=args.timesteps, n_envs=args.n_envs,
-                               checkpoint_every=args.checkpoint_every, log=args.log)
+            given = {k: v for k, v in (("timesteps", args.timesteps), ("n_envs", args.n_envs)) if v is not None}
+            config = SB3Config(**common, **given, checkpoint_every=args.checkpoint_every, log=args.log)
             amount = f"{config.timesteps} timesteps"
         start = time.perf_counter()
         path = train(config, args.out)

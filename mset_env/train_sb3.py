@@ -26,30 +26,32 @@ class SB3Config:
     """Hyper-parameters and environment of one training run; the defaults are the testbed recipe.
 
     The recipe: waypoint actions (fly to a cell and hover, or go home and land) held for
-    ``action_repeat = 10`` world steps (one decision per second), 60 decisions per episode, two
-    drones, the default team reward (mismatch improvement minus energy, risk and contacts); PPO with
-    short rollouts (128 decisions x 8 drone copies per update), 10 epochs, learning rate 1e-3,
-    ``gamma = 0.98`` (a horizon of about 50 decisions) and a little entropy bonus.
+    ``action_repeat = 10`` world steps (one decision per second), 60 decisions per episode, one
+    policy trained on swarms of 2, 3 and 4 drones at once (9 drone slots), the default team reward
+    (mismatch improvement minus energy, risk and contacts); PPO with short rollouts (128 decisions
+    x 9 slots per update, minibatches of 288), 10 epochs, learning rate 1e-3, ``gamma = 0.98`` (a
+    horizon of about 50 decisions), a little entropy bonus, 300,000 timesteps (drone decisions).
     """
 
     mission: str = "testbed"
-    n_drones: int = 2
+    n_drones: int | tuple[int, ...] = (2, 3, 4)  # several counts: one policy trained on all of them
     action_mode: str = "waypoint"
     max_cycles: int = 60
     action_repeat: int = 10
     mission_seed: int | None = None
     env_kwargs: dict = field(default_factory=dict)
-    timesteps: int = 150_000
-    n_envs: int = 4
+    timesteps: int = 300_000
+    n_envs: int = 1
     seed: int = 0
     learning_rate: float = 1e-3
     n_steps: int = 128
-    batch_size: int = 256
+    batch_size: int = 288
     n_epochs: int = 10
     gamma: float = 0.98
     ent_coef: float = 0.005
     checkpoint_every: int = 0
     log: str = "csv"  # "csv" or "tensorboard"
+    torch_threads: int = 1  # a small MLP trains fastest on one thread, leaving the rest to the envs
 
 
 RECIPE = SB3Config()
@@ -63,21 +65,36 @@ def _require_sb3():
         raise ImportError("training needs the rl extra: pip install 'mset-env[rl]'") from exc
 
 
+def _drone_counts(config: SB3Config) -> tuple[int, ...]:
+    counts = (config.n_drones,) if isinstance(config.n_drones, int) else tuple(config.n_drones)
+    if not counts or any(not isinstance(n, int) or n < 1 for n in counts):
+        raise ValueError(f"n_drones must be a positive integer or a list of them, got {config.n_drones!r}")
+    return counts
+
+
 def make_vec_env(config: SB3Config):
-    """The shared-policy vector environment of a config."""
+    """The shared-policy vector environment of a config: ``n_envs`` copies of the mission env for
+    each drone count in ``n_drones`` (one slot per drone), concatenated."""
     _require_sb3()
     import supersuit as ss
+    from stable_baselines3.common.vec_env import VecMonitor
+    from supersuit.vector import ConcatVecEnv
+    from supersuit.vector.sb3_vector_wrapper import SB3VecEnvWrapper
 
     import mset_env
 
-    par = mset_env.parallel_env(config.mission, n_drones=config.n_drones, action_mode=config.action_mode,
-                                max_cycles=config.max_cycles, mission_seed=config.mission_seed,
-                                action_repeat=config.action_repeat, **config.env_kwargs)
-    vec = ss.pettingzoo_env_to_vec_env_v1(par)
-    vec = ss.concat_vec_envs_v1(vec, config.n_envs, num_cpus=0, base_class="stable_baselines3")
-    from stable_baselines3.common.vec_env import VecMonitor
+    def constructor(n: int):
+        def make():
+            par = mset_env.parallel_env(config.mission, n_drones=n, action_mode=config.action_mode,
+                                        max_cycles=config.max_cycles, mission_seed=config.mission_seed,
+                                        action_repeat=config.action_repeat, **config.env_kwargs)
+            return ss.pettingzoo_env_to_vec_env_v1(par)
 
-    return VecMonitor(SeededVecEnv(vec))  # episode returns and lengths in the training log
+        return make
+
+    counts = _drone_counts(config)
+    vec = ConcatVecEnv([constructor(n) for _ in range(config.n_envs) for n in counts])
+    return VecMonitor(SeededVecEnv(SB3VecEnvWrapper(vec)))  # episode returns and lengths in the log
 
 
 def _seeded_wrapper_class():
@@ -117,12 +134,23 @@ def SeededVecEnv(venv):  # noqa: N802 - behaves like a class for its users
 def train(config: SB3Config, out_dir: str | os.PathLike, progress: bool = False) -> Path:
     """Train PPO; write ``model.zip``, ``config.json``, the training log and checkpoints."""
     _require_sb3()
+    import torch
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(config.torch_threads)
+    try:
+        return _train(config, out)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(config: SB3Config, out: Path) -> Path:
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import CheckpointCallback
     from stable_baselines3.common.logger import configure
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     env = make_vec_env(config)
     model = PPO("MlpPolicy", env, learning_rate=config.learning_rate, n_steps=config.n_steps,
                 batch_size=config.batch_size, n_epochs=config.n_epochs, gamma=config.gamma,

@@ -5,8 +5,9 @@
 Writes the model (``model.zip``, ``config.json``, ``logs/progress.csv``), the learning curve
 (``learning-curve.png``: mean episode team return of the training rollouts against timesteps and
 minutes) and a benchmark folder (``bench/``) with the trained policy and ``random`` flown on the
-same seeded maps in the training env (2 drones, waypoint actions held for 10 world steps, 60
-decisions), and prints the comparison (mean and median mismatch and team return).
+same seeded maps in the training env (waypoint actions held for 10 world steps, 60 decisions) for
+every drone count of the recipe, and prints the comparison (mean and median mismatch and team
+return per number of drones).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 
-def learning_curve(progress_csv: Path, png: Path) -> Path:
+def learning_curve(progress_csv: Path, png: Path, title: str = "PPO on the testbed") -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -35,7 +36,7 @@ def learning_curve(progress_csv: Path, png: Path) -> Path:
     ax.plot(steps, ret, color="tab:blue")
     ax.set_xlabel("timesteps (drone decisions)")
     ax.set_ylabel("mean episode team return")
-    ax.set_title("PPO on the testbed (2 drones, waypoint actions)")
+    ax.set_title(title)
     ax.grid(alpha=0.3)
     top = ax.secondary_xaxis("top", functions=(lambda s: np.interp(s, steps, minutes),
                                                lambda m: np.interp(m, minutes, steps)))
@@ -62,22 +63,26 @@ def main() -> None:
     model = train(config, args.out)
     minutes = (time.perf_counter() - start) / 60
     print(f"trained {config.timesteps} timesteps in {minutes:.1f} min -> {model}")
-    png = learning_curve(args.out / "logs" / "progress.csv", args.out / "learning-curve.png")
+    counts = (config.n_drones,) if isinstance(config.n_drones, int) else tuple(config.n_drones)
+    png = learning_curve(args.out / "logs" / "progress.csv", args.out / "learning-curve.png",
+                         f"PPO on the testbed ({'/'.join(map(str, counts))} drones, waypoint actions)")
     print(f"learning curve in {png}")
 
-    sweep = bench.SweepConfig(methods=(str(model), "random"), drones=(config.n_drones,), maps=tuple(range(args.maps)),
+    sweep = bench.SweepConfig(methods=(str(model), "random"), drones=counts, maps=tuple(range(args.maps)),
                               missions=(config.mission,), action_mode=config.action_mode,
                               max_cycles=config.max_cycles, env={"action_repeat": config.action_repeat})
     bench.check_config(sweep)
     rows = bench.sweep(sweep, args.out / "bench")
-    print(f"\n{'policy':<8} {'mismatch % mean':>16} {'median':>7} {'team return mean':>17} {'median':>7} "
+    print(f"\n{'N':>2} {'policy':<8} {'mismatch % mean':>16} {'median':>7} {'team return mean':>17} {'median':>7} "
           f"{'energy J':>9} {'contacts':>9}")
-    for method, label in ((str(model), "trained"), ("random", "random")):
-        rs = [r for r in rows if r["method"] == method]
-        mis = np.array([r["mismatch_pct"] for r in rs])
-        ret = np.array([r["team_return"] for r in rs])
-        print(f"{label:<8} {mis.mean():16.1f} {np.median(mis):7.1f} {ret.mean():17.2f} {np.median(ret):7.2f} "
-              f"{np.mean([r['energy_j'] for r in rs]):9.0f} {np.mean([r['contacts'] for r in rs]):9.2f}")
+    for n in counts:
+        for method, label in ((str(model), "trained"), ("random", "random")):
+            rs = [r for r in rows if r["method"] == method and r["n_drones"] == n]
+            mis = np.array([r["mismatch_pct"] for r in rs])
+            ret = np.array([r["team_return"] for r in rs])
+            print(f"{n:>2} {label:<8} {mis.mean():16.1f} {np.median(mis):7.1f} {ret.mean():17.2f} "
+                  f"{np.median(ret):7.2f} {np.mean([r['energy_j'] for r in rs]):9.0f} "
+                  f"{np.mean([r['contacts'] for r in rs]):9.2f}")
 
 
 if __name__ == "__main__":

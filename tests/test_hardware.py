@@ -140,7 +140,7 @@ def test_cflib_backend_sends_the_exact_command_sequence(trace, tmp_path):
         assert cf.high_level_commander.mock_calls == expected
         # The legs replay the trace: from the pad, at the drone's speed, to where it landed.
         i = URIS.index(uri)
-        first, last = d.legs[0], d.legs[-1]
+        last = d.legs[-1]
         assert d.start == pytest.approx(tuple(trace.positions[0, i]))
         hops = np.diff([d.start] + [(leg.x, leg.y) for leg in d.legs], axis=0)
         speeds = np.hypot(*hops.T) / [leg.duration_s for leg in d.legs]
@@ -162,7 +162,6 @@ def test_an_exception_mid_flight_lands_every_drone_and_keeps_the_logs(trace, tmp
     pytest.importorskip("cflib")
     factory, made = _fake_factory()
     plan = hw.plan_waypoints(trace)
-    hlc = made_hlc = None
     clock = hw.SimulatedClock()
     backend = hw.CflibBackend(URIS, factory=factory, clock=clock, reset_estimators=False)
     made_hlc = made[URIS[2]].cf.high_level_commander
@@ -304,6 +303,10 @@ def test_mset_fly_cli(trace_file, tmp_path, capsys):
     assert "plan refused: separation" in capsys.readouterr().err and not (tmp_path / "b").exists()
     assert main(["fly", str(trace_file), "--live", "--log", str(tmp_path / "c")]) == 2
     assert "--live needs --uris" in capsys.readouterr().err
+    assert main(["fly", str(trace_file), "--tolerance", "-1", "--log", str(tmp_path / "e")]) == 2
+    assert "tolerance_m must be a positive number, got -1.0" in capsys.readouterr().err
+    assert main(["fly", str(trace_file), "--margin", "-0.1", "--log", str(tmp_path / "f")]) == 2
+    assert "limit margin_m must be >= 0, got -0.1" in capsys.readouterr().err
     assert main(["fly", str(trace_file), "--mode", "setpoints", "--uris", *URIS, "--log", str(tmp_path / "d")]) == 0
 
 

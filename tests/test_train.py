@@ -85,3 +85,18 @@ def test_rllib_trains_one_iteration_and_its_checkpoint_flies(tmp_path, capsys):
     env.reset(seed=0)
     with pytest.raises(ValueError, match="acts in"):
         make_policy(str(checkpoint)).reset(env, seed=0)
+
+
+def test_one_policy_can_train_on_several_drone_counts(tmp_path, capsys):
+    venv = make_vec_env(SB3Config(n_drones=(2, 3), n_envs=2, max_cycles=5))
+    assert venv.num_envs == 2 * (2 + 3)
+    obs = venv.reset()
+    assert obs.shape == (10, venv.observation_space.shape[0])
+    venv.close()
+    with pytest.raises(ValueError, match="n_drones must be a positive integer"):
+        make_vec_env(SB3Config(n_drones=(2, 0)))
+    assert main(["train", "sb3", "--drones", "1", "2", "--timesteps", "300", "--n-envs", "1", "--max-cycles", "5",
+                 "--out", str(tmp_path / "mixed")]) == 0
+    assert json.loads((tmp_path / "mixed" / "config.json").read_text())["config"]["n_drones"] == [1, 2]
+    assert main(["train", "rllib", "--drones", "1", "2", "--out", str(tmp_path / "r")]) == 2
+    assert "--drones takes one count" in capsys.readouterr().err
