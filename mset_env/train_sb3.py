@@ -1,7 +1,9 @@
 """Training with stable-baselines3: PPO with parameter sharing through SuperSuit.
 
-Every drone is one SB3 environment of a SuperSuit vector (``pettingzoo_env_to_vec_env_v1``, then
-``concat_vec_envs_v1``): one shared policy acts for all drones from each drone's own observation.
+Every drone is one SB3 environment of a SuperSuit vector (``pettingzoo_env_to_vec_env_v1`` per env,
+the copies concatenated by SuperSuit's ``ConcatVecEnv`` as ``concat_vec_envs_v1`` does; envs with
+different numbers of drones can share the vector): one shared policy acts for all drones from each
+drone's own observation.
 SuperSuit's SB3 wrapper has no ``seed`` method, so :class:`SeededVecEnv` adds one; with it
 ``PPO(seed=...)`` seeds the environments (copy ``k`` gets ``seed + k``) and training is
 reproducible. Needs the ``rl`` extra (``pip install "mset-env[rl]"``).
