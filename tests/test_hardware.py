@@ -73,6 +73,13 @@ def test_bad_traces_name_the_problem(trace_file, tmp_path, edit, pattern):
     assert main(["fly", str(bad)]) == 2
 
 
+def test_traces_are_recorded_per_world_step(tmp_path, capsys):
+    assert main(["run", "--drones", "2", "--policy", "random", "--action-mode", "waypoint", "--env",
+                 "action_repeat=5", "--max-cycles", "10", "--record", str(tmp_path / "t.json")]) == 2
+    assert "record traces with action_repeat=1" in capsys.readouterr().err
+    assert not (tmp_path / "t.json").exists()
+
+
 def test_waypoints_stay_within_the_tolerance_of_the_trace(trace):
     plan = hw.plan_waypoints(trace, tolerance_m=0.02)
     steps = len(trace.times)
