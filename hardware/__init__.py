@@ -1,23 +1,24 @@
 """Replaying missions on Crazyflie drones (installed as ``mset_env.hardware``).
 
-The path from simulation to flight: a :class:`~mset_env.hardware.trace.Trace` recorded with
+The path from simulation to flight: a :class:`~mset_env.trace.Trace` recorded with
 ``mset run --record`` -> a :class:`~mset_env.hardware.plan.FlightPlan` (compressed ``go_to`` legs
 or a velocity setpoint stream) -> :func:`~mset_env.hardware.validate.check_plan` (geofence,
 separation, speed, acceleration, battery, URIs) -> :func:`~mset_env.hardware.flight.fly` on a
 backend (:class:`~mset_env.hardware.backends.DryRunBackend` by default, or
 :class:`~mset_env.hardware.backends.CflibBackend` for real drones) with line-by-line logs and the
 safety behaviour -> :mod:`~mset_env.hardware.battery` for energy from the voltage logs.
-Only :class:`CflibBackend` needs cflib (the ``hardware`` extra).
+Only :class:`CflibBackend` needs cflib (the ``hardware`` extra). Traces are recorded by
+:mod:`mset_env.trace`; this package reads them and never imports the environment.
 """
 
+from ..trace import Trace, TraceError, load_trace
 from .backends import CflibBackend, DryRunBackend, SimulatedClock, WallClock
 from .battery import compare_with_model, estimate_log, load_vbat_log
 from .flight import FlightResult, Safety, fly, schedule
 from .plan import FlightPlan, plan_setpoints, plan_waypoints
-from .trace import Trace, TraceError, TraceRecorder, load_trace, record_episode
 from .validate import Limits, PlanRejected, Violation, check_plan, validate
 
 __all__ = ["CflibBackend", "DryRunBackend", "SimulatedClock", "WallClock", "compare_with_model", "estimate_log",
            "load_vbat_log", "FlightResult", "Safety", "fly", "schedule", "FlightPlan", "plan_setpoints",
-           "plan_waypoints", "Trace", "TraceError", "TraceRecorder", "load_trace", "record_episode", "Limits",
+           "plan_waypoints", "Trace", "TraceError", "load_trace", "Limits",
            "PlanRejected", "Violation", "check_plan", "validate"]

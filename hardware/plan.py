@@ -1,6 +1,6 @@
 """Flight plans: what each Crazyflie is told to do, and where it is expected to be.
 
-Two kinds, both from a :class:`~mset_env.hardware.trace.Trace`:
+Two kinds, both from a :class:`~mset_env.trace.Trace`:
 
 - ``waypoints`` (:func:`plan_waypoints`): each drone's recorded path compressed into high-level
   ``go_to`` legs with durations: a leg grows while the straight, constant-speed line between its
@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .trace import Trace
+from ..trace import Trace
 
 __all__ = ["Leg", "DronePlan", "FlightPlan", "plan_waypoints", "plan_setpoints", "smoothstep"]
 

@@ -215,7 +215,7 @@ def _run(args) -> int:
         return 2
     frames = [env.render()] if args.render else []
     if args.record:
-        from mset_env.hardware.trace import TraceRecorder
+        from mset_env.trace import TraceRecorder
 
         try:
             recorder = TraceRecorder(env)

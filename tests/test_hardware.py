@@ -17,6 +17,7 @@ from mset_env.baselines.policy import make_policy
 from mset_env.cli import main
 from mset_env.hardware.battery import VbatLogError, estimate_energy, estimate_log, load_vbat_log
 from mset_env.hardware.flight import load_telemetry, tracking_error
+from mset_env.trace import record_episode
 
 from conftest import SHARED
 
@@ -47,7 +48,7 @@ def test_a_trace_round_trips_and_matches_the_episode(trace, tmp_path):
     assert trace.n_drones == 4 and trace.report["completed"] is True
     assert trace.positions.shape == (len(trace.times), 4, 2) and len(trace.actions) == len(trace.times) - 1
     env = mset_env.parallel_env("testbed", n_drones=4, mission_seed=0)
-    again = hw.record_episode(env, make_policy("epos-pf"), seed=0)
+    again = record_episode(env, make_policy("epos-pf"), seed=0)
     np.testing.assert_allclose(again.positions, trace.positions, atol=1e-6)  # file rounding only
     # Commands are the velocities actually commanded (m/s, within the top speed).
     assert np.abs(trace.commands).max() <= trace.max_speed_mps + 1e-9 and np.abs(trace.commands).max() > 0
@@ -356,11 +357,16 @@ def test_live_backend_waits_for_the_position_estimators():
     pytest.importorskip("cflib")
     from cflib.crazyflie.swarm import Swarm
 
+    class RecordingSwarm(Swarm):  # the real Swarm, minus the estimator wait that needs live logs
+        resets = 0
+
+        def reset_estimators(self):
+            type(self).resets += 1
+
     factory, made = _fake_factory()
-    backend = hw.CflibBackend(URIS[:2], factory=factory)
-    with mock.patch.object(Swarm, "reset_estimators", autospec=True) as reset:
-        backend.open(lambda *a: None, lambda *a: None)
-    reset.assert_called_once_with(backend.swarm)
+    backend = hw.CflibBackend(URIS[:2], factory=factory, swarm_cls=RecordingSwarm)
+    backend.open(lambda *a: None, lambda *a: None)
+    assert RecordingSwarm.resets == 1
     made[URIS[0]].cf.connection_lost.add_callback.assert_called_once()
     backend.close()
     made[URIS[1]].close_link.assert_called_once_with()

@@ -4,6 +4,7 @@ A trace holds, per world step, the time, every drone's position and velocity, th
 given and the velocity that commanded (m/s, before actuation noise), whether it has landed, its
 sensing so far and its battery fraction, plus the mission's arena, the preset's altitude and top speed, the policy and the seeds.
 ``mset run --record trace.json`` writes one; :func:`record_episode` does the same from Python.
+The flight code (:mod:`mset_env.hardware`) reads traces and never touches the environment.
 """
 
 from __future__ import annotations
