@@ -102,7 +102,7 @@ class DryRunBackend(Backend):
     def __init__(self, uris: list[str], start_positions, clock: SimulatedClock | None = None,
                  preset: DronePreset = CRAZYFLIE_2_1, linear: bool = True, log_period_s: float = 0.1,
                  battery_fraction=None, internal_resistance_ohm: float = 0.2,
-                 fail_links: dict[int, float] | None = None, start_soc: float | None = None) -> None:
+                 fail_links: dict[int, float] | None = None) -> None:
         self.uris = list(uris)
         self.n_drones = len(self.uris)
         self.clock = clock or SimulatedClock()
@@ -115,9 +115,8 @@ class DryRunBackend(Backend):
         self.armed = np.zeros(self.n_drones, bool)
         self.stopped = np.zeros(self.n_drones, bool)
         self.lost = np.zeros(self.n_drones, bool)
-        frac = np.ones(self.n_drones) if battery_fraction is None else np.asarray(battery_fraction, float)
-        full_soc = 1.0 if start_soc is None else float(start_soc)
-        self.soc = full_soc * frac
+        # State of charge: a full cell unless the trace says otherwise.
+        self.soc = np.ones(self.n_drones) if battery_fraction is None else np.asarray(battery_fraction, float)
         self.resistance = float(internal_resistance_ohm)
         self.fail_links = dict(fail_links or {})
         self.commands: list[tuple[float, int, str, tuple]] = []

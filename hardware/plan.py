@@ -49,10 +49,6 @@ class DronePlan:
     setpoints: np.ndarray | None = None  # (S, 2) world-frame velocities, one per control period
     land_at_s: float = 0.0  # flight time of the land command
 
-    @property
-    def end_s(self) -> float:
-        return self.land_at_s
-
 
 @dataclass
 class FlightPlan:
