@@ -77,7 +77,9 @@ class TraceRecorder:
         self.raw = env.unwrapped
         if self.raw.action_repeat != 1:
             raise ValueError("record traces with action_repeat=1 (one row per world step)")
-        self.rows: list[tuple] = []
+        if self.raw.world is None:
+            raise RuntimeError("reset the env before recording it")
+        self.rows: list[list] = []
         self.actions: list[dict] = []
         self._snapshot()
 
