@@ -32,7 +32,7 @@ class SB3Config:
     policy trained on swarms of 2, 3 and 4 drones at once (9 drone slots), the default team reward
     (mismatch improvement minus energy, risk and contacts); PPO with short rollouts (128 decisions
     x 9 slots per update, minibatches of 288), 10 epochs, learning rate 1e-3, ``gamma = 0.98`` (a
-    horizon of about 50 decisions), a little entropy bonus, 300,000 timesteps (drone decisions).
+    horizon of about 50 decisions), a little entropy bonus, 600,000 timesteps (drone decisions).
     """
 
     mission: str = "testbed"
@@ -42,7 +42,7 @@ class SB3Config:
     action_repeat: int = 10
     mission_seed: int | None = None
     env_kwargs: dict = field(default_factory=dict)
-    timesteps: int = 300_000
+    timesteps: int = 600_000
     n_envs: int = 1
     seed: int = 0
     learning_rate: float = 1e-3
