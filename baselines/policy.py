@@ -123,8 +123,19 @@ def training_settings(config_json) -> dict:
         return {}
 
 
-def check_training_env(settings: dict, env, label) -> None:
-    """Refuse an env whose decision period differs from the one a model was trained with."""
+def check_trained_model(env, observation_space, action_space, settings: dict, label) -> None:
+    """Refuse an env a trained model cannot fly: another observation shape, another action space
+    (type, size or shape), or another decision period than the one in its training ``settings``."""
+    agent = env.possible_agents[0]
+    shape = env.observation_space(agent).shape
+    if shape != observation_space.shape:
+        raise ValueError(f"{label}: the model expects observations of shape {observation_space.shape}, "
+                         f"the environment gives {shape}")
+    act = env.action_space(agent)
+    if (type(act) is not type(action_space) or getattr(act, "n", None) != getattr(action_space, "n", None)
+            or act.shape != action_space.shape):
+        raise ValueError(f"{label}: the model acts in {action_space}, the environment expects {act} "
+                         f"(action mode {env.action_mode!r})")
     repeat = settings.get("action_repeat")
     if repeat is not None and repeat != env.action_repeat:
         raise ValueError(f"{label}: the model was trained with action_repeat={repeat}, the environment has "

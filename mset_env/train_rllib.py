@@ -123,17 +123,11 @@ class RLlibPolicy:
         self.trained_with = training_settings(self.path.parent / "config.json")
 
     def reset(self, env, seed: int | None = None) -> None:
-        self.env = env.unwrapped
-        space = self.env.observation_space(self.env.possible_agents[0])
-        if space.shape != self.module.observation_space.shape:
-            raise ValueError(f"{self.path}: the module expects observations of shape "
-                             f"{self.module.observation_space.shape}, the environment gives {space.shape}")
-        if type(self.env.action_space(self.env.possible_agents[0])) is not type(self.module.action_space):
-            raise ValueError(f"{self.path}: the module acts in {self.module.action_space}, the environment "
-                             f"expects {self.env.action_space(self.env.possible_agents[0])}")
-        from .baselines.policy import check_training_env
+        from .baselines.policy import check_trained_model
 
-        check_training_env(self.trained_with, self.env, self.path)
+        self.env = env.unwrapped
+        check_trained_model(self.env, self.module.observation_space, self.module.action_space, self.trained_with,
+                            self.path)
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, Any]:
         import torch

@@ -190,20 +190,11 @@ class SB3Policy:
         self.trained_with = training_settings(self.path.with_name("config.json"))
 
     def reset(self, env, seed: int | None = None) -> None:
-        self.env = env.unwrapped
-        space = self.env.observation_space(self.env.possible_agents[0])
-        if space.shape != self.model.observation_space.shape:
-            raise ValueError(f"{self.path}: the model expects observations of shape "
-                             f"{self.model.observation_space.shape}, the environment gives {space.shape}")
-        act = self.env.action_space(self.env.possible_agents[0])
-        mine = self.model.action_space
-        if type(act).__name__ != type(mine).__name__ or getattr(act, "n", None) != getattr(mine, "n", None) \
-                or act.shape != mine.shape:
-            raise ValueError(f"{self.path}: the model acts in {mine}, the environment expects {act} "
-                             f"(action mode {self.env.action_mode!r})")
-        from .baselines.policy import check_training_env
+        from .baselines.policy import check_trained_model
 
-        check_training_env(self.trained_with, self.env, self.path)
+        self.env = env.unwrapped
+        check_trained_model(self.env, self.model.observation_space, self.model.action_space, self.trained_with,
+                            self.path)
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, Any]:
         agents = list(observations)
