@@ -6,8 +6,8 @@ default) and ``on_link_lost(drone, message)``.
 
 - :class:`DryRunBackend` executes the commands on kinematic models with a simulated clock
   (:class:`SimulatedClock`, which advances when the flight loop sleeps): take-off and landing with
-  the minimum-jerk profile, ``go_to`` legs straight at constant speed (``linear=True``) or with the
-  minimum-jerk profile, velocity setpoints integrated. The battery drains by the preset's power
+  the minimum-jerk profile, ``go_to`` legs straight at constant speed (``linear=True``, the plan's
+  default) or with the minimum-jerk profile, velocity setpoints integrated. The battery drains by the preset's power
   model, and ``vbat`` is the loaded LiPo voltage of :mod:`mset_env.hardware.battery`. Links can be
   made to fail at given times (``fail_links={drone: t_s}``) to rehearse that case.
 - :class:`CflibBackend` opens a cflib ``Swarm`` (``factory`` and ``swarm_cls`` can be replaced,
@@ -18,14 +18,13 @@ default) and ``on_link_lost(drone, message)``.
 
 from __future__ import annotations
 
-import math
 import time
 from typing import Callable
 
 import numpy as np
 
 from ..energy import CRAZYFLIE_2_1, DronePreset
-from .battery import ocv
+from .battery import capacity_c, loaded_voltage
 from .plan import smoothstep
 
 __all__ = ["Clock", "WallClock", "SimulatedClock", "Backend", "DryRunBackend", "CflibBackend"]
@@ -75,7 +74,7 @@ class Backend:
     def open(self, on_telemetry: Callable, on_link_lost: Callable) -> None: ...
     def arm(self, i: int) -> None: ...
     def takeoff(self, i: int, height_m: float, duration_s: float) -> None: ...
-    def go_to(self, i: int, x: float, y: float, z: float, duration_s: float) -> None: ...
+    def go_to(self, i: int, x: float, y: float, z: float, duration_s: float, linear: bool) -> None: ...
     def velocity(self, i: int, vx: float, vy: float) -> None: ...
     def land(self, i: int, duration_s: float) -> None: ...
     def emergency_stop(self, i: int) -> None: ...
@@ -100,24 +99,24 @@ class DryRunBackend(Backend):
     """Simulated Crazyflies with a simulated clock (the default backend of ``mset fly``)."""
 
     def __init__(self, uris: list[str], start_positions, clock: SimulatedClock | None = None,
-                 preset: DronePreset = CRAZYFLIE_2_1, linear: bool = True, log_period_s: float = 0.1,
+                 preset: DronePreset = CRAZYFLIE_2_1, log_period_s: float = 0.1,
                  battery_fraction=None, internal_resistance_ohm: float = 0.2,
                  fail_links: dict[int, float] | None = None) -> None:
         self.uris = list(uris)
         self.n_drones = len(self.uris)
         self.clock = clock or SimulatedClock()
-        self.preset, self.linear, self.period = preset, linear, float(log_period_s)
+        self.preset, self.period = preset, float(log_period_s)
         start = np.asarray(start_positions, dtype=np.float64).reshape(self.n_drones, 2)
         self.pos = np.column_stack([start, np.zeros(self.n_drones)])
         self.motion: list[_Motion | None] = [None] * self.n_drones
         self.vel_cmd = np.zeros((self.n_drones, 2))
         self.streaming = np.zeros(self.n_drones, bool)
-        self.armed = np.zeros(self.n_drones, bool)
         self.stopped = np.zeros(self.n_drones, bool)
         self.lost = np.zeros(self.n_drones, bool)
         # State of charge: a full cell unless the trace says otherwise.
         self.soc = np.ones(self.n_drones) if battery_fraction is None else np.asarray(battery_fraction, float)
         self.resistance = float(internal_resistance_ohm)
+        self._charge_c = capacity_c(preset)
         self.fail_links = dict(fail_links or {})
         self.commands: list[tuple[float, int, str, tuple]] = []
         self._t = 0.0
@@ -135,7 +134,6 @@ class DryRunBackend(Backend):
 
     def arm(self, i):
         self._record(i, "arm")
-        self.armed[i] = True
 
     def _move(self, i, target, duration_s, smooth):
         now = self.clock.now()
@@ -146,9 +144,9 @@ class DryRunBackend(Backend):
         self._record(i, "takeoff", height_m, duration_s)
         self._move(i, (self.pos[i, 0], self.pos[i, 1], height_m), duration_s, True)
 
-    def go_to(self, i, x, y, z, duration_s):
-        self._record(i, "go_to", x, y, z, duration_s)
-        self._move(i, (x, y, z), duration_s, not self.linear)
+    def go_to(self, i, x, y, z, duration_s, linear):
+        self._record(i, "go_to", x, y, z, duration_s, linear)
+        self._move(i, (x, y, z), duration_s, not linear)
 
     def velocity(self, i, vx, vy):
         self._record(i, "velocity", vx, vy)
@@ -167,10 +165,6 @@ class DryRunBackend(Backend):
         self.streaming[i] = False
         self.pos[i, 2] = 0.0  # motors off: it drops
 
-    def vbat(self, i: int, power_w: float) -> float:
-        e = float(ocv(self.soc[i]))
-        return 0.5 * (e + math.sqrt(max(e * e - 4 * power_w * self.resistance, 0.0)))
-
     def poll(self, now: float) -> None:
         """Advance the simulation to ``now`` in log periods, reporting telemetry."""
         while self._t < now - 1e-12:
@@ -188,10 +182,8 @@ class DryRunBackend(Backend):
             speed = np.linalg.norm((self.pos - prev)[:, :2], axis=1) / max(dt, 1e-12)
             airborne = (self.pos[:, 2] > 0.01) | (prev[:, 2] > 0.01)
             power = np.where(airborne, np.asarray(self.preset.power.power_w(np.minimum(speed, 5.0))), 0.0)
-            for i in range(self.n_drones):
-                if power[i] > 0:
-                    v = self.vbat(i, power[i])
-                    self.soc[i] -= power[i] / v * dt / (self.preset.battery_capacity_mah * 3.6)
+            vbat = loaded_voltage(self.soc, power, self.resistance)  # the voltage over this interval
+            self.soc -= power / vbat * dt / self._charge_c
             for i, t_fail in list(self.fail_links.items()):
                 if t >= t_fail and not self.lost[i]:
                     self.lost[i] = True
@@ -200,7 +192,7 @@ class DryRunBackend(Backend):
             if t >= self._next_log - 1e-12:
                 for i in range(self.n_drones):
                     if not self.lost[i]:
-                        self._on_telemetry(i, t, self.vbat(i, power[i]), *self.pos[i])
+                        self._on_telemetry(i, t, float(vbat[i]), *self.pos[i])
                 self._next_log += self.period
 
     def close(self) -> None:
@@ -261,8 +253,8 @@ class CflibBackend(Backend):
     def takeoff(self, i, height_m, duration_s):
         self._cf(i).high_level_commander.takeoff(height_m, duration_s)
 
-    def go_to(self, i, x, y, z, duration_s):
-        self._cf(i).high_level_commander.go_to(x, y, z, 0.0, duration_s, relative=False)
+    def go_to(self, i, x, y, z, duration_s, linear):
+        self._cf(i).high_level_commander.go_to(x, y, z, 0.0, duration_s, relative=False, linear=linear)
 
     def velocity(self, i, vx, vy):
         self._cf(i).commander.send_velocity_world_setpoint(vx, vy, 0.0, 0.0)

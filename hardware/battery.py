@@ -35,7 +35,8 @@ import numpy as np
 
 from ..energy import CRAZYFLIE_2_1, DronePreset
 
-__all__ = ["LIPO_OCV", "ocv", "soc_from_ocv", "VbatLogError", "load_vbat_log", "DroneEnergy",
+__all__ = ["LIPO_OCV", "ocv", "soc_from_ocv", "loaded_voltage", "capacity_c", "VbatLogError", "load_vbat_log",
+           "DroneEnergy",
            "estimate_energy", "estimate_log", "ModelComparison", "compare_with_model"]
 
 # A typical 1S LiPo discharge curve at rest: state of charge -> open-circuit voltage (V).
@@ -54,6 +55,18 @@ def ocv(soc):
 def soc_from_ocv(voltage):
     """State of charge of a cell resting at ``voltage`` (clipped to the curve's range)."""
     return np.interp(voltage, LIPO_OCV[:, 1], LIPO_OCV[:, 0])
+
+
+def loaded_voltage(soc, power_w, resistance_ohm):
+    """Terminal voltage of a cell at state of charge ``soc`` delivering ``power_w`` through its
+    internal resistance: the larger root of ``V^2 - OCV V + P R = 0`` (``V = OCV - R P / V``)."""
+    e = ocv(soc)
+    return 0.5 * (e + np.sqrt(np.maximum(e * e - 4 * power_w * resistance_ohm, 0.0)))
+
+
+def capacity_c(preset: DronePreset) -> float:
+    """The battery's charge in coulombs."""
+    return preset.battery_capacity_mah * 3.6
 
 
 class VbatLogError(ValueError):
@@ -117,7 +130,7 @@ class DroneEnergy:
         return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in self.__dict__.items()}
 
 
-def _simulate(times, airborne, soc0, power_w, resistance, capacity_c):
+def _simulate(times, airborne, soc0, power_w, resistance, charge_c):
     """Terminal voltages at ``times`` (last axis) for constant-power loads while airborne; ``power_w``
     and ``resistance`` broadcast together (one simulation per pair)."""
     p, r = np.broadcast_arrays(np.asarray(power_w, np.float64), np.asarray(resistance, np.float64))
@@ -125,13 +138,12 @@ def _simulate(times, airborne, soc0, power_w, resistance, capacity_c):
     out = np.empty(p.shape + (len(times),))
     prev = times[0]
     for k, t in enumerate(times):
-        e = ocv(soc)
         if airborne[k]:
-            v = 0.5 * (e + np.sqrt(np.maximum(e * e - 4 * p * r, 0.0)))
-            soc = soc - p / v * (t - prev) / capacity_c
+            v = loaded_voltage(soc, p, r)
+            soc = soc - p / v * (t - prev) / charge_c
             out[..., k] = v
         else:
-            out[..., k] = e
+            out[..., k] = ocv(soc)
         prev = t
     return out
 
@@ -164,11 +176,11 @@ def estimate_energy(times, volts, drone: str = "0", preset: DronePreset = CRAZYF
     use[:first] = False
     ts, vs, air = np.concatenate([[takeoff], t[use]]), np.concatenate([[rest], v[use]]), np.concatenate([[False], airborne[use]])
     soc0 = float(soc_from_ocv(rest))
-    capacity_c = preset.battery_capacity_mah * 3.6
+    charge_c = capacity_c(preset)
 
     def fit(p_grid, r_grid):
         pp, rr = np.meshgrid(p_grid, r_grid, indexing="ij")
-        err = np.mean((_simulate(ts, air, soc0, pp, rr, capacity_c)[..., 1:] - vs[1:]) ** 2, axis=-1)
+        err = np.mean((_simulate(ts, air, soc0, pp, rr, charge_c)[..., 1:] - vs[1:]) ** 2, axis=-1)
         i, j = np.unravel_index(int(np.argmin(err)), err.shape)
         return float(err[i, j]), float(pp[i, j]), float(rr[i, j])
 
@@ -177,8 +189,8 @@ def estimate_energy(times, volts, drone: str = "0", preset: DronePreset = CRAZYF
         err, p, r = fit(np.linspace(max(p - span_p, 0.05), p + span_p, 41),
                         np.linspace(max(r - span_r, 0.0005), r + span_r, 41))
     airborne_s = landing - takeoff
-    model_v = _simulate(ts, air, soc0, p, r, capacity_c)
-    soc_end = soc0 - p * airborne_s / (float(np.mean(model_v[1:][air[1:]])) * capacity_c)  # charge drawn
+    model_v = _simulate(ts, air, soc0, p, r, charge_c)
+    soc_end = soc0 - p * airborne_s / (float(np.mean(model_v[1:][air[1:]])) * charge_c)  # charge drawn
     return DroneEnergy(drone=str(drone), samples=int(t.size), rest_v=rest, takeoff_s=takeoff, landing_s=landing,
                        airborne_s=airborne_s, power_w=float(p), resistance_ohm=float(r),
                        energy_j=float(p * airborne_s), soc_start=soc0, soc_end=float(soc_end),

@@ -98,7 +98,7 @@ def schedule(plan: FlightPlan) -> list[tuple[float, int, str, tuple]]:
         t = plan.takeoff_s
         if plan.mode == "waypoints":
             for leg in d.legs:
-                out.append((t, i, "go_to", (leg.x, leg.y, leg.z, leg.duration_s)))
+                out.append((t, i, "go_to", (leg.x, leg.y, leg.z, leg.duration_s, plan.linear)))
                 t += leg.duration_s
         else:
             for k, (vx, vy) in enumerate(d.setpoints if d.setpoints is not None else []):
@@ -158,6 +158,20 @@ def fly(plan: FlightPlan, backend: Backend, log_folder: str | os.PathLike, safet
             clock.sleep(safety.period_s)
         backend.poll(clock.now())
 
+    def land_and_wait(reason: str) -> None:
+        """Land every flying drone and wait for it; a (further) Ctrl-C meanwhile stops the motors."""
+        land_all(reason)
+        try:
+            wait_landed()
+        except KeyboardInterrupt:
+            log.event(clock.now(), None, "interrupt", "second Ctrl-C: emergency stop")
+            for i in range(n):
+                try:
+                    log.event(clock.now(), i, "emergency_stop", "")
+                    backend.emergency_stop(i)
+                except Exception as exc:  # noqa: BLE001 - stop the others anyway
+                    log.event(clock.now(), i, "error", f"emergency stop failed: {exc}")
+
     commands = schedule(plan)
     k = 0
     done_for = set()  # drones that get no more scheduled commands
@@ -203,27 +217,11 @@ def fly(plan: FlightPlan, backend: Backend, log_folder: str | os.PathLike, safet
         return FlightResult(completed, clock.now(), early, lost, Path(log_folder))
     except KeyboardInterrupt:
         log.event(clock.now(), None, "interrupt", "Ctrl-C: landing every drone")
-        land_all("interrupted")
-        try:
-            wait_landed()
-        except KeyboardInterrupt:
-            log.event(clock.now(), None, "interrupt", "second Ctrl-C: emergency stop")
-            for i in range(n):
-                try:
-                    log.event(clock.now(), i, "emergency_stop", "")
-                    backend.emergency_stop(i)
-                except Exception as exc:  # noqa: BLE001 - stop the others anyway
-                    log.event(clock.now(), i, "error", f"emergency stop failed: {exc}")
+        land_and_wait("interrupted")
         raise
     except BaseException as exc:
         log.event(clock.now(), None, "error", f"{type(exc).__name__}: {exc}: landing every drone")
-        land_all(f"{type(exc).__name__}")
-        try:
-            wait_landed()
-        except KeyboardInterrupt:
-            for i in range(n):
-                log.event(clock.now(), i, "emergency_stop", "")
-                backend.emergency_stop(i)
+        land_and_wait(f"{type(exc).__name__}")
         raise
     finally:
         try:

@@ -121,35 +121,33 @@ def _landing_index(trace: Trace, i: int) -> int:
 
 
 def _compress(times: np.ndarray, xy: np.ndarray, tolerance_m: float, max_leg_s: float) -> list[int]:
-    """Indices of the kept samples: greedy longest legs within the tolerance."""
+    """Indices of the kept samples: greedy longest legs within the tolerance (found by doubling the
+    leg, then bisecting between the last end that fits and the first that does not)."""
+
+    def fits(a: int, b: int) -> bool:
+        seg = slice(a, b + 1)
+        s = (times[seg] - times[a]) / max(times[b] - times[a], 1e-12)
+        line = xy[a] + (xy[b] - xy[a]) * s[:, None]
+        return times[b] - times[a] <= max_leg_s and np.hypot(*(xy[seg] - line).T).max() <= tolerance_m
+
     keep = [0]
     a, n = 0, len(times)
     while a < n - 1:
-        b = a + 1
-        step = 1
-        best = b
-        while b < n:  # grow quickly, then settle on the last good end
-            seg = slice(a, b + 1)
-            s = (times[seg] - times[a]) / max(times[b] - times[a], 1e-12)
-            line = xy[a] + (xy[b] - xy[a]) * s[:, None]
-            ok = (np.hypot(*(xy[seg] - line).T).max() <= tolerance_m) and times[b] - times[a] <= max_leg_s
-            if not ok:
+        good, bad, step, b = a + 1, None, 1, a + 1
+        while True:
+            if not fits(a, b):
+                bad = b
                 break
-            best = b
+            good = b
+            if b == n - 1:
+                break
             step *= 2
-            b = min(a + step, n - 1) if b < n - 1 else n
-        lo, hi = best, min(b, n - 1)
-        while hi - lo > 1:  # binary search between the last good and the first bad end
-            mid = (lo + hi) // 2
-            seg = slice(a, mid + 1)
-            s = (times[seg] - times[a]) / max(times[mid] - times[a], 1e-12)
-            line = xy[a] + (xy[mid] - xy[a]) * s[:, None]
-            if np.hypot(*(xy[seg] - line).T).max() <= tolerance_m and times[mid] - times[a] <= max_leg_s:
-                lo = mid
-            else:
-                hi = mid
-        keep.append(lo)
-        a = lo
+            b = min(a + step, n - 1)
+        while bad is not None and bad - good > 1:
+            mid = (good + bad) // 2
+            good, bad = (mid, bad) if fits(a, mid) else (good, mid)
+        keep.append(good)
+        a = good
     return keep
 
 

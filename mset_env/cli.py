@@ -267,7 +267,7 @@ def _fly(args) -> int:
         hw.check_plan(plan, uris, limits, battery_fraction=list(trace.battery[0]))
         safety = hw.Safety(low_battery_v=args.low_battery_v, on_link_lost=args.on_link_lost)
         backend = (hw.CflibBackend(uris) if args.live
-                   else hw.DryRunBackend(uris, [d.start for d in plan.drones], linear=not args.smooth,
+                   else hw.DryRunBackend(uris, [d.start for d in plan.drones],
                                          battery_fraction=list(trace.battery[0])))
     except (ValueError, ImportError) as exc:
         print(f"mset fly: {exc}", file=sys.stderr)

@@ -143,7 +143,8 @@ def test_cflib_backend_sends_the_exact_command_sequence(trace, tmp_path):
         cf = scf.cf
         cf.platform.send_arming_request.assert_called_once_with(True)
         expected = ([mock.call.takeoff(0.5, 2.0)]
-                    + [mock.call.go_to(leg.x, leg.y, leg.z, 0.0, leg.duration_s, relative=False) for leg in d.legs]
+                    + [mock.call.go_to(leg.x, leg.y, leg.z, 0.0, leg.duration_s, relative=False, linear=True)
+                       for leg in d.legs]
                     + [mock.call.land(0.0, 2.0)])
         assert cf.high_level_commander.mock_calls == expected
         # The legs replay the trace: from the pad, at the drone's speed, to where it landed.
