@@ -97,14 +97,21 @@ def plan_runs(config: SweepConfig) -> list[Run]:
             for m in config.methods for k in config.maps for s in config.seeds]
 
 
+def _sweep_env(mission: str, n_drones: int, mission_seed: int | None, max_cycles: int | None,
+               action_mode: str, env: dict):
+    """The env every run of a sweep flies in."""
+    import mset_env
+
+    return mset_env.parallel_env(mission, n_drones=n_drones, mission_seed=mission_seed, max_cycles=max_cycles,
+                                 action_mode=action_mode, **env)
+
+
 def run_one(run: Run) -> dict:
     """Fly one run and return its result row (the run's fields plus the flattened report)."""
-    import mset_env
     from mset_env.baselines.policy import make_policy, run_episode
 
     start = time.perf_counter()
-    env = mset_env.parallel_env(run.mission, n_drones=run.n_drones, mission_seed=run.map,
-                                max_cycles=run.max_cycles, action_mode=run.action_mode, **run.env)
+    env = _sweep_env(run.mission, run.n_drones, run.map, run.max_cycles, run.action_mode, run.env)
     report = run_episode(env, make_policy(run.method), seed=run.episode_seed)
     env.close()
     row = {"key": run.key, "method": run.method, "mission": run.mission, "n_drones": run.n_drones,
@@ -170,11 +177,9 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
     store = out / "runs.jsonl"
     done = _read_jsonl(store)
     runs = plan_runs(config)
-    todo = [r for r in runs if r.key not in done]
-    if limit is not None:
-        todo = todo[:limit]
-    missing = sum(1 for r in runs if r.key not in done)
-    bar = _Progress(len(runs), len(runs) - missing) if progress else None
+    missing = [r for r in runs if r.key not in done]
+    todo = missing if limit is None else missing[:limit]
+    bar = _Progress(len(runs), len(runs) - len(missing)) if progress else None
     with store.open("a", encoding="utf-8") as handle:
         def keep(row: dict) -> None:
             handle.write(json.dumps(row) + "\n")
@@ -212,14 +217,13 @@ def _run_named(run: Run) -> dict:
 def check_config(config: SweepConfig) -> None:
     """Raise ``ValueError`` before any run starts if a method is unknown or cannot fly the sweep's
     env (e.g. a trained model whose observation or action space differs)."""
-    import mset_env
     from mset_env.baselines.policy import make_policy
 
     for mission in config.missions:
         n = min(config.drones)
         try:
-            env = mset_env.parallel_env(mission, n_drones=n, mission_seed=config.maps[0] if config.maps else None,
-                                        max_cycles=config.max_cycles, action_mode=config.action_mode, **config.env)
+            env = _sweep_env(mission, n, config.maps[0] if config.maps else None, config.max_cycles,
+                             config.action_mode, config.env)
         except TypeError as exc:
             raise ValueError(f"sweep env settings {config.env}: {exc}") from None
         for method in config.methods:

@@ -39,9 +39,10 @@ def _training_env_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--drones", type=_positive_int, nargs="+", default=None,
                         help="drones per env; sb3 takes several counts to train one policy on all of them")
     parser.add_argument("--action-mode", choices=["waypoint", "velocity"], default="waypoint")
-    parser.add_argument("--max-cycles", type=_positive_int, default=60, help="decisions per episode")
-    parser.add_argument("--action-repeat", type=_positive_int, default=10,
-                        help="world steps each decision is held for (10 = one decision per second)")
+    parser.add_argument("--max-cycles", type=_positive_int, default=None,
+                        help="decisions per episode (the recipe: 60)")
+    parser.add_argument("--action-repeat", type=_positive_int, default=None,
+                        help="world steps each decision is held for (the recipe: 10, one decision per second)")
 
 
 def _build_parser() -> argparse.ArgumentParser:
@@ -142,35 +143,27 @@ def _build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
-    if args.command == "demo":
-        return _demo(args)
-    if args.command == "bench":
-        return _bench(args)
-    if args.command == "epos":
-        return _epos(args)
-    if args.command == "run":
-        return _run(args)
-    if args.command == "train":
-        return _train(args)
-    if args.command == "fly":
-        return _fly(args)
-    if args.command == "energy":
-        return _energy(args)
-    if args.command == "ids":
-        import mset_env
+    commands = {"demo": _demo, "bench": _bench, "epos": _epos, "run": _run, "train": _train, "fly": _fly,
+                "energy": _energy, "ids": _ids}
+    return commands[args.command](args)
 
-        for name in (mset_env.gymnasium_ids() if args.gymnasium else mset_env.pettingzoo_ids()):
-            print(name)
-        return 0
-    return 2  # pragma: no cover - argparse enforces the sub-command
+
+def _ids(args) -> int:
+    import mset_env
+
+    for name in (mset_env.gymnasium_ids() if args.gymnasium else mset_env.pettingzoo_ids()):
+        print(name)
+    return 0
 
 
 def _train(args) -> int:
     if args.framework == "rllib" and args.drones and len(args.drones) > 1:
         print("mset train rllib: --drones takes one count", file=sys.stderr)
         return 2
-    common = dict(mission=args.mission, action_mode=args.action_mode,
-                  max_cycles=args.max_cycles, action_repeat=args.action_repeat, seed=args.seed)
+    # Settings left out on the command line keep the training config's defaults (the recipe).
+    common = dict(mission=args.mission, action_mode=args.action_mode, seed=args.seed)
+    common.update({k: v for k, v in (("max_cycles", args.max_cycles), ("action_repeat", args.action_repeat))
+                   if v is not None})
     if args.drones:
         common["n_drones"] = args.drones[0] if len(args.drones) == 1 else tuple(args.drones)
     try:

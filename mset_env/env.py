@@ -100,7 +100,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils import parallel_to_aec, wrappers
 
 from .energy import CRAZYFLIE_2_1, DronePreset
-from .missions import Mission, resolve_mission
+from .missions import Mission, is_generated, resolve_mission
 from .report import MissionReport, report_from_world
 from .world import World, WorldConfig
 
@@ -189,8 +189,7 @@ class MsetParallelEnv(ParallelEnv):
             raise TypeError(f"unknown argument(s) {sorted(bad)}; world settings are {sorted(known)}")
         self.mission = resolve_mission(mission, seed=mission_seed)
         self.resample_mission = bool(resample_mission)
-        if self.resample_mission and not (isinstance(mission, str) and
-                                          mission.strip().lower().split("-")[0].startswith(("testbed", "grid"))):
+        if self.resample_mission and not is_generated(mission):
             raise ValueError(f"resample_mission needs a generated built-in mission (testbed, grid...), "
                              f"got {mission!r}")
         self._mission_spec = mission

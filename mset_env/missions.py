@@ -28,6 +28,7 @@ __all__ = [
     "load_mset_csv",
     "load_pneuma",
     "pneuma_counts",
+    "is_generated",
     "resolve_mission",
     "GRID_FIELDS",
 ]
@@ -546,6 +547,26 @@ def _is_number(text: str) -> bool:
 # ----------------------------------------------------------------------------- resolution
 
 
+def _builtin(mission) -> tuple | None:
+    """``("testbed",)`` or ``("grid", rows, cols, kind)`` for a built-in mission name, else None."""
+    if not isinstance(mission, (str, os.PathLike)):
+        return None
+    key = os.fspath(mission).strip().lower()
+    if key == "testbed":
+        return ("testbed",)
+    if key.startswith("grid"):
+        size, _, kind = key[4:].partition("-")
+        r, _, c = size.partition("x")
+        if r.isdigit() and c.isdigit():
+            return ("grid", int(r), int(c), kind or "random")
+    return None
+
+
+def is_generated(mission) -> bool:
+    """Whether ``mission`` names a built-in mission whose requirements a seed generates."""
+    return _builtin(mission) is not None
+
+
 def resolve_mission(mission: "str | os.PathLike | Mission", seed: int | None = None) -> Mission:
     """Turn what a user passes as ``mission=`` into a :class:`Mission`.
 
@@ -556,19 +577,15 @@ def resolve_mission(mission: "str | os.PathLike | Mission", seed: int | None = N
     if isinstance(mission, Mission):
         return mission
     if isinstance(mission, (str, os.PathLike)):
-        text = os.fspath(mission)
-        key = text.strip().lower()
-        if key == "testbed":
+        builtin = _builtin(mission)
+        if builtin == ("testbed",):
             return testbed(seed=seed)
-        if key.startswith("grid"):
-            spec = key[4:]
-            size, _, kind = spec.partition("-")
-            r, _, c = size.partition("x")
-            if r.isdigit() and c.isdigit():
-                return grid(int(r), int(c), kind or "random", seed=seed or 0)
+        if builtin is not None:
+            _, r, c, kind = builtin
+            return grid(r, c, kind, seed=seed or 0)
+        text = os.fspath(mission)
         if os.path.exists(text):
             return load_mset_csv(text)
         raise MissionError(f"unknown mission {text!r}: not a built-in name (testbed, "
                            f"grid<R>x<C>[-{'|'.join(GRID_FIELDS)}]) and no such file")
     raise MissionError(f"mission must be a name, a path or a Mission, got {type(mission).__name__}")
-

@@ -391,8 +391,9 @@ class World:
         if self._has_goals:
             self._track_deadlock()
 
-        if (self.energy_j >= self.usable_j).any():
-            out = (self.energy_j >= self.usable_j) & ~self.landed
+        out = self.energy_j >= self.usable_j
+        if out.any():
+            out &= self.flying
             self.depleted |= out
             self.land(out)
         self._update_spots()
