@@ -13,6 +13,7 @@ import time
 import pytest
 
 from mset_env import bench
+from mset_env.baselines.policy import RandomPolicy
 from mset_env.cli import main
 
 SMALL = bench.SweepConfig(methods=("epos", "greedy-pf"), drones=(1, 2), maps=(0, 1, 2), seeds=(0,))
@@ -123,25 +124,19 @@ def test_methods_that_cannot_fly_the_sweep_env_fail_before_any_run(tmp_path, cap
     assert "wings" in capsys.readouterr().err
 
 
-class _FailsOnMap2:
+class _FailsOnMap2(RandomPolicy):
     """A policy whose run on map 2 fails mid-episode."""
 
-    def __new__(cls):
-        from mset_env.baselines.policy import RandomPolicy
+    def reset(self, env, seed=None):
+        super().reset(env, seed)
+        self.fail = seed == 2
+        self.steps = 0
 
-        class Failing(RandomPolicy):
-            def reset(self, env, seed=None):
-                super().reset(env, seed)
-                self.fail = seed == 2
-                self.steps = 0
-
-            def act(self, observations):
-                self.steps += 1
-                if self.fail and self.steps > 5:
-                    raise RuntimeError("motor fault")
-                return super().act(observations)
-
-        return Failing()
+    def act(self, observations):
+        self.steps += 1
+        if self.fail and self.steps > 5:
+            raise RuntimeError("motor fault")
+        return super().act(observations)
 
 
 def test_a_failing_run_is_named_and_the_finished_runs_are_kept(tmp_path):

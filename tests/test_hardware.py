@@ -128,12 +128,17 @@ def _fake_factory():
     return Factory(), made
 
 
-def test_cflib_backend_sends_the_exact_command_sequence(trace, tmp_path):
+def _cflib_flight(trace):
+    """A plan of the trace and a cflib backend on fakes, with a simulated clock."""
     pytest.importorskip("cflib")
     factory, made = _fake_factory()
-    plan = hw.plan_waypoints(trace)
     clock = hw.SimulatedClock()
     backend = hw.CflibBackend(URIS, factory=factory, clock=clock, reset_estimators=False)
+    return hw.plan_waypoints(trace), backend, clock, made
+
+
+def test_cflib_backend_sends_the_exact_command_sequence(trace, tmp_path):
+    plan, backend, clock, made = _cflib_flight(trace)
     result = hw.fly(plan, backend, tmp_path / "live", clock=clock)
     assert result.completed
     for uri, d in zip(URIS, plan.drones):
@@ -164,15 +169,11 @@ def test_cflib_backend_sends_the_exact_command_sequence(trace, tmp_path):
     # Commands leave in time order: every go_to of a drone at the end of its previous leg.
     sent = [e for e in _events(tmp_path / "live") if e["event"] == "go_to" and e["drone"] == "1"]
     starts = np.cumsum([0.0] + [leg.duration_s for leg in plan.drones[1].legs[:-1]]) + plan.takeoff_s
-    np.testing.assert_allclose([float(e["t_s"]) for e in sent], starts, atol=plan.takeoff_s * 0 + 0.051)
+    np.testing.assert_allclose([float(e["t_s"]) for e in sent], starts, atol=0.051)  # the flight loop ticks every 50 ms
 
 
 def test_an_exception_mid_flight_lands_every_drone_and_keeps_the_logs(trace, tmp_path):
-    pytest.importorskip("cflib")
-    factory, made = _fake_factory()
-    plan = hw.plan_waypoints(trace)
-    clock = hw.SimulatedClock()
-    backend = hw.CflibBackend(URIS, factory=factory, clock=clock, reset_estimators=False)
+    plan, backend, clock, made = _cflib_flight(trace)
     made_hlc = made[URIS[2]].cf.high_level_commander
     calls = {"n": 0}
 
