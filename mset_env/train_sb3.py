@@ -53,7 +53,7 @@ class SB3Config:
     ent_coef: float = 0.005
     checkpoint_every: int = 0
     log: str = "csv"  # "csv" or "tensorboard"
-    torch_threads: int = 1  # a small MLP trains fastest on one thread, leaving the rest to the envs
+    torch_threads: int = 1  # a small MLP gains nothing from more; one leaves the other cores free
 
 
 RECIPE = SB3Config()
