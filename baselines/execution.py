@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mset_env.controller import approach_speed  # the env's waypoint controller uses the same profile
+
 __all__ = ["Waypoint", "PlanFollower", "waypoints_for_route", "approach_speed"]
 
 
@@ -30,12 +32,6 @@ def waypoints_for_route(mission, cells, hover_s, start) -> list[Waypoint]:
     out = [Waypoint(tuple(map(float, mission.cell_centres[c])), float(h), int(c)) for c, h in zip(cells, hover_s)]
     out.append(Waypoint(tuple(map(float, start))))
     return out
-
-
-def approach_speed(dist: np.ndarray, max_speed: float, accel: float, dt: float) -> np.ndarray:
-    """Speed towards a target ``dist`` metres away: top speed, then the speed that still stops in
-    time braking at ``accel / 2``, then a proportional approach that never overshoots in one step."""
-    return np.minimum(np.minimum(max_speed, np.sqrt(accel * dist)), dist * (0.5 / dt))
 
 
 @dataclass

@@ -82,8 +82,7 @@ class PlannedPolicy(Policy):
     # -------------------------------------------------------------- planning
 
     def reset(self, env, seed: int | None = None) -> None:
-        self.env = env.unwrapped
-        start = self.env.mission_start()
+        start = env.unwrapped.mission_start()
         if start["action_mode"] != "velocity":
             raise ValueError(f"{self.name} flies in the 'velocity' action mode, the env uses {start['action_mode']!r}")
         if start.get("action_repeat", 1) != 1:
@@ -145,7 +144,6 @@ class PlannedPolicy(Policy):
         actions = velocity / vmax
         norm = np.linalg.norm(actions, axis=1, keepdims=True)
         actions = np.where(norm > 1.0, actions / np.maximum(norm, 1e-12), actions)
-        self.env.set_goals({a: goals[r] for r, a in enumerate(agents)})
         return {a: actions[r].astype(np.float32) for r, a in enumerate(agents)}
 
     def velocity(self, idx: np.ndarray, state: dict, goals: np.ndarray) -> np.ndarray:

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mset_env.energy import CRAZYFLIE_2_1, DronePreset
+from mset_env.geometry import start_positions
 from mset_env.missions import Mission
 
 __all__ = ["Route", "PlanSet", "generate_plans", "tour_order", "route_length"]
@@ -132,8 +133,6 @@ def generate_plans(mission: Mission, n_drones: int, *, n_plans: int = 16, max_ce
     if n_drones < 1 or n_plans < 1:
         raise ValueError("n_drones and n_plans must be >= 1")
     if starts is None:
-        from mset_env.world import start_positions
-
         starts = start_positions(mission, n_drones, preset.radius_m)
     starts = np.asarray(starts, dtype=np.float64).reshape(n_drones, 2)
     m = mission.n_cells

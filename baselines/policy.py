@@ -1,28 +1,34 @@
-"""The policy interface shared by the paper's methods and RL agents.
+"""The policy interface shared by the paper's methods and RL agents, and the registry of policies.
 
 A policy is reset with the environment (it may plan offline with full knowledge of the mission,
 through ``env.unwrapped.mission_start()``, as the paper's planning does) and then maps the live
-agents' observations to actions::
+agents' observations to actions; :func:`run_episode` (from :mod:`mset_env.rollout`) flies one
+episode that way::
 
     policy = make_policy("epos-pf")
-    obs, _ = env.reset(seed=0)
-    policy.reset(env, seed=0)
-    while env.agents:
-        obs, rewards, terms, truncs, infos = env.step(policy.act(obs))
+    report = run_episode(env, policy, seed=0)
 
 Decentralised policies use only each drone's own observation (plus the plan they were given).
+
+:func:`make_policy` finds policies by name in :data:`POLICIES`, which maps names to factories or to
+string entry points (``"mset_env.baselines.planned:EposPolicy"``) imported on first use, and
+trained models through the loaders in :data:`MODEL_LOADERS`; :func:`register_policy` adds names.
 """
 
 from __future__ import annotations
 
 import importlib
+import json
 import os
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-__all__ = ["Policy", "RandomPolicy", "ScriptedPolicy", "make_policy", "POLICIES", "register_policy",
-           "run_episode"]
+from ..rollout import run_episode
+
+__all__ = ["Policy", "RandomPolicy", "ScriptedPolicy", "make_policy", "POLICIES", "MODEL_LOADERS",
+           "register_policy", "run_episode", "check_trained_model", "training_settings"]
 
 
 class Policy:
@@ -73,37 +79,53 @@ class ScriptedPolicy(Policy):
         return self.fn(observations)
 
 
-POLICIES: dict[str, Callable[[], Policy]] = {"random": RandomPolicy}
+# Built-in names resolve to entry points, imported only when asked for (as Gymnasium's registry
+# does), so that this module imports none of the methods and none of the RL frameworks.
+POLICIES: dict[str, str | Callable[..., Policy]] = {
+    "random": RandomPolicy,
+    "epos": "mset_env.baselines.planned:EposPolicy",
+    "epos-pf": "mset_env.baselines.potential:EposPfPolicy",
+    "epos-ca": "mset_env.baselines.scheduling:EposCaPolicy",
+    "greedy-pf": "mset_env.baselines.potential:GreedyPfPolicy",
+}
+
+# Loaders of trained-model files, tried in turn: each returns a policy, or None for a file that is
+# not its framework's; a loader whose framework is not installed is skipped.
+MODEL_LOADERS: list[str] = ["mset_env.train_sb3:load_sb3_policy", "mset_env.train_rllib:load_rllib_policy"]
 
 
-def register_policy(name: str, factory: Callable[[], Policy]) -> None:
+def register_policy(name: str, factory: str | Callable[..., Policy]) -> None:
+    """Make ``make_policy(name, **kwargs)`` call ``factory(**kwargs)``; ``factory`` is a callable
+    or an entry point ``"package.module:factory"``, imported at the first use."""
     POLICIES[name.lower()] = factory
 
 
 def make_policy(spec: str | Policy, **kwargs) -> Policy:
-    """A policy by name (``epos``, ``epos-ca``, ``epos-pf``, ``greedy-pf``, ``random``), by entry
-    point ``package.module:factory``, or by the path of a trained model (SB3 ``.zip`` or an RLlib
-    checkpoint folder, once the RL adapters are installed)."""
+    """A policy by name (``epos``, ``epos-ca``, ``epos-pf``, ``greedy-pf``, ``random`` or one given to
+    :func:`register_policy`), by entry point ``package.module:factory``, or by the path of a trained
+    model (SB3 ``.zip`` or an RLlib checkpoint folder, once the RL adapters are installed)."""
     if isinstance(spec, Policy):
         return spec
-    _load_builtin_methods()
-    key = str(spec).lower()
-    if key in POLICIES:
-        return POLICIES[key](**kwargs)
     text = str(spec)
-    if ":" in text and not os.path.exists(text):
-        module, _, attr = text.partition(":")
-        try:
-            factory = getattr(importlib.import_module(module), attr)
-        except (ImportError, AttributeError) as exc:
-            raise ValueError(f"cannot load policy entry point {text!r}: {exc}") from None
+    factory = POLICIES.get(text.lower())
+    if factory is None and ":" in text and not os.path.exists(text):
+        factory = text
+    if factory is not None:
+        if isinstance(factory, str):
+            try:
+                factory = _entry_point(factory)
+            except (ImportError, AttributeError) as exc:
+                raise ValueError(f"cannot load policy entry point {factory!r}: {exc}") from exc
         policy = factory(**kwargs)
         if not isinstance(policy, Policy):
-            raise ValueError(f"entry point {text!r} did not return a Policy")
+            raise ValueError(f"policy {text!r} did not return a Policy")
         return policy
     if os.path.exists(text):
-        for loader in _MODEL_LOADERS:
-            policy = loader(text, **kwargs)
+        for loader in MODEL_LOADERS:
+            try:
+                policy = _entry_point(loader)(text, **kwargs)
+            except ImportError:  # the loader's framework is not installed
+                continue
             if policy is not None:
                 return policy
         raise ValueError(f"{text}: not a model file this installation can load")
@@ -111,11 +133,14 @@ def make_policy(spec: str | Policy, **kwargs) -> Policy:
                      f"entry point 'module:factory', or the path of a trained model")
 
 
+def _entry_point(text: str) -> Callable[..., Any]:
+    """The object an entry point ``package.module:attribute`` names, imported now."""
+    module, _, attr = text.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
 def training_settings(config_json) -> dict:
     """The training configuration saved beside a model (``config.json``), or {} when absent."""
-    import json
-    from pathlib import Path
-
     path = Path(config_json)
     try:
         return json.loads(path.read_text()).get("config", {}) if path.is_file() else {}
@@ -140,39 +165,3 @@ def check_trained_model(env, observation_space, action_space, settings: dict, la
     if repeat is not None and repeat != env.action_repeat:
         raise ValueError(f"{label}: the model was trained with action_repeat={repeat}, the environment has "
                          f"action_repeat={env.action_repeat} (pass --env action_repeat={repeat})")
-
-
-def _loader(module: str, function: str):
-    """A model loader that is skipped when its framework is not installed."""
-
-    def load(path: str, **kwargs):
-        try:
-            return getattr(importlib.import_module(module), function)(path, **kwargs)
-        except ImportError:
-            return None
-
-    return load
-
-
-_MODEL_LOADERS: list[Callable[..., Policy | None]] = [_loader("mset_env.train_sb3", "load_sb3_policy"),
-                                                      _loader("mset_env.train_rllib", "load_rllib_policy")]
-
-
-def _load_builtin_methods() -> None:
-    from . import methods  # noqa: F401  (registers the paper's four methods)
-
-
-def run_episode(env, policy: Policy, seed: int | None = None, on_step=None):
-    """Reset ``env`` and ``policy`` with ``seed`` and run one episode; returns the final report.
-
-    ``on_step(env)`` is called after every step (e.g. to collect frames)."""
-    obs, _ = env.reset(seed=seed)
-    policy.reset(env, seed=seed)
-    report = None
-    while env.agents:
-        obs, _, _, _, infos = env.step(policy.act(obs))
-        if on_step is not None:
-            on_step(env)
-        for info in infos.values():
-            report = info.get("report", report)
-    return report

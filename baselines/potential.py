@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mset_env.geometry import distance_to_edges, polygon_edges
+
 from .execution import approach_speed
 from .planned import PlannedPolicy
 
@@ -98,14 +100,12 @@ class PotentialField:
                 near = gap < self.wall_range_m
                 out[:, axis] += np.where(near, sign * strength / np.maximum(gap, 1e-3) * 0.05, 0.0)
         if edges is not None:
-            from mset_env.world import _distance_to_edges  # geometry helper, no state
-
-            dist = _distance_to_edges(pos, edges)
+            dist = distance_to_edges(pos, edges)
             near = dist < self.wall_range_m
             if near.any():
                 eps = 1e-4
-                grad = np.stack([(_distance_to_edges(pos + [eps, 0], edges) - dist) / eps,
-                                 (_distance_to_edges(pos + [0, eps], edges) - dist) / eps], axis=1)
+                grad = np.stack([(distance_to_edges(pos + [eps, 0], edges) - dist) / eps,
+                                 (distance_to_edges(pos + [0, eps], edges) - dist) / eps], axis=1)
                 out += np.where(near[:, None], grad * (strength / np.maximum(dist, 1e-3) * 0.05)[:, None], 0.0)
         return out
 
@@ -144,9 +144,7 @@ class PotentialFieldMixin:
         self._best = np.full(n, np.inf)
         self._stuck = np.zeros(n)
         self._last_goal = np.full((n, 2), np.nan)
-        from mset_env.world import _polygon_edges  # geometry of the mission's obstacles
-
-        self._edges = _polygon_edges(self.mission.obstacles)
+        self._edges = polygon_edges(self.mission.obstacles)
         bounds = self.mission.cell_bounds()
         half = (bounds[:, 2:] - bounds[:, :2]) / 2
         margin = np.minimum(self.cell_margin_m, half * 0.9)

@@ -23,6 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mset_env.metrics import classify_encounter
+
 from .execution import PlanFollower, Waypoint, approach_speed
 from .planned import PlannedPolicy
 
@@ -196,16 +198,10 @@ def _all_conflicts(flights, limit, dt, hover_speed) -> list[Conflict]:
 
 
 def _kind(pa, pb, va, vb, hover_speed) -> str:
+    """The conflict's type by the metrics' encounter classifier (hovering = slower than
+    ``hover_speed``; two hovering drones are never head-on)."""
     ha, hb = np.linalg.norm(va) <= hover_speed, np.linalg.norm(vb) <= hover_speed
-    if ha != hb:
-        return "destination_occupied"
-    if not ha:
-        ua, ub = va / np.linalg.norm(va), vb / np.linalg.norm(vb)
-        line = pb - pa
-        ln = np.linalg.norm(line)
-        if ua @ ub < -0.866 and ln > 0 and (ua @ line) / ln > 0.866:
-            return "parallel"
-    return "cross"
+    return str(classify_encounter(pa, pb, va, vb, ha, hb, parallel_needs_motion=True)[0])
 
 
 class EposCaPolicy(PlannedPolicy):

@@ -108,7 +108,8 @@ def _sweep_env(mission: str, n_drones: int, mission_seed: int | None, max_cycles
 
 def run_one(run: Run) -> dict:
     """Fly one run and return its result row (the run's fields plus the flattened report)."""
-    from mset_env.baselines.policy import make_policy, run_episode
+    from mset_env.baselines.policy import make_policy
+    from mset_env.rollout import run_episode
 
     start = time.perf_counter()
     env = _sweep_env(run.mission, run.n_drones, run.map, run.max_cycles, run.action_mode, run.env)

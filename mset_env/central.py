@@ -1,14 +1,5 @@
-"""# M-SET, centralised (Gymnasium single-agent environment)
-
-| Import       | `gymnasium.make("mset/TestbedCentral-v0")` (after `import mset_env`)             |
-|--------------|-----------------------------------------------------------------------------------|
-| Actions      | `velocity`: Box(-1, 1, (2 N,)), drone `i` takes entries `2i, 2i+1`; `waypoint`: MultiDiscrete([M + 2] * N) |
-| Observation  | Box of shape (N * D,): the per-drone observations of the parallel env, concatenated |
-| Reward       | the team reward of the parallel env (the mean of the per-drone rewards when `reward_mode="individual"`) |
-| Episode end  | as in the parallel env: terminated when every drone has landed, truncated after `max_cycles` |
-
-One agent controls the whole swarm. Every argument of `mset_env.parallel_env` is accepted. `info`
-holds `cost` (the swarm's safety cost in the step) and, at the end, `report`.
+"""The centralised Gymnasium environment (one agent controls the swarm) and its native vector form:
+thin adapters over :class:`~.core.SwarmCore`. The contract is the docstring of :class:`MsetCentralEnv`.
 """
 
 from __future__ import annotations
@@ -18,68 +9,168 @@ from typing import Any
 import gymnasium
 import numpy as np
 from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
 
-from .env import MsetParallelEnv
+from .core import SwarmCore, check_seed, env_and_drone, make_settings
+from .parallel import VERSION_HISTORY
+from .render import EnvRenderer
+from .task import observation_bounds
 
-__all__ = ["MsetCentralEnv"]
+__all__ = ["MsetCentralEnv", "MsetCentralVectorEnv"]
+
+
+def _spaces(core: SwarmCore) -> tuple[spaces.Box, spaces.Space]:
+    s, n = core.settings, core.n
+    low, high = observation_bounds(s.mission.n_cells, s.n_neighbors)
+    obs = spaces.Box(np.tile(low, n), np.tile(high, n), dtype=np.float32)
+    if s.action_mode == "velocity":
+        return obs, spaces.Box(-1.0, 1.0, (2 * n,), dtype=np.float32)
+    return obs, spaces.MultiDiscrete([core.n_actions] * n)
+
+
+def _joint_actions(core: SwarmCore, actions, b: int, active: np.ndarray) -> np.ndarray:
+    """``(b, 2N)`` or ``(b, N)`` joint actions -> the core's checked ``(b, N, ...)`` array."""
+    per_drone = 2 if core.settings.action_mode == "velocity" else 1
+    try:
+        flat = np.asarray(actions, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"actions must be numbers, got {actions!r}") from None
+    if flat.shape != (b, per_drone * core.n):
+        expected = (per_drone * core.n,) if b == 1 else (b, per_drone * core.n)
+        got = flat.shape[1:] if b == 1 and flat.ndim == 2 else flat.shape
+        raise ValueError(f"action has shape {got}, expected {expected}")
+    shape = (b, core.n, 2) if per_drone == 2 else (b, core.n)
+    return core.check_actions(flat.reshape(shape), active)
 
 
 class MsetCentralEnv(gymnasium.Env):
-    """The parallel environment driven by one agent with a joint action."""
+    """# M-SET, centralised (Gymnasium single-agent environment)
+
+    | Import       | `gymnasium.make("mset/TestbedCentral-v1")` (after `import mset_env`)             |
+    |--------------|-----------------------------------------------------------------------------------|
+    | Actions      | `velocity`: Box(-1, 1, (2 N,)), drone `i` takes entries `2i, 2i+1`; `waypoint`: MultiDiscrete([M + 2] * N) |
+    | Observation  | Box of shape (N * D,): the per-drone observations of the parallel env, concatenated |
+    | Reward       | the team reward of the parallel env (in either `reward_mode`)                    |
+    | Episode end  | as in the parallel env: terminated when every drone has landed, truncated after `max_cycles` |
+    | Vector form  | `gymnasium.make_vec(id, num_envs=B, vectorization_mode="vector_entry_point")`: `MsetCentralVectorEnv` |
+
+    One agent controls the whole swarm; the dynamics, rewards and arguments are those of
+    `mset_env.parallel_env` (see `MsetParallelEnv`). `info` holds `cost` (the swarm's safety cost in
+    the step) and, at the end of an episode, the report's numbers; `env.unwrapped.report()` gives the
+    `MissionReport`.
+
+    ## Version History
+    """
+
+    __doc__ += "\n".join("    " + line if line else line for line in VERSION_HISTORY.splitlines()) + "\n"
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any) -> None:
-        self.par = MsetParallelEnv(render_mode=render_mode, **kwargs)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                             f"got {render_mode!r}")
+        self.core = SwarmCore(make_settings(f"{type(self).__name__}.__init__", **kwargs), 1)
         self.render_mode = render_mode
-        agents = self.par.possible_agents
-        obs = self.par.observation_space(agents[0])
-        n = len(agents)
-        self.observation_space = spaces.Box(np.tile(obs.low, n), np.tile(obs.high, n), dtype=np.float32)
-        act = self.par.action_space(agents[0])
-        if isinstance(act, spaces.Box):
-            self.action_space = spaces.Box(-1.0, 1.0, (2 * n,), dtype=np.float32)
-        else:
-            self.action_space = spaces.MultiDiscrete([act.n] * n)
-        self._last_obs = np.zeros(self.observation_space.shape, np.float32)
-
-    def _stack(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        if len(obs) == len(self.par.possible_agents):
-            self._last_obs = np.concatenate([obs[a] for a in self.par.possible_agents])
-        return self._last_obs.copy()
+        self.observation_space, self.action_space = _spaces(self.core)
+        self._renderer = EnvRenderer(render_mode, self.metadata["render_fps"])
+        self._over = True
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        seed = check_seed(seed)
         super().reset(seed=seed)
-        if seed is None and not hasattr(self, "_seeded"):
-            seed = int(self.np_random.integers(2**31 - 1))
-        self._seeded = True
-        obs, _ = self.par.reset(seed=seed, options=options)
-        return self._stack(obs), {}
+        self.core.reset([0], [seed])
+        self._over = False
+        self._renderer.reset(self.core.world.view(0), self.core.missions[0], self.core.priorities[0])
+        return self.core.observe()[0].reshape(-1), {}
 
     def step(self, action):
-        agents = self.par.possible_agents
-        if isinstance(self.action_space, spaces.Box):
-            flat = np.asarray(action, dtype=np.float64)
-            if flat.shape != self.action_space.shape:
-                raise ValueError(f"action has shape {flat.shape}, expected {self.action_space.shape}")
-            actions = {a: flat[2 * i:2 * i + 2] for i, a in enumerate(agents)}
-        else:
-            flat = np.asarray(action)
-            if flat.shape != self.action_space.shape:
-                raise ValueError(f"action has shape {flat.shape}, expected {self.action_space.shape}")
-            actions = {a: flat[i] for i, a in enumerate(agents)}
-        obs, rewards, terms, truncs, infos = self.par.step(actions)
-        reward = float(np.mean(list(rewards.values())))
-        terminated = all(terms.values())
-        truncated = all(truncs.values()) and not terminated
-        info: dict[str, Any] = {"cost": float(sum(i["cost"] for i in infos.values()))}
-        first = infos[agents[0]]
-        if "report" in first:
-            info["report"] = first["report"]
-        return self._stack(obs), reward, terminated, truncated, info
+        if self._over:
+            raise RuntimeError("call reset() before step()" if not self.core.started[0]
+                               else "the episode is over; call reset() to start another")
+        core = self.core
+        arr = _joint_actions(core, np.asarray(action)[None], 1, np.ones(1, bool))
+        _, team, costs, terminated, truncated = core.step(arr)
+        info: dict[str, Any] = {"cost": float(costs[0].sum())}
+        if terminated[0] or truncated[0]:
+            core.finish([0])
+            info.update(core.final_reports[0].numbers())
+            self._over = True
+        self._renderer.step(core.world.view(0), core.missions[0], core.priorities[0])
+        return core.observe()[0].reshape(-1), float(team[0]), bool(terminated[0]), bool(truncated[0]), info
+
+    def report(self):
+        return self.core.report(0)
 
     def render(self):
-        return self.par.render()
+        if self.render_mode is None:
+            gymnasium.logger.warn("render() called without a render_mode")
+            return None
+        return self._renderer.render(self.core.world.view(0), self.core.missions[0], self.core.priorities[0])
 
     def close(self) -> None:
-        self.par.close()
+        self._renderer.close()
+
+
+class MsetCentralVectorEnv(VectorEnv):
+    """``B`` central envs stepped as one array program (Gymnasium's ``NEXT_STEP`` autoreset).
+
+    Equals ``SyncVectorEnv`` over ``B`` :class:`MsetCentralEnv` step for step: ``reset(seed=s)``
+    seeds env ``i`` with ``s + i``; the step after an episode ends resets that env (no seed: its
+    generator continues), ignores its action and returns its first observation with reward 0 and
+    no termination. Infos follow Gymnasium's vector convention (``info["cost"]`` with mask
+    ``info["_cost"]``, the report's numbers for the envs whose episode ended).
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
+        self.core = SwarmCore(make_settings(f"{type(self).__name__}.__init__", **kwargs), num_envs,
+                              label=env_and_drone)
+        self.num_envs = self.core.b
+        self.single_observation_space, self.single_action_space = _spaces(self.core)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.render_mode = None
+        self._autoreset = np.zeros(self.num_envs, bool)
+
+    def reset(self, *, seed: int | list | None = None, options: dict | None = None):
+        b = self.num_envs
+        if seed is None or isinstance(seed, (int, np.integer)):
+            first = check_seed(seed)
+            seeds = [None] * b if first is None else [first + i for i in range(b)]
+        else:
+            seeds = [check_seed(s) for s in seed]
+            if len(seeds) != b:
+                raise ValueError(f"{len(seeds)} seeds for {b} envs")
+        mask = np.ones(b, bool)
+        if options and "reset_mask" in options:
+            mask = np.asarray(options["reset_mask"], bool)
+        worlds = np.flatnonzero(mask)
+        self.core.reset(worlds, [seeds[w] for w in worlds])
+        self._autoreset[mask] = False
+        return self.core.observe().reshape(b, -1), {}
+
+    def step(self, actions):
+        core, b = self.core, self.num_envs
+        resetting = self._autoreset
+        active = ~resetting
+        arr = _joint_actions(core, actions, b, active)
+        _, team, costs, terminated, truncated = core.step(arr, active)
+        if resetting.any():
+            core.reset(np.flatnonzero(resetting), [None] * int(resetting.sum()))
+        ended = terminated | truncated
+        infos: dict[str, Any] = {}
+        if active.any():  # as SyncVectorEnv gathers them: reset infos are empty
+            infos["cost"], infos["_cost"] = np.where(active, costs.sum(axis=1), 0.0), active.copy()
+        if ended.any():
+            core.finish(np.flatnonzero(ended))
+            for w in np.flatnonzero(ended).tolist():
+                self._add_info(infos, core.final_reports[w].numbers(), w)
+        self._autoreset = ended
+        return (core.observe().reshape(b, -1), np.where(resetting, 0.0, team), terminated, truncated, infos)
+
+    def report(self, b: int):
+        """The report of env ``b``'s current (or just finished) episode."""
+        return self.core.report(b)

@@ -191,9 +191,10 @@ def _train(args) -> int:
 
 def _run(args) -> int:
     import mset_env
-    from mset_env.baselines.planned import MsetPlanError
     from mset_env.baselines.policy import make_policy
     from mset_env.render import save_animation
+    from mset_env.rollout import run_episode
+    from mset_env.trace import TraceRecorder
 
     try:
         env = mset_env.parallel_env(args.mission, n_drones=args.drones, mission_seed=args.mission_seed,
@@ -201,32 +202,25 @@ def _run(args) -> int:
                                     render_mode="rgb_array" if args.render else None, **dict(args.env or ()))
         kwargs = {"plans": str(args.plans)} if args.plans else {}
         policy = make_policy(args.policy, **kwargs)
-        obs, _ = env.reset(seed=args.seed)
-        policy.reset(env, seed=args.seed)
-    except (ValueError, MsetPlanError, TypeError) as exc:
+        recorder = TraceRecorder(env) if args.record else None
+    except (ValueError, TypeError) as exc:
         print(f"mset run: {exc}", file=sys.stderr)
         return 2
-    frames = [env.render()] if args.render else []
-    if args.record:
-        from mset_env.trace import TraceRecorder
+    frames = []
 
-        try:
-            recorder = TraceRecorder(env)
-        except ValueError as exc:
-            print(f"mset run: {exc}", file=sys.stderr)
-            return 2
-    report = None
-    while env.agents:
-        actions = policy.act(obs)
-        obs, _, _, _, infos = env.step(actions)
-        if args.record:
-            recorder.step(actions)
-        if args.render and env.num_cycles % 5 == 0:
+    def on_step(env, actions) -> None:
+        if recorder is not None:
+            recorder.on_step(env, actions)
+        if args.render and env.unwrapped.num_cycles % 5 == 0:
             frames.append(env.render())
-        for info in infos.values():
-            report = info.get("report", report)
-    if args.record:
-        recorder.finish(report, policy=str(args.policy), seed=args.seed, mission_seed=args.mission_seed).save(args.record)
+
+    try:
+        report = run_episode(env, policy, seed=args.seed, on_step=on_step)
+    except ValueError as exc:  # the policy cannot fly this env (action mode, plan file, a model's spaces)
+        print(f"mset run: {exc}", file=sys.stderr)
+        return 2
+    if recorder is not None:
+        recorder.finish(policy=str(args.policy), seed=args.seed, mission_seed=args.mission_seed).save(args.record)
     print(report.to_json(indent=2) if args.json else report.as_table())
     schedule = getattr(policy, "schedule", None)
     if schedule is not None and not args.json:
@@ -379,8 +373,9 @@ def _report_sweep(rows, out: Path, elapsed: float) -> None:
 def _demo(args) -> int:
     import mset_env
     from mset_env import bench
-    from mset_env.baselines.policy import make_policy, run_episode
+    from mset_env.baselines.policy import make_policy
     from mset_env.render import save_animation
+    from mset_env.rollout import run_episode
 
     start = time.perf_counter()
     rows = bench.sweep(bench.PRESETS["quick"], args.out, workers=args.workers)
@@ -389,7 +384,7 @@ def _demo(args) -> int:
         env = mset_env.parallel_env("testbed", n_drones=4, mission_seed=1, render_mode="rgb_array")
         frames = []
         run_episode(env, make_policy("epos-pf"), seed=1,
-                    on_step=lambda e: frames.append(e.render()) if e.num_cycles % 5 == 0 else None)
+                    on_step=lambda e, _: frames.append(e.render()) if e.unwrapped.num_cycles % 5 == 0 else None)
         print(f"EPOS-PF animation in {save_animation(frames, args.out / 'epos-pf.gif', fps=20)}")
         env.close()
     return 0

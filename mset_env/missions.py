@@ -20,6 +20,8 @@ from typing import Sequence
 
 import numpy as np
 
+from .geometry import first_overlap
+
 __all__ = [
     "MissionError",
     "Mission",
@@ -107,7 +109,7 @@ class Mission:
         xmin, ymin, xmax, ymax = (float(v) for v in self.arena)
         if not (xmin < xmax and ymin < ymax):
             raise MissionError(f"{where}: arena {self.arena} is empty")
-        overlap = _first_overlap(centres, sizes)
+        overlap = first_overlap(centres, sizes)
         if overlap is not None:
             i, j = overlap
             raise MissionError(f"{where}: cells {i} and {j} overlap")
@@ -147,17 +149,6 @@ class Mission:
         """The same geometry with other requirements."""
         return replace(self, requirements=np.asarray(requirements, dtype=np.float64),
                        name=name or self.name, time_limit_s=0.0)
-
-
-def _first_overlap(centres: np.ndarray, sizes: np.ndarray) -> tuple[int, int] | None:
-    """First pair of cells whose interiors overlap (touching edges are allowed)."""
-    tol = 1e-9
-    delta = np.abs(centres[:, None, :] - centres[None, :, :])
-    reach = (sizes[:, None, :] + sizes[None, :, :]) / 2
-    hit = np.all(delta < reach - tol, axis=2)
-    np.fill_diagonal(hit, False)
-    idx = np.argwhere(np.triu(hit))
-    return (int(idx[0, 0]), int(idx[0, 1])) if len(idx) else None
 
 
 def _default_time_limit(m: Mission) -> float:
@@ -307,32 +298,43 @@ def load_mset_csv(path: str | os.PathLike, *, cell_size: Sequence[float] | float
     except UnicodeDecodeError:
         raise MissionError(f"{src}: not a text file") from None
     lines = text.splitlines()
-    if not any(line.strip() for line in lines):
+    rows = csv.reader(lines, skipinitialspace=True)  # lazily: a list of rows would triple the memory
+    first = next(((i, r) for i, r in enumerate(rows) if any(c.strip() for c in r)), None)
+    if first is None:
         raise MissionError(f"{src}: the file is empty")
-    rows = list(csv.reader(lines, skipinitialspace=True))
-    header_no = next(i for i, r in enumerate(rows) if any(c.strip() for c in r))
-    header = [c.strip().lower() for c in rows[header_no]]
+    header_no, header = first[0], [c.strip().lower() for c in first[1]]
     required = ("type", "id", "x", "y", "value")
     missing = [c for c in required if c not in header]
     if missing:
         raise MissionError(f"{src}:{header_no + 1}: missing column(s) {', '.join(missing)} "
                            f"(expected type,id,x,y,z,value)")
     col = {c: header.index(c) for c in header}
+    k_type, k_id, k_x, k_y, k_value = (col[c] for c in required)
     cells: dict[int, tuple[float, float, float]] = {}
     bases: dict[int, tuple[float, float]] = {}
     cell_lines: dict[int, int] = {}
-    for i in range(header_no + 1, len(rows)):
-        row = [c.strip() for c in rows[i]]
+    for i, row in enumerate(rows, start=header_no + 1):
         lineno = i + 1
-        if not any(row):
+        if not "".join(row).strip():
             continue
         if len(row) < len(header):
             raise MissionError(f"{src}:{lineno}: {len(row)} fields, expected {len(header)}")
-        kind = row[col["type"]].upper()
-        ident = _parse_int(row[col["id"]], src, lineno, "id")
-        x = _parse_float(row[col["x"]], src, lineno, "x")
-        y = _parse_float(row[col["y"]], src, lineno, "y")
-        value = _parse_float(row[col["value"]], src, lineno, "value")
+        kind = row[k_type].strip().upper()
+        # float() ignores surrounding spaces itself; the field parsers run (and name the problem)
+        # only when a field is not a plain finite number.
+        try:
+            number = float(row[k_id])
+            x, y, value = float(row[k_x]), float(row[k_y]), float(row[k_value])
+            plain = number == int(number) and math.isfinite(x + y + value)
+        except (ValueError, OverflowError):
+            plain = False
+        if plain:
+            ident = int(number)
+        else:
+            ident = _parse_int(row[k_id].strip(), src, lineno, "id")
+            x = _parse_float(row[k_x].strip(), src, lineno, "x")
+            y = _parse_float(row[k_y].strip(), src, lineno, "y")
+            value = _parse_float(row[k_value].strip(), src, lineno, "value")
         if kind == "SENSE":
             if value < 0:
                 raise MissionError(f"{src}:{lineno}: value {value:g} is negative")
@@ -346,7 +348,7 @@ def load_mset_csv(path: str | os.PathLike, *, cell_size: Sequence[float] | float
                 raise MissionError(f"{src}:{lineno}: duplicate base id {ident}")
             bases[ident] = (x, y)
         else:
-            raise MissionError(f"{src}:{lineno}: unknown type {row[col['type']]!r} "
+            raise MissionError(f"{src}:{lineno}: unknown type {row[k_type].strip()!r} "
                                f"(expected SENSE or BASE)")
     if not cells:
         raise MissionError(f"{src}: no cell (no SENSE row)")
@@ -363,7 +365,7 @@ def load_mset_csv(path: str | os.PathLike, *, cell_size: Sequence[float] | float
         raise MissionError(f"{src}:{cell_lines[b]}: cell {b} overlaps cell {a} "
                            f"(line {cell_lines[a]}): same centre")
     size = _cell_size(centres, cell_size, src)
-    overlap = _first_overlap(centres, np.broadcast_to(size, centres.shape))
+    overlap = first_overlap(centres, np.broadcast_to(size, centres.shape))
     if overlap is not None:
         a, b = ids[overlap[0]], ids[overlap[1]]
         raise MissionError(f"{src}:{cell_lines[b]}: cell {b} overlaps cell {a} "

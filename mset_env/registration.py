@@ -1,9 +1,12 @@
 """Environment ids, registered with PettingZoo's and Gymnasium's registries on ``import mset_env``.
 
-Ids are generated from one table of scenarios: ``mset/<Scenario>-v0`` (PettingZoo, parallel and AEC)
-and ``mset/<Scenario>Central-v0`` (Gymnasium, one agent controlling the swarm). Every id accepts the
-environment's keyword arguments as overrides, e.g.
-``pettingzoo.make("parallel", "mset/Grid5x5-v0", n_drones=8, action_mode="waypoint")``.
+Ids are generated from one table of scenarios: ``mset/<Scenario>-v1`` (PettingZoo, parallel and AEC)
+and ``mset/<Scenario>Central-v1`` (Gymnasium, one agent controlling the swarm; also
+``gymnasium.make_vec(id, num_envs=B, vectorization_mode="vector_entry_point")``). Every id accepts
+the environment's keyword arguments as overrides, e.g.
+``pettingzoo.make("parallel", "mset/Grid5x5-v1", n_drones=8, action_mode="waypoint")``.
+Entry points are strings, so registering imports no environment module. The version history is on
+the environment classes (``help(mset_env.MsetParallelEnv)``); asking for ``-v0`` names ``-v1``.
 """
 
 from __future__ import annotations
@@ -11,8 +14,9 @@ from __future__ import annotations
 import gymnasium
 import pettingzoo
 
-__all__ = ["SCENARIOS", "register_all", "pettingzoo_ids", "gymnasium_ids"]
+__all__ = ["SCENARIOS", "VERSION", "register_all", "pettingzoo_ids", "gymnasium_ids"]
 
+VERSION = 1
 _GRID_SIZES = ((3, 3), (5, 5), (10, 10))
 _FIELD_SUFFIX = {"random": "", "gaussian": "Gaussian", "traffic": "Traffic", "regular": "Regular"}
 
@@ -29,21 +33,22 @@ SCENARIOS: dict[str, dict] = _scenarios()
 
 
 def pettingzoo_ids() -> list[str]:
-    return [f"mset/{name}-v0" for name in SCENARIOS]
+    return [f"mset/{name}-v{VERSION}" for name in SCENARIOS]
 
 
 def gymnasium_ids() -> list[str]:
-    return [f"mset/{name}Central-v0" for name in SCENARIOS]
+    return [f"mset/{name}Central-v{VERSION}" for name in SCENARIOS]
 
 
 def register_all() -> None:
     """Register every scenario (idempotent: ids already present are left alone)."""
     for name, kwargs in SCENARIOS.items():
-        pz_id = f"mset/{name}-v0"
+        pz_id = f"mset/{name}-v{VERSION}"
         if pz_id not in pettingzoo.parallel_registry:
-            pettingzoo.register("parallel", pz_id, entry_point="mset_env.env:parallel_env", kwargs=kwargs)
+            pettingzoo.register("parallel", pz_id, entry_point="mset_env.parallel:parallel_env", kwargs=kwargs)
         if pz_id not in pettingzoo.aec_registry:
-            pettingzoo.register("aec", pz_id, entry_point="mset_env.env:env", kwargs=kwargs)
-        gym_id = f"mset/{name}Central-v0"
+            pettingzoo.register("aec", pz_id, entry_point="mset_env.parallel:env", kwargs=kwargs)
+        gym_id = f"mset/{name}Central-v{VERSION}"
         if gym_id not in gymnasium.registry:
-            gymnasium.register(gym_id, entry_point="mset_env.central:MsetCentralEnv", kwargs=kwargs)
+            gymnasium.register(gym_id, entry_point="mset_env.central:MsetCentralEnv",
+                               vector_entry_point="mset_env.central:MsetCentralVectorEnv", kwargs=kwargs)

@@ -15,7 +15,7 @@ import numpy as np
 
 from .missions import Mission
 
-__all__ = ["Renderer", "save_animation"]
+__all__ = ["Renderer", "EnvRenderer", "save_animation"]
 
 _BACKGROUND = np.array([245, 245, 240], np.uint8)
 _WALL = np.array([60, 60, 60], np.uint8)
@@ -133,7 +133,7 @@ class Renderer:
         for pts, vecs in arrows:
             self._arrows(img, np.asarray(pts), np.asarray(vecs))
         at_risk = np.zeros(world.n, bool)
-        ri, rj, _ = world.neighbours.within(world.config.risk_radius_m)
+        ri, rj, _ = world.pairs_within(world.config.risk_radius_m)
         at_risk[ri] = True
         at_risk[rj] = True
         radius_px = world.preset.radius_m * self.scale
@@ -180,6 +180,54 @@ class Renderer:
             pygame.display.quit()
             pygame.quit()
             self._window = None
+
+
+class EnvRenderer:
+    """An environment's rendering of one world of its core: the trails of the last 200 positions,
+    a :class:`Renderer` built on first use (again when the mission changes, e.g. resampled maps),
+    and the pygame window in ``human`` mode."""
+
+    def __init__(self, render_mode: str | None, fps: int = 10) -> None:
+        self.render_mode, self.fps = render_mode, fps
+        self.trails: list[list[tuple[float, float]]] = []
+        self._renderer: Renderer | None = None
+
+    def reset(self, world, mission: Mission, priorities=None) -> None:
+        """A new episode of ``world`` (a world view) on ``mission`` (its requirements)."""
+        if self.render_mode is not None:
+            self.trails = [[tuple(p)] for p in world.pos.tolist()]
+            if self.render_mode == "human":
+                self.render(world, mission, priorities)
+
+    def step(self, world, mission: Mission, priorities=None) -> None:
+        if self.render_mode is None:
+            return
+        for trail, p in zip(self.trails, world.pos.tolist()):
+            trail.append(tuple(p))
+            del trail[:-200]
+        if self.render_mode == "human":
+            self.render(world, mission, priorities)
+
+    def render(self, world, mission: Mission, priorities=None) -> np.ndarray | None:
+        """The frame (``rgb_array``) or None after showing it (``human``)."""
+        if self._renderer is None or self._renderer.mission is not mission:
+            self.close()
+            self._renderer = Renderer(mission, risk_radius_m=world.config.risk_radius_m)
+        frame = self._renderer.frame(world, self.trails, priorities)
+        if self.render_mode == "human":
+            self._renderer.show(frame, fps=self.fps)
+            return None
+        return frame
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_renderer"] = None  # windows and surfaces are recreated on demand
+        return state
 
 
 def save_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int = 10) -> Path:

@@ -9,10 +9,10 @@ from typing import Any
 
 import numpy as np
 
-from .world import RISK_TYPES, World
+__all__ = ["RISK_TYPES", "unit_length", "mismatch_rss", "mismatch_pct", "under_over_pct", "MissionReport"]
 
-__all__ = ["unit_length", "mismatch_rss", "mismatch_pct", "under_over_pct", "MissionReport",
-           "report_from_world"]
+# The types of risk events (SPEC 3.5), in the order reports list them.
+RISK_TYPES = ("cross", "parallel", "destination_occupied", "multi")
 
 
 def unit_length(x: np.ndarray) -> np.ndarray:
@@ -103,6 +103,31 @@ class MissionReport:
                 flat[f.name] = value
         return flat
 
+    def numbers(self) -> dict[str, float | int]:
+        """:meth:`to_dict` without its strings (the mission name, the depleted drones), with
+        booleans as 0/1 and a missing minimum separation as NaN: what ``infos`` carry at the end
+        of an episode, so client libraries can turn them into tensors."""
+        out: dict[str, float | int] = {}
+        for key, value in self.to_dict().items():
+            if isinstance(value, str):
+                continue
+            if isinstance(value, (bool, np.bool_)):
+                value = int(value)
+            out[key] = math.nan if value is None else value
+        return out
+
+    def scalars(self) -> dict[str, float | int]:
+        """:meth:`numbers` without the per-drone and per-cell entries: the swarm's figures."""
+        lists = {f.name for f in fields(self) if f.name != "battery_depleted"
+                 and isinstance(getattr(self, f.name), list)}
+        return {k: v for k, v in self.numbers().items()
+                if not (k.rsplit("_", 1)[0] in lists and k.rsplit("_", 1)[-1].isdigit())}
+
+    def drone_numbers(self, i: int) -> dict[str, float | int]:
+        """Drone ``i``'s own entries: ``drone_energy_j``, ``drone_distance_m``, ``drone_landed_at_base``."""
+        return {"drone_energy_j": self.energy_per_drone_j[i], "drone_distance_m": self.distance_per_drone_m[i],
+                "drone_landed_at_base": int(self.landed_at_base[i])}
+
     def to_json(self, **kwargs) -> str:
         return json.dumps(self.to_dict(), **kwargs)
 
@@ -141,42 +166,3 @@ class MissionReport:
         ]
         width = max(len(k) for k, _ in rows)
         return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
-
-
-def report_from_world(world: World, agent_names: list[str] | None = None) -> MissionReport:
-    """Assemble the report of a world's episode so far."""
-    mission = world.mission
-    names = agent_names or [f"drone_{i}" for i in range(world.n)]
-    sensing = world.sensing_s / mission.seconds_per_unit
-    req = mission.requirements
-    dist = float(world.distance_m.sum())
-    risk = float(world.risk_distance_m.sum())
-    under, over = under_over_pct(sensing, req)
-    min_sep = world.min_separation_m
-    return MissionReport(
-        mission=mission.name,
-        n_drones=world.n,
-        duration_s=round(world.time_s, 9),
-        energy_j=float(world.energy_j.sum()),
-        energy_per_drone_j=world.energy_j.tolist(),
-        distance_m=dist,
-        distance_per_drone_m=world.distance_m.tolist(),
-        risk_distance_m=risk,
-        risk_ratio=risk / dist if dist > 0 else 0.0,
-        risk_events=dict(world.risk_events),
-        contacts=int(world.contacts.drone_drone),
-        wall_contacts=int(world.contacts.drone_wall),
-        min_separation_m=None if math.isinf(min_sep) else float(min_sep),
-        near_misses=int(world.near_misses),
-        deadlock_s=float(world.deadlock_s.sum()),
-        sensing=sensing.tolist(),
-        requirement=req.tolist(),
-        mismatch_rss=mismatch_rss(sensing, req),
-        mismatch_pct=mismatch_pct(sensing, req),
-        under_pct=under,
-        over_pct=over,
-        completed=bool(world.landed_at_base.all()),
-        landed_at_base=world.landed_at_base.tolist(),
-        battery_depleted=[names[i] for i in np.flatnonzero(world.depleted)],
-    )
-

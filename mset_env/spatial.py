@@ -19,12 +19,15 @@ DENSE_LIMIT = 48
 _HALF_NEIGHBOURHOOD = ((1, -1), (1, 0), (1, 1), (0, 1))
 
 
-def pairs_within(pos: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pairs ``i < j`` with ``|pos[i] - pos[j]| < radius``.
+def pairs_within(pos: np.ndarray, radius: float,
+                 group: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pairs ``i < j`` with ``|pos[i] - pos[j]| < radius`` (and ``group[i] == group[j]`` when
+    groups are given, e.g. the world of each drone in a batch of worlds).
 
     Args:
         pos: ``(N, 2)`` positions in metres.
         radius: search radius in metres (> 0).
+        group: optional ``(N,)`` non-negative integers; points of different groups never pair.
 
     Returns:
         ``(i, j, d)``: index arrays (int64) and distances, sorted by ``(i, j)``.
@@ -34,22 +37,27 @@ def pairs_within(pos: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray
         empty = np.empty(0, dtype=np.int64)
         return empty, empty, np.empty(0)
     if n <= DENSE_LIMIT:
-        return _dense(pos, radius)
-    return _bucketed(pos, radius)
+        return _dense(pos, radius, group)
+    return _bucketed(pos, radius, group)
 
 
-def _dense(pos: np.ndarray, radius: float):
+def _dense(pos: np.ndarray, radius: float, group=None):
     diff = pos[:, None, :] - pos[None, :, :]
     dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
-    i, j = np.nonzero(np.triu(dist < radius, k=1))
+    close = dist < radius
+    if group is not None:
+        close &= group[:, None] == group[None, :]
+    i, j = np.nonzero(np.triu(close, k=1))
     return i, j, dist[i, j]
 
 
-def _bucketed(pos: np.ndarray, radius: float):
+def _bucketed(pos: np.ndarray, radius: float, group=None):
     cell = np.floor(pos / radius).astype(np.int64)
     cell -= cell.min(axis=0) - 1  # keep every neighbour key non-negative
     width = int(cell[:, 1].max()) + 2
     key = cell[:, 0] * width + cell[:, 1]
+    if group is not None:  # one block of keys per group: neighbouring buckets never cross groups
+        key = key + np.asarray(group, dtype=np.int64) * ((int(cell[:, 0].max()) + 2) * width)
     order = np.argsort(key, kind="stable")
     sorted_key = key[order]
     i_parts, j_parts = [], []

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .rollout import run_episode
+
 __all__ = ["TRACE_FORMAT", "Trace", "TraceError", "TraceRecorder", "record_episode", "load_trace"]
 
 TRACE_FORMAT = "mset-trace/1"
@@ -70,51 +72,42 @@ class Trace:
 
 
 class TraceRecorder:
-    """Records an episode step by step: call :meth:`step` with the actions just sent, after each
-    ``env.step``, and :meth:`finish` at the end."""
+    """Records an episode step by step: pass :meth:`on_step` to
+    :func:`~mset_env.rollout.run_episode`, then call :meth:`finish`."""
 
     def __init__(self, env) -> None:
         self.raw = env.unwrapped
         if self.raw.action_repeat != 1:
             raise ValueError("record traces with action_repeat=1 (one row per world step)")
-        if self.raw.world is None:
-            raise RuntimeError("reset the env before recording it")
         self.rows: list[list] = []
         self.actions: list[dict] = []
-        self._snapshot()
 
-    def _snapshot(self) -> None:
+    def on_step(self, env, actions: dict | None) -> None:
+        """Record the state after the reset (``actions`` None) or after a step with ``actions``."""
+        if actions is None:
+            self.rows, self.actions = [], []
+        else:
+            self.rows[-1][3] = np.asarray(self.raw.world.last_command, dtype=np.float64).copy()
+            self.actions.append({a: np.asarray(v).tolist() for a, v in actions.items()})
         w = self.raw.world
         self.rows.append([w.time_s, w.pos.copy(), w.vel.copy(), np.zeros((self.raw.n_drones, 2)), w.landed.copy(),
                           w.sensing_by_drone_s.copy(), w.battery_fraction.copy()])
 
-    def step(self, actions: dict) -> None:
-        self.rows[-1][3] = np.asarray(self.raw.world.last_command, dtype=np.float64).copy()
-        self.actions.append({a: np.asarray(v).tolist() for a, v in actions.items()})
-        self._snapshot()
-
-    def finish(self, report=None, policy: str = "", seed: int | None = None,
-               mission_seed: int | None = None) -> Trace:
+    def finish(self, policy: str = "", seed: int | None = None, mission_seed: int | None = None) -> Trace:
+        """The recorded trace, with the env's report."""
         raw = self.raw
         t, p, v, c, l, s, b = (np.array(x) for x in zip(*self.rows))
-        if report is None:
-            report = raw.report()
         return Trace(mission=raw.mission.name, arena=tuple(float(a) for a in raw.mission.arena),
                      dt_s=raw.config.dt_s, altitude_m=raw.preset.altitude_m, max_speed_mps=raw.preset.max_speed_mps,
                      agents=list(raw.possible_agents), times=t, positions=p, velocities=v, commands=c,
                      landed=l.astype(bool), sensing_s=s, battery=b, policy=policy, seed=seed,
-                     mission_seed=mission_seed, report=report.to_dict(), actions=self.actions)
+                     mission_seed=mission_seed, report=raw.report().to_dict(), actions=self.actions)
 
 
 def record_episode(env, policy, seed: int | None = None, mission_seed: int | None = None) -> Trace:
     """Fly one episode of ``env`` with ``policy`` and record it (see the module docstring)."""
-    obs, _ = env.reset(seed=seed)
-    policy.reset(env, seed=seed)
     recorder = TraceRecorder(env)
-    while env.agents:
-        actions = policy.act(obs)
-        obs, _, _, _, _ = env.step(actions)
-        recorder.step(actions)
+    run_episode(env, policy, seed=seed, on_step=recorder.on_step)
     return recorder.finish(policy=str(getattr(policy, "name", policy)), seed=seed, mission_seed=mission_seed)
 
 

@@ -17,6 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from .baselines.policy import Policy, check_trained_model, training_settings
+
 __all__ = ["RLlibConfig", "train", "RLlibPolicy", "load_rllib_policy", "ENV_NAME"]
 
 ENV_NAME = "mset_parallel"
@@ -105,7 +107,7 @@ def train(config: RLlibConfig, out_dir: str | os.PathLike) -> Path:
             ray.shutdown()
 
 
-class RLlibPolicy:
+class RLlibPolicy(Policy):
     """An RLlib checkpoint's shared module as a policy (greedy actions)."""
 
     name = "rllib"
@@ -118,13 +120,9 @@ class RLlibPolicy:
         if not module_dir.is_dir():
             raise ValueError(f"{self.path}: no 'shared' module in this checkpoint")
         self.module = RLModule.from_checkpoint(module_dir)
-        from .baselines.policy import training_settings
-
         self.trained_with = training_settings(self.path.parent / "config.json")
 
     def reset(self, env, seed: int | None = None) -> None:
-        from .baselines.policy import check_trained_model
-
         self.env = env.unwrapped
         check_trained_model(self.env, self.module.observation_space, self.module.action_space, self.trained_with,
                             self.path)
@@ -142,17 +140,9 @@ class RLlibPolicy:
         dim = space.shape[0]
         return {a: np.clip(logits[i, :dim], space.low, space.high).astype(np.float32) for i, a in enumerate(agents)}
 
-    def close(self) -> None:
-        pass
-
 
 def load_rllib_policy(path: str, **kwargs):
     """A :class:`RLlibPolicy` when ``path`` is an RLlib checkpoint folder, else None."""
     if not (os.path.isdir(path) and os.path.exists(os.path.join(path, "rllib_checkpoint.json"))):
         return None
-    from .baselines.policy import Policy
-
-    class _Adapter(RLlibPolicy, Policy):
-        pass
-
-    return _Adapter(path, **kwargs)
+    return RLlibPolicy(path, **kwargs)

@@ -1,12 +1,14 @@
-"""Training with stable-baselines3: PPO with parameter sharing through SuperSuit.
+"""Training with stable-baselines3: PPO with parameter sharing on the native vector env.
 
-Every drone is one SB3 environment of a SuperSuit vector (``pettingzoo_env_to_vec_env_v1`` per env,
-the copies concatenated by SuperSuit's ``ConcatVecEnv`` as ``concat_vec_envs_v1`` does; envs with
-different numbers of drones can share the vector): one shared policy acts for all drones from each
-drone's own observation.
-SuperSuit's SB3 wrapper has no ``seed`` method, so :class:`SeededVecEnv` adds one; with it
-``PPO(seed=...)`` seeds the environments (copy ``k`` gets ``seed + k``) and training is
-reproducible. Needs the ``rl`` extra (``pip install "mset-env[rl]"``).
+Every drone is one SB3 environment, a *slot*, of :class:`DroneSlotVecEnv`: one
+:class:`~mset_env.core.SwarmCore` of ``worlds_per_size`` worlds for each drone count, their slots
+concatenated, so one shared policy acts for all drones of all swarm sizes from each drone's own
+observation. ``seed`` seeds the worlds, so ``PPO(seed=...)`` reproduces a run.
+
+:func:`make_supersuit_vec_env` builds the same kind of slots through SuperSuit
+(``pettingzoo_env_to_vec_env_v1`` per PettingZoo env, concatenated by ``ConcatVecEnv``, seeded by
+:class:`SeededVecEnv`); ``scripts/bench_train.py`` times the two. Needs the ``rl`` extra
+(``pip install "mset-env[rl]"``).
 """
 
 from __future__ import annotations
@@ -16,11 +18,22 @@ import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
+from gymnasium import spaces
 
-__all__ = ["SB3Config", "RECIPE", "SeededVecEnv", "make_vec_env", "train", "SB3Policy", "load_sb3_policy"]
+from .baselines.policy import Policy, check_trained_model, training_settings
+from .core import EnvSettings, SwarmCore, check_seed, make_settings
+from .task import observation_bounds
+
+try:
+    from stable_baselines3.common.vec_env import VecEnv, VecMonitor
+except ImportError as exc:
+    raise ImportError("training needs the rl extra: pip install 'mset-env[rl]'") from exc
+
+__all__ = ["SB3Config", "RECIPE", "DroneSlotVecEnv", "make_vec_env", "make_supersuit_vec_env", "SeededVecEnv",
+           "make_ppo", "train", "SB3Policy", "load_sb3_policy"]
 
 
 @dataclass
@@ -29,10 +42,11 @@ class SB3Config:
 
     The recipe: waypoint actions (fly to a cell and hover, or go home and land) held for
     ``action_repeat = 10`` world steps (one decision per second), 60 decisions per episode, one
-    policy trained on swarms of 2, 3 and 4 drones at once (9 drone slots), the default team reward
-    (mismatch improvement minus energy, risk and contacts); PPO with short rollouts (128 decisions
-    x 9 slots per update, minibatches of 288), 10 epochs, learning rate 1e-3, ``gamma = 0.98`` (a
-    horizon of about 50 decisions), a little entropy bonus, 600,000 timesteps (drone decisions).
+    policy trained on swarms of 2, 3 and 4 drones at once (``worlds_per_size = 16`` worlds of each,
+    144 drone slots), the default team reward (mismatch improvement minus energy, risk and
+    contacts); PPO with rollouts of 128 decisions per slot (18,432 per update), minibatches of 288,
+    10 epochs, learning rate 1e-3, ``gamma = 0.98`` (a horizon of about 50 decisions), a little
+    entropy bonus, 600,000 timesteps (drone decisions).
     """
 
     mission: str = "testbed"
@@ -43,7 +57,8 @@ class SB3Config:
     mission_seed: int | None = None
     env_kwargs: dict = field(default_factory=dict)
     timesteps: int = 600_000
-    n_envs: int = 1
+    worlds_per_size: int = 16  # worlds of each drone count; the fastest training in scripts/bench_train.py
+    n_envs: int = 1  # PettingZoo env copies per drone count, for make_supersuit_vec_env only
     seed: int = 0
     learning_rate: float = 1e-3
     n_steps: int = 128
@@ -59,14 +74,6 @@ class SB3Config:
 RECIPE = SB3Config()
 
 
-def _require_sb3():
-    try:
-        import stable_baselines3  # noqa: F401
-        import supersuit  # noqa: F401
-    except ImportError as exc:
-        raise ImportError("training needs the rl extra: pip install 'mset-env[rl]'") from exc
-
-
 def _drone_counts(config: SB3Config) -> tuple[int, ...]:
     counts = (config.n_drones,) if isinstance(config.n_drones, int) else tuple(config.n_drones)
     if not counts or any(not isinstance(n, int) or n < 1 for n in counts):
@@ -74,14 +81,187 @@ def _drone_counts(config: SB3Config) -> tuple[int, ...]:
     return counts
 
 
-def make_vec_env(config: SB3Config):
-    """The shared-policy vector environment of a config: ``n_envs`` copies of the mission env for
-    each drone count in ``n_drones`` (one slot per drone), concatenated."""
-    _require_sb3()
-    import supersuit as ss
-    from stable_baselines3.common.vec_env import VecMonitor
-    from supersuit.vector import ConcatVecEnv
-    from supersuit.vector.sb3_vector_wrapper import SB3VecEnvWrapper
+def _indices(indices, num_envs: int) -> list[int]:
+    if indices is None:
+        return list(range(num_envs))
+    if isinstance(indices, (int, np.integer)):
+        return [int(indices)]
+    return [int(k) for k in indices]
+
+
+class DroneSlotVecEnv(VecEnv):
+    """Every drone of ``worlds_per_size`` worlds of each swarm size as one SB3 environment (a slot).
+
+    Core ``i`` (``cores[i]``, a :class:`~mset_env.core.SwarmCore`) holds the worlds of
+    ``settings[i]``. Slots are numbered core by core, world by world, drone by drone: slot
+    ``lo_i + w * N_i + d`` is drone ``d`` of world ``w`` of core ``i``, and
+    ``num_envs = worlds_per_size * sum(N_i)``.
+
+    | Observations | float32 ``(num_envs, D)``, each drone's observation of the parallel env; D does not depend on N |
+    |--------------|------------------------------------------------------------------------------------------|
+    | Actions      | velocity: float ``(num_envs, 2)`` in [-1, 1]; waypoint: integer ``(num_envs,)`` in 0..M+1 |
+    | Rewards      | float32 ``(num_envs,)``: each drone's reward (the team reward, or its own)               |
+    | Dones        | bool ``(num_envs,)``: the slot's world ended its episode in this step                    |
+
+    A world's episode ends when every drone has landed (terminated) or after ``max_cycles``
+    decisions (truncated). Then, in the same step (SB3's convention), each of its slots is done, its
+    info holds ``"terminal_observation"`` (the slot's last observation) and ``"TimeLimit.truncated"``
+    (truncated and not terminated), and the world starts its next episode without a seed (its
+    generator continues): the returned observation is that episode's first. Every slot's info holds
+    ``"cost"``, its safety cost of the step.
+
+    ``seed(s)`` gives world ``j`` (counted over all cores in order) the seed ``s + j`` at the next
+    reset. A slot's environment is its core: ``get_attr``, ``set_attr`` and ``env_method`` reach the
+    cores of the slots asked (a method runs once per core); ``render_mode`` is None.
+
+    Args:
+        settings: one :class:`~mset_env.core.EnvSettings` per swarm size (see
+            :func:`~mset_env.core.make_settings`), with one action mode and one observation size.
+        worlds_per_size: worlds of each.
+    """
+
+    def __init__(self, settings: Sequence[EnvSettings], worlds_per_size: int) -> None:
+        if not settings:
+            raise ValueError("DroneSlotVecEnv needs the settings of at least one swarm size")
+        if not (isinstance(worlds_per_size, (int, np.integer)) and worlds_per_size >= 1):
+            raise ValueError(f"worlds_per_size must be an integer >= 1, got {worlds_per_size!r}")
+        first = settings[0]
+        bounds = observation_bounds(first.mission.n_cells, first.n_neighbors)
+        for s in settings[1:]:
+            if s.action_mode != first.action_mode or s.mission.n_cells != first.mission.n_cells:
+                raise ValueError("the swarm sizes of one DroneSlotVecEnv must share the action space: got "
+                                 f"{first.action_mode!r} with {first.mission.n_cells} cells and "
+                                 f"{s.action_mode!r} with {s.mission.n_cells} cells")
+            if s.n_neighbors != first.n_neighbors:
+                raise ValueError("the swarm sizes of one DroneSlotVecEnv must share the observation size: got "
+                                 f"n_neighbors {first.n_neighbors} and {s.n_neighbors}")
+        self.cores: list[SwarmCore] = []
+        self.slots: list[slice] = []
+        lo = 0
+        for s in settings:
+            core = SwarmCore(s, int(worlds_per_size), label=lambda w, d, lo=lo, n=s.n_drones: f"slot {lo + w * n + d}")
+            self.cores.append(core)
+            self.slots.append(slice(lo, lo + core.b * core.n))
+            lo += core.b * core.n
+        self._core_of_slot = np.repeat(np.arange(len(self.cores)), [c.b * c.n for c in self.cores])
+        self._world_of_slot = np.concatenate([
+            np.repeat(np.arange(c.b), c.n) + sum(d.b for d in self.cores[:i]) for i, c in enumerate(self.cores)])
+        self._all_worlds = [np.ones(c.b, bool) for c in self.cores]
+        self._next_seeds: list[int | None] = [None] * sum(c.b for c in self.cores)
+        self._actions: np.ndarray | None = None
+        self.action_mode = first.action_mode
+        self._obs_dim = len(bounds[0])
+        if first.action_mode == "velocity":
+            action_space: spaces.Space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        else:
+            action_space = spaces.Discrete(self.cores[0].n_actions)
+        super().__init__(lo, spaces.Box(*bounds, dtype=np.float32), action_space)
+
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        """Seed world ``j`` with ``seed + j`` at the next reset; returns each slot's world seed."""
+        seed = check_seed(seed)
+        self._next_seeds = [None if seed is None else seed + j for j in range(len(self._next_seeds))]
+        return [self._next_seeds[j] for j in self._world_of_slot.tolist()]
+
+    def reset(self) -> np.ndarray:
+        """Start a new episode in every world; ``(num_envs, D)`` observations."""
+        j = 0
+        for core in self.cores:
+            core.reset(np.arange(core.b), self._next_seeds[j:j + core.b])
+            j += core.b
+        self._next_seeds = [None] * len(self._next_seeds)
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return np.concatenate([core.observe().reshape(-1, self._obs_dim) for core in self.cores])
+
+    def step_async(self, actions: np.ndarray) -> None:
+        actions = np.asarray(actions)
+        shape = (self.num_envs, 2) if self.action_mode == "velocity" else (self.num_envs,)
+        if actions.shape != shape:
+            raise ValueError(f"actions have shape {actions.shape}, expected {shape} (one per drone slot)")
+        self._actions = actions
+
+    def step_wait(self):
+        """One decision of every world: ``(observations, rewards, dones, infos)``."""
+        if self._actions is None:
+            raise RuntimeError("call step_async(actions) before step_wait()")
+        dim = self._obs_dim
+        obs = np.empty((self.num_envs, dim), np.float32)
+        rewards = np.empty(self.num_envs, np.float32)
+        dones = np.zeros(self.num_envs, bool)
+        costs = np.empty(self.num_envs)
+        ended_slots = []
+        for core, slots, every in zip(self.cores, self.slots, self._all_worlds):
+            actions = self._actions[slots].reshape(core.b, core.n, *self.action_space.shape)
+            r, _, c, terminated, truncated = core.step(core.check_actions(actions, every))
+            rewards[slots] = r.ravel()
+            costs[slots] = c.ravel()
+            o = core.observe()
+            ended = terminated | truncated
+            if ended.any():
+                worlds = np.flatnonzero(ended)
+                first_slot = slots.start + worlds * core.n
+                ended_slots.append(((first_slot[:, None] + np.arange(core.n)).ravel(), o[worlds].reshape(-1, dim),
+                                    np.repeat(truncated[worlds] & ~terminated[worlds], core.n)))
+                core.reset(worlds, [None] * len(worlds))
+                o[worlds] = core.observe(worlds)
+            obs[slots] = o.reshape(-1, dim)
+        self._actions = None
+        infos: list[dict[str, Any]] = [{"cost": c} for c in costs.tolist()]
+        for ks, last, time_limit in ended_slots:
+            dones[ks] = True
+            for k, o_k, t in zip(ks.tolist(), last, time_limit.tolist()):
+                infos[k]["terminal_observation"] = o_k
+                infos[k]["TimeLimit.truncated"] = t
+        return obs, rewards, dones, infos
+
+    def close(self) -> None:
+        pass
+
+    def _cores_of(self, indices) -> list[int]:
+        """The cores of the slots ``indices``, each once, in order."""
+        return sorted({int(self._core_of_slot[k]) for k in _indices(indices, self.num_envs)})
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        slots = _indices(indices, self.num_envs)
+        if attr_name == "render_mode":
+            return [None] * len(slots)
+        return [getattr(self.cores[self._core_of_slot[k]], attr_name) for k in slots]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        for i in self._cores_of(indices):
+            setattr(self.cores[i], attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        results = {i: getattr(self.cores[i], method_name)(*method_args, **method_kwargs)
+                   for i in self._cores_of(indices)}
+        return [results[int(self._core_of_slot[k])] for k in _indices(indices, self.num_envs)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False] * len(_indices(indices, self.num_envs))
+
+
+def _settings(config: SB3Config) -> list[EnvSettings]:
+    return [make_settings("SB3Config.env_kwargs", config.mission, n, config.action_mode, config.max_cycles,
+                          mission_seed=config.mission_seed, action_repeat=config.action_repeat, **config.env_kwargs)
+            for n in _drone_counts(config)]
+
+
+def make_vec_env(config: SB3Config) -> VecMonitor:
+    """The shared-policy vector environment of a config: ``worlds_per_size`` worlds of each drone
+    count in ``n_drones``, one slot per drone (:class:`DroneSlotVecEnv`), with episode returns and
+    lengths in the log (``VecMonitor``)."""
+    return VecMonitor(DroneSlotVecEnv(_settings(config), config.worlds_per_size))
+
+
+def make_supersuit_vec_env(config: SB3Config) -> VecMonitor:
+    """The same slots through SuperSuit: ``n_envs`` copies of the PettingZoo env for each drone
+    count, each made a vector by ``pettingzoo_env_to_vec_env_v1``, concatenated and seeded."""
+    try:
+        import supersuit as ss
+        from supersuit.vector import ConcatVecEnv
+        from supersuit.vector.sb3_vector_wrapper import SB3VecEnvWrapper
+    except ImportError as exc:
+        raise ImportError("the SuperSuit vector env needs supersuit: pip install 'mset-env[rl]'") from exc
 
     import mset_env
 
@@ -96,7 +276,7 @@ def make_vec_env(config: SB3Config):
 
     counts = _drone_counts(config)
     vec = ConcatVecEnv([constructor(n) for _ in range(config.n_envs) for n in counts])
-    return VecMonitor(SeededVecEnv(SB3VecEnvWrapper(vec)))  # episode returns and lengths in the log
+    return VecMonitor(SeededVecEnv(SB3VecEnvWrapper(vec)))
 
 
 def _seeded_wrapper_class():
@@ -129,13 +309,12 @@ def _seeded_wrapper_class():
 
 
 def SeededVecEnv(venv):  # noqa: N802 - behaves like a class for its users
-    """Wrap a SuperSuit SB3 vector env so that ``seed`` works."""
+    """Wrap a SuperSuit SB3 vector env so that ``seed`` works (SuperSuit is imported only here)."""
     return _seeded_wrapper_class()(venv)
 
 
 def train(config: SB3Config, out_dir: str | os.PathLike, progress: bool = False) -> Path:
     """Train PPO; write ``model.zip``, ``config.json``, the training log and checkpoints."""
-    _require_sb3()
     import torch
 
     out = Path(out_dir)
@@ -148,15 +327,21 @@ def train(config: SB3Config, out_dir: str | os.PathLike, progress: bool = False)
         torch.set_num_threads(threads)
 
 
-def _train(config: SB3Config, out: Path) -> Path:
+def make_ppo(config: SB3Config, env: VecEnv):
+    """The config's PPO (shared MLP policy, on the CPU, seeded) on a vector env."""
     from stable_baselines3 import PPO
+
+    return PPO("MlpPolicy", env, learning_rate=config.learning_rate, n_steps=config.n_steps,
+               batch_size=config.batch_size, n_epochs=config.n_epochs, gamma=config.gamma,
+               ent_coef=config.ent_coef, seed=config.seed, verbose=0, device="cpu")
+
+
+def _train(config: SB3Config, out: Path) -> Path:
     from stable_baselines3.common.callbacks import CheckpointCallback
     from stable_baselines3.common.logger import configure
 
     env = make_vec_env(config)
-    model = PPO("MlpPolicy", env, learning_rate=config.learning_rate, n_steps=config.n_steps,
-                batch_size=config.batch_size, n_epochs=config.n_epochs, gamma=config.gamma,
-                ent_coef=config.ent_coef, seed=config.seed, verbose=0, device="cpu")
+    model = make_ppo(config, env)
     formats = ["csv"] if config.log == "csv" else ["csv", "tensorboard"]
     model.set_logger(configure(str(out / "logs"), formats))
     callbacks = []
@@ -173,25 +358,20 @@ def _train(config: SB3Config, out: Path) -> Path:
     return out / "model.zip"
 
 
-class SB3Policy:
+class SB3Policy(Policy):
     """A saved SB3 model as a policy: the shared network acts for each drone from its observation."""
 
     name = "sb3"
 
     def __init__(self, path: str | os.PathLike, deterministic: bool = True) -> None:
-        _require_sb3()
         from stable_baselines3 import PPO
 
         self.path = Path(path)
         self.model = PPO.load(self.path, device="cpu")
         self.deterministic = deterministic
-        from .baselines.policy import training_settings
-
         self.trained_with = training_settings(self.path.with_name("config.json"))
 
     def reset(self, env, seed: int | None = None) -> None:
-        from .baselines.policy import check_trained_model
-
         self.env = env.unwrapped
         check_trained_model(self.env, self.model.observation_space, self.model.action_space, self.trained_with,
                             self.path)
@@ -201,9 +381,6 @@ class SB3Policy:
         actions, _ = self.model.predict(np.stack([observations[a] for a in agents]), deterministic=self.deterministic)
         return {a: (int(actions[i]) if np.ndim(actions[i]) == 0 else np.asarray(actions[i], np.float32))
                 for i, a in enumerate(agents)}
-
-    def close(self) -> None:
-        pass
 
 
 def load_sb3_policy(path: str, **kwargs):
@@ -215,9 +392,4 @@ def load_sb3_policy(path: str, **kwargs):
     with zipfile.ZipFile(path) as archive:
         if "policy.pth" not in archive.namelist():
             return None
-    from .baselines.policy import Policy
-
-    class _Adapter(SB3Policy, Policy):
-        pass
-
-    return _Adapter(path, **kwargs)
+    return SB3Policy(path, **kwargs)

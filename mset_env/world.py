@@ -1,59 +1,57 @@
-"""The simulated M-SET world: pymunk drones, walls and obstacles, energy, sensing and collision risk.
+"""The simulated M-SET world, batched: B independent worlds of N pymunk drones each.
 
-Pure simulation on NumPy arrays; it knows nothing of reinforcement learning. One call to
-:meth:`World.step` advances one control period with a commanded velocity per drone.
+Physics only: drones, walls and obstacles, energy and battery, sensing, landing. It knows nothing of
+rewards, observations or reinforcement learning, and imports neither PettingZoo nor Gymnasium. One
+call to :meth:`World.step` advances every active world by one control period, from a commanded
+velocity per drone; every per-drone quantity is an array shaped ``(B, N, ...)`` and is computed for
+all ``B x N`` drones in one NumPy call. World ``b`` evolves exactly as a world of its own would
+(``B = 1``), bit for bit: nothing a world computes depends on the others or on ``B``.
 
-Physics. Each drone is a pymunk dynamic disc. A kinematic "control body" per drone moves at the
-commanded velocity and drags the disc through a pivot joint with no positional correction
+Physics. Each world is its own pymunk space, stepped in turn (pymunk's real contacts; a GPU backend
+would replace this loop). Each drone is a dynamic disc. A kinematic "control body" per drone moves at
+the commanded velocity and drags the disc through a pivot joint with no positional correction
 (``max_bias = 0``) and a force limit of ``mass * accel_limit``: the disc tracks the commanded velocity
-with a bounded acceleration, and contacts push it like any physical body (Chipmunk's top-down
-control idiom). Walls and obstacles are static shapes. Contacts are counted in collision handlers.
+with a bounded acceleration, and contacts push it like any physical body (Chipmunk's top-down control
+idiom). Walls and obstacles are static shapes. Contacts are counted in collision handlers. Commands
+are written and states read with ``pymunk.batch``, one call per world.
 
 Energy. Each control step a flying drone spends ``P(|v_air|) * dt`` joules, ``P`` from the preset's
 power model and ``v_air`` the mean ground velocity over the step minus the wind. A drone whose usable
 battery (capacity minus a reserve) runs out lands where it is.
 
-Sensing. A flying drone senses cell ``c`` while its centre lies in ``c`` and its speed is at or below
-``hover_speed_mps``; sensing accrues as seconds times ``quality``.
+Sensing. A flying drone senses cell ``c`` while its centre lies inside ``c`` and its speed is at or
+below ``hover_speed_mps``; sensing accrues as seconds times ``quality``. :attr:`World.cell_of` says
+which cell each drone sensed in the last step (-1 for none).
 
-Risk (SPEC 3.5). Each step the distance a drone travels adds to its total distance and, when another
-flying drone is within ``risk_radius_m`` (centre to centre) or a wall or obstacle within
-``wall_risk_m``, to its risk distance. A pair entering the risk radius is one event, classified when
-it starts: ``multi`` if a third drone is within the radius of both, else ``destination_occupied`` if
-exactly one of the two is hovering, else ``parallel`` if they fly head-on along roughly one line, else
-``cross``.
+Randomness. Each world has its own seeded streams: the actuation noise (drawn in blocks of
+``_NOISE_BLOCK`` steps) and the wind gusts.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import pymunk
 import pymunk.batch as pmb
 
 from .energy import CRAZYFLIE_2_1, DronePreset, power_table
+from .geometry import distance_to_edges, polygon_edges, start_positions
 from .missions import Mission
 from .spatial import DENSE_LIMIT, CellIndex, pairs_within
 
-__all__ = ["WorldConfig", "World", "RISK_TYPES"]
-
-RISK_TYPES = ("cross", "parallel", "destination_occupied", "multi")
+__all__ = ["WorldConfig", "World", "WorldView", "Neighbours"]
 
 _DRONE = 1
 _WALL = 2
-_LANDED_FILTER_MASK = 0
-# Headings within this angle of opposite (and of the line joining the drones) count as head-on.
-_HEAD_ON_COS = math.cos(math.radians(30))
-# Above this many drones, commands are written through pymunk's batch API instead of a loop.
-_BATCH_MIN = 24
 _POS_VEL = pmb.BodyFields.POSITION | pmb.BodyFields.VELOCITY
+_NOISE_BLOCK = 64  # actuation-noise steps drawn at once per world
 
 
 @dataclass(frozen=True)
 class WorldConfig:
-    """Simulation settings (SI units). Every field can be passed to the environment as a keyword."""
+    """Simulation settings (SI units). Every field can be passed to the environments as a keyword."""
 
     dt_s: float = 0.1
     substeps: int = 4
@@ -69,132 +67,219 @@ class WorldConfig:
     gust_std_mps: float = 0.0
     gust_tau_s: float = 2.0
     deadlock_window_s: float = 5.0
+    deadlock_distance_m: float = 0.05
     actuation_noise_mps: float = 0.002
-    goal_tolerance_m: float = 0.05
     collision_slop_m: float = 1e-3
     wall_thickness_m: float = 0.01
 
     def __post_init__(self) -> None:
         positive = ("dt_s", "risk_radius_m", "neighbor_radius_m", "landing_radius_m", "gust_tau_s",
-                    "deadlock_window_s", "goal_tolerance_m", "collision_slop_m", "wall_thickness_m")
-        for name in positive:
+                    "deadlock_window_s", "deadlock_distance_m", "collision_slop_m", "wall_thickness_m")
+        non_negative = ("wall_risk_m", "near_miss_m", "hover_speed_mps", "gust_std_mps", "quality",
+                        "actuation_noise_mps")
+        for name in positive + non_negative:
             value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
-        if not (isinstance(self.substeps, int) and self.substeps >= 1):
+            ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) \
+                and math.isfinite(value)
+            if not ok or (value <= 0 if name in positive else value < 0):
+                need = "a positive number" if name in positive else "a finite number >= 0"
+                raise ValueError(f"{name} must be {need}, got {value!r}")
+        if not (isinstance(self.substeps, (int, np.integer)) and not isinstance(self.substeps, bool)
+                and self.substeps >= 1):
             raise ValueError(f"substeps must be an integer >= 1, got {self.substeps!r}")
-        if not 0.0 <= self.battery_reserve < 1.0:
+        if not (isinstance(self.battery_reserve, (int, float, np.floating))
+                and 0.0 <= self.battery_reserve < 1.0):
             raise ValueError(f"battery_reserve must be in [0, 1), got {self.battery_reserve!r}")
-        for name in ("wall_risk_m", "near_miss_m", "hover_speed_mps", "gust_std_mps", "quality",
-                     "actuation_noise_mps"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)!r}")
+        try:
+            wind = tuple(float(v) for v in self.wind_mps)
+        except (TypeError, ValueError):
+            wind = ()
+        if len(wind) != 2 or not all(math.isfinite(v) for v in wind):
+            raise ValueError(f"wind_mps must be two finite numbers (m/s), got {self.wind_mps!r}")
+        object.__setattr__(self, "wind_mps", wind)
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+
+class _Contacts:
+    """Contact counters of all worlds, filled by the pymunk collision handlers."""
+
+    def __init__(self, b: int, n: int) -> None:
+        self.drone_drone = np.zeros(b, np.int64)  # contacts started, per world
+        self.drone_wall = np.zeros(b, np.int64)
+        self.pair_by_drone = np.zeros((b, n), np.int64)  # drone-drone contacts each drone was in
+        self.wall_by_drone = np.zeros((b, n), np.int64)
+        self.any_new = False
+
+    def clear_world(self, b: int) -> None:
+        for arr in (self.drone_drone, self.drone_wall, self.pair_by_drone, self.wall_by_drone):
+            arr[b] = 0
 
 
 class _ContactLog:
-    """pymunk collision callbacks; a plain object so the space stays picklable."""
+    """The collision callbacks of one world's space; a plain object so the space stays picklable."""
 
-    def __init__(self, n: int) -> None:
-        self.drone_drone = 0
-        self.drone_wall = 0
-        self.by_drone = np.zeros(n, dtype=np.int64)
-        self.step_new = 0
+    def __init__(self, counts: _Contacts, world: int) -> None:
+        self.counts = counts
+        self.world = world
 
     def drones(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
         a, b = arbiter.shapes
-        self.drone_drone += 1
-        self.step_new += 1
-        self.by_drone[a.filter.group - 1] += 1
-        self.by_drone[b.filter.group - 1] += 1
+        c, w = self.counts, self.world
+        c.drone_drone[w] += 1
+        c.pair_by_drone[w, a.filter.group - 1] += 1
+        c.pair_by_drone[w, b.filter.group - 1] += 1
+        c.any_new = True
 
     def wall(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
+        c, w = self.counts, self.world
         for s in arbiter.shapes:
             if s.collision_type == _DRONE:
-                self.by_drone[s.filter.group - 1] += 1
-        self.drone_wall += 1
-        self.step_new += 1
+                c.wall_by_drone[w, s.filter.group - 1] += 1
+        c.drone_wall[w] += 1
+        c.any_new = True
 
 
 class Neighbours:
-    """Flying drones near each other after the last step.
+    """Flying drones near each other after the last step, in every world.
 
-    ``closest`` is the smallest pairwise distance (inf when no pair is within the search radius);
-    ``dense`` is the full ``(N, N)`` distance matrix for small swarms (inf on the diagonal and for
-    landed drones), None for large ones; :meth:`within` lists the pairs closer than a radius.
+    Small swarms (``N <= DENSE_LIMIT``) keep ``dense``, the ``(B, N, N)`` distance matrix (inf on
+    the diagonal and for landed drones); large ones keep the pairs ``(world, i, j, d)`` with
+    ``i < j`` closer than the search radius (``dense`` is None).
     """
 
-    __slots__ = ("closest", "dense", "_pairs", "_triu")
+    __slots__ = ("dense", "world", "i", "j", "d")
 
-    def __init__(self, closest: float, dense: np.ndarray | None = None,
-                 pairs: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                 triu: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        self.closest = closest
-        self.dense = dense
-        self._pairs = pairs
-        self._triu = triu
+    def __init__(self, dense=None, world=None, i=None, j=None, d=None) -> None:
+        self.dense, self.world, self.i, self.j, self.d = dense, world, i, j, d
 
-    def within(self, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Pairs ``(i, j, d)`` with ``i < j`` and ``d < radius`` (up to the search radius)."""
+    def within(self, radius: float, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pairs ``(i, j, d)`` of world ``b`` with ``i < j`` and ``d < radius``."""
         if self.dense is not None:
-            iu, ju = self._triu
-            d = self.dense[iu, ju]
-        else:
-            iu, ju, d = self._pairs
-        keep = d < radius
-        return iu[keep], ju[keep], d[keep]
+            d = self.dense[b]
+            i, j = np.nonzero(np.triu(d < radius, k=1))
+            return i, j, d[i, j]
+        keep = (self.world == b) & (self.d < radius)
+        return self.i[keep], self.j[keep], self.d[keep]
 
 
 class World:
-    """A drone swarm on a mission.
+    """``B`` independent worlds of the same mission geometry, ``N`` drones each.
 
     Args:
-        mission: the arena, cells, bases and obstacles.
-        n_drones: number of drones; drone ``i`` starts hovering over base ``i mod B`` (drones that
-            share a base are spread on a hexagonal pattern around it).
+        mission: the arena, cells, bases and obstacles (requirements are not the world's business).
+        n_drones: drones per world; drone ``i`` starts hovering over base ``i mod`` (number of
+            bases), spread on a hexagonal pattern when bases are shared.
+        num_worlds: ``B``.
         preset: the drone type.
         config: simulation settings.
-        seed: seeds the wind gusts and the actuation noise (the world's only randomness).
+
+    Every world is built by :meth:`reset` (until then it holds no pymunk space). Arrays of state
+    (``pos``, ``vel``, ``landed``, ``energy_j``, ...) are shaped ``(B, N, ...)``; ``time_s`` ``(B,)``.
     """
 
-    def __init__(self, mission: Mission, n_drones: int, preset: DronePreset = CRAZYFLIE_2_1,
-                 config: WorldConfig | None = None, seed: int | None = None) -> None:
-        if not (isinstance(n_drones, (int, np.integer)) and n_drones >= 1):
-            raise ValueError(f"n_drones must be an integer >= 1, got {n_drones!r}")
+    def __init__(self, mission: Mission, n_drones: int, num_worlds: int = 1,
+                 preset: DronePreset = CRAZYFLIE_2_1, config: WorldConfig | None = None) -> None:
+        for name, value in (("n_drones", n_drones), ("num_worlds", num_worlds)):
+            if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1):
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         self.mission = mission
         self.n = int(n_drones)
+        self.b = int(num_worlds)
         self.preset = preset
-        self.config = config or WorldConfig()
-        self.rng = np.random.default_rng(seed)
-        cfg = self.config
+        self.config = cfg = config or WorldConfig()
         self.home_base = np.arange(self.n) % mission.n_bases
         self.pads = start_positions(mission, self.n, preset.radius_m)
+        self.pads.setflags(write=False)
         self._query_radius = max(cfg.risk_radius_m, cfg.near_miss_m, cfg.neighbor_radius_m)
-        max_air = 2 * preset.max_speed_mps + np.hypot(*cfg.wind_mps) + 6 * cfg.gust_std_mps + 1.0
+        max_air = 2 * preset.max_speed_mps + math.hypot(*cfg.wind_mps) + 6 * cfg.gust_std_mps + 1.0
         self._power_v, power_w = power_table(preset.power, max_air)
         self._power_w_dt = power_w * cfg.dt_s  # joules per control step at each airspeed
         self._substep_s = cfg.dt_s / cfg.substeps
         self._inv_battery_j = 1.0 / preset.battery_j
+        self.usable_j = preset.battery_j * (1.0 - cfg.battery_reserve)
         self._sense_step = cfg.dt_s * cfg.quality
         cells = mission.cell_bounds()
-        self._cell_lo = cells[:, :2]
-        self._cell_hi = cells[:, 2:]
+        self._cell_lo, self._cell_hi = cells[:, :2], cells[:, 2:]
         # Few cells: one comparison against all of them is cheapest; many: a bucket index.
         self._cell_index = CellIndex(self._cell_lo, self._cell_hi) if mission.n_cells > 16 else None
-        self._obstacle_edges = _polygon_edges(mission.obstacles)
+        self.obstacle_edges = polygon_edges(mission.obstacles)
         xmin, ymin, xmax, ymax = mission.arena
-        self._arena_centre = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
-        self._arena_half = np.array([(xmax - xmin) / 2, (ymax - ymin) / 2])
+        self.arena_centre = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
+        self.arena_half = np.array([(xmax - xmin) / 2, (ymax - ymin) / 2])
         self._wind_on = cfg.gust_std_mps > 0 or tuple(cfg.wind_mps) != (0.0, 0.0)
-        self._iu, self._ju = np.triu_indices(self.n, k=1)
-        self._wall_free = self._arena_half - cfg.wall_risk_m
-        self._zeros = np.zeros(self.n)
-        self._zeros.setflags(write=False)
-        self._build_space()
-        self._reset_state()
+        self._spots = np.vstack([mission.bases, self.pads])  # where a drone may land at a base
+        b, n, m = self.b, self.n, mission.n_cells
+        self.spaces: list[pymunk.Space | None] = [None] * b
+        self._shapes: list[list[pymunk.Circle]] = [[] for _ in range(b)]
+        self._bodies: list[list[pymunk.Body]] = [[] for _ in range(b)]
+        self._controls: list[list[pymunk.Body]] = [[] for _ in range(b)]
+        self._io: list[_SpaceIO | None] = [None] * b
+        # Velocities written to pymunk: drone rows (unchanged) and control rows (the commands), in
+        # pymunk's native body order (found when the first space is built; the same in every
+        # world), one block per world, shared with pymunk.batch without copies.
+        self._vel_out: np.ndarray | None = None
+        self._drone_rows = self._ctrl_rows = None
+        self.contacts = _Contacts(b, n)
+        self._noise_rng: list[np.random.Generator | None] = [None] * b
+        self._gust_rng: list[np.random.Generator | None] = [None] * b
+        self._noise = np.zeros((b, _NOISE_BLOCK, n, 2))
+        self._noise_at = np.zeros(b, np.int64)
+        self.state = np.zeros((b, n, 4))
+        self.pos, self.vel = self.state[..., :2], self.state[..., 2:]
+        self.time_s = np.zeros(b)
+        self.steps = np.zeros(b, np.int64)
+        self.last_command = np.zeros((b, n, 2))
+        self.landed = np.zeros((b, n), bool)
+        self.flying = np.ones((b, n), bool)
+        self.was_flying = np.ones((b, n), bool)  # flying when the last step started
+        self.landed_at_base = np.zeros((b, n), bool)
+        self.depleted = np.zeros((b, n), bool)
+        self.departed = np.zeros((b, n), bool)
+        self.hovering = np.ones((b, n), bool)
+        self.at_spot = np.ones((b, n), bool)
+        self.energy_j = np.zeros((b, n))
+        self.distance_m = np.zeros((b, n))
+        self.step_distance_m = np.zeros((b, n))
+        self.step_energy_j = np.zeros((b, n))
+        self.sensing_s = np.zeros((b, m))
+        self.sensing_by_drone_s = np.zeros((b, n, m))
+        self.cell_of = np.full((b, n), -1)
+        self.gust = np.zeros((b, 2))
+        # Added to the dense distance matrix: inf on the diagonal and for landed drones.
+        self._mask_inf = np.broadcast_to(np.diag(np.full(n, np.inf)), (b, n, n)).copy() \
+            if n <= DENSE_LIMIT else None
+        self.neighbours = Neighbours()
 
-    # ------------------------------------------------------------------ construction
+    # ------------------------------------------------------------------ episodes
 
-    def _build_space(self) -> None:
+    def reset(self, worlds, seeds) -> None:
+        """Start worlds ``worlds`` (indices) afresh, world ``worlds[k]`` seeded by ``seeds[k]``
+        (its actuation noise and wind gusts); the other worlds are left as they are."""
+        worlds = np.atleast_1d(np.asarray(worlds, dtype=np.int64))
+        for w, seed in zip(worlds.tolist(), seeds):
+            self._noise_rng[w] = np.random.default_rng(seed)
+            self._gust_rng[w] = np.random.default_rng(np.random.SeedSequence(seed).spawn(1)[0])
+            self._build_space(w)
+            self._refill_noise(w)
+            self.contacts.clear_world(w)
+        n = self.n
+        self.state[worlds] = np.hstack([self.pads, np.zeros((n, 2))])
+        for arr, value in ((self.time_s, 0.0), (self.steps, 0), (self.last_command, 0.0),
+                           (self.landed, False), (self.flying, True), (self.was_flying, True), (self.landed_at_base, False),
+                           (self.depleted, False), (self.departed, False), (self.hovering, True),
+                           (self.at_spot, True), (self.energy_j, 0.0), (self.distance_m, 0.0),
+                           (self.step_distance_m, 0.0), (self.step_energy_j, 0.0), (self.sensing_s, 0.0),
+                           (self.sensing_by_drone_s, 0.0), (self.cell_of, -1), (self.gust, 0.0)):
+            arr[worlds] = value
+        self._vel_out[worlds] = 0.0  # allocated by the first _build_space above
+        if self._mask_inf is not None:
+            self._mask_inf[worlds] = np.diag(np.full(n, np.inf))
+        self._find_neighbours(worlds)
+
+    def _build_space(self, w: int) -> None:
         cfg, p = self.config, self.preset
         space = pymunk.Space()
         space.collision_slop = cfg.collision_slop_m
@@ -203,18 +288,14 @@ class World:
         half = cfg.wall_thickness_m
         corners = [(xmin - half, ymin - half), (xmax + half, ymin - half),
                    (xmax + half, ymax + half), (xmin - half, ymax + half)]
-        statics = []
-        for k in range(4):
-            seg = pymunk.Segment(space.static_body, corners[k], corners[(k + 1) % 4], half)
-            statics.append(seg)
-        for poly in self.mission.obstacles:
-            statics.append(pymunk.Poly(space.static_body, [tuple(v) for v in poly]))
+        statics = [pymunk.Segment(space.static_body, corners[k], corners[(k + 1) % 4], half) for k in range(4)]
+        statics += [pymunk.Poly(space.static_body, [tuple(v) for v in poly]) for poly in self.mission.obstacles]
         for s in statics:
             s.collision_type = _WALL
             s.friction = 0.0
             s.elasticity = 0.0
         space.add(*statics)
-        self.bodies, self.shapes, self.controls = [], [], []
+        bodies, shapes, controls = [], [], []
         for i in range(self.n):
             body = pymunk.Body(p.mass_kg, math.inf)
             body.position = tuple(self.pads[i])
@@ -229,442 +310,390 @@ class World:
             joint.max_bias = 0.0
             joint.max_force = p.mass_kg * p.accel_limit_mps2
             space.add(body, shape, ctrl, joint)
-            self.bodies.append(body)
-            self.shapes.append(shape)
-            self.controls.append(ctrl)
-        self.contacts = _ContactLog(self.n)
-        space.on_collision(_DRONE, _DRONE, begin=self.contacts.drones)
-        space.on_collision(_DRONE, _WALL, begin=self.contacts.wall)
-        self.space = space
-        self._batch = None
+            bodies.append(body)
+            shapes.append(shape)
+            controls.append(ctrl)
+        log = _ContactLog(self.contacts, w)
+        space.on_collision(_DRONE, _DRONE, begin=log.drones)
+        space.on_collision(_DRONE, _WALL, begin=log.wall)
+        space.step(0.0)  # pymunk's own first-step checks (body masses), before the fast path
+        if self._vel_out is None:
+            self._body_layout(space, bodies, controls)
+        self.spaces[w] = space
+        self._bodies[w], self._shapes[w], self._controls[w] = bodies, shapes, controls
+        self._io[w] = None
 
-    def _reset_state(self) -> None:
-        n, m = self.n, self.mission.n_cells
-        self.time_s = 0.0
-        self._any_landed = False
-        self._all_departed = False
-        self._risk_set: set[int] = set()
-        self._near_set: set[int] = set()
-        self.steps = 0
-        self.last_command = np.zeros((n, 2))
-        self.state = np.hstack([self.pads, np.zeros((n, 2))])
-        self.pos, self.vel = self.state[:, :2], self.state[:, 2:]
-        self.landed = np.zeros(n, bool)
-        self.flying = np.ones(n, bool)
-        # Added to the dense distance matrix: inf on the diagonal and for landed drones.
-        self._mask_inf = np.diag(np.full(n, np.inf)) if n <= DENSE_LIMIT else None
-        self.landed_at_base = np.zeros(n, bool)
-        self.depleted = np.zeros(n, bool)
-        self.departed = np.zeros(n, bool)
-        self.hovering = np.ones(n, bool)
-        self.at_spot = np.ones(n, bool)
-        self.energy_j = np.zeros(n)
-        self.usable_j = self.preset.battery_j * (1.0 - self.config.battery_reserve)
-        self.distance_m = np.zeros(n)
-        self.risk_distance_m = np.zeros(n)
-        self.step_distance_m = np.zeros(n)
-        self.step_risk_m = np.zeros(n)
-        self.step_energy_j = np.zeros(n)
-        self.sensed_this_step = False
-        self.sensing_s = np.zeros(m)
-        self.sensing_by_drone_s = np.zeros((n, m))
-        self.cell_of = np.full(n, -1)
-        self.risk_events = dict.fromkeys(RISK_TYPES, 0)
-        self.events: list[tuple[float, int, int, str]] = []
-        self.near_misses = 0
-        self.min_separation_m = math.inf
-        self.goals = np.full((n, 2), np.nan)
-        self._has_goals = False
-        self._goal_best = np.full(n, np.inf)
-        self._goal_since = np.zeros(n)
-        self.deadlock_s = np.zeros(n)
-        self.gust = np.zeros(2)
-        self.neighbours = self._find_neighbours()
+    def _body_layout(self, space: pymunk.Space, bodies, controls) -> None:
+        buf = pmb.Buffer()
+        pmb.get_space_bodies(space, pmb.BodyFields.BODY_ID, buf)
+        ids = list(memoryview(buf.int_buf()).cast("P"))
+        row = {bid: k for k, bid in enumerate(ids)}
+        self._drone_rows = _as_slice(np.array([row[b.id] for b in bodies]))
+        self._ctrl_rows = _as_slice(np.array([row[c.id] for c in controls]))
+        self._vel_out = np.zeros((self.b, len(ids), 2))
 
-    # ------------------------------------------------------------------ public API
+    def _space_io(self, w: int) -> "_SpaceIO":
+        io = self._io[w]
+        if io is None:
+            io = self._io[w] = _SpaceIO(self.spaces[w], self._vel_out[w])
+        return io
+
+    def _refill_noise(self, w: int) -> None:
+        cfg = self.config
+        if cfg.actuation_noise_mps > 0:
+            self._noise[w] = self._noise_rng[w].normal(0.0, cfg.actuation_noise_mps, (_NOISE_BLOCK, self.n, 2))
+        self._noise_at[w] = 0
+
+    # ------------------------------------------------------------------ queries
 
     @property
-    def all_landed(self) -> bool:
-        return bool(self.landed.all())
+    def all_landed(self) -> np.ndarray:
+        """``(B,)``: every drone of the world has landed."""
+        return self.landed.all(axis=1)
 
     @property
     def battery_fraction(self) -> np.ndarray:
+        """``(B, N)`` battery left as a fraction of capacity (0 once the usable part is spent)."""
         return np.maximum(1.0 - self.energy_j * self._inv_battery_j, 0.0)
 
-    @property
     def wind_mps(self) -> np.ndarray:
+        """``(B, 2)`` wind over each world now (mean plus gust)."""
         return np.asarray(self.config.wind_mps, dtype=np.float64) + self.gust
 
-    def set_goals(self, goals: np.ndarray) -> None:
-        """Tell the world where each drone is heading (``(N, 2)``, NaN rows for none).
+    def view(self, b: int = 0) -> "WorldView":
+        """A read-only view of world ``b`` with unbatched arrays (``pos`` is ``(N, 2)``, ...)."""
+        return WorldView(self, b)
 
-        Only used for the deadlock metric; it does not steer anything.
-        """
-        goals = np.asarray(goals, dtype=np.float64).reshape(self.n, 2)
-        changed = ~np.all((goals == self.goals) | (np.isnan(goals) & np.isnan(self.goals)), axis=1)
-        if changed.any():
-            self._goal_best[changed] = np.inf
-            self._goal_since[changed] = 0.0
-        self.goals = goals.copy()
-        self._has_goals = bool(np.any(~np.isnan(goals[:, 0])))
+    # ------------------------------------------------------------------ stepping
 
     def land(self, which: np.ndarray) -> None:
-        """Land the drones in the boolean mask ``which`` where they are. A drone counts as landed
-        at a base when it is within ``landing_radius_m`` of one and its battery is not empty."""
+        """Land the drones in the ``(B, N)`` mask ``which`` where they are. A drone counts as
+        landed at a base when it is within ``landing_radius_m`` of a base or its pad and its
+        battery is not empty."""
         which = np.asarray(which, bool) & ~self.landed
         if not which.any():
             return
-        near = self._spot_distance2() <= self.config.landing_radius_m ** 2
-        self.landed_at_base |= which & near & ~self.depleted
+        d2 = self._spot_distance2()
+        self.landed_at_base |= which & (d2 <= self.config.landing_radius_m ** 2) & ~self.depleted
         self.landed |= which
         self.flying = ~self.landed
-        self._any_landed = True
-        if self._mask_inf is not None:
-            self._mask_inf[self.landed, :] = np.inf
-            self._mask_inf[:, self.landed] = np.inf
-        for i in np.flatnonzero(which):
-            self.shapes[i].filter = pymunk.ShapeFilter(group=i + 1, categories=0,
-                                                       mask=_LANDED_FILTER_MASK)
-            self.controls[i].velocity = (0.0, 0.0)
-            self.bodies[i].velocity = (0.0, 0.0)
+        for w, i in zip(*np.nonzero(which)):
+            self._shapes[w][i].filter = pymunk.ShapeFilter(group=i + 1, categories=0, mask=0)
+            self._controls[w][i].velocity = (0.0, 0.0)
+            self._bodies[w][i].velocity = (0.0, 0.0)
+            if self._mask_inf is not None:
+                self._mask_inf[w, i, :] = np.inf
+                self._mask_inf[w, :, i] = np.inf
         self.vel[which] = 0.0
         self.hovering[which] = False
+        self.cell_of[which] = -1
 
-    def step(self, velocity_cmd: np.ndarray, auto_land: bool = True) -> None:
-        """Advance one control period.
+    def step(self, velocity_cmd: np.ndarray, active: np.ndarray | None = None) -> None:
+        """Advance the ``active`` worlds (a ``(B,)`` mask; default all) by one control period.
 
         Args:
-            velocity_cmd: ``(N, 2)`` commanded ground velocities in m/s (already limited by the
-                caller to the drone's top speed); rows of landed drones are ignored.
-            auto_land: land a drone that hovers within ``landing_radius_m`` of a base (or its own
-                pad) after having left it.
+            velocity_cmd: ``(B, N, 2)`` commanded ground velocities in m/s (already limited by the
+                caller to the drone's top speed); rows of landed drones and of inactive worlds are
+                ignored.
         """
         cfg = self.config
-        any_landed = self._any_landed
-        self.last_command = velocity_cmd
+        if active is None or active.all():
+            rows = slice(None)
+            worlds = range(self.b)
+        else:
+            rows = np.flatnonzero(active)
+            worlds = rows.tolist()
+            if not worlds:
+                return
+        cmd = velocity_cmd[rows]
+        self.last_command[rows] = cmd
         if cfg.actuation_noise_mps > 0:
             # No drone holds a commanded velocity exactly; the seeded jitter also keeps perfectly
             # symmetric stand-offs (two discs pushing head-on) from lasting forever.
-            velocity_cmd = velocity_cmd + self.rng.normal(0.0, cfg.actuation_noise_mps, velocity_cmd.shape)
-        self._command(velocity_cmd)
-        self.contacts.step_new = 0
-        step = self.space.step
+            idx = np.arange(self.b)[rows]
+            cmd = cmd + self._noise[idx, self._noise_at[idx]]
+            self._noise_at[idx] += 1
+        cmd = cmd * self.flying[rows][..., None]  # landed drones' control bodies stay still
+        out = self._vel_out
+        out[rows, self._drone_rows] = self.vel[rows]
+        out[rows, self._ctrl_rows] = cmd
+        ios = [self._io[w] or self._space_io(w) for w in worlds]
+        for io in ios:
+            io.write()
+        self.contacts.any_new = False
         h = self._substep_s
+        step = _CP_STEP or _wrapper_step
+        handles = [io.handle for io in ios]
         for _ in range(cfg.substeps):
             if self._wind_on:
-                self._apply_wind(h)
-            step(h)
-        prev = self.pos
-        state = self._read_state()  # landed drones sit still: zero velocity and no contacts
-        pos = state[:, :2]
-        self.state, self.pos, self.vel = state, pos, state[:, 2:]
-        self.time_s += cfg.dt_s
-        self.steps += 1
+                self._apply_wind(worlds, h)
+            for handle in handles:
+                step(handle, h)
+        self.was_flying[rows] = self.flying[rows]
+        prev = self.pos[rows].copy()
+        state = np.stack([io.read() for io in ios])[:, self._drone_rows]
+        flying = self.flying[rows]
+        self.state[rows] = state  # landed drones sit still: zero velocity and no contacts
+        self.time_s[rows] += cfg.dt_s
+        self.steps[rows] += 1
+        if (self._noise_at >= _NOISE_BLOCK).any():
+            for w in np.flatnonzero(self._noise_at >= _NOISE_BLOCK).tolist():
+                self._refill_noise(w)
 
-        # Displacement and velocity side by side: one pass gives distance and speed.
-        motion = np.concatenate((pos - prev, state[:, 2:]), axis=1)
-        motion *= motion
-        norms = np.sqrt(motion[:, 0::2] + motion[:, 1::2])
-        dist, speed = norms[:, 0], norms[:, 1]
-        hovering = speed <= cfg.hover_speed_mps
-        if any_landed:
-            hovering &= self.flying
-        self.hovering = hovering
+        pos, vel = state[..., :2], state[..., 2:]
+        disp = pos - prev
+        dist = np.sqrt(disp[..., 0] * disp[..., 0] + disp[..., 1] * disp[..., 1])
+        speed = np.sqrt(vel[..., 0] * vel[..., 0] + vel[..., 1] * vel[..., 1])
+        hovering = (speed <= cfg.hover_speed_mps) & flying
+        self.hovering[rows] = hovering
 
         # Energy from the mean air velocity over the step.
         if self._wind_on:
-            air = (pos - prev) / cfg.dt_s - self.wind_mps
-            airspeed = np.hypot(air[:, 0], air[:, 1])
+            air = disp / cfg.dt_s - self.wind_mps()[rows][:, None, :]
+            airspeed = np.sqrt(air[..., 0] * air[..., 0] + air[..., 1] * air[..., 1])
         else:
             airspeed = dist / cfg.dt_s
-        energy = np.interp(airspeed, self._power_v, self._power_w_dt)
-        if any_landed:
-            energy *= self.flying
-        self.energy_j += energy
-        self.step_energy_j = energy
-        self.distance_m += dist
-        self.step_distance_m = dist
+        energy = np.interp(airspeed, self._power_v, self._power_w_dt) * flying
+        self.energy_j[rows] += energy
+        self.step_energy_j[rows] = energy
+        self.distance_m[rows] += dist
+        self.step_distance_m[rows] = dist
 
-        self.sensed_this_step = hovering.any() and self._sense(hovering)
-        self.neighbours = self._find_neighbours()
-        self._account_risk(dist)
-        if self._has_goals:
-            self._track_deadlock()
+        self._sense(rows, pos, hovering)
+        self._find_neighbours(rows)
+        out_of_battery = (self.energy_j[rows] >= self.usable_j) & flying
+        if out_of_battery.any():
+            depleted = np.zeros_like(self.landed)
+            depleted[rows] = out_of_battery
+            self.depleted |= depleted
+            self.land(depleted)
+        self._update_spots(rows)
 
-        out = self.energy_j >= self.usable_j
-        if out.any():
-            out &= self.flying
-            self.depleted |= out
-            self.land(out)
-        self._update_spots()
-        if auto_land:
-            self._auto_land()
-
-    # ------------------------------------------------------------------ internals
-
-    def _command(self, cmd: np.ndarray) -> None:
-        if self.n < _BATCH_MIN:
-            rows = cmd.tolist()
-            if self._any_landed:
-                for i in np.flatnonzero(self.flying).tolist():
-                    self.controls[i].velocity = rows[i]
-            else:
-                for ctrl, v in zip(self.controls, rows):
-                    ctrl.velocity = v
-            return
-        if self._any_landed:
-            cmd = cmd * self.flying[:, None]
-        self._batch_rows()
-        buf = self._batch["vel"]
-        buf.clear()
-        pmb.get_space_bodies(self.space, pmb.BodyFields.VELOCITY, buf)
-        vel = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, 2).copy()
-        vel[self._batch["ctrl_rows"]] = cmd
-        self._batch["set_arr"] = vel.ravel()
-        out = self._batch["set"]
-        out.set_float_buf(self._batch["set_arr"])
-        pmb.set_space_bodies(self.space, pmb.BodyFields.VELOCITY, out)
-
-    def _read_state(self) -> np.ndarray:
-        """``(N, 4)`` rows of ``x, y, vx, vy`` (a fresh array)."""
-        rows, _ = self._batch_rows()
-        buf = self._batch["state"]
-        buf.clear()
-        pmb.get_space_bodies(self.space, _POS_VEL, buf)
-        state = np.frombuffer(buf.float_buf(), dtype=np.float64).reshape(-1, 4)[rows]
-        return state.copy() if isinstance(rows, slice) else state
-
-    def _batch_rows(self):
-        """Rows of the drones and control bodies in pymunk's native body order."""
-        if self._batch is None:
-            buf = pmb.Buffer()
-            pmb.get_space_bodies(self.space, pmb.BodyFields.BODY_ID, buf)
-            ids = list(memoryview(buf.int_buf()).cast("P"))
-            row = {bid: k for k, bid in enumerate(ids)}
-            rows = np.array([row[b.id] for b in self.bodies])
-            step = int(rows[1] - rows[0]) if len(rows) > 1 else 1
-            if step > 0 and np.array_equal(rows, rows[0] + step * np.arange(len(rows))):
-                rows = slice(int(rows[0]), int(rows[-1]) + 1, step)  # a view; copied by the caller
-            self._batch = {
-                "rows": rows,
-                "ctrl_rows": np.array([row[c.id] for c in self.controls]),
-                "vel": pmb.Buffer(), "state": pmb.Buffer(), "set": pmb.Buffer(), "force": pmb.Buffer(),
-                "n_rows": len(ids),
-            }
-        return self._batch["rows"], self._batch["ctrl_rows"]
-
-    def _apply_wind(self, h: float) -> None:
+    def _apply_wind(self, worlds, h: float) -> None:
         cfg, p = self.config, self.preset
-        if cfg.gust_std_mps > 0:
-            # Ornstein-Uhlenbeck gust around the mean wind, seeded by the world's RNG.
-            a = math.exp(-h / cfg.gust_tau_s)
-            self.gust = a * self.gust + cfg.gust_std_mps * math.sqrt(1 - a * a) * self.rng.standard_normal(2)
-        wind = self.wind_mps
-        rows, _ = self._batch_rows()
-        rel = wind - self.vel
-        speed = np.linalg.norm(rel, axis=1, keepdims=True)
         coef = 0.5 * p.power.air_density_kgm3 * p.power.drag_coefficient * p.power.frontal_area_m2
-        force = np.zeros((self._batch["n_rows"], 2))
-        force[rows] = coef * speed * rel * (~self.landed)[:, None]
-        buf = self._batch["force"]
-        self._batch["force_arr"] = force.ravel()
-        buf.set_float_buf(self._batch["force_arr"])
-        pmb.set_space_bodies(self.space, pmb.BodyFields.FORCE, buf)
+        mean = np.asarray(cfg.wind_mps, dtype=np.float64)
+        a = math.exp(-h / cfg.gust_tau_s)
+        for w in worlds:
+            if cfg.gust_std_mps > 0:
+                # Ornstein-Uhlenbeck gust around the mean wind, seeded per world.
+                self.gust[w] = a * self.gust[w] + cfg.gust_std_mps * math.sqrt(1 - a * a) \
+                    * self._gust_rng[w].standard_normal(2)
+            rel = mean + self.gust[w] - self.vel[w]
+            speed = np.sqrt(rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1])[:, None]
+            force = np.zeros_like(self._vel_out[w])
+            force[self._drone_rows] = coef * speed * rel * (~self.landed[w])[:, None]
+            buf = pmb.Buffer()
+            buf.set_float_buf(force)
+            pmb.set_space_bodies(self.spaces[w], pmb.BodyFields.FORCE, buf)
 
-    def _sense(self, hovering: np.ndarray) -> bool:
-        """Accrue sensing for hovering drones inside a cell; True when any did."""
+    def _sense(self, rows, pos: np.ndarray, hovering: np.ndarray) -> None:
+        """Accrue sensing for hovering drones inside a cell and record each drone's cell."""
+        nb, n = pos.shape[0], self.n
         if self._cell_index is None:
-            p = self.pos[:, None, :]
+            p = pos[..., None, :]
             inside = (p > self._cell_lo) & (p < self._cell_hi)
-            inside = inside[..., 0] & inside[..., 1] & hovering[:, None]
-            if not inside.any():
-                return False
-            drone, cell = np.nonzero(inside)  # cells do not overlap: at most one per drone
+            inside = inside[..., 0] & inside[..., 1]  # (b, N, M); cells do not overlap
+            cell = np.where(inside.any(axis=2), inside.argmax(axis=2), -1)
         else:
-            drone = np.flatnonzero(hovering)
-            cell = self._cell_index.locate(self.pos[drone])
-            drone, cell = drone[cell >= 0], cell[cell >= 0]
-            if not drone.size:
-                return False
-        self.sensing_by_drone_s[drone, cell] += self._sense_step
-        self.sensing_s += np.bincount(cell, minlength=len(self.sensing_s)) * self._sense_step
-        return True
-
-    def _find_neighbours(self) -> Neighbours:
-        if self.n <= DENSE_LIMIT:
-            x, y = self.pos[:, 0], self.pos[:, 1]
-            dense = np.hypot(x[:, None] - x, y[:, None] - y)
-            dense += self._mask_inf
-            return Neighbours(float(dense.min()), dense=dense, triu=(self._iu, self._ju))
-        idx = np.flatnonzero(self.flying)
-        i, j, d = pairs_within(self.pos[idx], self._query_radius)
-        return Neighbours(float(d.min()) if d.size else math.inf, pairs=(idx[i], idx[j], d))
-
-    def _account_risk(self, dist: np.ndarray) -> None:
-        cfg = self.config
-        nb = self.neighbours
-        risky = self._near_wall()
-        closest = nb.closest
-        if closest < self.min_separation_m:
-            self.min_separation_m = closest
-        if closest < cfg.risk_radius_m:
-            ri, rj, _ = nb.within(cfg.risk_radius_m)
-            if risky is None:
-                risky = np.zeros(self.n, bool)
-            risky[ri] = True
-            risky[rj] = True
-            keys = set((ri * self.n + rj).tolist())
-            new = keys - self._risk_set
-            if new:
-                self._classify(sorted(new), ri, rj)
-            self._risk_set = keys
-        elif self._risk_set:
-            self._risk_set = set()
-        if closest < cfg.near_miss_m:
-            ni, nj, _ = nb.within(cfg.near_miss_m)
-            keys = set((ni * self.n + nj).tolist())
-            self.near_misses += len(keys - self._near_set)
-            self._near_set = keys
-        elif self._near_set:
-            self._near_set = set()
-        if risky is None:
-            self.step_risk_m = self._zeros
+            cell = self._cell_index.locate(pos.reshape(-1, 2)).reshape(nb, n)
+        cell = np.where(hovering, cell, -1)
+        self.cell_of[rows] = cell
+        world, drone = np.nonzero(cell >= 0)
+        if not len(world):
             return
-        if self._any_landed:
-            risky &= self.flying
-        step_risk = dist * risky
-        self.risk_distance_m += step_risk
-        self.step_risk_m = step_risk
+        m = self.mission.n_cells
+        c = cell[world, drone]
+        count = np.bincount(world * m + c, minlength=nb * m).reshape(nb, m)
+        self.sensing_s[rows] += count * self._sense_step
+        by_drone = self.sensing_by_drone_s[rows]
+        by_drone[world, drone, c] += self._sense_step
+        self.sensing_by_drone_s[rows] = by_drone
 
-    def _near_wall(self) -> np.ndarray | None:
-        """Drones within ``wall_risk_m`` of a wall or obstacle, or None when there is none."""
-        far = np.abs(self.pos - self._arena_centre) > self._wall_free
-        near = far.any(axis=1) if far.any() else None
-        if self._obstacle_edges is not None:
-            close = _distance_to_edges(self.pos, self._obstacle_edges) < self.config.wall_risk_m
-            near = close if near is None else near | close
-        return near
-
-    def _classify(self, new_keys: list[int], ri: np.ndarray, rj: np.ndarray) -> None:
-        adjacency: dict[int, set[int]] = {}
-        for a, b in zip(ri.tolist(), rj.tolist()):
-            adjacency.setdefault(a, set()).add(b)
-            adjacency.setdefault(b, set()).add(a)
-        for key in new_keys:
-            a, b = divmod(key, self.n)
-            kind = "multi" if adjacency[a] & adjacency[b] else self._pair_kind(a, b)
-            self.risk_events[kind] += 1
-            self.events.append((round(self.time_s, 9), a, b, kind))
-
-    def _pair_kind(self, a: int, b: int) -> str:
-        ha, hb = bool(self.hovering[a]), bool(self.hovering[b])
-        if ha != hb:
-            return "destination_occupied"
-        va, vb = self.vel[a], self.vel[b]
-        sa, sb = np.linalg.norm(va), np.linalg.norm(vb)
-        if sa > 0 and sb > 0:
-            ua, ub = va / sa, vb / sb
-            line = self.pos[b] - self.pos[a]
-            ln = np.linalg.norm(line)
-            if ln > 0 and ua @ ub < -_HEAD_ON_COS and (ua @ line) / ln > _HEAD_ON_COS:
-                return "parallel"
-        return "cross"
-
-    def _track_deadlock(self) -> None:
-        cfg = self.config
-        has_goal = ~np.isnan(self.goals[:, 0]) & ~self.landed
-        dist = np.linalg.norm(self.pos - np.nan_to_num(self.goals), axis=1)
-        at_goal = dist <= cfg.goal_tolerance_m
-        improved = dist < self._goal_best - 0.01
-        self._goal_best = np.where(improved | at_goal, dist, self._goal_best)
-        self._goal_since = np.where(improved | at_goal | ~has_goal, 0.0, self._goal_since + cfg.dt_s)
-        stuck = has_goal & ~at_goal & (self._goal_since >= cfg.deadlock_window_s)
-        self.deadlock_s += stuck * cfg.dt_s
+    def _find_neighbours(self, rows) -> None:
+        if self._mask_inf is not None:
+            x, y = self.pos[rows, :, 0], self.pos[rows, :, 1]
+            dense = np.hypot(x[:, :, None] - x[:, None, :], y[:, :, None] - y[:, None, :])
+            dense += self._mask_inf[rows]
+            if self.neighbours.dense is None:
+                self.neighbours = Neighbours(dense=np.full((self.b, self.n, self.n), np.inf))
+            self.neighbours.dense[rows] = dense
+            return
+        # Large swarms: a bucketed pair search over the flying drones of every world at once.
+        nb = self.neighbours
+        keep_old = None
+        if nb.world is not None and not isinstance(rows, slice):
+            keep_old = ~np.isin(nb.world, rows)
+        worlds = np.arange(self.b)[rows]
+        flying = self.flying[worlds]
+        w_idx, d_idx = np.nonzero(flying)
+        w_of = worlds[w_idx]
+        i, j, d = pairs_within(self.pos[w_of, d_idx], self._query_radius, group=w_of)
+        parts = (w_of[i], d_idx[i], d_idx[j], d)
+        if keep_old is not None and keep_old.any():
+            parts = tuple(np.concatenate([old[keep_old], new]) for old, new in
+                          zip((nb.world, nb.i, nb.j, nb.d), parts))
+            order = np.lexsort((parts[2], parts[1], parts[0]))
+            parts = tuple(p[order] for p in parts)
+        self.neighbours = Neighbours(None, *parts)
 
     def _spot_distance2(self) -> np.ndarray:
-        """``(N,)`` squared distance from each drone to the nearest base or its own start pad."""
+        """``(B, N)`` squared distance from each drone to the nearest base or its own start pad."""
         bases = self.mission.bases
-        dx = self.pos[:, 0:1] - bases[:, 0]
-        dy = self.pos[:, 1:2] - bases[:, 1]
+        dx = self.pos[..., 0:1] - bases[:, 0]
+        dy = self.pos[..., 1:2] - bases[:, 1]
         pad = self.pos - self.pads
-        return np.minimum((dx * dx + dy * dy).min(axis=1), (pad * pad).sum(axis=1))
+        return np.minimum((dx * dx + dy * dy).min(axis=2), (pad * pad).sum(axis=2))
 
-    def _update_spots(self) -> None:
-        d2 = self._spot_distance2()
+    def _update_spots(self, rows) -> None:
+        pos = self.pos[rows]
+        bases = self.mission.bases
+        dx = pos[..., 0:1] - bases[:, 0]
+        dy = pos[..., 1:2] - bases[:, 1]
+        pad = pos - self.pads
+        d2 = np.minimum((dx * dx + dy * dy).min(axis=2), (pad * pad).sum(axis=2))
         r2 = self.config.landing_radius_m ** 2
-        self.at_spot = d2 <= r2
-        if not self._all_departed:
-            away = d2 > 4 * r2
-            if self._any_landed:
-                away &= self.flying
-            self.departed |= away
-            self._all_departed = bool(self.departed.all())
-
-    def _auto_land(self) -> None:
-        home = self.departed & self.hovering & self.at_spot
-        if home.any():
-            self.land(home)
+        self.at_spot[rows] = d2 <= r2
+        self.departed[rows] |= (d2 > 4 * r2) & self.flying[rows]
 
     # ------------------------------------------------------------------ pickling
 
     def __getstate__(self):
         state = self.__dict__.copy()
-        state["_batch"] = None  # cffi buffers are rebuilt on demand
+        state["_io"] = [None] * self.b  # cffi buffers are rebuilt on demand
+        del state["pos"], state["vel"]  # views of `state`, made again on unpickling
         return state
 
-
-def start_positions(mission: Mission, n: int, radius_m: float) -> np.ndarray:
-    """Hover positions over the bases: drone ``i`` at base ``i mod B``; drones sharing a base are
-    placed on a hexagonal lattice around it (spacing 2.5 radii), nearest free points first, inside
-    the arena and clear of obstacles."""
-    bases = mission.bases
-    xmin, ymin, xmax, ymax = mission.arena
-    spacing = 2.5 * radius_m
-    lattice = _hex_lattice(int(math.ceil(math.sqrt(n / len(bases)))) + 3) * spacing
-    pads = np.empty((n, 2))
-    taken: list[np.ndarray] = []
-    edges = _polygon_edges(mission.obstacles)
-    for i in range(n):
-        base = bases[i % len(bases)]
-        for offset in lattice:
-            p = base + offset
-            if not (xmin + radius_m <= p[0] <= xmax - radius_m and ymin + radius_m <= p[1] <= ymax - radius_m):
-                continue
-            if edges is not None and _distance_to_edges(p[None], edges)[0] < radius_m:
-                continue
-            if taken and np.min(np.linalg.norm(np.asarray(taken) - p, axis=1)) < spacing - 1e-9:
-                continue
-            pads[i] = p
-            taken.append(p)
-            break
-        else:
-            raise ValueError(f"no room to place drone {i} near base {i % len(bases)}; use fewer "
-                             f"drones or a mission with more bases")
-    return pads
+    def __setstate__(self, state) -> None:
+        self.__dict__.update(state)
+        self.pos, self.vel = self.state[..., :2], self.state[..., 2:]
 
 
-def _hex_lattice(rings: int) -> np.ndarray:
-    pts = []
-    for q in range(-rings, rings + 1):
-        for r in range(-rings, rings + 1):
-            pts.append((q + r / 2, r * math.sqrt(3) / 2))
-    pts = np.asarray(pts)
-    order = np.lexsort((np.arctan2(pts[:, 1], pts[:, 0]), np.round(np.linalg.norm(pts, axis=1), 9)))
-    return pts[order]
+def _as_slice(rows: np.ndarray):
+    """``rows`` as a slice when evenly spaced (cheaper to index with), else as they are."""
+    if len(rows) > 1:
+        step = int(rows[1] - rows[0])
+        if step > 0 and np.array_equal(rows, rows[0] + step * np.arange(len(rows))):
+            return slice(int(rows[0]), int(rows[-1]) + 1, step)
+    elif len(rows) == 1:
+        return slice(int(rows[0]), int(rows[0]) + 1)
+    return rows
 
 
-def _polygon_edges(polys) -> np.ndarray | None:
-    if not polys:
-        return None
-    edges = [np.hstack([p, np.roll(p, -1, axis=0)]) for p in polys]
-    return np.vstack(edges)
+class _SpaceIO:
+    """Velocity writes and state reads of one world's space through pymunk.batch.
+
+    Writes take ``velocities`` (a ``(rows, 2)`` view, shared with pymunk without copies); reads
+    return ``(rows, 4)`` positions and velocities in pymunk's native body order. When pymunk's
+    batch library is reachable the iterator calls are made directly with buffers kept from call to
+    call (what ``pymunk.batch.set_space_bodies`` / ``get_space_bodies`` do, without rebuilding
+    their arguments each time); otherwise the public functions are used. Same data either way.
+    """
+
+    def __init__(self, space: pymunk.Space, velocities: np.ndarray) -> None:
+        self.space = space
+        self.out = pmb.Buffer()
+        self.out.set_float_buf(velocities)
+        self.inp = pmb.Buffer()
+        pmb.get_space_bodies(space, _POS_VEL, self.inp)  # sizes the read buffer once
+        self.rows = len(velocities)
+        self.handle = space._space if _CP_STEP is not None else space
+        self._view = None
+        if _FAST_IO:
+            ffi, lib = pmb.ffi, pmb.lib
+            self._each = lib.cpSpaceEachBody
+            self._setter = ffi.addressof(lib, "pmSpaceBodySetIteratorFuncBatched")
+            self._getter = ffi.addressof(lib, "pmSpaceBodyGetIteratorFuncBatched")
+            self._set = ffi.new("pmBatchedData *")
+            self._set.fields = pmb.BodyFields.VELOCITY.value
+            self._set.floatArray = self.out._float_arr
+            self._set.intArray = self.out._int_arr
+            self._get = ffi.new("pmBatchedData *")
+            self._get.fields = _POS_VEL.value
+            self._get.floatArray = self.inp._float_arr
+            self._get.intArray = self.inp._int_arr
+            arr = self.inp._float_arr
+            self._view = np.frombuffer(ffi.buffer(arr.arr, 8 * arr.num), dtype=np.float64).reshape(-1, 4)
+            self._data_ptr = arr.arr
+
+    def write(self) -> None:
+        if self._view is None:
+            pmb.set_space_bodies(self.space, pmb.BodyFields.VELOCITY, self.out)
+            return
+        arr = self.out._float_arr
+        arr.num = 0  # the setter reads from the start of the array
+        self._each(self.space._space, self._setter, self._set)
+        arr.num = arr.max
+
+    def read(self) -> np.ndarray:
+        if self._view is None:
+            self.inp.clear()
+            pmb.get_space_bodies(self.space, _POS_VEL, self.inp)
+            return np.frombuffer(self.inp.float_buf(), dtype=np.float64).reshape(-1, 4)
+        arr = self.inp._float_arr
+        arr.num = 0
+        self._each(self.space._space, self._getter, self._get)
+        return self._view  # the same memory: the array never grows past its first size
 
 
-def _distance_to_edges(pos: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """Distance from each point to the nearest of the segments ``(x0, y0, x1, y1)``."""
-    a, b = edges[:, :2], edges[:, 2:]
-    ab = b - a
-    ap = pos[:, None, :] - a[None]
-    t = np.clip(np.einsum("nek,ek->ne", ap, ab) / np.maximum(np.einsum("ek,ek->e", ab, ab), 1e-12), 0, 1)
-    closest = a[None] + t[..., None] * ab[None]
-    return np.linalg.norm(pos[:, None, :] - closest, axis=2).min(axis=1)
+def _wrapper_step(space: pymunk.Space, h: float) -> None:
+    space.step(h)
+
+
+try:  # the batch library behind pymunk.batch (pymunk 7), for _SpaceIO's direct calls
+    _FAST_IO = all(hasattr(pmb.lib, name) for name in ("cpSpaceEachBody", "pmSpaceBodySetIteratorFuncBatched",
+                                                       "pmSpaceBodyGetIteratorFuncBatched"))
+except AttributeError:  # pragma: no cover - depends on the pymunk build
+    _FAST_IO = False
+
+# A substep calls Chipmunk's cpSpaceStep directly when pymunk exposes it: Space.step's Python
+# bookkeeping serves bodies added or removed inside callbacks, which this world never does, and
+# costs as much as the physics of a small world. Elsewhere Space.step is used (same physics).
+try:
+    from pymunk._chipmunk_cffi import lib as _cp_lib
+
+    _CP_STEP = _cp_lib.cpSpaceStep
+except (ImportError, AttributeError):  # pragma: no cover - depends on the pymunk build
+    _CP_STEP = None
+
+
+class WorldView:
+    """World ``b`` of a :class:`World`, with its arrays unbatched (read-only by convention)."""
+
+    def __init__(self, world: World, b: int) -> None:
+        self._w, self.b = world, b
+
+    mission = property(lambda self: self._w.mission)
+    preset = property(lambda self: self._w.preset)
+    config = property(lambda self: self._w.config)
+    n = property(lambda self: self._w.n)
+    pads = property(lambda self: self._w.pads)
+    home_base = property(lambda self: self._w.home_base)
+    time_s = property(lambda self: float(self._w.time_s[self.b]))
+    space = property(lambda self: self._w.spaces[self.b])
+
+    def __getattr__(self, name: str):
+        if name in _PER_WORLD:
+            return getattr(self._w, name)[self.b]
+        raise AttributeError(name)
+
+    @property
+    def battery_fraction(self) -> np.ndarray:
+        return self._w.battery_fraction[self.b]
+
+    @property
+    def contacts(self) -> int:
+        return int(self._w.contacts.drone_drone[self.b])
+
+    @property
+    def wall_contacts(self) -> int:
+        return int(self._w.contacts.drone_wall[self.b])
+
+    def pairs_within(self, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Pairs ``(i, j, d)`` of flying drones closer than ``radius`` (up to the search radius)."""
+        return self._w.neighbours.within(radius, self.b)
+
+
+_PER_WORLD = frozenset({"state", "pos", "vel", "landed", "flying", "was_flying", "landed_at_base", "depleted", "departed",
+                        "hovering", "at_spot", "energy_j", "distance_m", "step_distance_m", "step_energy_j",
+                        "sensing_s", "sensing_by_drone_s", "cell_of", "last_command", "gust", "steps"})

@@ -1,133 +1,337 @@
-"""Env-steps per second with random actions: mset-env against mpe2's simple_spread, same N.
+"""Env-steps per second with random actions: mset-env against mpe2 and VMAS, all in one run.
 
-    python scripts/bench_env.py [--steps 3000] [--repeats 5] [--sizes 1 4 16 64 256]
+    python scripts/bench_env.py [--repeats 5] [--quick] [--skip-mpe2] [--skip-vmas]
 
-Both environments get pre-sampled random actions (a pool of 100 joint actions, reused in turn) so
-that only the environments' own work is timed; an episode that ends is reset inside the timed loop.
-Each figure is the median of ``--repeats`` timed runs, the two environments alternating. mpe2 is a
-benchmark-only dependency (``pip install mpe2``); without it only mset-env is measured.
+What is measured (SPEC section 8):
 
-A second table times the neighbour search alone (pairs within the 1 m query radius) for growing N
-at constant density, dense matrix against buckets, to show that it does not grow as N^2.
+1. the single PettingZoo env at N = 1, 4, 16, 64, 256 drones against mpe2's ``simple_spread`` with
+   the same number of agents;
+2. the native vector env at B = 1, 16, 256, 1024 worlds of 4 drones (env-steps/s = B x steps/s),
+   against mpe2's single env at N = 4 from table 1;
+3. VMAS ``navigation`` with 4 agents on CPU (one torch thread) at the same B;
+4. the resident memory the vector env adds at B = 1024 (after its reset and 100 steps);
+5. the neighbour search alone at growing N and constant density, to show it does not grow as N^2.
+
+Method: every environment gets pre-sampled random actions (a pool of joint actions reused in turn),
+so only the environments' own work is timed. Each configuration is warmed up, then given a fixed
+number of steps chosen so that one timing takes about ``TARGET_S``. Repeats are interleaved (repeat
+k runs every configuration once) so that a drift in machine load hits all of them alike, and each
+figure is the median over the repeats. An mset single env whose episode ends is reset inside the
+timed loop; the vector env resets its worlds by itself; VMAS does not reset by itself and is left
+running, as its step cost does not depend on it. mpe2 and VMAS are benchmark-only dependencies
+(``pip install mpe2``; ``pip install vmas`` needs torch); each is skipped when it does not import.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
+import importlib
 import math
+import os
+import platform
+import resource
 import statistics
 import time
+from dataclasses import dataclass, field
+from functools import partial
+from importlib import metadata
+from typing import Callable
 
 import numpy as np
 
 import mset_env
 from mset_env import spatial
 
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5, help="interleaved repeats per configuration")
+    parser.add_argument("--quick", action="store_true", help="1 repeat and short timings (smoke test)")
+    parser.add_argument("--skip-mpe2", action="store_true", help="do not measure mpe2 simple_spread")
+    parser.add_argument("--skip-vmas", action="store_true", help="do not measure VMAS navigation")
+    return parser.parse_args()
+
+
+SIZES = (1, 4, 16, 64, 256)  # drones in one single env (table 1)
+BATCHES = (1, 16, 256, 1024)  # worlds in one vector env (table 2)
+VECTOR_DRONES = 4  # drones per world in the vector env and agents in VMAS navigation
+POOL = 64  # pre-sampled joint actions, reused in turn
+TARGET_S = 0.5  # duration of one timing
+QUICK_TARGET_S = 0.1
+MEMORY_BATCH = 1024
+MEMORY_STEPS = 100
+NEIGHBOUR_SIZES = (256, 1024, 4096, 16384)
+NEIGHBOUR_RADIUS_M = 1.0
+DENSE_MAX = 8192  # the dense distance matrix needs N^2 memory: not timed beyond this
+SEED = 0
+
 # A map that fits N drones: the lab testbed up to 16, then grids with more bases.
-MAPS = {
-    1: ("testbed", {}),
-    4: ("testbed", {}),
-    16: ("testbed", {}),
-    64: (lambda: mset_env.grid(10, 10, "traffic", n_bases=16), {}),
-    256: (lambda: mset_env.grid(16, 16, "traffic", n_bases=64), {}),
+MAPS: dict[int, Callable[[], object]] = {
+    16: lambda: "testbed",
+    64: lambda: mset_env.grid(10, 10, "traffic", n_bases=16),
+    256: lambda: mset_env.grid(16, 16, "traffic", n_bases=64),
 }
 
 
 def mission_for(n: int):
-    key = min((k for k in MAPS if k >= n), default=max(MAPS))
-    mission, _ = MAPS[key]
-    return mission() if callable(mission) else mission
+    return MAPS[min((k for k in MAPS if k >= n), default=max(MAPS))]()
 
 
-def steps_per_second(env, pool, steps: int) -> float:
-    start = time.perf_counter()
+# ---------------------------------------------------------------- environments under test
+# Each setup returns ``run(steps)``, which steps its environment ``steps`` times.
+
+def run_parallel(env, pool: list[dict], steps: int) -> None:
     for k in range(steps):
         env.step(pool[k % len(pool)])
         if not env.agents:
             env.reset()
-    return steps / (time.perf_counter() - start)
 
 
-def mset_setup(n: int, seed: int):
+def mset_parallel(n: int) -> Callable[[int], None]:
     env = mset_env.parallel_env(mission_for(n), n_drones=n, max_cycles=10**9)
-    env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
-    pool = [{a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.possible_agents} for _ in range(100)]
-    return env, pool
+    env.reset(seed=SEED)
+    rng = np.random.default_rng(SEED)
+    pool = [{a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.possible_agents} for _ in range(POOL)]
+    return partial(run_parallel, env, pool)
 
 
-def mpe2_setup(n: int, seed: int):
-    from mpe2 import simple_spread_v3
+def simple_spread_module():
+    """mpe2's simple_spread module (mpe2 1.2 ships v4 only; older releases v3)."""
+    importlib.import_module("mpe2")  # fails plainly when mpe2 is not installed
+    for name in ("mpe2.simple_spread_v4", "mpe2.simple_spread_v3"):
+        try:
+            return importlib.import_module(name)
+        except ModuleNotFoundError:
+            continue
+    raise ImportError(f"mpe2 {version('mpe2')} has neither simple_spread_v4 nor simple_spread_v3")
 
-    env = simple_spread_v3.parallel_env(N=n, max_cycles=10**9, continuous_actions=True)
-    env.reset(seed=seed)
+
+def mpe2_parallel(n: int) -> Callable[[int], None]:
+    env = simple_spread_module().parallel_env(N=n, max_cycles=10**9, continuous_actions=True)
+    env.reset(seed=SEED)
     for i, a in enumerate(env.possible_agents):
-        env.action_space(a).seed(seed + i)
-    pool = [{a: env.action_space(a).sample() for a in env.possible_agents} for _ in range(100)]
-    return env, pool
+        env.action_space(a).seed(SEED + i)
+    pool = [{a: env.action_space(a).sample() for a in env.possible_agents} for _ in range(POOL)]
+    return partial(run_parallel, env, pool)
 
 
-def neighbour_table(sizes, repeats: int) -> list[tuple[int, float, float]]:
+def run_batched(env, pool, steps: int) -> None:
+    for k in range(steps):
+        env.step(pool[k % len(pool)])
+
+
+def vector_actions(b: int) -> np.ndarray:
+    """(POOL, B, N, 2) float32 velocity actions in [-1, 1]."""
+    rng = np.random.default_rng(SEED)
+    return rng.uniform(-1, 1, (POOL, b, VECTOR_DRONES, 2)).astype(np.float32)
+
+
+def mset_vector(b: int, pool: np.ndarray) -> Callable[[int], None]:
+    venv = mset_env.vector_env("testbed", n_drones=VECTOR_DRONES, num_envs=b)
+    venv.reset(seed=SEED)
+    return partial(run_batched, venv, pool)
+
+
+def vmas_navigation(b: int) -> Callable[[int], None]:
+    import torch
+    import vmas
+
+    env = vmas.make_env(scenario="navigation", num_envs=b, device="cpu", continuous_actions=True,
+                        seed=SEED, n_agents=VECTOR_DRONES)
+    env.reset()
+    gen = torch.Generator().manual_seed(SEED)
+    # One (B, 2) tensor per agent, in [-1, 1] (navigation's action range).
+    pool = [[torch.rand(b, 2, generator=gen) * 2 - 1 for _ in range(VECTOR_DRONES)] for _ in range(POOL)]
+    return partial(run_batched, env, pool)
+
+
+# ---------------------------------------------------------------- timing and memory
+
+@dataclass
+class Case:
+    """One configuration: ``rates`` holds its env-steps per second, one per repeat."""
+
+    run: Callable[[int], None]
+    env_steps: int  # env-steps per call of step: B for a batch, 1 for a single env
+    steps: int = 0  # steps per timing, fixed after warm-up
+    rates: list[float] = field(default_factory=list)
+
+    def warm_up(self, target_s: float) -> None:
+        """Step in doubling chunks for at least target_s / 2 (the first steps are slow: cold caches,
+        first contacts), then fix the steps per timing from the last, warm chunk."""
+        steps, spent = 1, 0.0
+        while True:
+            elapsed = self.time(steps)
+            spent += elapsed
+            if steps > 1 and spent >= target_s / 2:
+                break
+            steps *= 2
+        self.steps = max(1, round(steps * target_s / elapsed))
+
+    def time(self, steps: int) -> float:
+        start = time.perf_counter()
+        self.run(steps)
+        return time.perf_counter() - start
+
+    def measure(self) -> None:
+        self.rates.append(self.steps * self.env_steps / self.time(self.steps))
+
+    @property
+    def median(self) -> float:
+        return statistics.median(self.rates)
+
+
+def rss_mb() -> float:
+    """Resident memory of this process now (Linux), else its peak so far, in MB."""
+    try:
+        with open("/proc/self/statm") as f:
+            pages = int(f.read().split()[1])
+        return pages * os.sysconf("SC_PAGE_SIZE") / 1e6
+    except OSError:
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KB on Linux, bytes on macOS
+        return peak / (1e6 if platform.system() == "Darwin" else 1e3)
+
+
+def neighbour_table(repeats: int) -> list[tuple[int, float, float]]:
+    """Median ms per call of pairs within 1 m at about four drones per square metre."""
     rows = []
-    rng = np.random.default_rng(0)
-    for n in sizes:
-        side = math.sqrt(n) * 0.5  # about four drones per square metre, as on the testbed
-        pos = rng.uniform(0, side, (n, 2))
-        timings = {}
+    rng = np.random.default_rng(SEED)
+    for n in NEIGHBOUR_SIZES:
+        pos = rng.uniform(0, math.sqrt(n) * 0.5, (n, 2))
+        ms = {}
         for name, fn in (("dense", spatial._dense), ("buckets", spatial._bucketed)):
-            if name == "dense" and n > 8192:
-                timings[name] = math.nan
+            if name == "dense" and n > DENSE_MAX:
+                ms[name] = math.nan
                 continue
             reps = []
             for _ in range(repeats):
-                t = time.perf_counter()
-                fn(pos, 1.0)
-                reps.append(time.perf_counter() - t)
-            timings[name] = statistics.median(reps) * 1e3
-        rows.append((n, timings["dense"], timings["buckets"]))
+                start = time.perf_counter()
+                fn(pos, NEIGHBOUR_RADIUS_M)
+                reps.append(time.perf_counter() - start)
+            ms[name] = statistics.median(reps) * 1e3
+        rows.append((n, ms["dense"], ms["buckets"]))
     return rows
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=3000)
-    parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 4, 16, 64, 256])
-    args = parser.parse_args()
-    try:
-        import mpe2  # noqa: F401
-        have_mpe2 = True
-    except ImportError:
-        have_mpe2 = False
-        print("mpe2 is not installed: measuring mset-env only (pip install mpe2 to compare)")
+def rate(x: float) -> str:
+    return "-" if math.isnan(x) else f"{x:,.0f}" if x >= 100 else f"{x:,.1f}"
 
-    print("| N | mset-env steps/s | mpe2 simple_spread steps/s | ratio |")
+
+def ratio(a: float, b: float) -> str:
+    if math.isnan(a) or math.isnan(b):
+        return "-"
+    r = a / b
+    return f"{r:,.0f}x" if r >= 100 else f"{r:.1f}x"
+
+
+def version(dist: str) -> str:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def unavailable(load: Callable[[], object]) -> str | None:
+    """None when ``load()`` imports what it needs, else why not."""
+    try:
+        load()
+    except Exception as exc:  # a broken install raises more than ImportError
+        return f"{type(exc).__name__}: {exc}"
+    return None
+
+
+# ---------------------------------------------------------------- the run
+
+def main() -> None:
+    args = parse_args()
+    repeats = 1 if args.quick else args.repeats
+    target_s = QUICK_TARGET_S if args.quick else TARGET_S
+    load_start = os.getloadavg()
+
+    mpe2_why = "--skip-mpe2" if args.skip_mpe2 else unavailable(simple_spread_module)
+    vmas_why = "--skip-vmas" if args.skip_vmas else unavailable(lambda: importlib.import_module("vmas"))
+    if vmas_why is None:
+        import torch
+
+        torch.set_num_threads(1)
+
+    print(f"python {platform.python_version()}, numpy {version('numpy')}, pymunk {version('pymunk')}, "
+          f"mset-env {version('mset-env')}, mpe2 {version('mpe2')}, vmas {version('vmas')}, "
+          f"torch {version('torch')}")
+    affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    print(f"{platform.platform()}, {os.cpu_count()} CPUs ({affinity} usable), "
+          f"load average at start {load_start[0]:.2f} {load_start[1]:.2f} {load_start[2]:.2f}")
+    print(f"{repeats} interleaved repeats, about {target_s:g} s per timing")
+    if mpe2_why:
+        print(f"mpe2 simple_spread skipped ({mpe2_why})")
+    if vmas_why:
+        print(f"VMAS navigation skipped ({vmas_why})")
+
+    # Memory first, before the other environments fill a heap that the measured one could reuse;
+    # a small vector env stepped beforehand keeps one-off costs (lazy imports, caches) out of it.
+    small = min(BATCHES)
+    vector_runs = {small: mset_vector(small, vector_actions(small))}
+    vector_runs[small](MEMORY_STEPS)
+    pool = vector_actions(MEMORY_BATCH)
+    gc.collect()
+    rss_before = rss_mb()
+    vector_runs[MEMORY_BATCH] = mset_vector(MEMORY_BATCH, pool)
+    vector_runs[MEMORY_BATCH](MEMORY_STEPS)
+    memory_mb = rss_mb() - rss_before
+
+    cases: dict[tuple[str, int], Case] = {}
+    for n in SIZES:
+        cases["mset", n] = Case(mset_parallel(n), 1)
+        if not mpe2_why:
+            cases["mpe2", n] = Case(mpe2_parallel(n), 1)
+    for b in BATCHES:
+        run = vector_runs[b] if b in vector_runs else mset_vector(b, vector_actions(b))
+        cases["vector", b] = Case(run, b)
+        if not vmas_why:
+            cases["vmas", b] = Case(vmas_navigation(b), b)
+
+    for case in cases.values():
+        case.warm_up(target_s)
+    for _ in range(repeats):
+        for case in cases.values():
+            case.measure()
+
+    def median(kind: str, size: int) -> float:
+        return cases[kind, size].median if (kind, size) in cases else math.nan
+
+    print("\nSingle PettingZoo env, env-steps/s (median):\n")
+    print("| N | mset-env | mpe2 simple_spread | ratio |")
     print("|---|---|---|---|")
-    for n in args.sizes:
-        ours_env, ours_pool = mset_setup(n, 0)
-        theirs = None
-        if have_mpe2:
-            their_env, their_pool = mpe2_setup(n, 0)
-        ours, mine = [], []
-        for _ in range(args.repeats):
-            ours.append(steps_per_second(ours_env, ours_pool, args.steps))
-            if have_mpe2:
-                # mpe2 slows down as N^2; keep its runs to a few seconds at large N.
-                k = max(20, min(args.steps, int(args.steps * 16 / max(n, 1) ** 2)))
-                mine.append(steps_per_second(their_env, their_pool, k))
-        ours_m = statistics.median(ours)
-        if have_mpe2:
-            theirs = statistics.median(mine)
-            print(f"| {n} | {ours_m:,.0f} | {theirs:,.1f} | {ours_m / theirs:.1f}x |", flush=True)
-        else:
-            print(f"| {n} | {ours_m:,.0f} | - | - |", flush=True)
+    for n in SIZES:
+        ours, theirs = median("mset", n), median("mpe2", n)
+        print(f"| {n} | {rate(ours)} | {rate(theirs)} | {ratio(ours, theirs)} |")
+
+    mpe2_4 = median("mpe2", VECTOR_DRONES)
+    print(f"\nVector env, {VECTOR_DRONES} drones per world, env-steps/s = B x steps/s (median):\n")
+    print(f"| B | mset-env vector | VMAS navigation (CPU, 1 thread) | vs VMAS "
+          f"| vs mpe2 single (N = {VECTOR_DRONES}) |")
+    print("|---|---|---|---|---|")
+    for b in BATCHES:
+        ours, theirs = median("vector", b), median("vmas", b)
+        print(f"| {b} | {rate(ours)} | {rate(theirs)} | {ratio(ours, theirs)} | {ratio(ours, mpe2_4)} |")
+
+    print(f"\nMemory: the vector env at B = {MEMORY_BATCH}, N = {VECTOR_DRONES} adds {memory_mb:.1f} MB "
+          f"resident (after reset and {MEMORY_STEPS} steps).")
 
     print("\nNeighbour search alone (pairs within 1 m, constant density), median ms per call:\n")
     print("| N | dense matrix | buckets |")
     print("|---|---|---|")
-    for n, dense, buckets in neighbour_table([256, 1024, 4096, 16384], args.repeats):
+    for n, dense, buckets in neighbour_table(repeats):
         dense_txt = "-" if math.isnan(dense) else f"{dense:.2f}"
-        print(f"| {n} | {dense_txt} | {buckets:.2f} |", flush=True)
+        print(f"| {n:,} | {dense_txt} | {buckets:.2f} |")
+
+    print("\nTimings (steps per timing; env-steps/s min to max over the repeats):")
+    for (kind, size), case in cases.items():
+        print(f"  {kind} {'B' if kind in ('vector', 'vmas') else 'N'}={size}: {case.steps} steps; "
+              f"{rate(min(case.rates))} to {rate(max(case.rates))}")
+    load_end = os.getloadavg()
+    print(f"load average at end {load_end[0]:.2f} {load_end[1]:.2f} {load_end[2]:.2f}")
 
 
 if __name__ == "__main__":

@@ -74,6 +74,7 @@ def test_a_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
     assert len(keys) == len(set(keys)) == 12
 
 
+@pytest.mark.slow
 def test_ray_runner_gives_the_process_runner_results(tmp_path):
     pytest.importorskip("ray")
     cfg = bench.SweepConfig(methods=("epos", "epos-pf"), drones=(2,), maps=(0, 1), seeds=(0,))

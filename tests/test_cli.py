@@ -10,6 +10,7 @@ import pytest
 from mset_env.cli import main
 
 
+@pytest.mark.slow
 def test_demo_runs_the_quick_benchmark_and_writes_table_figure_animation(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path), "--workers", "2"]) == 0
     out = capsys.readouterr().out
@@ -24,9 +25,9 @@ def test_demo_runs_the_quick_benchmark_and_writes_table_figure_animation(tmp_pat
 
 def test_ids(capsys):
     assert main(["ids"]) == 0
-    assert "mset/Testbed-v0" in capsys.readouterr().out
+    assert "mset/Testbed-v1" in capsys.readouterr().out
     assert main(["ids", "--gymnasium"]) == 0
-    assert "mset/TestbedCentral-v0" in capsys.readouterr().out
+    assert "mset/TestbedCentral-v1" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -44,4 +45,4 @@ def test_bad_arguments_are_named(argv, message, capsys):
 
 def test_console_script_entry_point():
     out = subprocess.run([sys.executable, "-m", "mset_env.cli", "ids"], capture_output=True, text=True, check=True)
-    assert "mset/Grid3x3-v0" in out.stdout
+    assert "mset/Grid3x3-v1" in out.stdout

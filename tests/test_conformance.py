@@ -31,16 +31,16 @@ def warnings_as_errors():
 
 
 def test_make_right_after_import():
-    env = pettingzoo.make("parallel", "mset/Testbed-v0")
+    env = pettingzoo.make("parallel", "mset/Testbed-v1")
     assert isinstance(env, pettingzoo.ParallelEnv)
-    central = gymnasium.make("mset/TestbedCentral-v0")
+    central = gymnasium.make("mset/TestbedCentral-v1")
     obs, _ = central.reset(seed=0)
     assert central.observation_space.contains(obs)
 
 
 def test_ids_are_generated_for_each_scenario():
     ids = mset_env.pettingzoo_ids()
-    assert "mset/Testbed-v0" in ids and "mset/Grid3x3-v0" in ids and "mset/Grid10x10Traffic-v0" in ids
+    assert "mset/Testbed-v1" in ids and "mset/Grid3x3-v1" in ids and "mset/Grid10x10Traffic-v1" in ids
     assert len(ids) == len(set(ids)) == len(mset_env.gymnasium_ids())
     for pz_id in ids:
         assert pz_id in pettingzoo.parallel_registry and pz_id in pettingzoo.aec_registry
@@ -48,15 +48,39 @@ def test_ids_are_generated_for_each_scenario():
         assert gym_id in gymnasium.registry
 
 
-@pytest.mark.parametrize("n_drones", [1, 2, 4, 8])
+# The fast tier runs the full API tests on one id per action mode and swarm size (the testbed's);
+# every other id gets them in the slow tier, and a cheap make/reset/step in the fast one.
+FAST_ID = "mset/Testbed-v1"
+OTHER_IDS = [i for i in mset_env.pettingzoo_ids() if i != FAST_ID]
+
+
+def _ids(fast: str, others: list[str]):
+    return [fast] + [pytest.param(i, marks=pytest.mark.slow) for i in others]
+
+
 @pytest.mark.parametrize("action_mode", ["velocity", "waypoint"])
 @pytest.mark.parametrize("env_id", mset_env.pettingzoo_ids())
+def test_every_id_makes_resets_and_steps(env_id, action_mode):
+    env = pettingzoo.make("parallel", env_id, n_drones=2, action_mode=action_mode)
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        obs, *_ = env.step({a: env.action_space(a).sample() for a in env.agents})
+    assert all(env.observation_space(a).contains(o) for a, o in obs.items())
+    central_id = env_id.replace("-v1", "Central-v1")
+    central = gymnasium.make(central_id, n_drones=2, action_mode=action_mode)
+    central.reset(seed=0)
+    central.step(central.action_space.sample())
+
+
+@pytest.mark.parametrize("n_drones", [1, 2, 4, 8])
+@pytest.mark.parametrize("action_mode", ["velocity", "waypoint"])
+@pytest.mark.parametrize("env_id", _ids(FAST_ID, OTHER_IDS))
 def test_parallel_api(env_id, action_mode, n_drones, warnings_as_errors):
     env = pettingzoo.make("parallel", env_id, n_drones=n_drones, action_mode=action_mode)
     parallel_api_test(env, num_cycles=1000)
 
 
-@pytest.mark.parametrize("env_id", mset_env.pettingzoo_ids())
+@pytest.mark.parametrize("env_id", _ids(FAST_ID, OTHER_IDS))
 def test_aec_api(env_id, warnings_as_errors):
     env = pettingzoo.make("aec", env_id, n_drones=3)
     api_test(env, num_cycles=200)
@@ -67,7 +91,7 @@ def test_aec_api_both_modes(action_mode, warnings_as_errors):
     api_test(mset_env.env(n_drones=4, action_mode=action_mode), num_cycles=500)
 
 
-@pytest.mark.parametrize("env_id", mset_env.gymnasium_ids())
+@pytest.mark.parametrize("env_id", _ids("mset/TestbedCentral-v1", mset_env.gymnasium_ids()[1:]))
 def test_gymnasium_check_env(env_id, warnings_as_errors):
     env = gymnasium.make(env_id, n_drones=2)
     gym_check_env(env.unwrapped, skip_render_check=True)
@@ -75,11 +99,11 @@ def test_gymnasium_check_env(env_id, warnings_as_errors):
 
 @pytest.mark.parametrize("action_mode", ["velocity", "waypoint"])
 def test_gymnasium_check_env_render(action_mode, warnings_as_errors):
-    env = gymnasium.make("mset/TestbedCentral-v0", action_mode=action_mode, render_mode="rgb_array")
+    env = gymnasium.make("mset/TestbedCentral-v1", action_mode=action_mode, render_mode="rgb_array")
     gym_check_env(env.unwrapped)
 
 
-@pytest.mark.parametrize("env_id", ["mset/TestbedCentral-v0", "mset/Grid5x5GaussianCentral-v0"])
+@pytest.mark.parametrize("env_id", ["mset/TestbedCentral-v1", "mset/Grid5x5GaussianCentral-v1"])
 def test_sb3_check_env(env_id):
     sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
     env = gymnasium.make(env_id, n_drones=3)

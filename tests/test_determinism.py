@@ -23,7 +23,7 @@ def rollout(env, steps, seed=123, action_seed=7, start=None):
             obs, _ = env.reset()
         acts = {a: _sample(env, rng) for a in env.agents}
         obs, rew, terms, truncs, infos = env.step(acts)
-        trace.append((obs, rew, terms, truncs, {a: i.get("report") for a, i in infos.items()},
+        trace.append((obs, rew, terms, truncs, {a: i.get("duration_s") for a, i in infos.items()},
                       {a: i["cost"] for a, i in infos.items()}))
     return trace
 

@@ -67,7 +67,8 @@ def test_hovering_crazyflie_empties_its_battery_in_about_seven_minutes():
         steps += 1
     minutes = steps * env.config.dt_s / 60
     assert 6.8 <= minutes <= 7.2
-    report = infos["drone_0"]["report"]
+    report = env.report()
+    assert infos["drone_0"]["energy_j"] == report.energy_j
     assert report.energy_j == pytest.approx(3330.0, abs=1.0)
     assert report.battery_depleted == ["drone_0"]
     assert terms["drone_0"] and not report.completed

@@ -136,6 +136,7 @@ def test_iteration_zero_is_a_greedy_recursion_over_the_tree(seed):
         assert r.selections[0, 0].tolist() == _greedy(plans, cost, Tree(13, k)).tolist()
 
 
+@pytest.mark.slow
 def test_few_combinations_beat_the_result_on_tiny_instances():
     shares = []
     combos = np.array(list(itertools.product(range(4), repeat=7)))  # 16,384 joint selections

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import tracemalloc
+
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st, HealthCheck
@@ -162,6 +164,36 @@ def test_mission_object_validates_itself():
     with pytest.raises(MissionError, match="overlap"):
         Mission(name="x", cell_centres=[(0, 0), (0.5, 0)], cell_sizes=[1, 1], requirements=[1, 1],
                 bases=[(1, 1)], arena=(-2, -2, 2, 2))
+
+
+def test_a_mission_of_twenty_thousand_cells_is_validated_without_an_m_by_m_array():
+    tracemalloc.start()
+    m = grid(100, 200, "regular")
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert m.n_cells == 20_000
+    assert peak < 50 * 2**20, f"validating 20,000 cells peaked at {peak / 2**20:.0f} MB"
+    centres = m.cell_centres.copy()
+    centres[12_345] += (0.3, 0.2)
+    with pytest.raises(MissionError, match=r"^big: cells 12345 and 12346 overlap$"):
+        Mission(name="big", cell_centres=centres, cell_sizes=m.cell_sizes, requirements=m.requirements,
+                bases=m.bases, arena=m.arena)
+
+
+def test_a_large_mission_file_loads_and_its_overlaps_are_named(tmp_path):
+    side = 150
+    k = np.arange(side * side)
+    rows = [f"SENSE,{i},{i % side},{i // side},1,{i % 7}" for i in k]
+    bases = ["BASE,0,-1,-1,0,0", f"BASE,1,{side},{side},0,0"]
+    path = write(tmp_path, HEADER + "\n".join(rows + bases) + "\n")
+    m = load_mset_csv(path)
+    assert m.n_cells == side * side and m.n_bases == 2 and m.cell_sizes[0].tolist() == [1.0, 1.0]
+    assert m.requirements[-1] == (side * side - 1) % 7
+    rows[9_000] = f"SENSE,9000,{9_000 % side + 0.5},{9_000 // side},1,3"
+    path = write(tmp_path, HEADER + "\n".join(rows + bases) + "\n")
+    with pytest.raises(MissionError, match=r"m\.csv:9003: cell 9001 overlaps cell 9000 \(line 9002\) "
+                                           r"with cell size 1 x 1 m"):
+        load_mset_csv(path, cell_size=1.0)
 
 
 def test_parallel_env_accepts_a_name_a_path_or_a_mission(tmp_path):

@@ -7,6 +7,7 @@ import pickle
 import tracemalloc
 
 import numpy as np
+import pytest
 
 import mset_env
 
@@ -32,6 +33,7 @@ def test_report_round_trips_through_a_flat_dict():
     assert "risk_events_parallel" in flat and "energy_per_drone_j_2" in flat
 
 
+@pytest.mark.slow
 def test_a_hundred_episodes_do_not_grow_memory():
     env = mset_env.parallel_env(n_drones=4, max_cycles=60)
     rng = np.random.default_rng(0)

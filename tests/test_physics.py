@@ -35,8 +35,9 @@ def test_drone_at_max_speed_covers_the_expected_distance():
 
 def test_acceleration_is_limited():
     world = World(open_mission([(0.0, 0.0)]), 1, config=WorldConfig(actuation_noise_mps=0.0))
-    world.step(np.array([[0.1, 0.0]]))
-    assert world.vel[0, 0] == pytest.approx(0.5 * 0.1, rel=1e-6)  # a_max * dt
+    world.reset([0], [0])
+    world.step(np.array([[[0.1, 0.0]]]))
+    assert world.vel[0, 0, 0] == pytest.approx(0.5 * 0.1, rel=1e-6)  # a_max * dt
 
 
 def test_head_on_pair_makes_a_contact_and_a_parallel_event():
@@ -143,8 +144,8 @@ def test_velocity_mode_lands_back_at_base_after_sensing():
         _, _, terms, _, infos = env.step({"drone_0": act.astype(np.float32)})
         if not env.agents:
             break
-    assert terms["drone_0"] and infos["drone_0"]["report"].completed
-    assert infos["drone_0"]["report"].sensing[0] > 1.0
+    assert terms["drone_0"] and env.report().completed and infos["drone_0"]["completed"] == 1
+    assert env.report().sensing[0] > 1.0
 
 
 def test_waypoint_mode_flies_senses_and_returns():
@@ -159,18 +160,33 @@ def test_waypoint_mode_flies_senses_and_returns():
     for _ in range(200):
         _, _, _, _, infos = env.step({"drone_0": m + 1})
         if not env.agents:
-            report = infos["drone_0"]["report"]
+            report = env.report()
             break
     assert report is not None and report.completed
     assert report.deadlock_s == 0.0
+
+
+def test_return_and_land_before_leaving_the_pad_does_not_land():
+    for mode, home in (("waypoint", None), ("velocity", (0.0, 0.0))):
+        env = mset_env.parallel_env("testbed", n_drones=2, action_mode=mode)
+        env.reset(seed=0)
+        act = env.mission.n_cells + 1 if mode == "waypoint" else np.asarray(home, np.float32)
+        for _ in range(50):  # hovering over the pad, "going home", for 5 s
+            env.step({"drone_0": act, "drone_1": act})
+        assert not env.world.landed.any() and env.agents == ["drone_0", "drone_1"]
 
 
 def test_landed_drones_ignore_actions_and_stay_in_agents():
     env = mset_env.parallel_env("testbed", n_drones=2, action_mode="waypoint")
     env.reset(seed=0)
     m = env.mission.n_cells
-    env.step({"drone_0": m + 1, "drone_1": 0})  # drone_0 is at its pad: lands at once
-    assert env.world.landed[0] and env.agents == ["drone_0", "drone_1"]
+    for _ in range(60):  # drone_0 leaves for cell 0 ...
+        env.step({"drone_0": 1, "drone_1": 0})
+    for _ in range(200):  # ... and comes back to land
+        env.step({"drone_0": m + 1, "drone_1": 0})
+        if env.world.landed[0]:
+            break
+    assert env.world.landed[0] and env.world.landed_at_base[0] and env.agents == ["drone_0", "drone_1"]
     before, spent = env.world.pos[0].copy(), env.world.energy_j[0]
     for _ in range(30):
         env.step({"drone_0": 1, "drone_1": 2})
@@ -205,7 +221,7 @@ def test_world_config_rejects_nonsense():
         WorldConfig(substeps=0)
     with pytest.raises(ValueError, match="battery_reserve"):
         WorldConfig(battery_reserve=1.5)
-    with pytest.raises(TypeError, match="unknown argument"):
+    with pytest.raises(TypeError, match=r"MsetParallelEnv.__init__\(\) got an unexpected keyword argument 'risk_radius'"):
         mset_env.parallel_env(risk_radius=0.3)
 
 
@@ -219,7 +235,7 @@ def test_sensing_on_a_large_grid_uses_the_cell_index_and_counts_the_right_cell()
                 requirements=m.requirements, bases=[centre, m.bases[0]], arena=m.arena)
     env = mset_env.parallel_env(m, n_drones=2)
     env.reset(seed=0)
-    assert env.world._cell_index is not None
+    assert env.core.world._cell_index is not None
     fly(env, [(0.0, 0.0), (0.0, 0.0)], 50)
     sensing = np.array(env.report().sensing)
     assert sensing[target] == pytest.approx(5.0)

@@ -10,7 +10,8 @@ from conftest import MSET_REF, open_mission
 from mset_env.baselines.execution import Waypoint
 from mset_env.baselines.planned import MsetPlanError, load_mset_plan_file
 from mset_env.baselines.plans import route_length
-from mset_env.baselines.policy import Policy, RandomPolicy, ScriptedPolicy, make_policy, run_episode
+from mset_env.baselines.policy import (POLICIES, Policy, RandomPolicy, ScriptedPolicy, make_policy, register_policy,
+                                       run_episode)
 
 METHODS = ["epos", "epos-ca", "epos-pf", "greedy-pf"]
 
@@ -49,6 +50,49 @@ def test_make_policy_errors_name_the_problem(tmp_path):
     with pytest.raises(ValueError, match="not a model file"):
         make_policy(str(model))
     assert isinstance(make_policy("mset_env.baselines.policy:RandomPolicy"), RandomPolicy)
+
+
+def test_register_policy_takes_a_factory_or_an_entry_point():
+    register_policy("Test-Entry", "mset_env.baselines.policy:RandomPolicy")
+    register_policy("test-factory", lambda gain=1.0: ScriptedPolicy(lambda obs: {a: gain for a in obs}))
+    try:
+        assert isinstance(make_policy("test-entry"), RandomPolicy)
+        assert make_policy("test-factory", gain=0.5).act({"drone_0": None}) == {"drone_0": 0.5}
+        register_policy("test-entry", "mset_env.baselines.policy:NoSuchPolicy")
+        with pytest.raises(ValueError, match="cannot load policy entry point"):
+            make_policy("test-entry")
+    finally:
+        POLICIES.pop("test-entry")
+        POLICIES.pop("test-factory")
+
+
+def test_run_episode_reports_the_start_and_every_step_and_returns_the_envs_report():
+    env = mset_env.parallel_env("testbed", n_drones=2, max_cycles=5)
+    calls = []
+    report = run_episode(env, RandomPolicy(), seed=0,
+                         on_step=lambda e, actions: calls.append((e.unwrapped.num_cycles, actions and sorted(actions))))
+    assert calls == [(0, None)] + [(k, ["drone_0", "drone_1"]) for k in range(1, 6)]
+    assert report == env.unwrapped.report() and report.n_drones == 2
+
+
+class _MissionStartOnly:
+    """All an offline planner may see of the env: ``unwrapped.mission_start()``."""
+
+    def __init__(self, env) -> None:
+        self.mission_start = env.unwrapped.mission_start
+        self.unwrapped = self
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_the_methods_plan_from_the_mission_start_alone(name):
+    reference = run_episode(mset_env.parallel_env("testbed", n_drones=2), make_policy(name), seed=5)
+    env = mset_env.parallel_env("testbed", n_drones=2)
+    policy = make_policy(name)
+    obs, _ = env.reset(seed=5)
+    policy.reset(_MissionStartOnly(env), seed=5)
+    while env.agents:
+        obs, *_ = env.step(policy.act(obs))
+    assert env.unwrapped.report() == reference
 
 
 def test_planned_methods_need_the_velocity_mode():
@@ -172,6 +216,7 @@ def test_msets_four_drone_plan_flown_straight_and_with_potential_fields():
 
 # ----------------------------------------------------------------------------- the paper's table
 
+@pytest.mark.slow
 def test_forty_testbed_maps_reproduce_the_methods_ordering():
     reports = {m: [run_episode(mset_env.parallel_env("testbed", n_drones=4, mission_seed=s), make_policy(m), seed=s)
                    for s in range(40)] for m in METHODS}

@@ -13,9 +13,12 @@ pytest.importorskip("supersuit")
 import mset_env  # noqa: E402
 from mset_env.baselines.policy import make_policy, run_episode  # noqa: E402
 from mset_env.cli import main  # noqa: E402
-from mset_env.train_sb3 import SB3Config, make_vec_env, train  # noqa: E402
+from mset_env.core import make_settings  # noqa: E402
+from mset_env.train_sb3 import (DroneSlotVecEnv, SB3Config, make_supersuit_vec_env, make_vec_env,  # noqa: E402
+                                train)
 
-SMALL = dict(timesteps=2048, n_envs=2, n_steps=256, batch_size=256, n_epochs=2, max_cycles=200)
+SMALL = dict(timesteps=2048, worlds_per_size=2, n_steps=64, batch_size=256, n_epochs=2, max_cycles=200)
+LAND = 7  # the testbed's waypoint "go home and land" (M + 1, six cells)
 
 
 def _params(path):
@@ -57,13 +60,97 @@ def test_seeded_training_is_reproducible(tmp_path):
     assert any(not np.array_equal(x, y) for x, y in zip(pa, pc))
 
 
-def test_the_vector_env_can_be_seeded():
-    venv = make_vec_env(SB3Config(n_envs=2, max_cycles=50))
-    assert len(venv.seed(5)) == venv.num_envs
+@pytest.mark.parametrize("make", [make_vec_env, make_supersuit_vec_env])
+def test_the_vector_env_can_be_seeded(make):
+    venv = make(SB3Config(worlds_per_size=2, n_envs=2, max_cycles=50))
+    assert len(venv.seed(5)) == venv.num_envs == 18
     first = venv.reset()
     venv.seed(5)
     assert np.array_equal(first, venv.reset())
+    venv.seed(6)
+    assert not np.array_equal(first, venv.reset())
     venv.close()
+
+
+def test_the_native_and_the_supersuit_vector_envs_start_alike():
+    config = SB3Config(n_drones=(2, 3), worlds_per_size=1, n_envs=1)
+    native, supersuit = make_vec_env(config), make_supersuit_vec_env(config)
+    native.seed(4), supersuit.seed(4)
+    assert np.array_equal(native.reset(), supersuit.reset())
+
+
+def _slot_env(n_drones=(2, 3), worlds=2, action_mode="waypoint", max_cycles=6) -> DroneSlotVecEnv:
+    return DroneSlotVecEnv([make_settings("test", "testbed", n, action_mode, max_cycles, action_repeat=10)
+                            for n in n_drones], worlds)
+
+
+def test_the_slot_env_steps_each_world_as_the_pettingzoo_env_and_restarts_it_in_the_same_step():
+    venv = _slot_env()
+    # World j of the slot env is a PettingZoo env reset with seed 11 + j, then reset without a seed.
+    refs = [mset_env.parallel_env("testbed", n_drones=n, action_mode="waypoint", max_cycles=6, action_repeat=10)
+            for n in (2, 2, 3, 3)]
+    slots = [(j, a) for j, ref in enumerate(refs) for a in ref.possible_agents]
+    assert venv.num_envs == len(slots) == 10
+    assert venv.seed(11) == [11 + j for j, _ in slots]
+    obs = venv.reset()
+    ref_obs = [ref.reset(seed=11 + j)[0] for j, ref in enumerate(refs)]
+    assert np.array_equal(obs, [ref_obs[j][a] for j, a in slots])
+    rng = np.random.default_rng(0)
+    decision = [0] * len(refs)
+    ends = set()
+    for _ in range(14):
+        # Worlds 0 and 2 fly to cell 3 and land (they terminate); worlds 1 and 3 fly at random (time limit).
+        plans = [np.full(len(ref.possible_agents), 3 if decision[j] < 2 else LAND) if j % 2 == 0
+                 else rng.integers(0, LAND + 1, len(ref.possible_agents)) for j, ref in enumerate(refs)]
+        obs, rewards, dones, infos = venv.step(np.concatenate(plans))
+        assert obs.shape == (10, venv.observation_space.shape[0]) and obs.dtype == np.float32
+        assert rewards.shape == dones.shape == (10,) and rewards.dtype == np.float32 and dones.dtype == bool
+        assert len(infos) == 10 and all(venv.observation_space.contains(o) for o in obs)
+        for j, ref in enumerate(refs):
+            o, r, terminated, truncated, info = ref.step(dict(zip(ref.possible_agents, plans[j].tolist())))
+            decision[j] += 1
+            ended = not ref.agents
+            for k in (k for k, (w, _) in enumerate(slots) if w == j):
+                a = slots[k][1]
+                assert dones[k] == ended and ("terminal_observation" in infos[k]) == ended
+                assert rewards[k] == np.float32(r[a]) and infos[k]["cost"] == info[a]["cost"]
+                if ended:
+                    assert np.array_equal(infos[k]["terminal_observation"], o[a])
+                    assert infos[k]["TimeLimit.truncated"] == (truncated[a] and not terminated[a])
+            if ended:
+                ends.add("terminated" if terminated[ref.possible_agents[0]] else "truncated")
+                o, _ = ref.reset()
+                decision[j] = 0
+            assert np.array_equal(obs[[k for k, (w, _) in enumerate(slots) if w == j]], list(o.values()))
+    assert ends == {"terminated", "truncated"}
+
+
+def test_the_slot_env_answers_what_sb3_asks_a_vector_env():
+    from stable_baselines3.common.monitor import Monitor
+
+    venv = _slot_env()
+    assert venv.get_attr("render_mode") == [None] * 10 and venv.render_mode is None
+    assert venv.env_is_wrapped(Monitor) == [False] * 10
+    assert venv.get_attr("n", [0, 3, 4, 9]) == [2, 2, 3, 3]  # a slot's environment is its swarm size's core
+    assert [s.max_cycles for s in venv.env_method("set_max_cycles", 9, indices=[5, 6])] == [9, 9]
+    assert [c.settings.max_cycles for c in venv.cores] == [6, 9]
+    venv.set_attr("label", "x", indices=0)
+    assert venv.get_attr("label", [1, 4]) == ["x", venv.cores[1].label]
+    venv.reset()
+    with pytest.raises(ValueError, match=r"actions have shape \(10, 2\), expected \(10,\)"):
+        venv.step_async(np.zeros((10, 2)))
+    with pytest.raises(ValueError, match="slot 7.* is 8, outside 0..7"):
+        venv.step(np.array([0] * 7 + [8] + [0] * 2))
+
+    velocity = _slot_env(action_mode="velocity")
+    assert velocity.action_space.shape == (2,) and velocity.action_space.dtype == np.float32
+    velocity.reset()
+    obs, rewards, dones, infos = velocity.step(np.zeros((10, 2), np.float32))
+    assert obs.shape == (10, velocity.observation_space.shape[0]) and not dones.any()
+    with pytest.raises(ValueError, match="share the action space"):
+        DroneSlotVecEnv([make_settings("test", "testbed", 2, "waypoint"), make_settings("test", "testbed", 3)], 1)
+    with pytest.raises(ValueError, match="worlds_per_size must be an integer >= 1"):
+        make_vec_env(SB3Config(worlds_per_size=0))
 
 
 def test_rllib_trains_one_iteration_and_its_checkpoint_flies(tmp_path, capsys):
@@ -88,7 +175,7 @@ def test_rllib_trains_one_iteration_and_its_checkpoint_flies(tmp_path, capsys):
 
 
 def test_one_policy_can_train_on_several_drone_counts(tmp_path, capsys):
-    venv = make_vec_env(SB3Config(n_drones=(2, 3), n_envs=2, max_cycles=5))
+    venv = make_vec_env(SB3Config(n_drones=(2, 3), worlds_per_size=2, max_cycles=5))
     assert venv.num_envs == 2 * (2 + 3)
     obs = venv.reset()
     assert obs.shape == (10, venv.observation_space.shape[0])

@@ -1,0 +1,394 @@
+"""The simulation core every environment adapter drives: B worlds with their task, as arrays.
+
+:class:`SwarmCore` composes the :mod:`world <mset_env.world>` (physics), the
+:mod:`metrics <mset_env.metrics>` (risk, encounters, deadlock, the report), the
+:mod:`task <mset_env.task>` (observations, rewards, episode end) and the
+:mod:`controller <mset_env.controller>` (action modes, landing) for ``B`` worlds at once. The
+PettingZoo env (``B = 1``), the central Gymnasium env and the vector envs are thin adapters over it:
+they translate dicts or vectors into ``(B, N, ...)`` arrays, and decide when worlds reset.
+
+World ``b`` has its own episode random generator, seeded by ``reset(seed=...)`` and continuing
+across unseeded resets, so world ``b`` of a batch reset with seed ``s + b`` is, step for step, the
+single env reset with seed ``s + b``. NumPy only (no PettingZoo, no Gymnasium).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable
+
+import numpy as np
+
+from .controller import WaypointController, landing, velocity_commands
+from .energy import CRAZYFLIE_2_1, DronePreset
+from .metrics import Metrics
+from .missions import Mission, is_generated, resolve_mission
+from .report import MissionReport
+from .task import DEFAULT_REWARD_WEIGHTS, Observer, episode_end, individual_reward, mismatch, team_reward
+from .world import World, WorldConfig
+
+__all__ = ["ACTION_MODES", "EnvSettings", "make_settings", "SwarmCore", "check_seed", "env_and_drone"]
+
+ACTION_MODES = ("velocity", "waypoint")
+REWARD_MODES = ("team", "individual")
+
+
+@dataclass(frozen=True)
+class EnvSettings:
+    """Validated settings of an environment (what its constructor was given)."""
+
+    mission: Mission
+    mission_spec: Any
+    n_drones: int
+    action_mode: str
+    max_cycles: int
+    mission_seed: int | None
+    preset: DronePreset
+    n_neighbors: int
+    reward_mode: str
+    reward_weights: dict
+    action_repeat: int
+    resample_mission: bool
+    world: WorldConfig = field(default_factory=WorldConfig)
+
+
+def _count(name: str, value, minimum: int) -> int:
+    if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= minimum):
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def _positive(name: str, value) -> float:
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if not ok or not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
+    return float(value)
+
+
+def check_seed(seed) -> int | None:
+    """A seed as Python int (NumPy integers accepted), or None; ValueError otherwise."""
+    if seed is None:
+        return None
+    if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0:
+        return int(seed)
+    raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
+
+
+def make_settings(owner: str, mission: str | Mission = "testbed", n_drones: int = 4,
+                  action_mode: str = "velocity", max_cycles: int | None = None, *,
+                  mission_seed: int | None = None, preset: DronePreset = CRAZYFLIE_2_1,
+                  max_speed_mps: float | None = None, n_neighbors: int = 4, reward_mode: str = "team",
+                  reward_weights: dict[str, float] | None = None, action_repeat: int = 1,
+                  resample_mission: bool = False, **world_config: Any) -> EnvSettings:
+    """Check every constructor value and build :class:`EnvSettings`.
+
+    Unknown keywords raise Python's own ``TypeError: <owner>() got an unexpected keyword argument
+    '...'``; bad values a ``ValueError`` naming the argument.
+    """
+    known = set(WorldConfig.field_names())
+    for name in world_config:
+        if name not in known:
+            raise TypeError(f"{owner}() got an unexpected keyword argument {name!r}")
+    if action_mode not in ACTION_MODES:
+        raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
+    if reward_mode not in REWARD_MODES:
+        raise ValueError(f"reward_mode must be 'team' or 'individual', got {reward_mode!r}")
+    n_drones = _count("n_drones", n_drones, 1)
+    action_repeat = _count("action_repeat", action_repeat, 1)
+    n_neighbors = _count("n_neighbors", n_neighbors, 0)
+    if mission_seed is not None:
+        mission_seed = _count("mission_seed", mission_seed, 0)
+    if not isinstance(preset, DronePreset):
+        raise ValueError(f"preset must be a DronePreset, got {type(preset).__name__}")
+    if max_speed_mps is not None:
+        preset = preset.with_speed(_positive("max_speed_mps", max_speed_mps))
+    weights = dict(DEFAULT_REWARD_WEIGHTS)
+    for name, value in (reward_weights or {}).items():
+        if name not in DEFAULT_REWARD_WEIGHTS:
+            raise ValueError(f"unknown reward weight {name!r}; known: {sorted(DEFAULT_REWARD_WEIGHTS)}")
+        ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+        if not ok or not math.isfinite(value):
+            raise ValueError(f"reward_weights[{name!r}] must be a finite number, got {value!r}")
+        weights[name] = float(value)
+    config = WorldConfig(**world_config)
+    resolved = resolve_mission(mission, seed=mission_seed)
+    if resample_mission and not is_generated(mission):
+        raise ValueError(f"resample_mission needs a generated built-in mission (testbed, grid...), "
+                         f"got {mission!r}")
+    if max_cycles is None:
+        max_cycles = int(math.ceil(resolved.time_limit_s / (config.dt_s * action_repeat)))
+    max_cycles = _count("max_cycles", max_cycles, 1)
+    return EnvSettings(mission=resolved, mission_spec=mission, n_drones=n_drones, action_mode=action_mode,
+                       max_cycles=max_cycles, mission_seed=mission_seed, preset=preset, n_neighbors=n_neighbors,
+                       reward_mode=reward_mode, reward_weights=weights, action_repeat=action_repeat,
+                       resample_mission=bool(resample_mission), world=config)
+
+
+def _drone_name(world: int, drone: int) -> str:
+    return f"drone_{drone}"
+
+
+def env_and_drone(world: int, drone: int) -> str:
+    """How vector envs name a drone in errors."""
+    return f"env {world}, drone_{drone}"
+
+
+class SwarmCore:
+    """``B`` worlds of one environment's settings, stepped together.
+
+    Args:
+        settings: see :func:`make_settings`.
+        num_worlds: ``B``.
+        label: ``label(b, i)`` names drone ``i`` of world ``b`` in error messages.
+    """
+
+    def __init__(self, settings: EnvSettings, num_worlds: int = 1,
+                 label: Callable[[int, int], str] | None = None) -> None:
+        self.settings = s = settings
+        self.b = b = _count("num_envs", num_worlds, 1)
+        self.n = n = s.n_drones
+        self.agents = [f"drone_{i}" for i in range(n)]
+        self.label = label or _drone_name
+        self.world = World(s.mission, n, b, s.preset, s.world)
+        self.metrics = Metrics(self.world)
+        self.observer = Observer(self.world, s.n_neighbors)
+        self.controller = None
+        if s.action_mode == "waypoint":
+            self.controller = WaypointController(s.mission.cell_centres, self.world.pads, b, s.preset.max_speed_mps,
+                                                 s.preset.accel_limit_mps2, s.world.dt_s)
+        m = s.mission.n_cells
+        self.n_actions = m + 2
+        self.missions = [s.mission] * b
+        self.requirements = np.zeros((b, m))
+        self.req_norm = np.zeros((b, m))
+        self.inv_req_s = np.zeros((b, m))
+        self.req_total = np.zeros(b)
+        self.spu = np.ones((b, 1))  # seconds per requirement unit, per world
+        self.rngs: list[np.random.Generator | None] = [None] * b
+        self.priorities = np.zeros((b, n))
+        self.priority_norm = np.zeros((b, n))
+        self.num_cycles = np.zeros(b, np.int64)
+        self.team_return = np.zeros(b)
+        self.mismatch_now = np.zeros(b)
+        self.started = np.zeros(b, bool)
+        self.final_reports: list[MissionReport | None] = [None] * b
+        self._pair_seen = np.zeros((b, n), np.int64)
+        self._wall_seen = np.zeros((b, n), np.int64)
+        for w in range(b):
+            self._set_mission(w, s.mission)
+
+    def set_max_cycles(self, value: int) -> EnvSettings:
+        """Change the episode length (decisions); returns the new settings."""
+        self.settings = replace(self.settings, max_cycles=_count("max_cycles", value, 1))
+        return self.settings
+
+    # ------------------------------------------------------------------ episodes
+
+    def _set_mission(self, w: int, mission: Mission) -> None:
+        self.missions[w] = mission
+        req = mission.requirements
+        self.requirements[w] = req
+        self.req_norm[w] = req / req.max() if req.max() > 0 else 0.0
+        self.inv_req_s[w] = 1.0 / np.maximum(mission.required_s, 1e-9)
+        self.req_total[w] = float(req.sum())
+        self.spu[w] = mission.seconds_per_unit
+
+    def reset(self, worlds, seeds) -> None:
+        """Start new episodes in worlds ``worlds`` (indices), seeding world ``worlds[k]``'s episode
+        generator with ``seeds[k]`` (None: continue it, or draw fresh entropy the first time)."""
+        worlds = np.atleast_1d(np.asarray(worlds, dtype=np.int64))
+        s = self.settings
+        world_seeds = []
+        for w, seed in zip(worlds.tolist(), seeds):
+            seed = check_seed(seed)
+            if seed is not None or self.rngs[w] is None:
+                self.rngs[w] = np.random.default_rng(seed)
+            rng = self.rngs[w]
+            if s.resample_mission:  # a new requirement map for every episode, from the episode seed
+                self._set_mission(w, resolve_mission(s.mission_spec, seed=int(rng.integers(2**31 - 1))))
+            world_seeds.append(int(rng.integers(2**63 - 1)))
+            self.priorities[w] = rng.permutation(self.n) + 1
+            self.final_reports[w] = None
+        self.world.reset(worlds, world_seeds)
+        self.metrics.reset(worlds)
+        if self.controller is not None:
+            self.controller.reset(worlds, self.world.pos[worlds])
+        self.priority_norm[worlds] = self.priorities[worlds] / self.n
+        self.num_cycles[worlds] = 0
+        self.team_return[worlds] = 0.0
+        self._pair_seen[worlds] = 0
+        self._wall_seen[worlds] = 0
+        self.mismatch_now[worlds] = self._mismatch(worlds)
+        self.started[worlds] = True
+
+    def _mismatch(self, rows) -> np.ndarray:
+        return mismatch(self.world.sensing_s[rows] / self.spu[rows], self.requirements[rows], self.req_total[rows])
+
+    def observe(self, rows=slice(None)) -> np.ndarray:
+        """``(b, N, D)`` float32 observations of the worlds ``rows``."""
+        time = self.num_cycles[rows] / max(self.settings.max_cycles, 1)
+        return self.observer.observe(rows, time, self.priority_norm[rows], self.req_norm[rows], self.inv_req_s[rows])
+
+    # ------------------------------------------------------------------ actions
+
+    def check_actions(self, actions, active: np.ndarray) -> np.ndarray:
+        """Validate ``(B, N, 2)`` velocity or ``(B, N)`` waypoint actions of the active worlds;
+        raise ValueError naming the first bad drone. Returns a float64 or int64 array."""
+        s = self.settings
+        shape = (self.b, self.n, 2) if s.action_mode == "velocity" else (self.b, self.n)
+        try:
+            arr = np.asarray(actions, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"actions could not be read as numbers of shape {shape}") from None
+        if arr.shape != shape:
+            raise ValueError(f"actions have shape {arr.shape}, expected {shape}")
+        rows = active if not active.all() else slice(None)
+        if s.action_mode == "velocity":
+            if not (np.abs(arr[rows]) <= 1.0).all():
+                bad = ~np.isfinite(arr).all(axis=2) & active[:, None]
+                if bad.any():
+                    w, i = np.argwhere(bad)[0]
+                    raise ValueError(f"action for {self.label(w, i)!r} is not finite: {arr[w, i].tolist()!r}")
+            return arr
+        ok = np.isfinite(arr) & (arr == np.round(arr))
+        inside = ok & (arr >= 0) & (arr < self.n_actions)
+        bad = ~inside & active[:, None]
+        if bad.any():
+            w, i = np.argwhere(bad)[0]
+            value = arr[w, i]
+            if not ok[w, i]:
+                raise ValueError(f"action for {self.label(w, i)!r} must be an integer waypoint, got {value!r}")
+            raise ValueError(f"action for {self.label(w, i)!r} is {int(value)}, outside 0..{self.n_actions - 1}")
+        return arr.astype(np.int64)
+
+    # ------------------------------------------------------------------ stepping
+
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None):
+        """One decision of the ``active`` worlds (``(B,)`` mask, default all) with checked actions
+        (see :meth:`check_actions`): ``action_repeat`` world steps, or fewer when every drone of a
+        world has landed.
+
+        Returns ``(rewards (B, N), team rewards (B,), costs (B, N), terminated (B,), truncated
+        (B,))``; inactive worlds get zeros and False.
+        """
+        s = self.settings
+        active = np.ones(self.b, bool) if active is None else np.asarray(active, bool)
+        rows = slice(None) if active.all() else np.flatnonzero(active)
+        world = self.world
+        cmd = np.zeros((self.b, self.n, 2))
+        if self.controller is None:
+            cmd[rows] = velocity_commands(actions[rows], s.preset.max_speed_mps)
+        else:
+            self.controller.set(actions[rows], world.pos[rows], rows)
+            cmd[rows] = self.controller.steer(world.pos[rows], rows)
+        team, individual, costs = self._world_step(cmd, active, rows)
+        for _ in range(s.action_repeat - 1):  # the same decision for the rest of its world steps
+            still = active & ~world.all_landed
+            if not still.any():
+                break
+            more_rows = slice(None) if still.all() else np.flatnonzero(still)
+            if self.controller is not None:
+                cmd[more_rows] = self.controller.steer(world.pos[more_rows], more_rows)
+            t, ind, c = self._world_step(cmd, still, more_rows)
+            team[more_rows] += t[more_rows]
+            costs[more_rows] += c[more_rows]
+            if individual is not None:
+                individual[more_rows] += ind[more_rows]
+        self.num_cycles[rows] += 1
+        self.team_return[rows] += team[rows]
+        terminated, truncated = episode_end(world.all_landed, self.num_cycles, s.max_cycles)
+        rewards = individual if individual is not None else np.repeat(team[:, None], self.n, axis=1)
+        return rewards, team, costs, terminated & active, truncated & active
+
+    def _world_step(self, cmd: np.ndarray, active: np.ndarray, rows):
+        """One world step: (team rewards (B,), individual rewards (B, N) or None, costs (B, N))."""
+        world, s = self.world, self.settings
+        sensed_before = world.sensing_s[rows].copy() if s.reward_mode == "individual" else None
+        world.step(cmd, active)
+        self.metrics.update(rows)
+        lands = landing(world.departed[rows], world.hovering[rows], world.at_spot[rows]) & world.flying[rows]
+        if lands.any():
+            mask = np.zeros((self.b, self.n), bool)
+            mask[rows] = lands
+            world.land(mask)
+        c = world.contacts
+        risk = self.metrics.step_risk_m[rows]
+        if c.any_new:  # contacts started in this step
+            new_pair = c.pair_by_drone[rows] - self._pair_seen[rows]
+            new_wall = c.wall_by_drone[rows] - self._wall_seen[rows]
+            self._pair_seen[rows] = c.pair_by_drone[rows]
+            self._wall_seen[rows] = c.wall_by_drone[rows]
+            contacts = new_pair.sum(axis=1) // 2 + new_wall.sum(axis=1)
+            cost = risk + new_pair + new_wall
+        else:
+            new_pair = new_wall = 0
+            contacts = 0
+            cost = risk
+        before = self.mismatch_now[rows].copy()
+        after = self._mismatch(rows)
+        self.mismatch_now[rows] = after
+        team = np.zeros(self.b)
+        team[rows] = team_reward(s.reward_weights, before - after, world.step_energy_j[rows], risk, contacts)
+        costs = np.zeros((self.b, self.n))
+        costs[rows] = cost
+        individual = None
+        if s.reward_mode == "individual":
+            individual = np.zeros((self.b, self.n))
+            gain = self._cell_gain(rows, sensed_before, world.sensing_s[rows])
+            individual[rows] = individual_reward(s.reward_weights, gain, world.cell_of[rows],
+                                                 world.step_energy_j[rows], risk, 0.5 * new_pair + new_wall)
+        return team, individual, costs
+
+    def _cell_gain(self, rows, before_s: np.ndarray, after_s: np.ndarray) -> np.ndarray:
+        """``(b, M)`` mismatch improvement of each cell from sensing ``before_s`` to ``after_s``."""
+        spu = self.spu[rows]
+        req = self.requirements[rows]
+        total = np.where(self.req_total[rows] > 0, self.req_total[rows], 1.0)[:, None]
+        return (np.abs(before_s / spu - req) - np.abs(after_s / spu - req)) / total
+
+    # ------------------------------------------------------------------ reading
+
+    def report(self, b: int = 0) -> MissionReport:
+        """World ``b``'s mission report so far (its final one once its episode has ended)."""
+        if not self.started[b]:
+            raise RuntimeError("call reset() first")
+        final = self.final_reports[b]
+        return final if final is not None else self.metrics.report(b, self.missions[b], self.agents)
+
+    def finish(self, worlds) -> None:
+        """Freeze the reports of worlds whose episodes just ended."""
+        for w in np.atleast_1d(worlds).tolist():
+            self.final_reports[w] = self.metrics.report(w, self.missions[w], self.agents)
+
+    def state(self, b: int = 0) -> np.ndarray:
+        """The global state of world ``b``, ``(1 + 7 N + 2 M,)`` float32."""
+        w, s = self.world, self.settings
+        per = np.column_stack([
+            (w.pos[b] - w.arena_centre) / w.arena_half,
+            np.clip(w.vel[b] / s.preset.max_speed_mps, -1, 1),
+            w.battery_fraction[b],
+            w.landed[b].astype(np.float64),
+            self.priority_norm[b],
+        ])
+        sensed = np.minimum(w.sensing_s[b] * self.inv_req_s[b], 2.0)
+        t = min(self.num_cycles[b] / max(s.max_cycles, 1), 1.0)
+        return np.concatenate([[t], np.clip(per, -1, 1).ravel(), self.req_norm[b], sensed]).astype(np.float32)
+
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        n, m = self.n, self.settings.mission.n_cells
+        low = np.concatenate([[0.0], np.tile([-1, -1, -1, -1, 0, 0, 0], n), np.zeros(2 * m)])
+        high = np.concatenate([[1.0], np.ones(7 * n), np.ones(m), np.full(m, 2.0)])
+        return low.astype(np.float32), high.astype(np.float32)
+
+    def mission_start(self, b: int = 0) -> dict[str, Any]:
+        """What an offline planner may know before flight: the mission, the preset, the world
+        settings, each drone's start position and base, and this episode's priorities."""
+        if not self.started[b]:
+            raise RuntimeError("call reset() first")
+        s, w = self.settings, self.world
+        return {"mission": self.missions[b], "preset": s.preset, "config": s.world,
+                "agents": list(self.agents), "start_positions": w.pads.copy(),
+                "home_base": w.home_base.copy(), "priorities": self.priorities[b].copy(),
+                "dt_s": s.world.dt_s, "max_cycles": s.max_cycles, "action_mode": s.action_mode,
+                "action_repeat": s.action_repeat, "layout": self.observer.layout()}

@@ -1,0 +1,274 @@
+"""What a mission is scored on, read from the world's state: risk, encounters, separation, deadlock.
+
+Risk (SPEC 3.5). Each step the distance a drone travels adds to its total distance (the world's) and,
+when another flying drone is within ``risk_radius_m`` (centre to centre) or a wall or obstacle within
+``wall_risk_m``, to its risk distance. A pair entering the risk radius is one event, classified when
+it starts by :func:`classify_encounter` (``multi`` when a third drone is within the radius of both).
+Pairs entering ``near_miss_m`` are near misses; the smallest distance between flying drones is the
+minimum separation.
+
+Deadlock, from the state alone (the same rule for every policy, planned or learned): a flying drone
+that is neither sensing nor at a base and has stayed within ``deadlock_distance_m`` of one point for
+``deadlock_window_s`` is deadlocked; every further second counts into its ``deadlock_s`` until it moves
+away, senses, reaches a base or lands.
+
+Batched like the world: every array is ``(B, N, ...)``; :meth:`Metrics.update` accounts the worlds
+that just stepped. NumPy only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .geometry import distance_to_edges
+from .missions import Mission
+from .report import RISK_TYPES, MissionReport, mismatch_pct, mismatch_rss, under_over_pct
+from .spatial import DENSE_LIMIT
+from .world import World
+
+__all__ = ["RISK_TYPES", "HEAD_ON_COS", "classify_encounter", "Metrics"]
+
+# Headings within 30 degrees of opposite (and of the line joining the drones) count as head-on.
+HEAD_ON_COS = math.cos(math.radians(30))
+
+
+def classify_encounter(pos_a, pos_b, vel_a, vel_b, hover_a, hover_b, *, head_on_cos: float = HEAD_ON_COS,
+                       parallel_needs_motion: bool = False) -> np.ndarray:
+    """Type of the encounters of drone pairs ``(a, b)`` as they start: ``destination_occupied`` when
+    exactly one of the two hovers (one waits or senses, the other arrives), ``parallel`` when they
+    fly head-on (headings within ``acos(head_on_cos)`` of opposite, ``a`` heading along the line to
+    ``b``), else ``cross``. The metrics' risk events use the default rule; the scheduler's conflicts
+    pass ``parallel_needs_motion=True`` (two hovering drones are never head-on). Arrays ``(P, 2)``
+    and ``(P,)``; returns ``(P,)`` strings."""
+    pos_a, pos_b = np.atleast_2d(pos_a), np.atleast_2d(pos_b)
+    vel_a, vel_b = np.atleast_2d(vel_a), np.atleast_2d(vel_b)
+    hover_a, hover_b = np.atleast_1d(hover_a), np.atleast_1d(hover_b)
+    sa = np.linalg.norm(vel_a, axis=1)
+    sb = np.linalg.norm(vel_b, axis=1)
+    line = pos_b - pos_a
+    ln = np.linalg.norm(line, axis=1)
+    moving = (sa > 0) & (sb > 0) & (ln > 0)
+    if parallel_needs_motion:
+        moving &= ~hover_a & ~hover_b
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ua = vel_a / sa[:, None]
+        ub = vel_b / sb[:, None]
+        opposite = np.einsum("pk,pk->p", ua, ub) < -head_on_cos
+        along = np.einsum("pk,pk->p", ua, line) / ln > head_on_cos
+    kind = np.where(moving & opposite & along, "parallel", "cross").astype(object)
+    kind[hover_a != hover_b] = "destination_occupied"
+    return kind
+
+
+class Metrics:
+    """Risk, encounters, separation and deadlock of ``B`` worlds (see the module docstring)."""
+
+    def __init__(self, world: World) -> None:
+        self.world = world
+        b, n = world.b, world.n
+        cfg = world.config
+        self._dense = world.n <= DENSE_LIMIT
+        self._wall_free = world.arena_half - cfg.wall_risk_m
+        self.risk_distance_m = np.zeros((b, n))
+        self.step_risk_m = np.zeros((b, n))
+        self.risk_events = np.zeros((b, len(RISK_TYPES)), np.int64)
+        self.events: list[list[tuple[float, int, int, str]]] = [[] for _ in range(b)]
+        self.near_misses = np.zeros(b, np.int64)
+        self.min_separation_m = np.full(b, np.inf)
+        self.deadlock_s = np.zeros((b, n))
+        self._anchor = np.zeros((b, n, 2))
+        self._still_s = np.zeros((b, n))
+        if self._dense:
+            self._upper = np.triu(np.ones((n, n), bool), k=1)  # each pair once
+            self._risk_pairs = np.zeros((b, n, n), bool)
+            self._near_pairs = np.zeros((b, n, n), bool)
+        else:
+            self._risk_keys = np.empty(0, np.int64)
+            self._near_keys = np.empty(0, np.int64)
+
+    def reset(self, worlds) -> None:
+        worlds = np.atleast_1d(np.asarray(worlds, dtype=np.int64))
+        for arr in (self.risk_distance_m, self.step_risk_m, self.risk_events, self.near_misses,
+                    self.deadlock_s, self._still_s):
+            arr[worlds] = 0
+        self.min_separation_m[worlds] = np.inf
+        self._anchor[worlds] = self.world.pos[worlds]
+        for w in worlds.tolist():
+            self.events[w] = []
+        if self._dense:
+            self._risk_pairs[worlds] = False
+            self._near_pairs[worlds] = False
+        else:
+            self._risk_keys = self._drop_worlds(self._risk_keys, worlds)
+            self._near_keys = self._drop_worlds(self._near_keys, worlds)
+
+    def _drop_worlds(self, keys: np.ndarray, worlds: np.ndarray) -> np.ndarray:
+        n = self.world.n
+        return keys[~np.isin(keys // (n * n), worlds)]
+
+    # ------------------------------------------------------------------ per step
+
+    def update(self, rows) -> None:
+        """Account the last step of the worlds ``rows`` (a slice or an index array)."""
+        w = self.world
+        cfg = w.config
+        risky = self._near_wall(w.pos[rows])
+        if self._dense:
+            dense = w.neighbours.dense[rows]
+            closest = dense.min(axis=(1, 2))
+            if (closest < cfg.risk_radius_m).any():
+                within = dense < cfg.risk_radius_m
+                risky |= within.any(axis=2)
+                new = within & ~self._risk_pairs[rows] & self._upper
+                self._risk_pairs[rows] = within
+                if new.any():
+                    self._new_events(rows, new, within)
+            else:  # nobody within the risk radius: no event, nothing to remember
+                self._risk_pairs[rows] = False
+            if (closest < cfg.near_miss_m).any():
+                near = dense < cfg.near_miss_m
+                self.near_misses[rows] += (near & ~self._near_pairs[rows] & self._upper).sum(axis=(1, 2))
+                self._near_pairs[rows] = near
+            else:
+                self._near_pairs[rows] = False
+        else:
+            closest = self._sparse_update(rows, risky)
+        self.min_separation_m[rows] = np.minimum(self.min_separation_m[rows], closest)
+        step_risk = w.step_distance_m[rows] * (risky & w.was_flying[rows])
+        self.risk_distance_m[rows] += step_risk
+        self.step_risk_m[rows] = step_risk
+        self._track_deadlock(rows)
+
+    def _near_wall(self, pos: np.ndarray) -> np.ndarray:
+        """``(b, N)``: drones within ``wall_risk_m`` of a wall or obstacle."""
+        w = self.world
+        near = (np.abs(pos - w.arena_centre) > self._wall_free).any(axis=-1)
+        if w.obstacle_edges is not None:
+            flat = pos.reshape(-1, 2)
+            near |= (distance_to_edges(flat, w.obstacle_edges) < w.config.wall_risk_m).reshape(near.shape)
+        return near
+
+    def _new_events(self, rows, new: np.ndarray, within: np.ndarray) -> None:
+        """Classify the pairs that entered the risk radius (``new``: ``(b, N, N)`` upper triangle)."""
+        w = self.world
+        worlds = np.arange(w.b)[rows]
+        k, a, b = np.nonzero(new)
+        multi = (within[k, a] & within[k, b]).any(axis=1)
+        self._record(worlds[k], a, b, multi)
+
+    def _record(self, world_of: np.ndarray, a: np.ndarray, b: np.ndarray, multi: np.ndarray) -> None:
+        w = self.world
+        kinds = classify_encounter(w.pos[world_of, a], w.pos[world_of, b], w.vel[world_of, a],
+                                   w.vel[world_of, b], w.hovering[world_of, a], w.hovering[world_of, b])
+        kinds[multi] = "multi"
+        for wo, i, j, kind in zip(world_of.tolist(), a.tolist(), b.tolist(), kinds):
+            self.risk_events[wo, RISK_TYPES.index(kind)] += 1
+            self.events[wo].append((round(float(w.time_s[wo]), 9), i, j, kind))
+
+    def _sparse_update(self, rows, risky: np.ndarray) -> np.ndarray:
+        """Large swarms: pair lists instead of dense matrices. Returns the closest distance per
+        stepped world and marks the risky drones in ``risky`` (``(b, N)``)."""
+        w, cfg, nb = self.world, self.world.config, self.world.neighbours
+        n = w.n
+        worlds = np.arange(w.b)[rows]
+        local = np.full(w.b, -1)
+        local[worlds] = np.arange(len(worlds))
+        mine = local[nb.world] >= 0
+        pw, pi, pj, pd = nb.world[mine], nb.i[mine], nb.j[mine], nb.d[mine]
+        closest = np.full(len(worlds), np.inf)
+        np.minimum.at(closest, local[pw], pd)
+        r = pd < cfg.risk_radius_m
+        risky[local[pw[r]], pi[r]] = True
+        risky[local[pw[r]], pj[r]] = True
+        keys = (pw[r] * n + pi[r]) * n + pj[r]
+        stale = np.isin(self._risk_keys // (n * n), worlds)
+        new = np.setdiff1d(keys, self._risk_keys[stale], assume_unique=True)
+        self._risk_keys = np.union1d(self._risk_keys[~stale], keys)
+        if len(new):
+            world_of, rest = np.divmod(new, n * n)
+            a, b = np.divmod(rest, n)
+            self._record(world_of, a, b, _has_common_neighbour(world_of, a, b, pw[r], pi[r], pj[r], n))
+        close = pd < cfg.near_miss_m
+        near_keys = (pw[close] * n + pi[close]) * n + pj[close]
+        stale = np.isin(self._near_keys // (n * n), worlds)
+        fresh = np.setdiff1d(near_keys, self._near_keys[stale], assume_unique=True)
+        np.add.at(self.near_misses, fresh // (n * n), 1)
+        self._near_keys = np.union1d(self._near_keys[~stale], near_keys)
+        return closest
+
+    def _track_deadlock(self, rows) -> None:
+        w = self.world
+        cfg = w.config
+        pos = w.pos[rows]
+        away = pos - self._anchor[rows]
+        moved = away[..., 0] * away[..., 0] + away[..., 1] * away[..., 1] > cfg.deadlock_distance_m ** 2
+        # Restart the clock of drones that moved on, sense, are at a base or have landed.
+        restart = moved | (w.cell_of[rows] >= 0) | w.at_spot[rows] | w.landed[rows]
+        self._anchor[rows] = np.where(restart[..., None], pos, self._anchor[rows])
+        still = np.where(restart, 0.0, self._still_s[rows] + cfg.dt_s)
+        self._still_s[rows] = still
+        self.deadlock_s[rows] += (still >= cfg.deadlock_window_s) * cfg.dt_s
+
+    # ------------------------------------------------------------------ the report
+
+    def report(self, b: int, mission: Mission, names: list[str] | None = None) -> MissionReport:
+        """The mission report of world ``b`` so far; ``mission`` gives its requirements."""
+        w = self.world
+        names = names or [f"drone_{i}" for i in range(w.n)]
+        sensing = w.sensing_s[b] / mission.seconds_per_unit
+        req = mission.requirements
+        dist = float(w.distance_m[b].sum())
+        risk = float(self.risk_distance_m[b].sum())
+        under, over = under_over_pct(sensing, req)
+        min_sep = float(self.min_separation_m[b])
+        return MissionReport(
+            mission=mission.name,
+            n_drones=w.n,
+            duration_s=round(float(w.time_s[b]), 9),
+            energy_j=float(w.energy_j[b].sum()),
+            energy_per_drone_j=w.energy_j[b].tolist(),
+            distance_m=dist,
+            distance_per_drone_m=w.distance_m[b].tolist(),
+            risk_distance_m=risk,
+            risk_ratio=risk / dist if dist > 0 else 0.0,
+            risk_events={k: int(v) for k, v in zip(RISK_TYPES, self.risk_events[b])},
+            contacts=int(w.contacts.drone_drone[b]),
+            wall_contacts=int(w.contacts.drone_wall[b]),
+            min_separation_m=None if math.isinf(min_sep) else min_sep,
+            near_misses=int(self.near_misses[b]),
+            deadlock_s=float(self.deadlock_s[b].sum()),
+            sensing=sensing.tolist(),
+            requirement=req.tolist(),
+            mismatch_rss=mismatch_rss(sensing, req),
+            mismatch_pct=mismatch_pct(sensing, req),
+            under_pct=under,
+            over_pct=over,
+            completed=bool(w.landed_at_base[b].all()),
+            landed_at_base=w.landed_at_base[b].tolist(),
+            battery_depleted=[names[i] for i in np.flatnonzero(w.depleted[b])],
+        )
+
+
+def _has_common_neighbour(world_of, a, b, pw, pi, pj, n: int) -> np.ndarray:
+    """For pairs ``(a, b)`` of worlds ``world_of``: is some third drone a neighbour of both, in the
+    neighbour relation given by the pairs ``(pw, pi, pj)``? Vectorised over the neighbours of ``a``."""
+    owner = np.concatenate([pw * n + pi, pw * n + pj])
+    other = np.concatenate([pj, pi])
+    order = np.argsort(owner, kind="stable")
+    owner, other = owner[order], other[order]
+    keys = np.sort(owner * n + other)
+    first = world_of * n + a
+    lo = np.searchsorted(owner, first, side="left")
+    hi = np.searchsorted(owner, first, side="right")
+    counts = hi - lo
+    pair = np.repeat(np.arange(len(a)), counts)
+    idx = np.repeat(lo - np.cumsum(counts) + counts, counts) + np.arange(int(counts.sum()))
+    c = other[idx]
+    probe = (world_of[pair] * n + b[pair]) * n + c
+    pos = np.minimum(np.searchsorted(keys, probe), len(keys) - 1)
+    hit = (keys[pos] == probe) & (c != b[pair])
+    out = np.zeros(len(a), bool)
+    out[pair[hit]] = True
+    return out

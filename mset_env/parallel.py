@@ -1,0 +1,356 @@
+"""The PettingZoo parallel environment (and its AEC form): a thin adapter over :class:`~.core.SwarmCore`
+with one world. Its contract is the docstring of :class:`MsetParallelEnv` (``help(mset_env.MsetParallelEnv)``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from pettingzoo.utils import parallel_to_aec, wrappers
+
+from .core import ACTION_MODES, SwarmCore, check_seed, make_settings
+from .energy import CRAZYFLIE_2_1, DronePreset
+from .missions import Mission
+from .render import EnvRenderer
+from .report import MissionReport
+from .task import DEFAULT_REWARD_WEIGHTS, ObservationLayout, observation_bounds
+
+__all__ = ["MsetParallelEnv", "parallel_env", "env", "raw_env", "DEFAULT_REWARD_WEIGHTS", "ACTION_MODES",
+           "ObservationLayout", "VERSION_HISTORY"]
+
+VERSION_HISTORY = """\
+- v1: one landing rule for both action modes (a drone lands when it hovers at a base or its pad
+  after having left it, so "return and land" before take-off does not land); individual rewards
+  credit the drone that sensed and sum to the team reward; deadlock measured from the world's
+  state alone (no goals); observations are no longer clipped (documented saturations only);
+  `infos` hold only numbers (the report's numbers at the end, the `MissionReport` object from
+  `env.unwrapped.report()`); wind gusts draw from their own seeded stream; unknown keywords raise
+  Python's standard `TypeError`, bad values a `ValueError` naming the argument.
+- v0: first release."""
+
+
+class MsetParallelEnv(ParallelEnv):
+    """# M-SET drone-swarm sensing (PettingZoo parallel environment)
+
+    | Import             | `mset_env.parallel_env(...)`, `mset_env.env(...)` (AEC), or `pettingzoo.make("parallel", "mset/Testbed-v1")` |
+    |--------------------|---------------------------------------------------------------------------|
+    | Actions            | continuous (`velocity`) or discrete (`waypoint`)                           |
+    | Parallel API       | yes                                                                        |
+    | Agents             | `agents = ["drone_0", ..., "drone_{N-1}"]`                                 |
+    | Action shape       | `velocity`: (2,); `waypoint`: Discrete(M + 2)                              |
+    | Action values      | `velocity`: [-1, 1]; `waypoint`: {0, ..., M + 1}                           |
+    | Observation shape  | (11 + 2 M + 6 K,)                                                          |
+    | Observation values | see the table below; every entry has finite bounds                         |
+    | State shape        | (1 + 7 N + 2 M,)                                                           |
+
+    ## Description
+    A swarm of drones (pymunk discs) flies over a grid of cells and hovers to sense them. Each cell
+    has a sensing requirement; the swarm's goal is to sense every cell in proportion to its
+    requirement and in amount, without collisions, within its batteries, and to land back at a base.
+    `N` is the number of drones, `M` the number of cells and `K` (`n_neighbors`) the number of nearby
+    drones each drone sees. Units are SI throughout. The same core steps many worlds at once in
+    `mset_env.vector_env` (same dynamics, bit for bit).
+
+    ## Action Space
+    - `velocity` (default; the mode the baselines use): a Box(-1, 1, (2,)) scaled to the drone's top
+      speed; vectors longer than 1 are scaled back to length 1. The drone tracks the commanded
+      velocity with its acceleration limit.
+    - `waypoint`: Discrete(M + 2) with a built-in controller. `0` = hover where you are; `k` in 1..M =
+      fly to the centre of cell `k - 1` and hover there (sensing it); `M + 1` = return to your start
+      pad. The command holds until another is given; the controller decelerates to stop at the target.
+    - Landing, in both modes: a drone lands when it hovers (speed <= `hover_speed_mps`) within
+      `landing_radius_m` of a base or its own start pad after having left it (moved more than twice
+      that radius away). A drone that never left its pad does not land.
+    - `action_repeat=k` (either mode) makes one `step` a decision held for `k` world steps: rewards
+      and `cost` are summed over them, the waypoint controller keeps steering, and the episode can
+      end inside the decision. `max_cycles` then counts decisions.
+
+    Finite out-of-range values are clipped. NaN or infinite values, a wrong shape, a non-integer
+    waypoint, a missing or an unknown agent raise `ValueError` naming the agent. Landed drones stay
+    in `agents` until the episode ends; their actions are validated and ignored.
+
+    ## Observation Space
+    Per drone, float32. Saturations are part of the encoding; nothing else is clipped.
+
+    | Index            | Meaning                                                    | Min | Max |
+    |------------------|------------------------------------------------------------|-----|-----|
+    | 0, 1             | own position, scaled so the arena is [-1, 1]^2             | -1  | 1   |
+    | 2, 3             | own velocity / top speed (saturated at +-1)                | -1  | 1   |
+    | 4, 5             | vector to own start pad / arena size                       | -1  | 1   |
+    | 6                | battery fraction left (0 once the battery is spent)        | 0   | 1   |
+    | 7                | decisions taken / `max_cycles`                             | 0   | 1   |
+    | 8                | own priority (rank / N, random per episode)                | 0   | 1   |
+    | 9                | at base (within `landing_radius_m` of a base or its pad)   | 0   | 1   |
+    | 10               | landed                                                     | 0   | 1   |
+    | 11 .. 10+M       | requirement per cell / largest requirement                 | 0   | 1   |
+    | 11+M .. 10+2M    | sensed so far / requirement per cell (saturated at 2)      | 0   | 2   |
+    | then K blocks of 6 | nearest other flying drones within `neighbor_radius_m`: relative position / radius (2), relative velocity / (2 x top speed) (2, saturated at +-1), priority (1), present (1); absent neighbours are zeros | -1 | 1 |
+
+    ## Rewards
+    A shared team reward by default (`reward_mode="team"`): every drone gets
+    `w_mismatch * (mismatch_before - mismatch_after) - w_energy * energy_j - w_risk * risk_distance_m
+    - w_contact * contacts` summed over the swarm for the step, with `mismatch = sum |s - r| / sum r`
+    in requirement units. With `reward_mode="individual"` each drone gets its share: the improvement
+    of the cells it sensed in the step (split equally among the drones sensing a cell), its own
+    energy and risk distance, half of each drone-drone contact it was in and each of its wall
+    contacts; the individual rewards of a step sum to the team reward. Weights:
+    `reward_weights={"mismatch": 10.0, "energy": 1e-3, "risk": 1.0, "contact": 1.0}` by default.
+    `env.unwrapped.team_return` is the episode's sum of team rewards so far, in either mode.
+    `infos[agent]["cost"]` is the drone's safety cost in the step (its risk distance in metres plus
+    its new contacts), for safe RL.
+
+    ## Starting State
+    Drones hover over their bases (drone `i` over base `i mod B`, spread out when bases are shared),
+    at rest, with full batteries; priorities are a random permutation seeded by `reset(seed=...)`.
+
+    ## Episode End
+    For all drones at once: terminated when every drone has landed (at a base, or where its battery
+    ran out); truncated after `max_cycles` decisions (default: the mission's time limit / (`dt_s` x
+    `action_repeat`)). At the end `infos[agent]` also holds the report's numbers: the swarm's
+    scalars (`mismatch_pct`, `risk_ratio`, `energy_j`, `completed`, ...) and the drone's own
+    `drone_energy_j`, `drone_distance_m`, `drone_landed_at_base`; `env.unwrapped.report()` gives the
+    whole `MissionReport` (per cell and per drone) at any time. `reset` returns the same keys (the report's numbers at the start,
+    cost 0), so that client libraries which build their info specs from `reset` (TorchRL) know every
+    key; the steps in between carry `cost` only.
+
+    ## Arguments
+    `parallel_env(mission="testbed", n_drones=4, action_mode="velocity", render_mode=None,
+    max_cycles=None, *, mission_seed=None, preset=CRAZYFLIE_2_1, max_speed_mps=None, n_neighbors=4,
+    reward_mode="team", reward_weights=None, action_repeat=1, resample_mission=False, **world_config)`
+
+    - `mission`: a built-in name (`testbed`, `grid5x5`, `grid5x5-gaussian`, ...), the path of an
+      M-SET CSV file, or a `Mission`. `mission_seed` seeds generated requirements (e.g. the
+      testbed's random maps); `resample_mission=True` draws a new requirement map of a built-in
+      mission at every `reset` from the episode's seed.
+    - `preset`: the drone type; `max_speed_mps` overrides its top speed.
+    - `world_config`: any `WorldConfig` field (`dt_s`, `substeps`, `risk_radius_m`,
+      `hover_speed_mps`, `battery_reserve`, `wind_mps`, `deadlock_window_s`, ...).
+    - `render_mode`: `"rgb_array"` (uint8 H x W x 3 frames) or `"human"` (a pygame-ce window).
+
+    Unknown keywords raise `TypeError: ... got an unexpected keyword argument '...'`; values that
+    are not finite, not positive where physical or not integer counts raise `ValueError` naming the
+    argument. Seeds may be Python or NumPy integers.
+
+    ## Version History
+    """
+
+    __doc__ += "\n".join("    " + line if line else line for line in VERSION_HISTORY.splitlines()) + "\n"
+
+    metadata = {"name": "mset_v1", "render_modes": ["rgb_array", "human"], "render_fps": 10,
+                "is_parallelizable": True}
+
+    def __init__(self, mission: str | Mission = "testbed", n_drones: int = 4,
+                 action_mode: str = "velocity", render_mode: str | None = None,
+                 max_cycles: int | None = None, *, mission_seed: int | None = None,
+                 preset: DronePreset = CRAZYFLIE_2_1, max_speed_mps: float | None = None,
+                 n_neighbors: int = 4, reward_mode: str = "team",
+                 reward_weights: dict[str, float] | None = None, action_repeat: int = 1,
+                 resample_mission: bool = False, **world_config: Any) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                             f"got {render_mode!r}")
+        settings = make_settings(f"{type(self).__name__}.__init__", mission, n_drones, action_mode, max_cycles,
+                                 mission_seed=mission_seed, preset=preset, max_speed_mps=max_speed_mps,
+                                 n_neighbors=n_neighbors, reward_mode=reward_mode, reward_weights=reward_weights,
+                                 action_repeat=action_repeat, resample_mission=resample_mission, **world_config)
+        self.core = SwarmCore(settings, 1)
+        self.settings = settings
+        self.render_mode = render_mode
+        self.possible_agents = list(self.core.agents)
+        self.agents: list[str] = []
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        low, high = observation_bounds(settings.mission.n_cells, settings.n_neighbors)
+        obs_space = spaces.Box(low, high, dtype=np.float32)
+        if settings.action_mode == "velocity":
+            act_space: spaces.Space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        else:
+            act_space = spaces.Discrete(self.core.n_actions)
+        self.observation_spaces = {a: obs_space for a in self.possible_agents}
+        self.action_spaces = {a: act_space for a in self.possible_agents}
+        self.state_space = spaces.Box(*self.core.state_bounds(), dtype=np.float32)
+        self._renderer = EnvRenderer(render_mode, self.metadata["render_fps"])
+
+    # ------------------------------------------------------------------ settings, read-only
+
+    mission = property(lambda self: self.core.missions[0], doc="This episode's mission.")
+    preset = property(lambda self: self.settings.preset)
+    config = property(lambda self: self.settings.world, doc="The WorldConfig.")
+    n_drones = property(lambda self: self.settings.n_drones)
+    action_mode = property(lambda self: self.settings.action_mode)
+    action_repeat = property(lambda self: self.settings.action_repeat)
+    n_neighbors = property(lambda self: self.settings.n_neighbors)
+    reward_mode = property(lambda self: self.settings.reward_mode)
+    reward_weights = property(lambda self: dict(self.settings.reward_weights))
+    resample_mission = property(lambda self: self.settings.resample_mission)
+    obs_dim = property(lambda self: self.observer_dim())
+    num_cycles = property(lambda self: int(self.core.num_cycles[0]), doc="Decisions taken this episode.")
+    team_return = property(lambda self: float(self.core.team_return[0]),
+                           doc="The episode's sum of team rewards so far.")
+    priorities = property(lambda self: self.core.priorities[0].copy(), doc="This episode's priority ranks.")
+
+    @property
+    def max_cycles(self) -> int:
+        """Decisions per episode before truncation (settable, e.g. by PettingZoo's API test)."""
+        return self.settings.max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self.settings = self.core.set_max_cycles(value)
+
+    @property
+    def world(self):
+        """The world of this env (a :class:`~.world.WorldView`: ``pos`` ``(N, 2)``, ...), None
+        before the first reset."""
+        return self.core.world.view(0) if self.core.started[0] else None
+
+    def observer_dim(self) -> int:
+        return self.core.observer.dim
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self.action_spaces[agent]
+
+    # ------------------------------------------------------------------ episode
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        self.core.reset([0], [check_seed(seed)])
+        self.agents = list(self.possible_agents)
+        self._agent_set = frozenset(self.agents)
+        if self.render_mode is not None:
+            self._renderer.reset(self.world, self.mission, self.core.priorities[0])
+        obs = dict(zip(self.agents, self.core.observe()[0]))
+        # The report's numbers already at reset (the episode's start), so client libraries that
+        # build their info specs from reset (TorchRL) know every key the last step will carry.
+        return obs, self._infos(np.zeros(self.n_drones), self.core.report(0))
+
+    def step(self, actions: dict[str, Any]):
+        if not self.core.started[0]:
+            raise RuntimeError("call reset() before step()")
+        if not self.agents:
+            raise RuntimeError("the episode is over; call reset() to start another")
+        core = self.core
+        arr = core.check_actions(self._action_array(actions)[None], np.ones(1, bool))
+        rewards, _, costs, terminated, truncated = core.step(arr)
+        agents = self.agents
+        done, truncate = bool(terminated[0]), bool(truncated[0])
+        obs = dict(zip(agents, core.observe()[0]))
+        reward = dict(zip(agents, rewards[0].tolist()))
+        if done or truncate:
+            core.finish([0])
+            infos = self._infos(costs[0], core.final_reports[0])
+            self.agents = []
+        else:
+            infos = {a: {"cost": c} for a, c in zip(agents, costs[0].tolist())}
+        if self.render_mode is not None:
+            self._renderer.step(self.world, self.mission, self.core.priorities[0])
+        return obs, reward, dict.fromkeys(agents, done), dict.fromkeys(agents, truncate), infos
+
+    def _infos(self, costs: np.ndarray, report: MissionReport) -> dict[str, dict]:
+        """Infos with the report's numbers: the swarm's scalars and each drone's own entries."""
+        scalars = report.scalars()
+        return {a: {"cost": c, **scalars, **report.drone_numbers(i)}
+                for i, (a, c) in enumerate(zip(self.possible_agents, costs.tolist()))}
+
+    def _action_array(self, actions: dict[str, Any]) -> np.ndarray:
+        """The dict of actions as an ``(N, 2)`` or ``(N,)`` array, with errors naming the agent."""
+        agents = self.agents
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict {{agent: action}}, got {type(actions).__name__}")
+        if actions.keys() != self._agent_set:
+            missing = [a for a in agents if a not in actions]
+            unknown = [a for a in actions if a not in self._index]
+            if missing:
+                raise ValueError(f"no action for agent {missing[0]!r}; every agent in env.agents "
+                                 f"needs one (landed drones' actions are ignored)")
+            raise ValueError(f"action for unknown agent {unknown[0]!r}; agents are {agents}"
+                             if unknown else f"actions given for agents not in env.agents: "
+                             f"{[a for a in actions if a not in agents]}")
+        if self.action_mode == "velocity":
+            try:
+                arr = np.array([actions[a] for a in agents], dtype=np.float64)
+            except (ValueError, TypeError):
+                arr = None
+            if arr is None or arr.shape != (self.n_drones, 2):
+                self._explain_bad_velocity(actions)
+            return arr
+        out = np.empty(self.n_drones, np.float64)
+        for i, a in enumerate(agents):
+            value = actions[a]
+            try:
+                ok = np.ndim(value) == 0 and float(value) == int(value)
+            except (TypeError, ValueError, OverflowError):
+                ok = False
+            if not ok:
+                raise ValueError(f"action for {a!r} must be an integer waypoint, got {value!r}")
+            out[i] = float(value)
+        return out
+
+    def _explain_bad_velocity(self, actions: dict[str, Any]) -> None:
+        for a in self.agents:
+            try:
+                if actions[a] is None:
+                    raise TypeError
+                one = np.asarray(actions[a], dtype=np.float64)
+            except (ValueError, TypeError):
+                raise ValueError(f"action for {a!r} is not numeric: {actions[a]!r}") from None
+            if one.shape != (2,):
+                raise ValueError(f"action for {a!r} has shape {one.shape}, expected (2,)")
+        raise ValueError(f"actions could not be read as an (N, 2) array: {actions!r}")
+
+    def report(self) -> MissionReport:
+        """The mission report so far (the final one once the episode has ended)."""
+        return self.core.report(0)
+
+    def state(self) -> np.ndarray:
+        if not self.core.started[0]:
+            raise RuntimeError("call reset() first")
+        return self.core.state(0)
+
+    # ------------------------------------------------------------------ offline planners
+
+    def mission_start(self) -> dict[str, Any]:
+        """What an offline planner may know before flight: the mission, the preset, the world
+        settings, each drone's start position and base, and this episode's priorities."""
+        return self.core.mission_start(0)
+
+    def observation_layout(self) -> ObservationLayout:
+        """The decoder of this environment's observations."""
+        return self.core.observer.layout()
+
+    # ------------------------------------------------------------------ rendering
+
+    def render(self):
+        if self.render_mode is None:
+            import gymnasium
+
+            gymnasium.logger.warn("render() called without a render_mode; pass render_mode="
+                                  "'rgb_array' or 'human' when creating the environment")
+            return None
+        if not self.core.started[0]:
+            raise RuntimeError("call reset() before render()")
+        return self._renderer.render(self.world, self.mission, self.core.priorities[0])
+
+    def close(self) -> None:
+        self._renderer.close()
+
+
+def parallel_env(mission: str | Mission = "testbed", n_drones: int = 4, action_mode: str = "velocity",
+                 render_mode: str | None = None, max_cycles: int | None = None, **kwargs) -> MsetParallelEnv:
+    """Create the parallel environment (see :class:`MsetParallelEnv` for every argument)."""
+    return MsetParallelEnv(mission, n_drones, action_mode, render_mode, max_cycles, **kwargs)
+
+
+def raw_env(**kwargs):
+    """The AEC form without wrappers."""
+    return parallel_to_aec(parallel_env(**kwargs))
+
+
+def env(**kwargs):
+    """The AEC form (``parallel_to_aec``) with PettingZoo's order-enforcing wrapper."""
+    aec = raw_env(**kwargs)
+    return wrappers.OrderEnforcingWrapper(aec)

@@ -1,0 +1,238 @@
+"""The sensing task on top of the world: what each drone observes, what it is rewarded, when the
+episode ends. Functions on ``(B, N, ...)`` arrays (NumPy only), shared by every env adapter.
+
+Observation of a drone (float32, the table of :class:`mset_env.parallel.MsetParallelEnv`). Documented
+saturations are part of the encoding: velocities (own and relative) beyond the scale are held at
++-1, the battery fraction at 0 once the usable battery is spent, sensed-so-far at 2 requirements.
+Everything else lies in its bounds by construction (drones stay inside the walls, neighbours are
+within ``neighbor_radius_m``); nothing is clipped afterwards.
+
+Rewards (weights in :data:`DEFAULT_REWARD_WEIGHTS`). The team reward of a step is
+``w_mismatch * (mismatch_before - mismatch_after) - w_energy * energy_j - w_risk * risk_distance_m
+- w_contact * contacts``, summed over the swarm, with ``mismatch = sum_c |s_c - r_c| / sum r`` in
+requirement units. The individual reward of a drone is its share: the improvement of the cells it
+sensed in the step (a cell's improvement split equally among the drones that sensed it), its own
+energy and risk distance, and its contacts (half of each drone-drone contact, all of a wall
+contact), so the individual rewards of a step sum to the team reward.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .world import World
+
+__all__ = ["DEFAULT_REWARD_WEIGHTS", "OWN", "NEIGHBOUR", "ObservationLayout", "observation_bounds",
+           "Observer", "mismatch", "team_reward", "individual_reward", "episode_end"]
+
+DEFAULT_REWARD_WEIGHTS = {"mismatch": 10.0, "energy": 1e-3, "risk": 1.0, "contact": 1.0}
+OWN = 11  # own-state entries before the per-cell blocks
+NEIGHBOUR = 6  # entries per neighbour
+SENSED_CAP = 2.0  # sensed-so-far saturates at twice the requirement
+
+
+def observation_bounds(n_cells: int, n_neighbors: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)`` float32 bounds of one drone's observation."""
+    dim = OWN + 2 * n_cells + NEIGHBOUR * n_neighbors
+    low = np.zeros(dim, np.float32)
+    high = np.ones(dim, np.float32)
+    low[0:6] = -1
+    high[OWN + n_cells:OWN + 2 * n_cells] = SENSED_CAP
+    nb = OWN + 2 * n_cells
+    for k in range(n_neighbors):
+        low[nb + NEIGHBOUR * k: nb + NEIGHBOUR * k + 4] = -1
+    return low, high
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Turns observations back into SI quantities (the inverse of the observation table), so
+    policies can run decentralised from their own observation."""
+
+    centre: tuple[float, float]
+    half: tuple[float, float]
+    max_speed_mps: float
+    n_cells: int
+    n_neighbors: int
+    neighbor_radius_m: float
+    n_drones: int
+
+    def decode(self, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """``obs`` of shape ``(D,)`` or ``(..., D)`` -> position and velocity (m, m/s), vector to the
+        pad (m), battery, time fraction, priority rank (1..N), at-base and landed flags,
+        requirement (normalised), sensed fraction per cell, and neighbours: relative position
+        (m), relative velocity (m/s), priority rank and presence (each ``(..., K)``)."""
+        obs = np.asarray(obs, dtype=np.float64)
+        centre, half = np.asarray(self.centre), np.asarray(self.half)
+        m, k = self.n_cells, self.n_neighbors
+        nb = obs[..., OWN + 2 * m:].reshape(*obs.shape[:-1], k, NEIGHBOUR)
+        return {
+            "position": obs[..., 0:2] * half + centre,
+            "velocity": obs[..., 2:4] * self.max_speed_mps,
+            "to_pad": obs[..., 4:6] * 2 * half,
+            "battery": obs[..., 6],
+            "time": obs[..., 7],
+            "priority": obs[..., 8] * self.n_drones,
+            "at_base": obs[..., 9] > 0.5,
+            "landed": obs[..., 10] > 0.5,
+            "requirement": obs[..., OWN:OWN + m],
+            "sensed": obs[..., OWN + m:OWN + 2 * m],
+            "neighbor_position": nb[..., 0:2] * self.neighbor_radius_m,
+            "neighbor_velocity": nb[..., 2:4] * 2 * self.max_speed_mps,
+            "neighbor_priority": nb[..., 4] * self.n_drones,
+            "neighbor_present": nb[..., 5] > 0.5,
+        }
+
+
+class Observer:
+    """Encodes the observations of the drones of a :class:`World` (see the module docstring)."""
+
+    def __init__(self, world: World, n_neighbors: int) -> None:
+        self.world = world
+        self.k = int(n_neighbors)
+        self.m = world.mission.n_cells
+        self.dim = OWN + 2 * self.m + NEIGHBOUR * self.k
+        p, cfg = world.preset, world.config
+        self._inv_half = 1.0 / world.arena_half
+        self._centre_scaled = world.arena_centre * self._inv_half
+        self._inv_size = 1.0 / (2 * world.arena_half)
+        self._pads_scaled = world.pads * self._inv_size
+        self._inv_speed = 1.0 / p.max_speed_mps
+        self._inv_battery_j = 1.0 / p.battery_j
+        self._radius = cfg.neighbor_radius_m
+        self._grids: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # Relative (x, y, vx, vy) of a neighbour -> observation entries.
+        self._neighbour_scale = np.array([1 / self._radius, 1 / self._radius,
+                                          0.5 * self._inv_speed, 0.5 * self._inv_speed])
+
+    def layout(self) -> ObservationLayout:
+        w = self.world
+        return ObservationLayout(centre=tuple(w.arena_centre.tolist()), half=tuple(w.arena_half.tolist()),
+                                 max_speed_mps=w.preset.max_speed_mps, n_cells=self.m, n_neighbors=self.k,
+                                 neighbor_radius_m=self._radius, n_drones=w.n)
+
+    def observe(self, rows, time_fraction: np.ndarray, priority_norm: np.ndarray, req_norm: np.ndarray,
+                inv_req_s: np.ndarray) -> np.ndarray:
+        """``(b, N, D)`` float32 observations of the worlds ``rows``.
+
+        Args:
+            time_fraction: ``(b,)`` decisions taken / ``max_cycles``.
+            priority_norm: ``(b, N)`` priority rank / N.
+            req_norm: ``(b, M)`` requirement / largest requirement.
+            inv_req_s: ``(b, M)`` 1 / required seconds.
+        """
+        w, m = self.world, self.m
+        state = w.state[rows]
+        pos, vel = state[..., :2], state[..., 2:]
+        nb, n = len(state), w.n
+        obs = np.zeros((nb, n, self.dim), np.float32)  # float64 values are rounded once, on writing
+        obs[..., 0:2] = pos * self._inv_half - self._centre_scaled
+        obs[..., 2:4] = np.clip(vel * self._inv_speed, -1.0, 1.0)
+        obs[..., 4:6] = self._pads_scaled - pos * self._inv_size
+        obs[..., 6] = np.maximum(1.0 - w.energy_j[rows] * self._inv_battery_j, 0.0)
+        obs[..., 7] = time_fraction[:, None]
+        obs[..., 8] = priority_norm
+        obs[..., 9] = w.at_spot[rows]
+        obs[..., 10] = w.landed[rows]
+        obs[..., OWN:OWN + m] = req_norm[:, None, :]
+        obs[..., OWN + m:OWN + 2 * m] = np.minimum(w.sensing_s[rows] * inv_req_s, SENSED_CAP)[:, None, :]
+        if self.k and n > 1:
+            self._neighbours(rows, state, priority_norm, obs[..., OWN + 2 * m:])
+        return obs
+
+    def _index_grids(self, nb: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(nb, 1, 1)`` world and ``(1, N, 1)`` drone indices for fancy indexing (cached)."""
+        grids = self._grids.get(nb)
+        if grids is None:
+            grids = self._grids[nb] = (np.arange(nb)[:, None, None], np.arange(self.world.n)[None, :, None])
+        return grids
+
+    def _neighbours(self, rows, state: np.ndarray, priority_norm: np.ndarray, out: np.ndarray) -> None:
+        """Fill ``out`` (``(b, N, 6K)``) with the K nearest flying neighbours of each drone."""
+        w = self.world
+        nb, n, k = out.shape[0], w.n, self.k
+        block = out.reshape(nb, n, k, NEIGHBOUR)
+        neighbours = w.neighbours
+        if neighbours.dense is not None:
+            # Small swarms: every drone's nearest `take` others, masked by range (landed drones
+            # are at infinite distance in the dense matrix, so they are never neighbours).
+            dense = neighbours.dense[rows]
+            take = min(k, n - 1)
+            order = np.argsort(dense, axis=2, kind="stable")[..., :take]
+            world, drone = self._index_grids(nb)
+            valid = dense[world, drone, order] < self._radius
+            rel = (state[world, order] - state[:, :, None, :]) * self._neighbour_scale
+            np.clip(rel[..., 2:4], -1.0, 1.0, out=rel[..., 2:4])
+            rel *= valid[..., None]
+            block[..., :take, 0:4] = rel
+            block[..., :take, 4] = priority_norm[world, order] * valid
+            block[..., :take, 5] = valid
+            return
+        worlds = np.arange(w.b)[rows]
+        local = np.full(w.b, -1)
+        local[worlds] = np.arange(nb)
+        keep = (local[neighbours.world] >= 0) & (neighbours.d < self._radius)
+        lw = local[neighbours.world[keep]]
+        pi, pj, pd = neighbours.i[keep], neighbours.j[keep], neighbours.d[keep]
+        owner = np.concatenate([lw * n + pi, lw * n + pj])
+        other = np.concatenate([lw * n + pj, lw * n + pi])
+        d = np.concatenate([pd, pd])
+        idx = np.lexsort((other, d, owner))
+        owner, other = owner[idx], other[idx]
+        start = np.searchsorted(owner, np.arange(nb * n))
+        rank = np.arange(len(owner)) - start[owner]
+        use = rank < k
+        owner, other, slot = owner[use], other[use], rank[use]
+        if not len(owner):
+            return
+        flat_state = state.reshape(nb * n, 4)
+        flat = block.reshape(nb * n, k, NEIGHBOUR)
+        rel = (flat_state[other] - flat_state[owner]) * self._neighbour_scale
+        np.clip(rel[:, 2:4], -1.0, 1.0, out=rel[:, 2:4])
+        flat[owner, slot, 0:4] = rel
+        flat[owner, slot, 4] = priority_norm.reshape(-1)[other]
+        flat[owner, slot, 5] = 1.0
+
+
+def mismatch(sensed_units: np.ndarray, requirements: np.ndarray, req_total: np.ndarray) -> np.ndarray:
+    """``(b,)`` M-SET's mismatch ``sum |s - r| / sum r`` (requirement units; ``sum s`` when the
+    requirements are all zero) from ``(b, M)`` sensing and requirements."""
+    diff = np.abs(sensed_units - requirements).sum(axis=1)
+    return np.where(req_total > 0, diff / np.where(req_total > 0, req_total, 1.0), sensed_units.sum(axis=1))
+
+
+def team_reward(weights: dict, improvement: np.ndarray, energy_j: np.ndarray, risk_m: np.ndarray,
+                contacts: np.ndarray) -> np.ndarray:
+    """``(b,)`` team reward of a step from the mismatch improvement ``(b,)``, the drones' energy
+    and risk distance ``(b, N)`` and the contacts that started ``(b,)``."""
+    return (weights["mismatch"] * improvement - weights["energy"] * energy_j.sum(axis=1)
+            - weights["risk"] * risk_m.sum(axis=1) - weights["contact"] * contacts)
+
+
+def individual_reward(weights: dict, cell_gain: np.ndarray, cell_of: np.ndarray, energy_j: np.ndarray,
+                      risk_m: np.ndarray, contact_share: np.ndarray) -> np.ndarray:
+    """``(b, N)`` each drone's share of the team reward.
+
+    Args:
+        cell_gain: ``(b, M)`` mismatch improvement of each cell in the step.
+        cell_of: ``(b, N)`` the cell each drone sensed (-1 for none).
+        contact_share: ``(b, N)`` half a count per drone-drone contact, one per wall contact.
+    """
+    sensed = cell_of >= 0
+    world = np.broadcast_to(np.arange(len(cell_of))[:, None], cell_of.shape)
+    count = np.zeros_like(cell_gain)
+    np.add.at(count, (world[sensed], cell_of[sensed]), 1.0)
+    credit = np.zeros(cell_of.shape)
+    c = np.where(sensed, cell_of, 0)
+    gain = np.take_along_axis(cell_gain, c, axis=1) / np.maximum(np.take_along_axis(count, c, axis=1), 1.0)
+    credit[sensed] = gain[sensed]
+    return (weights["mismatch"] * credit - weights["energy"] * energy_j - weights["risk"] * risk_m
+            - weights["contact"] * contact_share)
+
+
+def episode_end(all_landed: np.ndarray, cycles: np.ndarray, max_cycles: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(terminated, truncated)`` per world: terminated when every drone has landed, truncated
+    after ``max_cycles`` decisions otherwise."""
+    return all_landed, ~all_landed & (cycles >= max_cycles)

@@ -1,0 +1,149 @@
+"""A native batched multi-agent environment: B worlds of N drones stepped as one array program.
+
+    venv = mset_env.vector_env("testbed", n_drones=4, num_envs=256)
+    obs, infos = venv.reset(seed=0)                        # (256, 4, D) float32
+    obs, rewards, terminations, truncations, infos = venv.step(actions)   # actions (256, 4, 2)
+
+The contract is the docstring of :class:`MsetVectorEnv`; it is a thin adapter over
+:class:`~.core.SwarmCore`, the core of the PettingZoo env, so env ``i`` of a batch reset with seed
+``s`` is, bit for bit, ``mset_env.parallel_env(...)`` reset with seed ``s + i``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+
+from .core import SwarmCore, check_seed, env_and_drone, make_settings
+from .parallel import VERSION_HISTORY
+from .missions import Mission
+from .report import MissionReport
+from .task import ObservationLayout, observation_bounds
+
+__all__ = ["MsetVectorEnv", "vector_env"]
+
+
+class MsetVectorEnv:
+    """# M-SET drone swarm, batched (native multi-agent vector environment)
+
+    | Import        | `mset_env.vector_env(mission, n_drones, num_envs=B, action_mode=..., **config)` |
+    |---------------|----------------------------------------------------------------------------------|
+    | Agents        | `agents = ["drone_0", ..., "drone_{N-1}"]` in every env                          |
+    | Actions       | `velocity`: float array (B, N, 2) in [-1, 1]; `waypoint`: integer array (B, N) in 0..M+1 |
+    | Observations  | float32 array (B, N, 11 + 2 M + 6 K): each drone's observation of the parallel env |
+    | Rewards       | float64 array (B, N): the parallel env's rewards (team or individual)            |
+    | Terminations  | bool array (B,): every drone of the env has landed                               |
+    | Truncations   | bool array (B,): `max_cycles` decisions without termination                      |
+    | Autoreset     | Gymnasium's NEXT_STEP: the step after env `i` ended resets it instead            |
+
+    Every argument of `mset_env.parallel_env` (see `MsetParallelEnv`) is accepted; the dynamics,
+    observations, rewards and episode ends are the parallel env's, world by world.
+
+    ## Seeding and autoreset
+    `reset(seed=s)` seeds env `i` with `s + i` (a list gives one seed per env; None draws fresh
+    entropy the first time and continues each env's generator after). The step after env `i`'s
+    episode ended (its termination or truncation was True) resets env `i` without a seed (its own
+    generator continues, as `SyncVectorEnv` does), ignores its actions and returns its first
+    observation with zero rewards and False flags. `reset(options={"reset_mask": mask})` resets only
+    the envs in `mask`.
+
+    ## Infos
+    `infos["cost"]`: (B, N) safety cost of each drone in the step (zero for envs that reset). When
+    episodes end, `infos["episode"]` maps each scalar of the report (`mismatch_pct`, `risk_ratio`, ...)
+    to a (B,) array (NaN for the envs that did not end) and `infos["_episode"]` is the (B,) mask of
+    the envs that ended; `venv.report(i)` is env `i`'s `MissionReport` (its last finished one until
+    it resets).
+
+    ## Version History
+    """
+
+    __doc__ += "\n".join("    " + line if line else line for line in VERSION_HISTORY.splitlines()) + "\n"
+
+    def __init__(self, mission: str | Mission = "testbed", n_drones: int = 4, num_envs: int = 1,
+                 action_mode: str = "velocity", max_cycles: int | None = None, **kwargs: Any) -> None:
+        settings = make_settings(f"{type(self).__name__}.__init__", mission, n_drones, action_mode, max_cycles,
+                                 **kwargs)
+        self.core = SwarmCore(settings, num_envs, label=env_and_drone)
+        self.settings = settings
+        self.num_envs = self.core.b
+        self.n_drones = self.core.n
+        self.agents = list(self.core.agents)
+        low, high = observation_bounds(settings.mission.n_cells, settings.n_neighbors)
+        self.single_observation_space = spaces.Box(low, high, dtype=np.float32)
+        if settings.action_mode == "velocity":
+            self.single_action_space: spaces.Space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        else:
+            self.single_action_space = spaces.Discrete(self.core.n_actions)
+        self._autoreset = np.zeros(self.num_envs, bool)
+
+    action_mode = property(lambda self: self.settings.action_mode)
+    action_repeat = property(lambda self: self.settings.action_repeat)
+    max_cycles = property(lambda self: self.settings.max_cycles)
+    team_return = property(lambda self: self.core.team_return.copy(),
+                           doc="(B,) sum of team rewards of each env's current episode.")
+
+    def reset(self, seed: int | list | None = None, options: dict | None = None):
+        """Reset every env (or those of ``options["reset_mask"]``); returns ``(obs, infos)``."""
+        b = self.num_envs
+        if seed is None or isinstance(seed, (int, np.integer)):
+            first = check_seed(seed)
+            seeds = [None] * b if first is None else [first + i for i in range(b)]
+        else:
+            seeds = [check_seed(s) for s in seed]
+            if len(seeds) != b:
+                raise ValueError(f"{len(seeds)} seeds for {b} envs")
+        mask = np.ones(b, bool)
+        if options and "reset_mask" in options:
+            mask = np.asarray(options["reset_mask"], bool)
+            if mask.shape != (b,):
+                raise ValueError(f"reset_mask must have shape ({b},), got {mask.shape}")
+        worlds = np.flatnonzero(mask)
+        self.core.reset(worlds, [seeds[w] for w in worlds])
+        self._autoreset[mask] = False
+        return self.core.observe(), {}
+
+    def step(self, actions):
+        """One decision of every env: ``(obs, rewards, terminations, truncations, infos)``."""
+        core = self.core
+        if not core.started.all():
+            raise RuntimeError("call reset() before step()")
+        resetting = self._autoreset
+        active = ~resetting
+        arr = core.check_actions(actions, active)
+        rewards, _, costs, terminated, truncated = core.step(arr, active)
+        if resetting.any():
+            core.reset(np.flatnonzero(resetting), [None] * int(resetting.sum()))
+        ended = terminated | truncated
+        infos: dict[str, Any] = {"cost": costs}
+        if ended.any():
+            done = np.flatnonzero(ended)
+            core.finish(done)
+            numbers = [core.final_reports[w].scalars() for w in done.tolist()]
+            episode = {k: np.full(self.num_envs, np.nan) for k in numbers[0]}
+            for w, row in zip(done.tolist(), numbers):
+                for k, v in row.items():
+                    episode[k][w] = v
+            infos["episode"], infos["_episode"] = episode, ended.copy()
+        self._autoreset = ended
+        return core.observe(), rewards, terminated, truncated, infos
+
+    def report(self, b: int) -> MissionReport:
+        """Env ``b``'s mission report so far (its last finished one until it resets)."""
+        return self.core.report(b)
+
+    def mission_start(self, b: int) -> dict[str, Any]:
+        return self.core.mission_start(b)
+
+    def observation_layout(self) -> ObservationLayout:
+        return self.core.observer.layout()
+
+    def close(self) -> None:
+        pass
+
+
+def vector_env(mission: str | Mission = "testbed", n_drones: int = 4, num_envs: int = 1,
+               action_mode: str = "velocity", max_cycles: int | None = None, **kwargs) -> MsetVectorEnv:
+    """Create the native vector environment (see :class:`MsetVectorEnv`)."""
+    return MsetVectorEnv(mission, n_drones, num_envs, action_mode, max_cycles, **kwargs)

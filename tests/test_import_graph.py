@@ -1,0 +1,139 @@
+"""The package's static import graph: no cycles, counting imports inside functions too.
+
+Every module of the package is parsed (not imported): ``mset_env/*.py``, ``baselines/*.py`` as
+``mset_env.baselines.*`` and ``hardware/*.py`` as ``mset_env.hardware.*``. An edge ``a -> b`` is
+an import of our module ``b`` anywhere in ``a`` (``import b``, ``from b import x``, relative
+imports resolved, ``from pkg import b`` for a submodule ``b``). The parent packages that Python
+imports on the way to ``b`` are not edges: they are imported before ``b`` runs, not by it.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+FOLDERS = {"mset_env": ROOT / "mset_env", "mset_env.baselines": ROOT / "baselines",
+           "mset_env.hardware": ROOT / "hardware"}
+
+
+def _modules() -> dict[str, tuple[Path, bool]]:
+    """Module name -> (file, is a package)."""
+    out = {}
+    for package, folder in FOLDERS.items():
+        for path in sorted(folder.glob("*.py")):
+            is_package = path.stem == "__init__"
+            out[package if is_package else f"{package}.{path.stem}"] = (path, is_package)
+    return out
+
+
+def _imports(name: str, path: Path, is_package: bool, known: set[str]) -> dict[str, int]:
+    """Our modules that ``name`` imports, each with the line of its first import."""
+    found: dict[str, int] = {}
+
+    def add(target: str, line: int) -> None:
+        if target in known and target != name:
+            found.setdefault(target, line)
+
+    package = name if is_package else name.rpartition(".")[0]
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                add(alias.name, node.lineno)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                parts = package.split(".")
+                base = ".".join(parts[:len(parts) - (node.level - 1)])
+                source = f"{base}.{node.module}" if node.module else base
+            else:
+                source = node.module
+            for alias in node.names:
+                submodule = f"{source}.{alias.name}"
+                add(submodule if submodule in known else source, node.lineno)
+    return found
+
+
+def import_graph() -> dict[str, dict[str, int]]:
+    modules = _modules()
+    known = set(modules)
+    return {name: _imports(name, path, is_package, known) for name, (path, is_package) in modules.items()}
+
+
+def find_cycle(graph: dict[str, dict[str, int]]) -> list[str] | None:
+    """One cycle ``[a, b, ..., a]`` of the graph, or None."""
+    state: dict[str, str] = {}  # "open" while on the current path, "done" once fully explored
+    path: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = "open"
+        path.append(node)
+        for nxt in sorted(graph.get(node, {})):
+            if state.get(nxt) == "open":
+                return path[path.index(nxt):] + [nxt]
+            if nxt not in state:
+                cycle = visit(nxt)
+                if cycle:
+                    return cycle
+        path.pop()
+        state[node] = "done"
+        return None
+
+    for node in sorted(graph):
+        if node not in state:
+            cycle = visit(node)
+            if cycle:
+                return cycle
+    return None
+
+
+def _describe(graph: dict[str, dict[str, int]], cycle: list[str]) -> str:
+    files = {name: path.relative_to(ROOT) for name, (path, _) in _modules().items()}
+    return "\n".join(f"  {a} -> {b}  ({files[a]}:{graph[a][b]})" for a, b in zip(cycle, cycle[1:]))
+
+
+def _closure(graph, start: str) -> set[str]:
+    seen, todo = set(), [start]
+    while todo:
+        node = todo.pop()
+        if node not in seen:
+            seen.add(node)
+            todo.extend(graph.get(node, {}))
+    return seen
+
+
+def test_the_parser_sees_imports_inside_functions_and_relative_ones():
+    graph = import_graph()
+    assert "mset_env.bench" in graph["mset_env.cli"]  # `from mset_env import bench` inside a function
+    assert "mset_env.hardware" in graph["mset_env.cli"]  # `from mset_env import hardware as hw`
+    assert "mset_env.trace" in graph["mset_env.hardware"]  # `from ..trace import ...` in an __init__
+    assert "mset_env.baselines.policy" in graph["mset_env.baselines.planned"]  # `from .policy import Policy`
+    assert "mset_env" not in graph["mset_env.baselines.planned"]  # parent packages are not edges
+
+
+def test_the_import_graph_has_no_cycle():
+    graph = import_graph()
+    cycle = find_cycle(graph)
+    assert cycle is None, "import cycle:\n" + _describe(graph, cycle)
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert find_cycle({"a": {"b": 1}, "b": {"c": 1}, "c": {"a": 1}, "d": {"a": 1}}) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b": 1}, "b": {}, "c": {"a": 1, "b": 1}}) is None
+
+
+def test_the_policy_registry_imports_no_method_and_no_training_framework():
+    reached = _closure(import_graph(), "mset_env.baselines.policy")
+    for module in ("planned", "potential", "scheduling"):
+        assert f"mset_env.baselines.{module}" not in reached
+    assert not reached & {"mset_env.train_sb3", "mset_env.train_rllib", "mset_env.env", "mset_env.central"}
+
+
+def test_the_episode_loop_imports_no_environment():
+    graph = import_graph()
+    assert not _closure(graph, "mset_env.rollout") & {"mset_env.env", "mset_env.central", "mset_env"}
+    tree = ast.parse((ROOT / "mset_env" / "rollout.py").read_text(encoding="utf-8"))
+    third_party = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)
+                   for alias in node.names}
+    third_party |= {node.module.split(".")[0] for node in ast.walk(tree)
+                    if isinstance(node, ast.ImportFrom) and node.module and not node.level}
+    assert not third_party & {"pettingzoo", "gymnasium"}

@@ -1,0 +1,57 @@
+"""Metrics: the sparse pair path of large swarms agrees with the dense path of small ones."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import mset_env
+from mset_env import metrics, world
+from mset_env.metrics import _has_common_neighbour, classify_encounter
+
+
+def _fly(n, seed=3, steps=60):
+    env = mset_env.parallel_env("grid5x5", n_drones=n, max_cycles=steps)
+    obs, _ = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    trace = [np.stack(list(obs.values()))]
+    while env.agents:
+        obs, *_ = env.step({a: rng.uniform(-1, 1, 2).astype(np.float32) for a in env.agents})
+        trace.append(np.stack(list(obs.values())))
+    return env.report(), np.stack(trace)
+
+
+def test_large_swarms_pair_search_gives_the_dense_results(monkeypatch):
+    sparse_report, sparse_obs = _fly(60)  # above DENSE_LIMIT: bucketed pairs
+    assert sparse_report.risk_events_total > 0 and sparse_report.risk_events["multi"] > 0
+    monkeypatch.setattr(world, "DENSE_LIMIT", 100)
+    monkeypatch.setattr(metrics, "DENSE_LIMIT", 100)
+    dense_report, dense_obs = _fly(60)
+    assert dense_report == sparse_report
+    np.testing.assert_array_equal(dense_obs, sparse_obs)
+
+
+def test_common_neighbours_match_a_set_computation():
+    rng = np.random.default_rng(0)
+    n = 30
+    pairs = {(w, i, j) for w, i, j in zip(rng.integers(0, 3, 400), rng.integers(0, n, 400), rng.integers(0, n, 400))
+             if i < j}
+    pw, pi, pj = (np.array(x) for x in zip(*sorted(pairs)))
+    nbrs = {}
+    for w, i, j in pairs:
+        nbrs.setdefault((w, i), set()).add(j)
+        nbrs.setdefault((w, j), set()).add(i)
+    pick = rng.choice(len(pw), 60, replace=False)
+    got = _has_common_neighbour(pw[pick], pi[pick], pj[pick], pw, pi, pj, n)
+    want = [bool(nbrs[(w, a)] & nbrs[(w, b)]) for w, a, b in zip(pw[pick], pi[pick], pj[pick])]
+    assert got.tolist() == want
+
+
+@pytest.mark.parametrize("hover,expected", [((False, False), "parallel"), ((True, False), "destination_occupied"),
+                                            ((True, True), "parallel")])
+def test_encounter_classifier(hover, expected):
+    kind = classify_encounter([0, 0], [0.2, 0], [0.1, 0], [-0.1, 0], *hover)
+    assert kind.tolist() == [expected]
+    scheduler = classify_encounter([0, 0], [0.2, 0], [0.1, 0], [-0.1, 0], *hover, parallel_needs_motion=True)
+    assert scheduler.tolist() == ["cross" if all(hover) else expected]
+    assert classify_encounter([0, 0], [0.2, 0], [0.1, 0], [0, 0.1], False, False).tolist() == ["cross"]

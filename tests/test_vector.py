@@ -1,0 +1,115 @@
+"""The batched core: a vector env of B worlds is B single envs, bit for bit; Gymnasium's make_vec."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+
+import mset_env
+
+
+def _actions(rng, mode, b, n, n_actions):
+    if mode == "velocity":
+        return rng.uniform(-1.3, 1.3, (b, n, 2)).astype(np.float32)  # some out of range: clipped
+    return rng.integers(0, n_actions, (b, n))
+
+
+@pytest.mark.parametrize("mode", ["velocity", "waypoint"])
+def test_each_env_of_a_batch_equals_a_single_env_seeded_s_plus_i(mode):
+    b, n, steps, seed = 8, 3, 500, 40
+    kwargs = dict(mission="testbed", n_drones=n, action_mode=mode, max_cycles=50)
+    if mode == "waypoint":
+        kwargs["action_repeat"] = 2
+    venv = mset_env.vector_env(num_envs=b, **kwargs)
+    singles = [mset_env.parallel_env(**kwargs) for _ in range(b)]
+    obs, _ = venv.reset(seed=seed)
+    single_obs = [env.reset(seed=seed + i)[0] for i, env in enumerate(singles)]
+    for i in range(b):
+        np.testing.assert_array_equal(obs[i], np.stack([single_obs[i][a] for a in venv.agents]))
+    rng = np.random.default_rng(0)
+    n_actions = mset_env.missions.testbed().n_cells + 2
+    ends = 0
+    for t in range(steps):
+        actions = _actions(rng, mode, b, n, n_actions)
+        resetting = venv._autoreset.copy()
+        obs, rewards, terms, truncs, infos = venv.step(actions)
+        for i, env in enumerate(singles):
+            if resetting[i]:  # NEXT_STEP: this step resets env i (no seed) and ignores its actions
+                o, _ = env.reset()
+                r, te, tr, cost = dict.fromkeys(env.possible_agents, 0.0), False, False, np.zeros(n)
+            else:
+                act = {a: actions[i, k] for k, a in enumerate(env.agents)}
+                o, r, te_d, tr_d, info = env.step(act)
+                te, tr = te_d["drone_0"], tr_d["drone_0"]
+                cost = np.array([info[a]["cost"] for a in env.possible_agents])
+                if te or tr:
+                    ends += 1
+                    assert venv.report(i) == env.report()
+                    assert infos["_episode"][i]
+                    assert infos["episode"]["mismatch_pct"][i] == env.report().mismatch_pct
+            np.testing.assert_array_equal(obs[i], np.stack([o[a] for a in env.possible_agents]), err_msg=f"step {t}")
+            np.testing.assert_array_equal(rewards[i], [r[a] for a in env.possible_agents])
+            assert (terms[i], truncs[i]) == (te, tr)
+            np.testing.assert_array_equal(infos["cost"][i], cost)
+    assert ends >= 3 * b  # every env autoreset several times
+    for i, env in enumerate(singles):
+        assert venv.report(i) == env.report()
+
+
+def test_make_vec_equals_sync_vector_env_over_the_central_id():
+    env_id, b, seed = "mset/TestbedCentral-v1", 4, 7
+    kwargs = dict(n_drones=2, max_cycles=40)
+    native = gymnasium.make_vec(env_id, num_envs=b, vectorization_mode="vector_entry_point", **kwargs)
+    sync = gymnasium.make_vec(env_id, num_envs=b, vectorization_mode="sync", **kwargs)
+    assert isinstance(native.unwrapped, mset_env.MsetCentralVectorEnv)
+    assert isinstance(sync, gymnasium.vector.SyncVectorEnv)
+    assert native.single_observation_space == sync.single_observation_space
+    assert native.single_action_space == sync.single_action_space
+    o1, _ = native.reset(seed=seed)
+    o2, _ = sync.reset(seed=seed)
+    np.testing.assert_array_equal(o1, o2)
+    sync.action_space.seed(3)
+    ended = 0
+    for t in range(500):
+        actions = sync.action_space.sample()
+        a1, a2 = native.step(actions), sync.step(actions)
+        for x, y in zip(a1[:4], a2[:4]):
+            np.testing.assert_array_equal(x, y, err_msg=f"step {t}")
+        assert a1[4].keys() == a2[4].keys()
+        for key in a2[4]:
+            np.testing.assert_array_equal(a1[4][key], a2[4][key], err_msg=f"step {t}, info {key}")
+            assert a1[4][key].dtype == a2[4][key].dtype
+        ended += int((a2[2] | a2[3]).sum())
+    assert ended >= 3 * b
+
+
+def test_partial_reset_and_seeds_as_numpy_integers():
+    venv = mset_env.vector_env(n_drones=2, num_envs=3)
+    obs, _ = venv.reset(seed=np.int64(5))
+    single = mset_env.parallel_env(n_drones=2)
+    o, _ = single.reset(seed=np.uint32(6))
+    np.testing.assert_array_equal(obs[1], np.stack([o[a] for a in single.agents]))
+    venv.step(np.zeros((3, 2, 2)))
+    before = venv.step(np.zeros((3, 2, 2)))[0]
+    after, _ = venv.reset(seed=[0, 1, 2], options={"reset_mask": np.array([False, True, False])})
+    np.testing.assert_array_equal(after[0], before[0])
+    o, _ = single.reset(seed=1)
+    np.testing.assert_array_equal(after[1], np.stack([o[a] for a in single.agents]))
+
+
+def test_vector_actions_are_checked_naming_the_env_and_drone():
+    venv = mset_env.vector_env(n_drones=2, num_envs=3)
+    venv.reset(seed=0)
+    bad = np.zeros((3, 2, 2))
+    bad[2, 1, 0] = np.nan
+    with pytest.raises(ValueError, match="env 2, drone_1.*not finite"):
+        venv.step(bad)
+    with pytest.raises(ValueError, match=r"shape \(3, 2\), expected \(3, 2, 2\)"):
+        venv.step(np.zeros((3, 2)))
+    wp = mset_env.vector_env(n_drones=2, num_envs=2, action_mode="waypoint")
+    wp.reset(seed=0)
+    with pytest.raises(ValueError, match="env 1, drone_0.*outside 0..7"):
+        wp.step(np.array([[0, 1], [8, 0]]))
+    with pytest.raises(ValueError, match="env 0, drone_1.*integer waypoint"):
+        wp.step(np.array([[0, 1.5], [0, 0]]))
