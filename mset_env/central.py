@@ -137,19 +137,7 @@ class MsetCentralVectorEnv(VectorEnv):
 
     def reset(self, *, seed: int | list | None = None, options: dict | None = None):
         b = self.num_envs
-        if seed is None or isinstance(seed, (int, np.integer)):
-            first = check_seed(seed)
-            seeds = [None] * b if first is None else [first + i for i in range(b)]
-        else:
-            seeds = [check_seed(s) for s in seed]
-            if len(seeds) != b:
-                raise ValueError(f"{len(seeds)} seeds for {b} envs")
-        mask = np.ones(b, bool)
-        if options and "reset_mask" in options:
-            mask = np.asarray(options["reset_mask"], bool)
-        worlds = np.flatnonzero(mask)
-        self.core.reset(worlds, [seeds[w] for w in worlds])
-        self._autoreset[mask] = False
+        self._autoreset[self.core.reset_batch(seed, options)] = False
         return self.core.observe().reshape(b, -1), {}
 
     def step(self, actions):

@@ -93,10 +93,11 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--json", action="store_true", help="print the report as JSON")
     train = sub.add_parser("train", help="train RL agents on the environment")
     tsub = train.add_subparsers(dest="framework", required=True)
-    sb3 = tsub.add_parser("sb3", help="PPO with parameter sharing (stable-baselines3 + SuperSuit)")
+    sb3 = tsub.add_parser("sb3", help="PPO with parameter sharing (stable-baselines3 on the native vector env)")
     _training_env_args(sb3)
     sb3.add_argument("--timesteps", type=_positive_int, default=None, help="default: the recipe's")
-    sb3.add_argument("--n-envs", type=_positive_int, default=None, help="env copies per drone count")
+    sb3.add_argument("--worlds-per-size", type=_positive_int, default=None,
+                     help="worlds per swarm size in the training vector env (default: the recipe's)")
     sb3.add_argument("--seed", type=int, default=0)
     sb3.add_argument("--checkpoint-every", type=int, default=0, help="timesteps between checkpoints (0: none)")
     sb3.add_argument("--log", choices=["csv", "tensorboard"], default="csv")
@@ -177,7 +178,7 @@ def _train(args) -> int:
         else:
             from mset_env.train_sb3 import SB3Config, train
 
-            given = {k: v for k, v in (("timesteps", args.timesteps), ("n_envs", args.n_envs)) if v is not None}
+            given = {k: v for k, v in (("timesteps", args.timesteps), ("worlds_per_size", args.worlds_per_size)) if v is not None}
             config = SB3Config(**common, **given, checkpoint_every=args.checkpoint_every, log=args.log)
             amount = f"{config.timesteps} timesteps"
         start = time.perf_counter()

@@ -29,11 +29,9 @@ def approach_speed(dist: np.ndarray, max_speed: float, accel: float, dt: float) 
 def velocity_commands(actions: np.ndarray, max_speed_mps: float) -> np.ndarray:
     """``(..., 2)`` finite actions -> ground velocities in m/s: each entry clipped to ``[-1, 1]``,
     vectors longer than 1 scaled back to length 1, times the top speed. A new array."""
-    arr = np.array(actions, dtype=np.float64)
-    if not (np.abs(arr) <= 1.0).all():
-        np.clip(arr, -1.0, 1.0, out=arr)
-    norm2 = np.einsum("...k,...k->...", arr, arr)
-    if norm2.max(initial=0.0) > 1.0:
+    arr = np.minimum(np.maximum(actions, -1.0), 1.0, dtype=np.float64)
+    norm2 = arr[..., 0] * arr[..., 0] + arr[..., 1] * arr[..., 1]
+    if np.count_nonzero(norm2 > 1.0):
         arr /= np.sqrt(np.maximum(norm2, 1.0))[..., None]
     arr *= max_speed_mps
     return arr

@@ -172,6 +172,8 @@ class SwarmCore:
         self.team_return = np.zeros(b)
         self.mismatch_now = np.zeros(b)
         self.started = np.zeros(b, bool)
+        self._all_active = np.ones(b, bool)
+        self._all_active.setflags(write=False)
         self.final_reports: list[MissionReport | None] = [None] * b
         self._pair_seen = np.zeros((b, n), np.int64)
         self._wall_seen = np.zeros((b, n), np.int64)
@@ -193,6 +195,7 @@ class SwarmCore:
         self.inv_req_s[w] = 1.0 / np.maximum(mission.required_s, 1e-9)
         self.req_total[w] = float(req.sum())
         self.spu[w] = mission.seconds_per_unit
+        self._unit_spu = bool((self.spu == 1.0).all())
 
     def reset(self, worlds, seeds) -> None:
         """Start new episodes in worlds ``worlds`` (indices), seeding world ``worlds[k]``'s episode
@@ -222,8 +225,32 @@ class SwarmCore:
         self.mismatch_now[worlds] = self._mismatch(worlds)
         self.started[worlds] = True
 
+    def reset_batch(self, seed=None, options: dict | None = None) -> np.ndarray:
+        """A vector env's ``reset(seed, options)``: world ``i`` seeded ``seed + i`` (or
+        ``seed[i]`` for a list; None continues each world's generator), only the worlds of
+        ``options["reset_mask"]`` when given. Returns the mask of the worlds reset."""
+        b = self.b
+        if seed is None or isinstance(seed, (int, np.integer)):
+            first = check_seed(seed)
+            seeds = [None] * b if first is None else [first + i for i in range(b)]
+        else:
+            seeds = [check_seed(s) for s in seed]
+            if len(seeds) != b:
+                raise ValueError(f"{len(seeds)} seeds for {b} envs")
+        mask = np.ones(b, bool)
+        if options and "reset_mask" in options:
+            mask = np.asarray(options["reset_mask"], bool)
+            if mask.shape != (b,):
+                raise ValueError(f"reset_mask must have shape ({b},), got {mask.shape}")
+        worlds = np.flatnonzero(mask)
+        self.reset(worlds, [seeds[w] for w in worlds])
+        return mask
+
     def _mismatch(self, rows) -> np.ndarray:
-        return mismatch(self.world.sensing_s[rows] / self.spu[rows], self.requirements[rows], self.req_total[rows])
+        sensed = self.world.sensing_s[rows]
+        if not self._unit_spu:  # requirement units of other than one second
+            sensed = sensed / self.spu[rows]
+        return mismatch(sensed, self.requirements[rows], self.req_total[rows])
 
     def observe(self, rows=slice(None)) -> np.ndarray:
         """``(b, N, D)`` float32 observations of the worlds ``rows``."""
@@ -243,7 +270,7 @@ class SwarmCore:
             raise ValueError(f"actions could not be read as numbers of shape {shape}") from None
         if arr.shape != shape:
             raise ValueError(f"actions have shape {arr.shape}, expected {shape}")
-        rows = active if not active.all() else slice(None)
+        rows = active if np.count_nonzero(active) < self.b else slice(None)
         if s.action_mode == "velocity":
             if not (np.abs(arr[rows]) <= 1.0).all():
                 bad = ~np.isfinite(arr).all(axis=2) & active[:, None]
@@ -273,21 +300,23 @@ class SwarmCore:
         (B,))``; inactive worlds get zeros and False.
         """
         s = self.settings
-        active = np.ones(self.b, bool) if active is None else np.asarray(active, bool)
-        rows = slice(None) if active.all() else np.flatnonzero(active)
+        if active is None or np.count_nonzero(active) == self.b:
+            active, rows = self._all_active, slice(None)
+        else:
+            rows = np.flatnonzero(active)
         world = self.world
-        cmd = np.zeros((self.b, self.n, 2))
         if self.controller is None:
-            cmd[rows] = velocity_commands(actions[rows], s.preset.max_speed_mps)
+            cmd = velocity_commands(actions, s.preset.max_speed_mps)  # inactive rows are ignored
         else:
             self.controller.set(actions[rows], world.pos[rows], rows)
+            cmd = np.zeros((self.b, self.n, 2))
             cmd[rows] = self.controller.steer(world.pos[rows], rows)
         team, individual, costs = self._world_step(cmd, active, rows)
         for _ in range(s.action_repeat - 1):  # the same decision for the rest of its world steps
             still = active & ~world.all_landed
-            if not still.any():
+            if not np.count_nonzero(still):
                 break
-            more_rows = slice(None) if still.all() else np.flatnonzero(still)
+            more_rows = slice(None) if np.count_nonzero(still) == self.b else np.flatnonzero(still)
             if self.controller is not None:
                 cmd[more_rows] = self.controller.steer(world.pos[more_rows], more_rows)
             t, ind, c = self._world_step(cmd, still, more_rows)
@@ -298,8 +327,11 @@ class SwarmCore:
         self.num_cycles[rows] += 1
         self.team_return[rows] += team[rows]
         terminated, truncated = episode_end(world.all_landed, self.num_cycles, s.max_cycles)
+        if not isinstance(rows, slice):
+            terminated &= active
+            truncated &= active
         rewards = individual if individual is not None else np.repeat(team[:, None], self.n, axis=1)
-        return rewards, team, costs, terminated & active, truncated & active
+        return rewards, team, costs, terminated, truncated
 
     def _world_step(self, cmd: np.ndarray, active: np.ndarray, rows):
         """One world step: (team rewards (B,), individual rewards (B, N) or None, costs (B, N))."""
@@ -307,8 +339,8 @@ class SwarmCore:
         sensed_before = world.sensing_s[rows].copy() if s.reward_mode == "individual" else None
         world.step(cmd, active)
         self.metrics.update(rows)
-        lands = landing(world.departed[rows], world.hovering[rows], world.at_spot[rows]) & world.flying[rows]
-        if lands.any():
+        lands = landing(world.departed[rows], world.hovering[rows], world.at_spot[rows])  # hovering: flying
+        if np.count_nonzero(lands):
             mask = np.zeros((self.b, self.n), bool)
             mask[rows] = lands
             world.land(mask)
@@ -325,13 +357,20 @@ class SwarmCore:
             new_pair = new_wall = 0
             contacts = 0
             cost = risk
-        before = self.mismatch_now[rows].copy()
-        after = self._mismatch(rows)
-        self.mismatch_now[rows] = after
-        team = np.zeros(self.b)
-        team[rows] = team_reward(s.reward_weights, before - after, world.step_energy_j[rows], risk, contacts)
-        costs = np.zeros((self.b, self.n))
-        costs[rows] = cost
+        if world.sensed_any:
+            before = self.mismatch_now[rows].copy()
+            after = self._mismatch(rows)
+            self.mismatch_now[rows] = after
+            improvement = before - after
+        else:  # nothing sensed: the mismatch is unchanged
+            improvement = 0.0
+        team_rows = team_reward(s.reward_weights, improvement, world.step_energy_j[rows],
+                                risk if self.metrics.any_risk else None, contacts)
+        if isinstance(rows, slice):
+            team, costs = team_rows, np.array(cost)
+        else:
+            team, costs = np.zeros(self.b), np.zeros((self.b, self.n))
+            team[rows], costs[rows] = team_rows, cost
         individual = None
         if s.reward_mode == "individual":
             individual = np.zeros((self.b, self.n))

@@ -73,13 +73,16 @@ class Metrics:
         self._wall_free = world.arena_half - cfg.wall_risk_m
         self.risk_distance_m = np.zeros((b, n))
         self.step_risk_m = np.zeros((b, n))
+        self.any_risk = False  # whether any drone of the last stepped worlds accrued risk
         self.risk_events = np.zeros((b, len(RISK_TYPES)), np.int64)
         self.events: list[list[tuple[float, int, int, str]]] = [[] for _ in range(b)]
         self.near_misses = np.zeros(b, np.int64)
         self.min_separation_m = np.full(b, np.inf)
-        self.deadlock_s = np.zeros((b, n))
+        self._deadlock_steps = np.zeros((b, n), np.int64)
         self._anchor = np.zeros((b, n, 2))
-        self._still_s = np.zeros((b, n))
+        self._still_steps = np.zeros((b, n), np.int64)
+        # A drone idle this many steps in a row is deadlocked (window / control period, rounded).
+        self._window_steps = max(1, int(round(cfg.deadlock_window_s / cfg.dt_s)))
         if self._dense:
             self._upper = np.triu(np.ones((n, n), bool), k=1)  # each pair once
             self._risk_pairs = np.zeros((b, n, n), bool)
@@ -91,7 +94,7 @@ class Metrics:
     def reset(self, worlds) -> None:
         worlds = np.atleast_1d(np.asarray(worlds, dtype=np.int64))
         for arr in (self.risk_distance_m, self.step_risk_m, self.risk_events, self.near_misses,
-                    self.deadlock_s, self._still_s):
+                    self._deadlock_steps, self._still_steps):
             arr[worlds] = 0
         self.min_separation_m[worlds] = np.inf
         self._anchor[worlds] = self.world.pos[worlds]
@@ -117,17 +120,18 @@ class Metrics:
         risky = self._near_wall(w.pos[rows])
         if self._dense:
             dense = w.neighbours.dense[rows]
-            closest = dense.min(axis=(1, 2))
-            if (closest < cfg.risk_radius_m).any():
+            closest = dense.reshape(dense.shape[0], w.n * w.n).min(axis=1, initial=np.inf)
+            nearest = float(closest.min(initial=np.inf))
+            if nearest < cfg.risk_radius_m:
                 within = dense < cfg.risk_radius_m
                 risky |= within.any(axis=2)
                 new = within & ~self._risk_pairs[rows] & self._upper
                 self._risk_pairs[rows] = within
-                if new.any():
+                if np.count_nonzero(new):
                     self._new_events(rows, new, within)
             else:  # nobody within the risk radius: no event, nothing to remember
                 self._risk_pairs[rows] = False
-            if (closest < cfg.near_miss_m).any():
+            if nearest < cfg.near_miss_m:
                 near = dense < cfg.near_miss_m
                 self.near_misses[rows] += (near & ~self._near_pairs[rows] & self._upper).sum(axis=(1, 2))
                 self._near_pairs[rows] = near
@@ -136,9 +140,14 @@ class Metrics:
         else:
             closest = self._sparse_update(rows, risky)
         self.min_separation_m[rows] = np.minimum(self.min_separation_m[rows], closest)
-        step_risk = w.step_distance_m[rows] * (risky & w.was_flying[rows])
-        self.risk_distance_m[rows] += step_risk
-        self.step_risk_m[rows] = step_risk
+        risky &= w.was_flying[rows]
+        self.any_risk = bool(np.count_nonzero(risky))
+        if self.any_risk:
+            step_risk = w.step_distance_m[rows] * risky
+            self.risk_distance_m[rows] += step_risk
+            self.step_risk_m[rows] = step_risk
+        else:
+            self.step_risk_m[rows] = 0.0
         self._track_deadlock(rows)
 
     def _near_wall(self, pos: np.ndarray) -> np.ndarray:
@@ -202,14 +211,24 @@ class Metrics:
         w = self.world
         cfg = w.config
         pos = w.pos[rows]
-        away = pos - self._anchor[rows]
-        moved = away[..., 0] * away[..., 0] + away[..., 1] * away[..., 1] > cfg.deadlock_distance_m ** 2
+        anchor = self._anchor[rows]  # a view for all worlds, a copy for some
+        away = pos - anchor
+        away *= away
         # Restart the clock of drones that moved on, sense, are at a base or have landed.
-        restart = moved | (w.cell_of[rows] >= 0) | w.at_spot[rows] | w.landed[rows]
-        self._anchor[rows] = np.where(restart[..., None], pos, self._anchor[rows])
-        still = np.where(restart, 0.0, self._still_s[rows] + cfg.dt_s)
-        self._still_s[rows] = still
-        self.deadlock_s[rows] += (still >= cfg.deadlock_window_s) * cfg.dt_s
+        restart = away[..., 0] + away[..., 1] > cfg.deadlock_distance_m ** 2
+        restart |= w.busy[rows]
+        np.copyto(anchor, pos, where=restart[..., None])
+        still = self._still_steps[rows]
+        still += 1
+        still *= ~restart
+        self._deadlock_steps[rows] += still >= self._window_steps
+        if not isinstance(rows, slice):
+            self._anchor[rows], self._still_steps[rows] = anchor, still
+
+    @property
+    def deadlock_s(self) -> np.ndarray:
+        """``(B, N)`` seconds each drone has spent deadlocked (see the module docstring)."""
+        return self._deadlock_steps * self.world.config.dt_s
 
     # ------------------------------------------------------------------ the report
 

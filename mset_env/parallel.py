@@ -234,12 +234,13 @@ class MsetParallelEnv(ParallelEnv):
         if not self.agents:
             raise RuntimeError("the episode is over; call reset() to start another")
         core = self.core
-        arr = core.check_actions(self._action_array(actions)[None], np.ones(1, bool))
-        rewards, _, costs, terminated, truncated = core.step(arr)
+        arr = core.check_actions(self._action_array(actions)[None], core._all_active)
+        rewards, team, costs, terminated, truncated = core.step(arr)
         agents = self.agents
         done, truncate = bool(terminated[0]), bool(truncated[0])
         obs = dict(zip(agents, core.observe()[0]))
-        reward = dict(zip(agents, rewards[0].tolist()))
+        reward = dict.fromkeys(agents, float(team[0])) if self.reward_mode == "team" else \
+            dict(zip(agents, rewards[0].tolist()))
         if done or truncate:
             core.finish([0])
             infos = self._infos(costs[0], core.final_reports[0])

@@ -100,6 +100,13 @@ class Observer:
         self._inv_size = 1.0 / (2 * world.arena_half)
         self._pads_scaled = world.pads * self._inv_size
         self._inv_speed = 1.0 / p.max_speed_mps
+        self._affine = np.zeros((4, 6))  # (x, y, vx, vy) -> position, velocity, vector to the pad
+        self._affine[0, 0], self._affine[1, 1] = self._inv_half
+        self._affine[2, 2] = self._affine[3, 3] = self._inv_speed
+        self._affine[0, 4], self._affine[1, 5] = -self._inv_size
+        self._offset = np.zeros((world.n, 6))
+        self._offset[:, 0:2] = -self._centre_scaled
+        self._offset[:, 4:6] = self._pads_scaled
         self._inv_battery_j = 1.0 / p.battery_j
         self._radius = cfg.neighbor_radius_m
         self._grids: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -128,9 +135,12 @@ class Observer:
         pos, vel = state[..., :2], state[..., 2:]
         nb, n = len(state), w.n
         obs = np.zeros((nb, n, self.dim), np.float32)  # float64 values are rounded once, on writing
-        obs[..., 0:2] = pos * self._inv_half - self._centre_scaled
-        obs[..., 2:4] = np.clip(vel * self._inv_speed, -1.0, 1.0)
-        obs[..., 4:6] = self._pads_scaled - pos * self._inv_size
+        # Entries 0..5 are affine in (x, y, vx, vy): each is one product (the other terms are
+        # exact zeros, so the result does not depend on how the product is summed) plus an offset.
+        own = state @ self._affine
+        own += self._offset
+        np.minimum(np.maximum(own[..., 2:4], -1.0, out=own[..., 2:4]), 1.0, out=own[..., 2:4])
+        obs[..., 0:6] = own
         obs[..., 6] = np.maximum(1.0 - w.energy_j[rows] * self._inv_battery_j, 0.0)
         obs[..., 7] = time_fraction[:, None]
         obs[..., 8] = priority_norm
@@ -162,12 +172,15 @@ class Observer:
             take = min(k, n - 1)
             order = np.argsort(dense, axis=2, kind="stable")[..., :take]
             world, drone = self._index_grids(nb)
-            valid = dense[world, drone, order] < self._radius
-            rel = (state[world, order] - state[:, :, None, :]) * self._neighbour_scale
-            np.clip(rel[..., 2:4], -1.0, 1.0, out=rel[..., 2:4])
+            other = world * n + order  # flat (world, drone) index of each neighbour
+            valid = dense.reshape(-1)[(world * n + drone) * n + order] < self._radius
+            rel = (state.reshape(-1, 4)[other] - state[:, :, None, :]) * self._neighbour_scale
+            # Saturates the relative velocity; positions of neighbours in range are inside +-1
+            # already, those out of range are zeroed below.
+            np.minimum(np.maximum(rel, -1.0, out=rel), 1.0, out=rel)
             rel *= valid[..., None]
             block[..., :take, 0:4] = rel
-            block[..., :take, 4] = priority_norm[world, order] * valid
+            block[..., :take, 4] = priority_norm.reshape(-1)[other] * valid
             block[..., :take, 5] = valid
             return
         worlds = np.arange(w.b)[rows]
@@ -190,7 +203,7 @@ class Observer:
         flat_state = state.reshape(nb * n, 4)
         flat = block.reshape(nb * n, k, NEIGHBOUR)
         rel = (flat_state[other] - flat_state[owner]) * self._neighbour_scale
-        np.clip(rel[:, 2:4], -1.0, 1.0, out=rel[:, 2:4])
+        np.minimum(np.maximum(rel, -1.0, out=rel), 1.0, out=rel)  # neighbours are within range
         flat[owner, slot, 0:4] = rel
         flat[owner, slot, 4] = priority_norm.reshape(-1)[other]
         flat[owner, slot, 5] = 1.0
@@ -200,15 +213,18 @@ def mismatch(sensed_units: np.ndarray, requirements: np.ndarray, req_total: np.n
     """``(b,)`` M-SET's mismatch ``sum |s - r| / sum r`` (requirement units; ``sum s`` when the
     requirements are all zero) from ``(b, M)`` sensing and requirements."""
     diff = np.abs(sensed_units - requirements).sum(axis=1)
+    if (req_total > 0).all():
+        return diff / req_total
     return np.where(req_total > 0, diff / np.where(req_total > 0, req_total, 1.0), sensed_units.sum(axis=1))
 
 
 def team_reward(weights: dict, improvement: np.ndarray, energy_j: np.ndarray, risk_m: np.ndarray,
                 contacts: np.ndarray) -> np.ndarray:
     """``(b,)`` team reward of a step from the mismatch improvement ``(b,)``, the drones' energy
-    and risk distance ``(b, N)`` and the contacts that started ``(b,)``."""
-    return (weights["mismatch"] * improvement - weights["energy"] * energy_j.sum(axis=1)
-            - weights["risk"] * risk_m.sum(axis=1) - weights["contact"] * contacts)
+    and risk distance ``(b, N)`` (None: no risk in the step) and the contacts that started ``(b,)``."""
+    risk = 0.0 if risk_m is None else weights["risk"] * risk_m.sum(axis=1)
+    return weights["mismatch"] * improvement - weights["energy"] * energy_j.sum(axis=1) - risk \
+        - weights["contact"] * contacts
 
 
 def individual_reward(weights: dict, cell_gain: np.ndarray, cell_of: np.ndarray, energy_j: np.ndarray,

@@ -57,7 +57,7 @@ class SB3Config:
     mission_seed: int | None = None
     env_kwargs: dict = field(default_factory=dict)
     timesteps: int = 600_000
-    worlds_per_size: int = 16  # worlds of each drone count; the fastest training in scripts/bench_train.py
+    worlds_per_size: int = 16  # worlds of each drone count: more train no faster (scripts/bench_train.py)
     n_envs: int = 1  # PettingZoo env copies per drone count, for make_supersuit_vec_env only
     seed: int = 0
     learning_rate: float = 1e-3
@@ -89,6 +89,11 @@ def _indices(indices, num_envs: int) -> list[int]:
     return [int(k) for k in indices]
 
 
+def _slot_label(first_slot: int, n_drones: int):
+    """How errors name drone ``d`` of world ``w`` of a core whose slots start at ``first_slot``."""
+    return lambda w, d: f"slot {first_slot + w * n_drones + d}"
+
+
 class DroneSlotVecEnv(VecEnv):
     """Every drone of ``worlds_per_size`` worlds of each swarm size as one SB3 environment (a slot).
 
@@ -97,11 +102,11 @@ class DroneSlotVecEnv(VecEnv):
     ``lo_i + w * N_i + d`` is drone ``d`` of world ``w`` of core ``i``, and
     ``num_envs = worlds_per_size * sum(N_i)``.
 
-    | Observations | float32 ``(num_envs, D)``, each drone's observation of the parallel env; D does not depend on N |
-    |--------------|------------------------------------------------------------------------------------------|
-    | Actions      | velocity: float ``(num_envs, 2)`` in [-1, 1]; waypoint: integer ``(num_envs,)`` in 0..M+1 |
-    | Rewards      | float32 ``(num_envs,)``: each drone's reward (the team reward, or its own)               |
-    | Dones        | bool ``(num_envs,)``: the slot's world ended its episode in this step                    |
+    | Observations | float32 ``(num_envs, D)``: each drone's parallel-env observation (D is alike for all N) |
+    |--------------|---------------------------------------------------------------------------------------|
+    | Actions      | velocity: float ``(num_envs, 2)`` in [-1, 1]; waypoint: int ``(num_envs,)``, 0..M+1 |
+    | Rewards      | float32 ``(num_envs,)``: each drone's reward (the team reward, or its own)         |
+    | Dones        | bool ``(num_envs,)``: the slot's world ended its episode in this step              |
 
     A world's episode ends when every drone has landed (terminated) or after ``max_cycles``
     decisions (truncated). Then, in the same step (SB3's convention), each of its slots is done, its
@@ -111,8 +116,10 @@ class DroneSlotVecEnv(VecEnv):
     ``"cost"``, its safety cost of the step.
 
     ``seed(s)`` gives world ``j`` (counted over all cores in order) the seed ``s + j`` at the next
-    reset. A slot's environment is its core: ``get_attr``, ``set_attr`` and ``env_method`` reach the
-    cores of the slots asked (a method runs once per core); ``render_mode`` is None.
+    reset (``seed(None)``: each world continues its generator, or draws fresh entropy the first
+    time). ``slots[i]`` is the slice of core ``i``'s slots. A slot's environment is its core:
+    ``get_attr``, ``set_attr`` and ``env_method`` reach the cores of the slots asked (a method runs
+    once per core); ``render_mode`` is None.
 
     Args:
         settings: one :class:`~mset_env.core.EnvSettings` per swarm size (see
@@ -139,15 +146,15 @@ class DroneSlotVecEnv(VecEnv):
         self.slots: list[slice] = []
         lo = 0
         for s in settings:
-            core = SwarmCore(s, int(worlds_per_size), label=lambda w, d, lo=lo, n=s.n_drones: f"slot {lo + w * n + d}")
+            core = SwarmCore(s, int(worlds_per_size), label=_slot_label(lo, s.n_drones))
             self.cores.append(core)
             self.slots.append(slice(lo, lo + core.b * core.n))
             lo += core.b * core.n
+        drones_per_world = [c.n for c in self.cores for _ in range(c.b)]
         self._core_of_slot = np.repeat(np.arange(len(self.cores)), [c.b * c.n for c in self.cores])
-        self._world_of_slot = np.concatenate([
-            np.repeat(np.arange(c.b), c.n) + sum(d.b for d in self.cores[:i]) for i, c in enumerate(self.cores)])
+        self._world_of_slot = np.repeat(np.arange(len(drones_per_world)), drones_per_world)
         self._all_worlds = [np.ones(c.b, bool) for c in self.cores]
-        self._next_seeds: list[int | None] = [None] * sum(c.b for c in self.cores)
+        self._next_seeds: list[int | None] = [None] * len(drones_per_world)
         self._actions: np.ndarray | None = None
         self.action_mode = first.action_mode
         self._obs_dim = len(bounds[0])
@@ -196,15 +203,15 @@ class DroneSlotVecEnv(VecEnv):
             rewards[slots] = r.ravel()
             costs[slots] = c.ravel()
             o = core.observe()
+            obs[slots] = o.reshape(-1, dim)
             ended = terminated | truncated
             if ended.any():
                 worlds = np.flatnonzero(ended)
-                first_slot = slots.start + worlds * core.n
-                ended_slots.append(((first_slot[:, None] + np.arange(core.n)).ravel(), o[worlds].reshape(-1, dim),
+                ks = (slots.start + worlds[:, None] * core.n + np.arange(core.n)).ravel()
+                ended_slots.append((ks, o[worlds].reshape(-1, dim),
                                     np.repeat(truncated[worlds] & ~terminated[worlds], core.n)))
                 core.reset(worlds, [None] * len(worlds))
-                o[worlds] = core.observe(worlds)
-            obs[slots] = o.reshape(-1, dim)
+                obs[ks] = core.observe(worlds).reshape(-1, dim)
         self._actions = None
         infos: list[dict[str, Any]] = [{"cost": c} for c in costs.tolist()]
         for ks, last, time_limit in ended_slots:

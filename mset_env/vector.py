@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 from gymnasium import spaces
 
-from .core import SwarmCore, check_seed, env_and_drone, make_settings
+from .core import SwarmCore, env_and_drone, make_settings
 from .parallel import VERSION_HISTORY
 from .missions import Mission
 from .report import MissionReport
@@ -86,22 +86,7 @@ class MsetVectorEnv:
 
     def reset(self, seed: int | list | None = None, options: dict | None = None):
         """Reset every env (or those of ``options["reset_mask"]``); returns ``(obs, infos)``."""
-        b = self.num_envs
-        if seed is None or isinstance(seed, (int, np.integer)):
-            first = check_seed(seed)
-            seeds = [None] * b if first is None else [first + i for i in range(b)]
-        else:
-            seeds = [check_seed(s) for s in seed]
-            if len(seeds) != b:
-                raise ValueError(f"{len(seeds)} seeds for {b} envs")
-        mask = np.ones(b, bool)
-        if options and "reset_mask" in options:
-            mask = np.asarray(options["reset_mask"], bool)
-            if mask.shape != (b,):
-                raise ValueError(f"reset_mask must have shape ({b},), got {mask.shape}")
-        worlds = np.flatnonzero(mask)
-        self.core.reset(worlds, [seeds[w] for w in worlds])
-        self._autoreset[mask] = False
+        self._autoreset[self.core.reset_batch(seed, options)] = False
         return self.core.observe(), {}
 
     def step(self, actions):

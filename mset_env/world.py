@@ -205,12 +205,15 @@ class World:
         self._cell_lo, self._cell_hi = cells[:, :2], cells[:, 2:]
         # Few cells: one comparison against all of them is cheapest; many: a bucket index.
         self._cell_index = CellIndex(self._cell_lo, self._cell_hi) if mission.n_cells > 16 else None
+        self._cell_ids = np.arange(1, mission.n_cells + 1)
         self.obstacle_edges = polygon_edges(mission.obstacles)
         xmin, ymin, xmax, ymax = mission.arena
         self.arena_centre = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
         self.arena_half = np.array([(xmax - xmin) / 2, (ymax - ymin) / 2])
         self._wind_on = cfg.gust_std_mps > 0 or tuple(cfg.wind_mps) != (0.0, 0.0)
-        self._spots = np.vstack([mission.bases, self.pads])  # where a drone may land at a base
+        # Where drone i may land: any base, or its own pad (the last entry), ``(N, bases + 1, 2)``.
+        self._spots = np.concatenate([np.broadcast_to(mission.bases, (self.n, mission.n_bases, 2)),
+                                      self.pads[:, None, :]], axis=1)
         b, n, m = self.b, self.n, mission.n_cells
         self.spaces: list[pymunk.Space | None] = [None] * b
         self._shapes: list[list[pymunk.Circle]] = [[] for _ in range(b)]
@@ -227,6 +230,7 @@ class World:
         self._gust_rng: list[np.random.Generator | None] = [None] * b
         self._noise = np.zeros((b, _NOISE_BLOCK, n, 2))
         self._noise_at = np.zeros(b, np.int64)
+        self._all = np.arange(b)
         self.state = np.zeros((b, n, 4))
         self.pos, self.vel = self.state[..., :2], self.state[..., 2:]
         self.time_s = np.zeros(b)
@@ -247,6 +251,8 @@ class World:
         self.sensing_s = np.zeros((b, m))
         self.sensing_by_drone_s = np.zeros((b, n, m))
         self.cell_of = np.full((b, n), -1)
+        self.busy = np.ones((b, n), bool)  # sensing, over a base or pad, or landed (last step)
+        self.sensed_any = False  # whether any drone of the last stepped worlds sensed
         self.gust = np.zeros((b, 2))
         # Added to the dense distance matrix: inf on the diagonal and for landed drones.
         self._mask_inf = np.broadcast_to(np.diag(np.full(n, np.inf)), (b, n, n)).copy() \
@@ -272,7 +278,7 @@ class World:
                            (self.depleted, False), (self.departed, False), (self.hovering, True),
                            (self.at_spot, True), (self.energy_j, 0.0), (self.distance_m, 0.0),
                            (self.step_distance_m, 0.0), (self.step_energy_j, 0.0), (self.sensing_s, 0.0),
-                           (self.sensing_by_drone_s, 0.0), (self.cell_of, -1), (self.gust, 0.0)):
+                           (self.sensing_by_drone_s, 0.0), (self.cell_of, -1), (self.busy, True), (self.gust, 0.0)):
             arr[worlds] = value
         self._vel_out[worlds] = 0.0  # allocated by the first _build_space above
         if self._mask_inf is not None:
@@ -371,7 +377,7 @@ class World:
         landed at a base when it is within ``landing_radius_m`` of a base or its pad and its
         battery is not empty."""
         which = np.asarray(which, bool) & ~self.landed
-        if not which.any():
+        if not np.count_nonzero(which):
             return
         d2 = self._spot_distance2()
         self.landed_at_base |= which & (d2 <= self.config.landing_radius_m ** 2) & ~self.depleted
@@ -397,7 +403,7 @@ class World:
                 ignored.
         """
         cfg = self.config
-        if active is None or active.all():
+        if active is None or np.count_nonzero(active) == self.b:
             rows = slice(None)
             worlds = range(self.b)
         else:
@@ -410,7 +416,7 @@ class World:
         if cfg.actuation_noise_mps > 0:
             # No drone holds a commanded velocity exactly; the seeded jitter also keeps perfectly
             # symmetric stand-offs (two discs pushing head-on) from lasting forever.
-            idx = np.arange(self.b)[rows]
+            idx = self._all[rows]
             cmd = cmd + self._noise[idx, self._noise_at[idx]]
             self._noise_at[idx] += 1
         cmd = cmd * self.flying[rows][..., None]  # landed drones' control bodies stay still
@@ -431,19 +437,22 @@ class World:
                 step(handle, h)
         self.was_flying[rows] = self.flying[rows]
         prev = self.pos[rows].copy()
-        state = np.stack([io.read() for io in ios])[:, self._drone_rows]
+        state = (ios[0].read()[None] if len(ios) == 1 else np.stack([io.read() for io in ios]))[:, self._drone_rows]
         flying = self.flying[rows]
         self.state[rows] = state  # landed drones sit still: zero velocity and no contacts
         self.time_s[rows] += cfg.dt_s
         self.steps[rows] += 1
-        if (self._noise_at >= _NOISE_BLOCK).any():
+        if np.count_nonzero(self._noise_at >= _NOISE_BLOCK):
             for w in np.flatnonzero(self._noise_at >= _NOISE_BLOCK).tolist():
                 self._refill_noise(w)
 
-        pos, vel = state[..., :2], state[..., 2:]
-        disp = pos - prev
-        dist = np.sqrt(disp[..., 0] * disp[..., 0] + disp[..., 1] * disp[..., 1])
-        speed = np.sqrt(vel[..., 0] * vel[..., 0] + vel[..., 1] * vel[..., 1])
+        pos = state[..., :2]
+        # Displacement and velocity side by side: one pass gives distance and speed.
+        motion = np.concatenate((pos - prev, state[..., 2:]), axis=-1)
+        disp = motion[..., :2].copy() if self._wind_on else None
+        motion *= motion
+        norms = np.sqrt(motion[..., 0::2] + motion[..., 1::2])
+        dist, speed = norms[..., 0], norms[..., 1]
         hovering = (speed <= cfg.hover_speed_mps) & flying
         self.hovering[rows] = hovering
 
@@ -462,12 +471,14 @@ class World:
         self._sense(rows, pos, hovering)
         self._find_neighbours(rows)
         out_of_battery = (self.energy_j[rows] >= self.usable_j) & flying
-        if out_of_battery.any():
+        if np.count_nonzero(out_of_battery):
             depleted = np.zeros_like(self.landed)
             depleted[rows] = out_of_battery
             self.depleted |= depleted
             self.land(depleted)
         self._update_spots(rows)
+        # Neither deadlocked nor idle: sensing, over a base or pad, or landed.
+        self.busy[rows] = (self.cell_of[rows] >= 0) | self.at_spot[rows] | self.landed[rows]
 
     def _apply_wind(self, worlds, h: float) -> None:
         cfg, p = self.config, self.preset
@@ -491,16 +502,24 @@ class World:
         """Accrue sensing for hovering drones inside a cell and record each drone's cell."""
         nb, n = pos.shape[0], self.n
         if self._cell_index is None:
+            # Few cells: a one-hot (b, N, M) of the cell each hovering drone senses (cells do not
+            # overlap, so at most one per drone) does the whole accounting in a few array calls.
             p = pos[..., None, :]
             inside = (p > self._cell_lo) & (p < self._cell_hi)
-            inside = inside[..., 0] & inside[..., 1]  # (b, N, M); cells do not overlap
-            cell = np.where(inside.any(axis=2), inside.argmax(axis=2), -1)
-        else:
-            cell = self._cell_index.locate(pos.reshape(-1, 2)).reshape(nb, n)
+            onehot = inside[..., 0] & inside[..., 1] & hovering[..., None]
+            self.cell_of[rows] = (onehot * self._cell_ids).max(axis=2) - 1
+            self.sensed_any = bool(np.count_nonzero(onehot))
+            if self.sensed_any:
+                self.sensing_s[rows] += onehot.sum(axis=1) * self._sense_step
+                self.sensing_by_drone_s[rows] += onehot * self._sense_step
+            return
+        # Many cells: a bucket index finds each drone's cell.
+        cell = self._cell_index.locate(pos.reshape(-1, 2)).reshape(nb, n)
         cell = np.where(hovering, cell, -1)
         self.cell_of[rows] = cell
         world, drone = np.nonzero(cell >= 0)
-        if not len(world):
+        self.sensed_any = bool(len(world))
+        if not self.sensed_any:
             return
         m = self.mission.n_cells
         c = cell[world, drone]
@@ -537,24 +556,20 @@ class World:
             parts = tuple(p[order] for p in parts)
         self.neighbours = Neighbours(None, *parts)
 
-    def _spot_distance2(self) -> np.ndarray:
-        """``(B, N)`` squared distance from each drone to the nearest base or its own start pad."""
-        bases = self.mission.bases
-        dx = self.pos[..., 0:1] - bases[:, 0]
-        dy = self.pos[..., 1:2] - bases[:, 1]
-        pad = self.pos - self.pads
-        return np.minimum((dx * dx + dy * dy).min(axis=2), (pad * pad).sum(axis=2))
+    def _spot_distance2(self, rows=slice(None)) -> np.ndarray:
+        """``(b, N)`` squared distance from each drone of the worlds ``rows`` to the nearest base
+        or its own start pad."""
+        d = self.pos[rows][..., None, :] - self._spots  # (b, N, bases + 1, 2)
+        d *= d
+        return (d[..., 0] + d[..., 1]).min(axis=2)
 
     def _update_spots(self, rows) -> None:
-        pos = self.pos[rows]
-        bases = self.mission.bases
-        dx = pos[..., 0:1] - bases[:, 0]
-        dy = pos[..., 1:2] - bases[:, 1]
-        pad = pos - self.pads
-        d2 = np.minimum((dx * dx + dy * dy).min(axis=2), (pad * pad).sum(axis=2))
+        d2 = self._spot_distance2(rows)
         r2 = self.config.landing_radius_m ** 2
         self.at_spot[rows] = d2 <= r2
-        self.departed[rows] |= (d2 > 4 * r2) & self.flying[rows]
+        departed = self.departed[rows]
+        if np.count_nonzero(departed) < departed.size:
+            self.departed[rows] |= (d2 > 4 * r2) & self.flying[rows]
 
     # ------------------------------------------------------------------ pickling
 
@@ -694,6 +709,6 @@ class WorldView:
         return self._w.neighbours.within(radius, self.b)
 
 
-_PER_WORLD = frozenset({"state", "pos", "vel", "landed", "flying", "was_flying", "landed_at_base", "depleted", "departed",
+_PER_WORLD = frozenset({"busy", "state", "pos", "vel", "landed", "flying", "was_flying", "landed_at_base", "depleted", "departed",
                         "hovering", "at_spot", "energy_j", "distance_m", "step_distance_m", "step_energy_j",
                         "sensing_s", "sensing_by_drone_s", "cell_of", "last_command", "gust", "steps"})

@@ -17,7 +17,7 @@ from mset_env.core import make_settings  # noqa: E402
 from mset_env.train_sb3 import (DroneSlotVecEnv, SB3Config, make_supersuit_vec_env, make_vec_env,  # noqa: E402
                                 train)
 
-SMALL = dict(timesteps=2048, worlds_per_size=2, n_steps=64, batch_size=256, n_epochs=2, max_cycles=200)
+SMALL = dict(timesteps=2048, worlds_per_size=2, n_steps=64, batch_size=288, n_epochs=2, max_cycles=200)
 LAND = 7  # the testbed's waypoint "go home and land" (M + 1, six cells)
 
 
@@ -28,7 +28,7 @@ def _params(path):
 
 
 def test_sb3_trains_and_the_saved_model_flies_in_mset_run(tmp_path, capsys):
-    assert main(["train", "sb3", "--timesteps", "2048", "--n-envs", "2", "--max-cycles", "20",
+    assert main(["train", "sb3", "--drones", "2", "--timesteps", "2048", "--max-cycles", "20",
                  "--out", str(tmp_path / "run")]) == 0
     model = tmp_path / "run" / "model.zip"
     assert model.exists() and (tmp_path / "run" / "logs" / "progress.csv").exists()
@@ -90,6 +90,7 @@ def test_the_slot_env_steps_each_world_as_the_pettingzoo_env_and_restarts_it_in_
     refs = [mset_env.parallel_env("testbed", n_drones=n, action_mode="waypoint", max_cycles=6, action_repeat=10)
             for n in (2, 2, 3, 3)]
     slots = [(j, a) for j, ref in enumerate(refs) for a in ref.possible_agents]
+    slots_of = [[k for k, (w, _) in enumerate(slots) if w == j] for j in range(len(refs))]
     assert venv.num_envs == len(slots) == 10
     assert venv.seed(11) == [11 + j for j, _ in slots]
     obs = venv.reset()
@@ -110,7 +111,7 @@ def test_the_slot_env_steps_each_world_as_the_pettingzoo_env_and_restarts_it_in_
             o, r, terminated, truncated, info = ref.step(dict(zip(ref.possible_agents, plans[j].tolist())))
             decision[j] += 1
             ended = not ref.agents
-            for k in (k for k, (w, _) in enumerate(slots) if w == j):
+            for k in slots_of[j]:
                 a = slots[k][1]
                 assert dones[k] == ended and ("terminal_observation" in infos[k]) == ended
                 assert rewards[k] == np.float32(r[a]) and infos[k]["cost"] == info[a]["cost"]
@@ -121,7 +122,7 @@ def test_the_slot_env_steps_each_world_as_the_pettingzoo_env_and_restarts_it_in_
                 ends.add("terminated" if terminated[ref.possible_agents[0]] else "truncated")
                 o, _ = ref.reset()
                 decision[j] = 0
-            assert np.array_equal(obs[[k for k, (w, _) in enumerate(slots) if w == j]], list(o.values()))
+            assert np.array_equal(obs[slots_of[j]], list(o.values()))
     assert ends == {"terminated", "truncated"}
 
 
@@ -134,8 +135,8 @@ def test_the_slot_env_answers_what_sb3_asks_a_vector_env():
     assert venv.get_attr("n", [0, 3, 4, 9]) == [2, 2, 3, 3]  # a slot's environment is its swarm size's core
     assert [s.max_cycles for s in venv.env_method("set_max_cycles", 9, indices=[5, 6])] == [9, 9]
     assert [c.settings.max_cycles for c in venv.cores] == [6, 9]
-    venv.set_attr("label", "x", indices=0)
-    assert venv.get_attr("label", [1, 4]) == ["x", venv.cores[1].label]
+    venv.set_attr("tag", "small swarms", indices=[0, 1])
+    assert venv.cores[0].tag == "small swarms" and not hasattr(venv.cores[1], "tag")
     venv.reset()
     with pytest.raises(ValueError, match=r"actions have shape \(10, 2\), expected \(10,\)"):
         venv.step_async(np.zeros((10, 2)))
@@ -182,7 +183,7 @@ def test_one_policy_can_train_on_several_drone_counts(tmp_path, capsys):
     venv.close()
     with pytest.raises(ValueError, match="n_drones must be a positive integer"):
         make_vec_env(SB3Config(n_drones=(2, 0)))
-    assert main(["train", "sb3", "--drones", "1", "2", "--timesteps", "300", "--n-envs", "1", "--max-cycles", "5",
+    assert main(["train", "sb3", "--drones", "1", "2", "--timesteps", "300", "--max-cycles", "5",
                  "--out", str(tmp_path / "mixed")]) == 0
     assert json.loads((tmp_path / "mixed" / "config.json").read_text())["config"]["n_drones"] == [1, 2]
     assert main(["train", "rllib", "--drones", "1", "2", "--out", str(tmp_path / "r")]) == 2
