@@ -140,7 +140,8 @@ class Metrics:
         else:
             closest = self._sparse_update(rows, risky)
         self.min_separation_m[rows] = np.minimum(self.min_separation_m[rows], closest)
-        risky &= w.was_flying[rows]
+        if w.any_landed:
+            risky &= w.was_flying[rows]
         self.any_risk = bool(np.count_nonzero(risky))
         if self.any_risk:
             step_risk = w.step_distance_m[rows] * risky

@@ -238,6 +238,8 @@ class World:
         self.last_command = np.zeros((b, n, 2))
         self.landed = np.zeros((b, n), bool)
         self.flying = np.ones((b, n), bool)
+        self.any_landed = False  # some drone of some world has landed (else masks are skipped)
+        self._noise_left = _NOISE_BLOCK  # steps until some world's noise block runs out
         self.was_flying = np.ones((b, n), bool)  # flying when the last step started
         self.landed_at_base = np.zeros((b, n), bool)
         self.depleted = np.zeros((b, n), bool)
@@ -281,6 +283,8 @@ class World:
                            (self.sensing_by_drone_s, 0.0), (self.cell_of, -1), (self.busy, True), (self.gust, 0.0)):
             arr[worlds] = value
         self._vel_out[worlds] = 0.0  # allocated by the first _build_space above
+        self.any_landed = bool(np.count_nonzero(self.landed))
+        self._noise_left = int(_NOISE_BLOCK - self._noise_at.max())
         if self._mask_inf is not None:
             self._mask_inf[worlds] = np.diag(np.full(n, np.inf))
         self._find_neighbours(worlds)
@@ -383,6 +387,7 @@ class World:
         self.landed_at_base |= which & (d2 <= self.config.landing_radius_m ** 2) & ~self.depleted
         self.landed |= which
         self.flying = ~self.landed
+        self.any_landed = True
         for w, i in zip(*np.nonzero(which)):
             self._shapes[w][i].filter = pymunk.ShapeFilter(group=i + 1, categories=0, mask=0)
             self._controls[w][i].velocity = (0.0, 0.0)
@@ -419,32 +424,39 @@ class World:
             idx = self._all[rows]
             cmd = cmd + self._noise[idx, self._noise_at[idx]]
             self._noise_at[idx] += 1
-        cmd = cmd * self.flying[rows][..., None]  # landed drones' control bodies stay still
+        if self.any_landed:
+            cmd = cmd * self.flying[rows][..., None]  # landed drones' control bodies stay still
         out = self._vel_out
         out[rows, self._drone_rows] = self.vel[rows]
         out[rows, self._ctrl_rows] = cmd
         ios = [self._io[w] or self._space_io(w) for w in worlds]
-        for io in ios:
-            io.write()
         self.contacts.any_new = False
         h = self._substep_s
-        step = _CP_STEP or _wrapper_step
-        handles = [io.handle for io in ios]
-        for _ in range(cfg.substeps):
-            if self._wind_on:
+        if self._wind_on:
+            for io in ios:
+                io.write()
+            step = _CP_STEP or _wrapper_step
+            for _ in range(cfg.substeps):
                 self._apply_wind(worlds, h)
-            for handle in handles:
-                step(handle, h)
-        self.was_flying[rows] = self.flying[rows]
+                for io in ios:
+                    step(io.handle, h)
+            raw = [io.read() for io in ios]
+        else:  # each world in one call: write the commands, step, read the state
+            substeps = cfg.substeps
+            raw = [io.advance(h, substeps) for io in ios]
+        if self.any_landed:
+            self.was_flying[rows] = self.flying[rows]
         prev = self.pos[rows].copy()
-        state = (ios[0].read()[None] if len(ios) == 1 else np.stack([io.read() for io in ios]))[:, self._drone_rows]
+        state = (raw[0][None] if len(raw) == 1 else np.stack(raw))[:, self._drone_rows]
         flying = self.flying[rows]
         self.state[rows] = state  # landed drones sit still: zero velocity and no contacts
         self.time_s[rows] += cfg.dt_s
         self.steps[rows] += 1
-        if np.count_nonzero(self._noise_at >= _NOISE_BLOCK):
+        self._noise_left -= 1
+        if self._noise_left <= 0:  # some world has used up its block of actuation noise
             for w in np.flatnonzero(self._noise_at >= _NOISE_BLOCK).tolist():
                 self._refill_noise(w)
+            self._noise_left = int(_NOISE_BLOCK - self._noise_at.max())
 
         pos = state[..., :2]
         # Displacement and velocity side by side: one pass gives distance and speed.
@@ -453,7 +465,9 @@ class World:
         motion *= motion
         norms = np.sqrt(motion[..., 0::2] + motion[..., 1::2])
         dist, speed = norms[..., 0], norms[..., 1]
-        hovering = (speed <= cfg.hover_speed_mps) & flying
+        hovering = speed <= cfg.hover_speed_mps
+        if self.any_landed:
+            hovering &= flying
         self.hovering[rows] = hovering
 
         # Energy from the mean air velocity over the step.
@@ -462,7 +476,9 @@ class World:
             airspeed = np.sqrt(air[..., 0] * air[..., 0] + air[..., 1] * air[..., 1])
         else:
             airspeed = dist / cfg.dt_s
-        energy = np.interp(airspeed, self._power_v, self._power_w_dt) * flying
+        energy = np.interp(airspeed, self._power_v, self._power_w_dt)
+        if self.any_landed:
+            energy *= flying
         self.energy_j[rows] += energy
         self.step_energy_j[rows] = energy
         self.distance_m[rows] += dist
@@ -470,7 +486,9 @@ class World:
 
         self._sense(rows, pos, hovering)
         self._find_neighbours(rows)
-        out_of_battery = (self.energy_j[rows] >= self.usable_j) & flying
+        out_of_battery = self.energy_j[rows] >= self.usable_j
+        if self.any_landed:
+            out_of_battery &= flying
         if np.count_nonzero(out_of_battery):
             depleted = np.zeros_like(self.landed)
             depleted[rows] = out_of_battery
@@ -478,7 +496,10 @@ class World:
             self.land(depleted)
         self._update_spots(rows)
         # Neither deadlocked nor idle: sensing, over a base or pad, or landed.
-        self.busy[rows] = (self.cell_of[rows] >= 0) | self.at_spot[rows] | self.landed[rows]
+        busy = (self.cell_of[rows] >= 0) | self.at_spot[rows]
+        if self.any_landed:
+            busy |= self.landed[rows]
+        self.busy[rows] = busy
 
     def _apply_wind(self, worlds, h: float) -> None:
         cfg, p = self.config, self.preset
@@ -614,7 +635,7 @@ class _SpaceIO:
         self.rows = len(velocities)
         self.handle = space._space if _CP_STEP is not None else space
         self._view = None
-        if _FAST_IO:
+        if _FAST_IO and _CP_STEP is not None:
             ffi, lib = pmb.ffi, pmb.lib
             self._each = lib.cpSpaceEachBody
             self._setter = ffi.addressof(lib, "pmSpaceBodySetIteratorFuncBatched")
@@ -630,6 +651,24 @@ class _SpaceIO:
             arr = self.inp._float_arr
             self._view = np.frombuffer(ffi.buffer(arr.arr, 8 * arr.num), dtype=np.float64).reshape(-1, 4)
             self._data_ptr = arr.arr
+
+    def advance(self, h: float, substeps: int) -> np.ndarray:
+        """Write the velocities, step ``substeps`` times by ``h`` seconds, read the state."""
+        if self._view is None:
+            self.write()
+            for _ in range(substeps):
+                _wrapper_step(self.space, h)
+            return self.read()
+        each, handle, step = self._each, self.space._space, _CP_STEP
+        out = self.out._float_arr
+        out.num = 0
+        each(handle, self._setter, self._set)
+        out.num = out.max
+        for _ in range(substeps):
+            step(handle, h)
+        self.inp._float_arr.num = 0
+        each(handle, self._getter, self._get)
+        return self._view
 
     def write(self) -> None:
         if self._view is None:
