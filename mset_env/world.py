@@ -121,23 +121,23 @@ class _Contacts:
 class _ContactLog:
     """The collision callbacks of one world's space; a plain object so the space stays picklable."""
 
-    def __init__(self, counts: _Contacts, world: int) -> None:
+    def __init__(self, counts: _Contacts, world: int, shapes: list[pymunk.Circle]) -> None:
         self.counts = counts
         self.world = world
+        self.drone_of = {shape: i for i, shape in enumerate(shapes)}
 
     def drones(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
         a, b = arbiter.shapes
         c, w = self.counts, self.world
         c.drone_drone[w] += 1
-        c.pair_by_drone[w, a.filter.group - 1] += 1
-        c.pair_by_drone[w, b.filter.group - 1] += 1
+        c.pair_by_drone[w, self.drone_of[a]] += 1
+        c.pair_by_drone[w, self.drone_of[b]] += 1
         c.any_new = True
 
     def wall(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
+        # The handler is (drone, wall): its arbiter lists the drone's shape first.
         c, w = self.counts, self.world
-        for s in arbiter.shapes:
-            if s.collision_type == _DRONE:
-                c.wall_by_drone[w, s.filter.group - 1] += 1
+        c.wall_by_drone[w, self.drone_of[arbiter.shapes[0]]] += 1
         c.drone_wall[w] += 1
         c.any_new = True
 
@@ -323,7 +323,7 @@ class World:
             bodies.append(body)
             shapes.append(shape)
             controls.append(ctrl)
-        log = _ContactLog(self.contacts, w)
+        log = _ContactLog(self.contacts, w, shapes)
         space.on_collision(_DRONE, _DRONE, begin=log.drones)
         space.on_collision(_DRONE, _WALL, begin=log.wall)
         space.step(0.0)  # pymunk's own first-step checks (body masses), before the fast path
@@ -664,8 +664,14 @@ class _SpaceIO:
         out.num = 0
         each(handle, self._setter, self._set)
         out.num = out.max
-        for _ in range(substeps):
+        if substeps == 4:  # the default, unrolled
             step(handle, h)
+            step(handle, h)
+            step(handle, h)
+            step(handle, h)
+        else:
+            for _ in range(substeps):
+                step(handle, h)
         self.inp._float_arr.num = 0
         each(handle, self._getter, self._get)
         return self._view

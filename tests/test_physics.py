@@ -240,3 +240,17 @@ def test_sensing_on_a_large_grid_uses_the_cell_index_and_counts_the_right_cell()
     sensing = np.array(env.report().sensing)
     assert sensing[target] == pytest.approx(5.0)
     assert sensing.sum() == pytest.approx(5.0)
+
+
+def test_wall_contacts_are_charged_to_the_drone_that_hit_the_wall():
+    env = mset_env.parallel_env("testbed", n_drones=2)
+    env.reset(seed=0)
+    costs = np.zeros(2)
+    for _ in range(60):  # drone_0 flies into the corner behind its base; drone_1 hovers
+        _, _, _, _, infos = env.step({"drone_0": np.array([-1.0, -1.0], np.float32),
+                                      "drone_1": np.zeros(2, np.float32)})
+        costs += [infos["drone_0"]["cost"], infos["drone_1"]["cost"]]
+    counts = env.core.world.contacts
+    assert counts.wall_by_drone[0, 0] >= 1 and counts.wall_by_drone[0, 1] == 0
+    assert env.report().wall_contacts == counts.wall_by_drone[0, 0]
+    assert costs[0] >= 1 and costs[1] == 0
