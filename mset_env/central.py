@@ -82,7 +82,8 @@ class MsetCentralEnv(gymnasium.Env):
         super().reset(seed=seed)
         self.core.reset([0], [seed])
         self._over = False
-        self._renderer.reset(self.core.world.view(0), self.core.missions[0], self.core.priorities[0])
+        if self.render_mode is not None:
+            self._renderer.reset(self.core.world.view(0), self.core.missions[0], self.core.priorities[0])
         return self.core.observe()[0].reshape(-1), {}
 
     def step(self, action):
@@ -97,7 +98,8 @@ class MsetCentralEnv(gymnasium.Env):
             core.finish([0])
             info.update(core.final_reports[0].numbers())
             self._over = True
-        self._renderer.step(core.world.view(0), core.missions[0], core.priorities[0])
+        if self.render_mode is not None:
+            self._renderer.step(core.world.view(0), core.missions[0], core.priorities[0])
         return core.observe()[0].reshape(-1), float(team[0]), bool(terminated[0]), bool(truncated[0]), info
 
     def report(self):

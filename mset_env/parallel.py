@@ -185,7 +185,6 @@ class MsetParallelEnv(ParallelEnv):
     reward_mode = property(lambda self: self.settings.reward_mode)
     reward_weights = property(lambda self: dict(self.settings.reward_weights))
     resample_mission = property(lambda self: self.settings.resample_mission)
-    obs_dim = property(lambda self: self.observer_dim())
     num_cycles = property(lambda self: int(self.core.num_cycles[0]), doc="Decisions taken this episode.")
     team_return = property(lambda self: float(self.core.team_return[0]),
                            doc="The episode's sum of team rewards so far.")
@@ -205,9 +204,6 @@ class MsetParallelEnv(ParallelEnv):
         """The world of this env (a :class:`~.world.WorldView`: ``pos`` ``(N, 2)``, ...), None
         before the first reset."""
         return self.core.world.view(0) if self.core.started[0] else None
-
-    def observer_dim(self) -> int:
-        return self.core.observer.dim
 
     def observation_space(self, agent: str) -> spaces.Space:
         return self.observation_spaces[agent]

@@ -234,7 +234,6 @@ class World:
         self.state = np.zeros((b, n, 4))
         self.pos, self.vel = self.state[..., :2], self.state[..., 2:]
         self.time_s = np.zeros(b)
-        self.steps = np.zeros(b, np.int64)
         self.last_command = np.zeros((b, n, 2))
         self.landed = np.zeros((b, n), bool)
         self.flying = np.ones((b, n), bool)
@@ -275,7 +274,7 @@ class World:
             self.contacts.clear_world(w)
         n = self.n
         self.state[worlds] = np.hstack([self.pads, np.zeros((n, 2))])
-        for arr, value in ((self.time_s, 0.0), (self.steps, 0), (self.last_command, 0.0),
+        for arr, value in ((self.time_s, 0.0), (self.last_command, 0.0),
                            (self.landed, False), (self.flying, True), (self.was_flying, True), (self.landed_at_base, False),
                            (self.depleted, False), (self.departed, False), (self.hovering, True),
                            (self.at_spot, True), (self.energy_j, 0.0), (self.distance_m, 0.0),
@@ -451,7 +450,6 @@ class World:
         flying = self.flying[rows]
         self.state[rows] = state  # landed drones sit still: zero velocity and no contacts
         self.time_s[rows] += cfg.dt_s
-        self.steps[rows] += 1
         self._noise_left -= 1
         if self._noise_left <= 0:  # some world has used up its block of actuation noise
             for w in np.flatnonzero(self._noise_at >= _NOISE_BLOCK).tolist():
@@ -741,14 +739,6 @@ class WorldView:
     def battery_fraction(self) -> np.ndarray:
         return self._w.battery_fraction[self.b]
 
-    @property
-    def contacts(self) -> int:
-        return int(self._w.contacts.drone_drone[self.b])
-
-    @property
-    def wall_contacts(self) -> int:
-        return int(self._w.contacts.drone_wall[self.b])
-
     def pairs_within(self, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pairs ``(i, j, d)`` of flying drones closer than ``radius`` (up to the search radius)."""
         return self._w.neighbours.within(radius, self.b)
@@ -756,4 +746,4 @@ class WorldView:
 
 _PER_WORLD = frozenset({"busy", "state", "pos", "vel", "landed", "flying", "was_flying", "landed_at_base", "depleted", "departed",
                         "hovering", "at_spot", "energy_j", "distance_m", "step_distance_m", "step_energy_j",
-                        "sensing_s", "sensing_by_drone_s", "cell_of", "last_command", "gust", "steps"})
+                        "sensing_s", "sensing_by_drone_s", "cell_of", "last_command", "gust"})
