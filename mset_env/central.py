@@ -13,20 +13,20 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .core import SwarmCore, check_seed, env_and_drone, make_settings
-from .parallel import VERSION_HISTORY
+from .parallel import VERSION_HISTORY, drone_spaces
 from .render import EnvRenderer
-from .task import observation_bounds
 
 __all__ = ["MsetCentralEnv", "MsetCentralVectorEnv"]
 
 
 def _spaces(core: SwarmCore) -> tuple[spaces.Box, spaces.Space]:
-    s, n = core.settings, core.n
-    low, high = observation_bounds(s.mission.n_cells, s.n_neighbors)
-    obs = spaces.Box(np.tile(low, n), np.tile(high, n), dtype=np.float32)
-    if s.action_mode == "velocity":
-        return obs, spaces.Box(-1.0, 1.0, (2 * n,), dtype=np.float32)
-    return obs, spaces.MultiDiscrete([core.n_actions] * n)
+    """The joint spaces: every drone's observation concatenated, its actions side by side."""
+    n = core.n
+    obs, act = drone_spaces(core.settings)
+    joint_obs = spaces.Box(np.tile(obs.low, n), np.tile(obs.high, n), dtype=np.float32)
+    if isinstance(act, spaces.Box):
+        return joint_obs, spaces.Box(-1.0, 1.0, (2 * n,), dtype=np.float32)
+    return joint_obs, spaces.MultiDiscrete([act.n] * n)
 
 
 def _joint_actions(core: SwarmCore, actions, b: int, active: np.ndarray) -> np.ndarray:
@@ -144,6 +144,8 @@ class MsetCentralVectorEnv(VectorEnv):
 
     def step(self, actions):
         core, b = self.core, self.num_envs
+        if not core.started.all():
+            raise RuntimeError("call reset() before step()")
         resetting = self._autoreset
         active = ~resetting
         arr = _joint_actions(core, actions, b, active)

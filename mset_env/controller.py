@@ -49,6 +49,7 @@ class WaypointController:
     Args:
         cell_centres: ``(M, 2)`` targets of actions ``1..M``.
         pads: ``(N, 2)`` targets of action ``M + 1``.
+        num_worlds: ``B``.
         max_speed_mps, accel_mps2, dt_s: the drone's top speed and acceleration limit, the control
             period.
     """

@@ -158,7 +158,7 @@ class SwarmCore:
             self.controller = WaypointController(s.mission.cell_centres, self.world.pads, b, s.preset.max_speed_mps,
                                                  s.preset.accel_limit_mps2, s.world.dt_s)
         m = s.mission.n_cells
-        self.n_actions = m + 2
+        self.n_actions = m + 2  # waypoint actions: hover, the M cells, home
         self.missions = [s.mission] * b
         self.requirements = np.zeros((b, m))
         self.req_norm = np.zeros((b, m))
@@ -287,7 +287,7 @@ class SwarmCore:
             if not ok[w, i]:
                 raise ValueError(f"action for {self.label(w, i)!r} must be an integer waypoint, got {value!r}")
             raise ValueError(f"action for {self.label(w, i)!r} is {int(value)}, outside 0..{self.n_actions - 1}")
-        return arr.astype(np.int64)
+        return np.where(inside, arr, 0).astype(np.int64)  # inactive worlds' values are not used
 
     # ------------------------------------------------------------------ stepping
 

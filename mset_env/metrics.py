@@ -5,7 +5,9 @@ when another flying drone is within ``risk_radius_m`` (centre to centre) or a wa
 ``wall_risk_m``, to its risk distance. A pair entering the risk radius is one event, classified when
 it starts by :func:`classify_encounter` (``multi`` when a third drone is within the radius of both).
 Pairs entering ``near_miss_m`` are near misses; the smallest distance between flying drones is the
-minimum separation.
+minimum separation (in swarms above ``spatial.DENSE_LIMIT`` drones, where pairs come from the
+bucketed search, only pairs within the search radius, ``max(risk, near-miss, neighbour radius)``,
+count: a large swarm whose drones never come that close reports none).
 
 Deadlock, from the state alone (the same rule for every policy, planned or learned): a flying drone
 that is neither sensing nor at a base and has stayed within ``deadlock_distance_m`` of one point for
@@ -75,7 +77,6 @@ class Metrics:
         self.step_risk_m = np.zeros((b, n))
         self.any_risk = False  # whether any drone of the last stepped worlds accrued risk
         self.risk_events = np.zeros((b, len(RISK_TYPES)), np.int64)
-        self.events: list[list[tuple[float, int, int, str]]] = [[] for _ in range(b)]
         self.near_misses = np.zeros(b, np.int64)
         self.min_separation_m = np.full(b, np.inf)
         self._deadlock_steps = np.zeros((b, n), np.int64)
@@ -98,8 +99,6 @@ class Metrics:
             arr[worlds] = 0
         self.min_separation_m[worlds] = np.inf
         self._anchor[worlds] = self.world.pos[worlds]
-        for w in worlds.tolist():
-            self.events[w] = []
         if self._dense:
             self._risk_pairs[worlds] = False
             self._near_pairs[worlds] = False
@@ -173,9 +172,8 @@ class Metrics:
         kinds = classify_encounter(w.pos[world_of, a], w.pos[world_of, b], w.vel[world_of, a],
                                    w.vel[world_of, b], w.hovering[world_of, a], w.hovering[world_of, b])
         kinds[multi] = "multi"
-        for wo, i, j, kind in zip(world_of.tolist(), a.tolist(), b.tolist(), kinds):
+        for wo, kind in zip(world_of.tolist(), kinds):
             self.risk_events[wo, RISK_TYPES.index(kind)] += 1
-            self.events[wo].append((round(float(w.time_s[wo]), 9), i, j, kind))
 
     def _sparse_update(self, rows, risky: np.ndarray) -> np.ndarray:
         """Large swarms: pair lists instead of dense matrices. Returns the closest distance per
@@ -222,7 +220,7 @@ class Metrics:
         still = self._still_steps[rows]
         still += 1
         still *= ~restart
-        self._deadlock_steps[rows] += still >= self._window_steps
+        self._deadlock_steps[rows] += still > self._window_steps  # the time beyond the window
         if not isinstance(rows, slice):
             self._anchor[rows], self._still_steps[rows] = anchor, still
 

@@ -11,14 +11,14 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import parallel_to_aec, wrappers
 
-from .core import ACTION_MODES, SwarmCore, check_seed, make_settings
+from .core import ACTION_MODES, EnvSettings, SwarmCore, check_seed, make_settings
 from .energy import CRAZYFLIE_2_1, DronePreset
 from .missions import Mission
 from .render import EnvRenderer
 from .report import MissionReport
 from .task import DEFAULT_REWARD_WEIGHTS, ObservationLayout, observation_bounds
 
-__all__ = ["MsetParallelEnv", "parallel_env", "env", "raw_env", "DEFAULT_REWARD_WEIGHTS", "ACTION_MODES",
+__all__ = ["MsetParallelEnv", "drone_spaces", "parallel_env", "env", "raw_env", "DEFAULT_REWARD_WEIGHTS", "ACTION_MODES",
            "ObservationLayout", "VERSION_HISTORY"]
 
 VERSION_HISTORY = """\
@@ -30,6 +30,16 @@ VERSION_HISTORY = """\
   `env.unwrapped.report()`); wind gusts draw from their own seeded stream; unknown keywords raise
   Python's standard `TypeError`, bad values a `ValueError` naming the argument.
 - v0: first release."""
+
+
+def drone_spaces(settings: EnvSettings) -> tuple[spaces.Box, spaces.Space]:
+    """One drone's observation and action spaces under ``settings`` (every adapter's)."""
+    low, high = observation_bounds(settings.mission.n_cells, settings.n_neighbors)
+    if settings.action_mode == "velocity":
+        action: spaces.Space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+    else:
+        action = spaces.Discrete(settings.mission.n_cells + 2)  # hover, the M cells, home
+    return spaces.Box(low, high, dtype=np.float32), action
 
 
 class MsetParallelEnv(ParallelEnv):
@@ -87,7 +97,7 @@ class MsetParallelEnv(ParallelEnv):
     | 10               | landed                                                     | 0   | 1   |
     | 11 .. 10+M       | requirement per cell / largest requirement                 | 0   | 1   |
     | 11+M .. 10+2M    | sensed so far / requirement per cell (saturated at 2)      | 0   | 2   |
-    | then K blocks of 6 | nearest other flying drones within `neighbor_radius_m`: relative position / radius (2), relative velocity / (2 x top speed) (2, saturated at +-1), priority (1), present (1); absent neighbours are zeros | -1 | 1 |
+    | then K blocks of 6 | nearest other flying drones within `neighbor_radius_m`: relative position / radius (2), relative velocity / (2 x top speed) (2, saturated at +-1): each -1 to 1; priority (1), present (1): each 0 to 1; absent neighbours are zeros | -1 | 1 |
 
     ## Rewards
     A shared team reward by default (`reward_mode="team"`): every drone gets
@@ -103,7 +113,8 @@ class MsetParallelEnv(ParallelEnv):
     its new contacts), for safe RL.
 
     ## Starting State
-    Drones hover over their bases (drone `i` over base `i mod B`, spread out when bases are shared),
+    Drones hover over their bases (drone `i` over base `i mod` the number of bases, spread out when
+    bases are shared),
     at rest, with full batteries; priorities are a random permutation seeded by `reset(seed=...)`.
 
     ## Episode End
@@ -162,12 +173,7 @@ class MsetParallelEnv(ParallelEnv):
         self.possible_agents = list(self.core.agents)
         self.agents: list[str] = []
         self._index = {a: i for i, a in enumerate(self.possible_agents)}
-        low, high = observation_bounds(settings.mission.n_cells, settings.n_neighbors)
-        obs_space = spaces.Box(low, high, dtype=np.float32)
-        if settings.action_mode == "velocity":
-            act_space: spaces.Space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
-        else:
-            act_space = spaces.Discrete(self.core.n_actions)
+        obs_space, act_space = drone_spaces(settings)
         self.observation_spaces = {a: obs_space for a in self.possible_agents}
         self.action_spaces = {a: act_space for a in self.possible_agents}
         self.state_space = spaces.Box(*self.core.state_bounds(), dtype=np.float32)

@@ -132,7 +132,6 @@ class Observer:
         """
         w, m = self.world, self.m
         state = w.state[rows]
-        pos, vel = state[..., :2], state[..., 2:]
         nb, n = len(state), w.n
         obs = np.zeros((nb, n, self.dim), np.float32)  # float64 values are rounded once, on writing
         # Entries 0..5 are affine in (x, y, vx, vy): each is one product (the other terms are

@@ -13,6 +13,7 @@ observation. ``seed`` seeds the worlds, so ``PPO(seed=...)`` reproduces a run.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import time
@@ -21,11 +22,10 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-from gymnasium import spaces
 
 from .baselines.policy import Policy, check_trained_model, training_settings
 from .core import EnvSettings, SwarmCore, check_seed, make_settings
-from .task import observation_bounds
+from .parallel import drone_spaces
 
 try:
     from stable_baselines3.common.vec_env import VecEnv, VecMonitor
@@ -89,9 +89,14 @@ def _indices(indices, num_envs: int) -> list[int]:
     return [int(k) for k in indices]
 
 
+def _slot_name(first_slot: int, n_drones: int, w: int, d: int) -> str:
+    return f"slot {first_slot + w * n_drones + d}"
+
+
 def _slot_label(first_slot: int, n_drones: int):
-    """How errors name drone ``d`` of world ``w`` of a core whose slots start at ``first_slot``."""
-    return lambda w, d: f"slot {first_slot + w * n_drones + d}"
+    """How errors name drone ``d`` of world ``w`` of a core whose slots start at ``first_slot``
+    (a partial, so the env stays picklable)."""
+    return functools.partial(_slot_name, first_slot, n_drones)
 
 
 class DroneSlotVecEnv(VecEnv):
@@ -133,7 +138,6 @@ class DroneSlotVecEnv(VecEnv):
         if not (isinstance(worlds_per_size, (int, np.integer)) and worlds_per_size >= 1):
             raise ValueError(f"worlds_per_size must be an integer >= 1, got {worlds_per_size!r}")
         first = settings[0]
-        bounds = observation_bounds(first.mission.n_cells, first.n_neighbors)
         for s in settings[1:]:
             if s.action_mode != first.action_mode or s.mission.n_cells != first.mission.n_cells:
                 raise ValueError("the swarm sizes of one DroneSlotVecEnv must share the action space: got "
@@ -157,12 +161,9 @@ class DroneSlotVecEnv(VecEnv):
         self._next_seeds: list[int | None] = [None] * len(drones_per_world)
         self._actions: np.ndarray | None = None
         self.action_mode = first.action_mode
-        self._obs_dim = len(bounds[0])
-        if first.action_mode == "velocity":
-            action_space: spaces.Space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
-        else:
-            action_space = spaces.Discrete(self.cores[0].n_actions)
-        super().__init__(lo, spaces.Box(*bounds, dtype=np.float32), action_space)
+        observation_space, action_space = drone_spaces(first)
+        self._obs_dim = observation_space.shape[0]
+        super().__init__(lo, observation_space, action_space)
 
     def seed(self, seed: int | None = None) -> list[int | None]:
         """Seed world ``j`` with ``seed + j`` at the next reset; returns each slot's world seed."""

@@ -14,13 +14,11 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from gymnasium import spaces
 
 from .core import SwarmCore, env_and_drone, make_settings
-from .parallel import VERSION_HISTORY
+from .parallel import VERSION_HISTORY, drone_spaces
 from .missions import Mission
 from .report import MissionReport
-from .task import ObservationLayout, observation_bounds
 
 __all__ = ["MsetVectorEnv", "vector_env"]
 
@@ -70,12 +68,7 @@ class MsetVectorEnv:
         self.num_envs = self.core.b
         self.n_drones = self.core.n
         self.agents = list(self.core.agents)
-        low, high = observation_bounds(settings.mission.n_cells, settings.n_neighbors)
-        self.single_observation_space = spaces.Box(low, high, dtype=np.float32)
-        if settings.action_mode == "velocity":
-            self.single_action_space: spaces.Space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
-        else:
-            self.single_action_space = spaces.Discrete(self.core.n_actions)
+        self.single_observation_space, self.single_action_space = drone_spaces(settings)
         self._autoreset = np.zeros(self.num_envs, bool)
 
     action_mode = property(lambda self: self.settings.action_mode)
@@ -120,9 +113,6 @@ class MsetVectorEnv:
 
     def mission_start(self, b: int) -> dict[str, Any]:
         return self.core.mission_start(b)
-
-    def observation_layout(self) -> ObservationLayout:
-        return self.core.observer.layout()
 
     def close(self) -> None:
         pass

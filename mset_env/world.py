@@ -37,7 +37,7 @@ import pymunk
 import pymunk.batch as pmb
 
 from .energy import CRAZYFLIE_2_1, DronePreset, power_table
-from .geometry import distance_to_edges, polygon_edges, start_positions
+from .geometry import polygon_edges, start_positions
 from .missions import Mission
 from .spatial import DENSE_LIMIT, CellIndex, pairs_within
 
@@ -339,6 +339,10 @@ class World:
         row = {bid: k for k, bid in enumerate(ids)}
         self._drone_rows = _as_slice(np.array([row[b.id] for b in bodies]))
         self._ctrl_rows = _as_slice(np.array([row[c.id] for c in controls]))
+        if not isinstance(self._drone_rows, slice) or not isinstance(self._ctrl_rows, slice):
+            # Bodies are added drone, control, drone, ... and pymunk keeps that order; indexing
+            # (worlds, rows) with two index arrays would pair them up instead of crossing them.
+            raise RuntimeError("unexpected pymunk body order; the world needs evenly spaced body rows")
         self._vel_out = np.zeros((self.b, len(ids), 2))
 
     def _space_io(self, w: int) -> "_SpaceIO":
@@ -399,9 +403,11 @@ class World:
         self.cell_of[which] = -1
 
     def step(self, velocity_cmd: np.ndarray, active: np.ndarray | None = None) -> None:
-        """Advance the ``active`` worlds (a ``(B,)`` mask; default all) by one control period.
+        """Advance the ``active`` worlds by one control period.
 
         Args:
+            active: ``(B,)`` mask of the worlds to step (default: all); the others are left as
+                they are.
             velocity_cmd: ``(B, N, 2)`` commanded ground velocities in m/s (already limited by the
                 caller to the drone's top speed); rows of landed drones and of inactive worlds are
                 ignored.
@@ -630,7 +636,6 @@ class _SpaceIO:
         self.out.set_float_buf(velocities)
         self.inp = pmb.Buffer()
         pmb.get_space_bodies(space, _POS_VEL, self.inp)  # sizes the read buffer once
-        self.rows = len(velocities)
         self.handle = space._space if _CP_STEP is not None else space
         self._view = None
         if _FAST_IO and _CP_STEP is not None:
@@ -648,7 +653,6 @@ class _SpaceIO:
             self._get.intArray = self.inp._int_arr
             arr = self.inp._float_arr
             self._view = np.frombuffer(ffi.buffer(arr.arr, 8 * arr.num), dtype=np.float64).reshape(-1, 4)
-            self._data_ptr = arr.arr
 
     def advance(self, h: float, substeps: int) -> np.ndarray:
         """Write the velocities, step ``substeps`` times by ``h`` seconds, read the state."""
@@ -726,9 +730,7 @@ class WorldView:
     config = property(lambda self: self._w.config)
     n = property(lambda self: self._w.n)
     pads = property(lambda self: self._w.pads)
-    home_base = property(lambda self: self._w.home_base)
     time_s = property(lambda self: float(self._w.time_s[self.b]))
-    space = property(lambda self: self._w.spaces[self.b])
 
     def __getattr__(self, name: str):
         if name in _PER_WORLD:
