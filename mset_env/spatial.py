@@ -43,7 +43,7 @@ def pairs_within(pos: np.ndarray, radius: float,
 
 def _dense(pos: np.ndarray, radius: float, group=None):
     diff = pos[:, None, :] - pos[None, :, :]
-    dist = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+    dist = np.hypot(diff[..., 0], diff[..., 1])  # the world's dense matrix uses the same formula
     close = dist < radius
     if group is not None:
         close &= group[:, None] == group[None, :]
@@ -81,7 +81,8 @@ def _bucketed(pos: np.ndarray, radius: float, group=None):
 
     i = np.concatenate(i_parts)
     j = np.concatenate(j_parts)
-    d = np.linalg.norm(pos[i] - pos[j], axis=1)
+    diff = pos[i] - pos[j]
+    d = np.hypot(diff[:, 0], diff[:, 1])
     keep = d < radius
     i, j, d = i[keep], j[keep], d[keep]
     swap = i > j
