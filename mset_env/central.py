@@ -149,17 +149,12 @@ class MsetCentralVectorEnv(VectorEnv):
         resetting = self._autoreset
         active = ~resetting
         arr = _joint_actions(core, actions, b, active)
-        _, team, costs, terminated, truncated = core.step(arr, active)
-        if resetting.any():
-            core.reset(np.flatnonzero(resetting), [None] * int(resetting.sum()))
-        ended = terminated | truncated
+        (_, team, costs, terminated, truncated), ended = core.step_next_autoreset(arr, resetting)
         infos: dict[str, Any] = {}
         if active.any():  # as SyncVectorEnv gathers them: reset infos are empty
             infos["cost"], infos["_cost"] = np.where(active, costs.sum(axis=1), 0.0), active.copy()
-        if ended.any():
-            core.finish(np.flatnonzero(ended))
-            for w in np.flatnonzero(ended).tolist():
-                self._add_info(infos, core.final_reports[w].numbers(), w)
+        for w in np.flatnonzero(ended).tolist():
+            self._add_info(infos, core.final_reports[w].numbers(), w)
         self._autoreset = ended
         return (core.observe().reshape(b, -1), np.where(resetting, 0.0, team), terminated, truncated, infos)
 

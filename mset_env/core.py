@@ -25,7 +25,7 @@ from .energy import CRAZYFLIE_2_1, DronePreset
 from .metrics import Metrics
 from .missions import Mission, is_generated, resolve_mission
 from .report import MissionReport
-from .task import DEFAULT_REWARD_WEIGHTS, Observer, episode_end, individual_reward, mismatch, team_reward
+from .task import DEFAULT_REWARD_WEIGHTS, SENSED_CAP, Observer, episode_end, individual_reward, mismatch, team_reward
 from .world import World, WorldConfig
 
 __all__ = ["ACTION_MODES", "EnvSettings", "make_settings", "SwarmCore", "check_seed", "env_and_drone"]
@@ -333,6 +333,20 @@ class SwarmCore:
         rewards = individual if individual is not None else np.repeat(team[:, None], self.n, axis=1)
         return rewards, team, costs, terminated, truncated
 
+    def step_next_autoreset(self, actions: np.ndarray, resetting: np.ndarray):
+        """A vector env's step with Gymnasium's NEXT_STEP autoreset: the worlds in ``resetting``
+        (whose episodes ended at the last step) start new episodes, their generators continuing,
+        instead of stepping; the others take checked ``actions``. Returns :meth:`step`'s tuple
+        and the mask of the worlds whose episode ended now (their reports are final)."""
+        active = ~resetting
+        out = self.step(actions, active)
+        if np.count_nonzero(resetting):
+            self.reset(np.flatnonzero(resetting), [None] * int(np.count_nonzero(resetting)))
+        ended = out[3] | out[4]
+        if np.count_nonzero(ended):
+            self.finish(np.flatnonzero(ended))
+        return out, ended
+
     def _world_step(self, cmd: np.ndarray, active: np.ndarray, rows):
         """One world step: (team rewards (B,), individual rewards (B, N) or None, costs (B, N))."""
         world, s = self.world, self.settings
@@ -410,14 +424,14 @@ class SwarmCore:
             w.landed[b].astype(np.float64),
             self.priority_norm[b],
         ])
-        sensed = np.minimum(w.sensing_s[b] * self.inv_req_s[b], 2.0)
+        sensed = np.minimum(w.sensing_s[b] * self.inv_req_s[b], SENSED_CAP)
         t = min(self.num_cycles[b] / max(s.max_cycles, 1), 1.0)
         return np.concatenate([[t], np.clip(per, -1, 1).ravel(), self.req_norm[b], sensed]).astype(np.float32)
 
     def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         n, m = self.n, self.settings.mission.n_cells
         low = np.concatenate([[0.0], np.tile([-1, -1, -1, -1, 0, 0, 0], n), np.zeros(2 * m)])
-        high = np.concatenate([[1.0], np.ones(7 * n), np.ones(m), np.full(m, 2.0)])
+        high = np.concatenate([[1.0], np.ones(7 * n), np.ones(m), np.full(m, SENSED_CAP)])
         return low.astype(np.float32), high.astype(np.float32)
 
     def mission_start(self, b: int = 0) -> dict[str, Any]:

@@ -27,7 +27,7 @@ import numpy as np
 from .geometry import distance_to_edges
 from .missions import Mission
 from .report import RISK_TYPES, MissionReport, mismatch_pct, mismatch_rss, under_over_pct
-from .spatial import DENSE_LIMIT
+from .spatial import DENSE_LIMIT, expand_ranges
 from .world import World
 
 __all__ = ["RISK_TYPES", "HEAD_ON_COS", "classify_encounter", "Metrics"]
@@ -280,10 +280,7 @@ def _has_common_neighbour(world_of, a, b, pw, pi, pj, n: int) -> np.ndarray:
     first = world_of * n + a
     lo = np.searchsorted(owner, first, side="left")
     hi = np.searchsorted(owner, first, side="right")
-    counts = hi - lo
-    pair = np.repeat(np.arange(len(a)), counts)
-    idx = np.repeat(lo - np.cumsum(counts) + counts, counts) + np.arange(int(counts.sum()))
-    c = other[idx]
+    pair, c = expand_ranges(np.arange(len(a)), lo, hi, other)
     probe = (world_of[pair] * n + b[pair]) * n + c
     pos = np.minimum(np.searchsorted(keys, probe), len(keys) - 1)
     hit = (keys[pos] == probe) & (c != b[pair])

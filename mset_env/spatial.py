@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["pairs_within", "DENSE_LIMIT", "CellIndex"]
+__all__ = ["pairs_within", "expand_ranges", "DENSE_LIMIT", "CellIndex"]
 
 # Below this many points one dense distance matrix beats the bucket bookkeeping.
 DENSE_LIMIT = 48
@@ -66,7 +66,7 @@ def _bucketed(pos: np.ndarray, radius: float, group=None):
     starts = np.searchsorted(sorted_key, sorted_key, side="left")
     ends = np.searchsorted(sorted_key, sorted_key, side="right")
     rank = np.arange(len(order))
-    ii, jj = _expand(order, rank + 1, ends, order)  # later members of the same bucket
+    ii, jj = expand_ranges(order, rank + 1, ends, order)  # later members of the same bucket
     i_parts.append(ii)
     j_parts.append(jj)
     del starts
@@ -75,7 +75,7 @@ def _bucketed(pos: np.ndarray, radius: float, group=None):
         target = key + dx * width + dy
         lo = np.searchsorted(sorted_key, target, side="left")
         hi = np.searchsorted(sorted_key, target, side="right")
-        ii, jj = _expand(np.arange(len(pos)), lo, hi, order)
+        ii, jj = expand_ranges(np.arange(len(pos)), lo, hi, order)
         i_parts.append(ii)
         j_parts.append(jj)
 
@@ -91,8 +91,9 @@ def _bucketed(pos: np.ndarray, radius: float, group=None):
     return i[idx], j[idx], d[idx]
 
 
-def _expand(owner: np.ndarray, lo: np.ndarray, hi: np.ndarray, order: np.ndarray):
-    """For each k, pair ``owner[k]`` with ``order[lo[k]:hi[k]]`` (vectorised ranges)."""
+def expand_ranges(owner: np.ndarray, lo: np.ndarray, hi: np.ndarray, order: np.ndarray):
+    """For each k, pair ``owner[k]`` with ``order[lo[k]:hi[k]]`` (vectorised ranges): returns
+    the repeated owners and the ranges' entries, concatenated."""
     counts = np.maximum(hi - lo, 0)
     total = int(counts.sum())
     if total == 0:

@@ -107,7 +107,6 @@ class Observer:
         self._offset = np.zeros((world.n, 6))
         self._offset[:, 0:2] = -self._centre_scaled
         self._offset[:, 4:6] = self._pads_scaled
-        self._inv_battery_j = 1.0 / p.battery_j
         self._radius = cfg.neighbor_radius_m
         self._grids: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         # Relative (x, y, vx, vy) of a neighbour -> observation entries.
@@ -140,7 +139,7 @@ class Observer:
         own += self._offset
         np.minimum(np.maximum(own[..., 2:4], -1.0, out=own[..., 2:4]), 1.0, out=own[..., 2:4])
         obs[..., 0:6] = own
-        obs[..., 6] = np.maximum(1.0 - w.energy_j[rows] * self._inv_battery_j, 0.0)
+        obs[..., 6] = w.battery_fraction[rows]
         obs[..., 7] = time_fraction[:, None]
         obs[..., 8] = priority_norm
         obs[..., 9] = w.at_spot[rows]

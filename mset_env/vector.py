@@ -88,16 +88,11 @@ class MsetVectorEnv:
         if not core.started.all():
             raise RuntimeError("call reset() before step()")
         resetting = self._autoreset
-        active = ~resetting
-        arr = core.check_actions(actions, active)
-        rewards, _, costs, terminated, truncated = core.step(arr, active)
-        if resetting.any():
-            core.reset(np.flatnonzero(resetting), [None] * int(resetting.sum()))
-        ended = terminated | truncated
+        arr = core.check_actions(actions, ~resetting)
+        (rewards, _, costs, terminated, truncated), ended = core.step_next_autoreset(arr, resetting)
         infos: dict[str, Any] = {"cost": costs}
         if ended.any():
             done = np.flatnonzero(ended)
-            core.finish(done)
             numbers = [core.final_reports[w].scalars() for w in done.tolist()]
             episode = {k: np.full(self.num_envs, np.nan) for k in numbers[0]}
             for w, row in zip(done.tolist(), numbers):
