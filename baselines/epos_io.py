@@ -16,11 +16,13 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from .costs import GLOBAL_COSTS, SCALINGS
 from .epos import EposResult, solve
 
 __all__ = ["EposFileError", "read_plans", "write_plans", "read_goal", "write_goal", "EposConfig",
@@ -31,21 +33,34 @@ class EposFileError(ValueError):
     """An EPOS input could not be read; the message names the file, line and problem."""
 
 
+def _read_text(path: Path) -> str:
+    """The file's text; a missing, unreadable or non-UTF-8 file is an :class:`EposFileError`
+    naming the file (and the line of the first bad byte)."""
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise EposFileError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        lineno = data.count(b"\n", 0, exc.start) + 1
+        raise EposFileError(f"{path}:{lineno}: not UTF-8 text (byte 0x{data[exc.start]:02x}); "
+                            f"is it a binary file?") from None
+
+
 def read_plans(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """One agent's plans: ``(vectors (P, d), scores (P,))``."""
     path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except OSError as exc:
-        raise EposFileError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
     vectors, scores = [], []
-    for lineno, line in enumerate(lines, start=1):
+    for lineno, line in enumerate(_read_text(path).splitlines(), start=1):
         text = line.strip()
         if not text:
             continue
         score_text, sep, values_text = text.partition(":")
         if not sep:
             raise EposFileError(f"{path}:{lineno}: expected 'score:v1,v2,...'")
+        if not values_text.strip():
+            raise EposFileError(f"{path}:{lineno}: no values after the score (expected 'score:v1,v2,...')")
         try:
             score = float(score_text)
             values = [float(v) for v in values_text.split(",")]
@@ -80,19 +95,21 @@ def write_plans(path: str | os.PathLike, vectors: np.ndarray, scores: np.ndarray
 
 
 def read_goal(path: str | os.PathLike) -> np.ndarray:
+    """The goal (target) signal: the first non-empty line's comma-separated values, ``(d,)``."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8").strip()
-    except OSError as exc:
-        raise EposFileError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
-    if not text:
+    lines = _read_text(path).splitlines()
+    lineno = next((i for i, line in enumerate(lines, start=1) if line.strip()), None)
+    if lineno is None:
         raise EposFileError(f"{path}: the goal file is empty")
-    first = text.splitlines()[0]
+    fields = lines[lineno - 1].split(",")
     try:
-        return np.asarray([float(v) for v in first.split(",")])
+        goal = np.asarray([float(v) for v in fields])
     except ValueError:
-        bad = next(v for v in first.split(",") if not _is_float(v))
-        raise EposFileError(f"{path}:1: value {bad.strip()!r} is not a number") from None
+        bad = next(v for v in fields if not _is_float(v))
+        raise EposFileError(f"{path}:{lineno}: value {bad.strip()!r} is not a number") from None
+    if not np.all(np.isfinite(goal)):
+        raise EposFileError(f"{path}:{lineno}: a value is NaN or infinite")
+    return goal
 
 
 def write_goal(path: str | os.PathLike, goal: np.ndarray) -> None:
@@ -122,15 +139,23 @@ class EposConfig:
 _LOCAL_NAMES = {"INDEX": "INDEX", "DISC": "DISC", "COST": "DISC", "PREF": "PREF"}
 
 
+_COUNTS = {"numAgents": None, "numPlans": None, "planDim": None, "numIterations": 20,
+           "numSimulations": 1, "numChildren": 2}
+"""Counts an ``epos.properties`` may set (each an integer >= 1), with the Java defaults (None:
+taken from the dataset)."""
+
+
 def read_config(path: str | os.PathLike) -> EposConfig:
-    """Parse an ``epos.properties`` and locate its dataset and goal files."""
+    """Parse an ``epos.properties`` and locate its dataset and goal files.
+
+    Raises:
+        EposFileError: naming the file, the line and the setting, e.g. a count that is not an
+            integer >= 1, weights outside ``0 <= alpha, beta, alpha + beta <= 1``, an unknown cost
+            or scaling, or a dataset folder that is not there.
+    """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise EposFileError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
     props: dict[str, tuple[str, int]] = {}
-    for lineno, line in enumerate(text.splitlines(), start=1):
+    for lineno, line in enumerate(_read_text(path).splitlines(), start=1):
         stripped = line.strip()
         if not stripped or stripped.startswith("#"):
             continue
@@ -139,30 +164,42 @@ def read_config(path: str | os.PathLike) -> EposConfig:
             continue
         props[key.strip()] = (value.strip().strip('"').strip(), lineno)
 
-    def get(key, default=None, kind=str):
-        if key not in props:
-            return default
-        value, lineno = props[key]
-        try:
-            return kind(value)
-        except ValueError:
-            raise EposFileError(f"{path}:{lineno}: {key} = {value!r} is not a valid {kind.__name__}") from None
+    def at(key: str) -> str:
+        return f"{path}:{props[key][1]}" if key in props else str(path)
 
+    def get(key: str, default: str) -> str:
+        return props[key][0] if key in props else default
+
+    def count(key: str) -> int | None:
+        if key not in props:
+            return _COUNTS[key]
+        value = props[key][0]
+        if not re.fullmatch(r"\+?[0-9]+", value) or int(value) < 1:
+            raise EposFileError(f"{at(key)}: {key} = {value!r} must be an integer >= 1")
+        return int(value)
+
+    counts = {key: count(key) for key in _COUNTS}
     dataset = get("dataset", "")
     base = path.parent
     candidates = [base / "datasets" / dataset, base / "dataset", base / dataset] if dataset else [base / "dataset"]
     dataset_dir = next((c for c in candidates if c.is_dir()), None)
     if dataset_dir is None:
-        raise EposFileError(f"{path}: dataset folder not found (looked in "
+        raise EposFileError(f"{at('dataset')}: dataset folder not found (looked in "
                             f"{', '.join(str(c) for c in candidates)})")
     weights = get("weightsString", "0.0,0.0")
     try:
         alpha, beta = (float(w) for w in weights.split(","))
     except ValueError:
-        raise EposFileError(f"{path}: weightsString {weights!r} must be 'alpha,beta'") from None
-    local = get("localCostFunction", "INDEX").upper()
-    if local not in _LOCAL_NAMES:
-        raise EposFileError(f"{path}: unknown localCostFunction {local!r} (INDEX, DISC, PREF)")
+        raise EposFileError(f"{at('weightsString')}: weightsString {weights!r} must be 'alpha,beta'") from None
+    if not (0 <= alpha <= 1 and 0 <= beta <= 1 and alpha + beta <= 1):
+        raise EposFileError(f"{at('weightsString')}: weightsString {weights!r} needs 0 <= alpha, beta "
+                            f"and alpha + beta <= 1")
+    names = {}
+    for key, default, known in (("globalCostFunction", "VAR", GLOBAL_COSTS), ("scaling", "MIN-MAX", SCALINGS),
+                                ("localCostFunction", "INDEX", tuple(_LOCAL_NAMES))):
+        names[key] = get(key, default).upper()
+        if names[key] not in known:
+            raise EposFileError(f"{at(key)}: unknown {key} {names[key]!r} ({', '.join(known)})")
     goal_setting = get("goalSignalPath", "default")
     goal_path = None
     if goal_setting and goal_setting != "default":
@@ -173,16 +210,17 @@ def read_config(path: str | os.PathLike) -> EposConfig:
         if named:
             goal_path = named[0]
     n_files = len(list(dataset_dir.glob("agent_*.plans")))
-    num_agents = min(get("numAgents", n_files, int), n_files)
-    if num_agents < 1:
+    if n_files == 0:
         raise EposFileError(f"{dataset_dir}: no agent_<i>.plans file")
+    # As the Java tool does, numAgents beyond the files found is reduced to the files found.
+    num_agents = min(counts["numAgents"] or n_files, n_files)
     return EposConfig(
         dataset_dir=dataset_dir, dataset=dataset, num_agents=num_agents,
-        num_plans=get("numPlans", 0, int), plan_dim=get("planDim", 0, int),
-        num_iterations=get("numIterations", 20, int), num_simulations=get("numSimulations", 1, int),
-        num_children=get("numChildren", 2, int), alpha=alpha, beta=beta,
-        global_cost=get("globalCostFunction", "VAR").upper(), local_cost=_LOCAL_NAMES[local],
-        scaling=get("scaling", "MIN-MAX").upper(), goal_path=goal_path,
+        num_plans=counts["numPlans"] or 0, plan_dim=counts["planDim"] or 0,
+        num_iterations=counts["numIterations"], num_simulations=counts["numSimulations"],
+        num_children=counts["numChildren"], alpha=alpha, beta=beta,
+        global_cost=names["globalCostFunction"], local_cost=_LOCAL_NAMES[names["localCostFunction"]],
+        scaling=names["scaling"], goal_path=goal_path,
     )
 
 
@@ -190,18 +228,22 @@ def load_dataset(cfg: EposConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray | 
     """``(plans (N, P, d), scores (N, P), goal or None)`` for a config."""
     vectors, scores = [], []
     for i in range(cfg.num_agents):
-        v, s = read_plans(cfg.dataset_dir / f"agent_{i}.plans")
+        file = cfg.dataset_dir / f"agent_{i}.plans"
+        v, s = read_plans(file)
         if cfg.num_plans:
             v, s = v[:cfg.num_plans], s[:cfg.num_plans]
         if cfg.plan_dim and v.shape[1] != cfg.plan_dim:
-            raise EposFileError(f"{cfg.dataset_dir / f'agent_{i}.plans'}: plans have {v.shape[1]} "
-                                f"dimensions, planDim is {cfg.plan_dim}")
+            raise EposFileError(f"{file}: plans have {v.shape[1]} dimensions, planDim is {cfg.plan_dim}")
+        if vectors and v.shape != vectors[0].shape:
+            raise EposFileError(f"{file}: {len(v)} plans of {v.shape[1]} values, but agent_0.plans has "
+                                f"{len(vectors[0])} of {vectors[0].shape[1]}; every agent needs as many "
+                                f"plans (numPlans = {cfg.num_plans or 'all'}) of the same dimension")
         vectors.append(v)
         scores.append(s)
-    counts = {len(v) for v in vectors}
-    if len(counts) != 1:
-        raise EposFileError(f"{cfg.dataset_dir}: agents have different numbers of plans {sorted(counts)}")
     goal = read_goal(cfg.goal_path) if cfg.goal_path is not None else None
+    if goal is not None and len(goal) != vectors[0].shape[1]:
+        raise EposFileError(f"{cfg.goal_path}: {len(goal)} values, but the plans have "
+                            f"{vectors[0].shape[1]} dimensions")
     return np.stack(vectors), np.stack(scores), goal
 
 

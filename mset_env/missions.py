@@ -7,6 +7,23 @@ the problem.
 
 Coordinates are metres in the horizontal plane; ``x`` to the right, ``y`` up. Cells are
 axis-aligned rectangles given by their centre and size.
+
+Geometry rules. Every built, generated or loaded mission also obeys these (a :class:`Mission`
+made by hand is only checked for consistency); the *pitch* along an axis is the spacing of the
+cell centres along it (at least the cell size):
+
+- a cell is at least a drone wide along each axis (:data:`MIN_CELL_M`, the Crazyflie 2.1
+  preset's diameter);
+- when the cell size is inferred from a file laid out as a grid (cells share rows or columns), the
+  distinct centre coordinates along each axis are evenly spaced (all gaps within
+  :data:`PITCH_RTOL` of the smallest); other grid layouts need an explicit size;
+- a file of scattered points (no two cells share an x or a y, as M-SET's pNEUMA area centres)
+  gets square cells of side ``d / sqrt(2)``, ``d`` the smallest distance between two centres (so
+  that no two cells overlap), which needs ``d`` at least :data:`SCATTER_MIN_RATIO` times the median
+  nearest-neighbour distance (one point squeezed next to another would shrink every cell) and at
+  most :data:`SCATTER_MAX_CELLS` points; its pitch is the cell side;
+- every base lies within :data:`BASE_REACH_PITCHES` pitches of the rectangle that encloses the
+  cells, along each axis, so that the walls enclose the mission and not a far-away base.
 """
 
 from __future__ import annotations
@@ -20,10 +37,16 @@ from typing import Sequence
 
 import numpy as np
 
+from .energy import CRAZYFLIE_2_1
 from .geometry import first_overlap
 
 __all__ = [
     "MissionError",
+    "MIN_CELL_M",
+    "PITCH_RTOL",
+    "BASE_REACH_PITCHES",
+    "SCATTER_MIN_RATIO",
+    "SCATTER_MAX_CELLS",
     "Mission",
     "testbed",
     "grid",
@@ -36,6 +59,17 @@ __all__ = [
 ]
 
 GRID_FIELDS = ("regular", "gaussian", "random", "traffic")
+
+MIN_CELL_M = 2 * CRAZYFLIE_2_1.radius_m
+"""Smallest cell width and height in metres: a drone's diameter (the Crazyflie 2.1 preset's)."""
+PITCH_RTOL = 0.05
+"""Relative spread allowed between the gaps of centre coordinates when the cell size is inferred."""
+BASE_REACH_PITCHES = 3.0
+"""How far outside the cells' enclosing rectangle a base may lie, in pitches along each axis."""
+SCATTER_MIN_RATIO = 0.5
+"""Scattered points: the smallest nearest-neighbour distance over the median one, at least."""
+SCATTER_MAX_CELLS = 5000
+"""Scattered points: more than this many need an explicit cell size (their distances are O(M^2))."""
 
 # The lab's 2x3 screen (SPEC 3.1, M-SET's testbed.csv).
 _TESTBED_PITCH = (0.5533, 0.47)
@@ -184,9 +218,9 @@ def testbed(seed: int | None = None, requirements: Sequence[float] | None = None
     else:
         req = np.asarray(_TESTBED_REQUIREMENTS)
         name = "testbed"
-    return Mission(name=name, cell_centres=np.asarray(_TESTBED_CENTRES),
-                   cell_sizes=np.asarray(_TESTBED_PITCH), requirements=req,
-                   bases=np.asarray(_TESTBED_BASES), arena=_TESTBED_ARENA)
+    return _checked(Mission(name=name, cell_centres=np.asarray(_TESTBED_CENTRES),
+                            cell_sizes=np.asarray(_TESTBED_PITCH), requirements=req,
+                            bases=np.asarray(_TESTBED_BASES), arena=_TESTBED_ARENA))
 
 
 def grid(rows: int, cols: int, field: str = "random", *, seed: int = 0, cell_size_m: float = 0.5,
@@ -209,21 +243,27 @@ def grid(rows: int, cols: int, field: str = "random", *, seed: int = 0, cell_siz
         raise MissionError("grid: n_bases must be >= 1")
     rng = np.random.default_rng(seed)
     cs = float(cell_size_m)
+    centres, bases, arena = _lattice(rows, cols, cs, n_bases, cs if border_m is None else float(border_m))
+    xs, ys = centres[:cols, 0], centres[::cols, 1]
+    u = np.column_stack([(centres[:, 0] - xs[0]) / max(xs[-1] - xs[0], cs),
+                         (centres[:, 1] - ys[0]) / max(ys[-1] - ys[0], cs)])
+    req = _requirement_field(field, u, rows, cols, rng, max_requirement)
+    return _checked(Mission(name=f"grid{rows}x{cols}-{field}-s{seed}", cell_centres=centres,
+                            cell_sizes=np.asarray((cs, cs)), requirements=req, bases=bases, arena=arena))
+
+
+def _lattice(rows: int, cols: int, cs: float, n_bases: int, border: float):
+    """Centres ``(rows * cols, 2)`` of a grid centred on the origin (row-major, row 0 lowest),
+    ``n_bases`` bases on a ring half-way between the grid and the walls, and the walls ``border``
+    metres beyond the grid."""
     xs = (np.arange(cols) - (cols - 1) / 2) * cs
     ys = (np.arange(rows) - (rows - 1) / 2) * cs
     gx, gy = np.meshgrid(xs, ys)
     centres = np.column_stack([gx.ravel(), gy.ravel()])
-    u = np.column_stack([(gx.ravel() - xs[0]) / max(xs[-1] - xs[0], cs),
-                         (gy.ravel() - ys[0]) / max(ys[-1] - ys[0], cs)])
-    req = _requirement_field(field, u, rows, cols, rng, max_requirement)
-    border = cs if border_m is None else float(border_m)
     half_w, half_h = cols * cs / 2, rows * cs / 2
-    # Bases sit on a ring half-way between the grid and the walls.
-    ring_w, ring_h = half_w + border / 2, half_h + border / 2
-    bases = _border_ring_points(ring_w, ring_h, n_bases)
+    bases = _border_ring_points(half_w + border / 2, half_h + border / 2, n_bases)
     arena = (-half_w - border, -half_h - border, half_w + border, half_h + border)
-    return Mission(name=f"grid{rows}x{cols}-{field}-s{seed}", cell_centres=centres,
-                   cell_sizes=np.asarray((cs, cs)), requirements=req, bases=bases, arena=arena)
+    return centres, bases, arena
 
 
 def _requirement_field(kind: str, u: np.ndarray, rows: int, cols: int, rng: np.random.Generator,
@@ -271,6 +311,79 @@ def _border_ring_points(half_w: float, half_h: float, n: int) -> np.ndarray:
     return np.asarray(pts)
 
 
+# ----------------------------------------------------------------------------- geometry rules
+
+
+def _checked(m: Mission, *, inferred: bool = False, cell_ids: Sequence[int] | None = None,
+             cell_lines: Sequence[int] | None = None, base_ids: Sequence[int] | None = None,
+             base_lines: Sequence[int] | None = None) -> Mission:
+    """``m`` if it obeys the geometry rules of the module docstring, else a :class:`MissionError`.
+
+    Args:
+        inferred: the cell size was inferred from the spacing of the centres (not given).
+        cell_ids, cell_lines: per cell, the id and the line of the file it came from (when loaded).
+        base_ids, base_lines: the same per base.
+    """
+    where = m.source or m.name
+
+    def at(lines, i):
+        return f"{where}:{lines[i]}" if lines is not None else where
+
+    def cell(i):
+        return f"cell {cell_ids[i] if cell_ids is not None else i}"
+
+    def line(i):
+        return f" (line {cell_lines[i]})" if cell_lines is not None else ""
+
+    axes = [_axis_gaps(m.cell_centres[:, axis]) for axis in range(2)]
+    if inferred:
+        for name, (gaps, first), size in zip("xy", axes, m.cell_sizes[0]):
+            if len(gaps) and size < MIN_CELL_M:
+                k = int(np.argmin(gaps))
+                a, b = first[k], first[k + 1]
+                raise MissionError(f"{at(cell_lines, b)}: {cell(b)} is {gaps[k]:g} m from {cell(a)}{line(a)} "
+                                   f"along {name}, so the inferred cell size "
+                                   f"{m.cell_sizes[0, 0]:g} x {m.cell_sizes[0, 1]:g} m is smaller than a "
+                                   f"drone ({MIN_CELL_M:g} m): cells must be at least a drone wide; move "
+                                   f"the cells apart or pass cell_size")
+        for name, (gaps, first) in zip("xy", axes):
+            if len(gaps) and gaps.max() > gaps.min() * (1 + PITCH_RTOL):
+                wide, narrow = int(np.argmax(gaps)), int(np.argmin(gaps))
+                a, b, c, d = first[wide], first[wide + 1], first[narrow], first[narrow + 1]
+                raise MissionError(
+                    f"{at(cell_lines, b)}: cell centres are unevenly spaced along {name}: {cell(b)} is "
+                    f"{gaps[wide]:g} m from {cell(a)}{line(a)}, but {cell(d)}{line(d)} is "
+                    f"{gaps[narrow]:g} m from {cell(c)}{line(c)}; the cell size is inferred only "
+                    f"when the gaps agree within {PITCH_RTOL:.0%}; pass cell_size for other layouts")
+    small = np.flatnonzero((m.cell_sizes < MIN_CELL_M).any(axis=1))
+    if len(small):
+        i = int(small[0])
+        what = "cells are" if np.all(m.cell_sizes == m.cell_sizes[0]) else f"{cell(i)} is"
+        raise MissionError(f"{where}: {what} {m.cell_sizes[i, 0]:g} x {m.cell_sizes[i, 1]:g} m, "
+                           f"smaller than a drone ({MIN_CELL_M:g} m); cells must be at least a drone wide")
+    # An axis with a single coordinate takes the other axis' spacing, as cell size inference does.
+    spacing = [float(gaps.min()) if len(gaps) else 0.0 for gaps, _ in axes]
+    pitch = np.maximum(m.cell_sizes.max(axis=0), [spacing[0] or spacing[1], spacing[1] or spacing[0]])
+    bounds = m.cell_bounds()
+    beyond = np.maximum(np.maximum(bounds[:, :2].min(axis=0) - m.bases, m.bases - bounds[:, 2:].max(axis=0)), 0)
+    reach = beyond / pitch
+    if reach.max() > BASE_REACH_PITCHES:
+        i, axis = (int(v) for v in np.unravel_index(np.argmax(reach), reach.shape))
+        x, y = m.bases[i]
+        raise MissionError(f"{at(base_lines, i)}: base {base_ids[i] if base_ids is not None else i} at "
+                           f"({x:g}, {y:g}) is {beyond[i, axis]:g} m beyond the cells along {'xy'[axis]}, "
+                           f"{reach[i, axis]:.3g} pitches of {pitch[axis]:g} m; bases must lie within "
+                           f"{BASE_REACH_PITCHES:g} pitches of the cells")
+    return m
+
+
+def _axis_gaps(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gaps ``(K - 1,)`` between the K distinct sorted coordinates (to 1e-9 m) of cell centres
+    along one axis, and ``(K,)`` the index of the first cell at each coordinate."""
+    distinct, first = np.unique(np.round(values, 9), return_index=True)
+    return np.diff(distinct), first
+
+
 # ----------------------------------------------------------------------------- M-SET CSV
 
 
@@ -280,17 +393,21 @@ def load_mset_csv(path: str | os.PathLike, *, cell_size: Sequence[float] | float
     """Load an M-SET mission file (``type,id,x,y,z,value`` with SENSE and BASE rows).
 
     Args:
-        cell_size: cell width and height in metres; by default inferred as the smallest spacing
-            between distinct cell centres along each axis (a single row or column uses the other
-            axis' pitch).
+        cell_size: cell width and height in metres; by default inferred as the spacing of the cell
+            centres along each axis (a single row or column uses the other axis' pitch), which
+            needs evenly spaced centres; give it for other layouts.
         margin_m: distance from the outermost cells and bases to the walls (default: half a cell
             beyond the cells and 0.25 m beyond the bases, whichever is further out).
 
     Raises:
-        MissionError: naming the file, the line and the problem.
+        MissionError: naming the file, the line and the problem, also when the geometry breaks a
+            rule of the module docstring (cells narrower than a drone, unevenly spaced centres
+            without an explicit cell size, a base far from the cells).
     """
     path = Path(path)
     src = str(path)
+    if margin_m is not None and not (math.isfinite(margin_m) and margin_m >= 0):
+        raise MissionError(f"{src}: margin_m {margin_m!r} must be a finite distance >= 0")
     try:
         text = path.read_text(encoding="utf-8-sig")
     except OSError as exc:
@@ -313,6 +430,7 @@ def load_mset_csv(path: str | os.PathLike, *, cell_size: Sequence[float] | float
     cells: dict[int, tuple[float, float, float]] = {}
     bases: dict[int, tuple[float, float]] = {}
     cell_lines: dict[int, int] = {}
+    base_lines: dict[int, int] = {}
     for i, row in enumerate(rows, start=header_no + 1):
         lineno = i + 1
         if not "".join(row).strip():
@@ -345,8 +463,10 @@ def load_mset_csv(path: str | os.PathLike, *, cell_size: Sequence[float] | float
             cell_lines[ident] = lineno
         elif kind == "BASE":
             if ident in bases:
-                raise MissionError(f"{src}:{lineno}: duplicate base id {ident}")
+                raise MissionError(f"{src}:{lineno}: duplicate base id {ident} "
+                                   f"(first on line {base_lines[ident]})")
             bases[ident] = (x, y)
+            base_lines[ident] = lineno
         else:
             raise MissionError(f"{src}:{lineno}: unknown type {row[k_type].strip()!r} "
                                f"(expected SENSE or BASE)")
@@ -354,26 +474,30 @@ def load_mset_csv(path: str | os.PathLike, *, cell_size: Sequence[float] | float
         raise MissionError(f"{src}: no cell (no SENSE row)")
     if not bases:
         raise MissionError(f"{src}: no base (no BASE row)")
-    ids = sorted(cells)
+    ids, base_ids = sorted(cells), sorted(bases)
     centres = np.array([cells[k][:2] for k in ids])
     req = np.array([cells[k][2] for k in ids])
-    base_xy = np.array([bases[k] for k in sorted(bases)])
+    base_xy = np.array([bases[k] for k in base_ids])
     _, first, inverse = np.unique(np.round(centres, 9), axis=0, return_index=True, return_inverse=True)
     dup = np.flatnonzero(first[inverse.ravel()] != np.arange(len(ids)))
     if len(dup):
         a, b = ids[first[inverse.ravel()[dup[0]]]], ids[dup[0]]
         raise MissionError(f"{src}:{cell_lines[b]}: cell {b} overlaps cell {a} "
                            f"(line {cell_lines[a]}): same centre")
-    size = _cell_size(centres, cell_size, src)
+    scattered = cell_size is None and _is_scattered(centres)
+    size = _scattered_cell_size(centres, src, ids, cell_lines) if scattered else _cell_size(centres, cell_size, src)
     overlap = first_overlap(centres, np.broadcast_to(size, centres.shape))
     if overlap is not None:
         a, b = ids[overlap[0]], ids[overlap[1]]
         raise MissionError(f"{src}:{cell_lines[b]}: cell {b} overlaps cell {a} "
                            f"(line {cell_lines[a]}) with cell size {size[0]:g} x {size[1]:g} m")
     arena = _arena_around(centres, size, base_xy, margin_m)
-    return Mission(name=name or path.stem, cell_centres=centres, cell_sizes=size,
-                   requirements=req, bases=base_xy, arena=arena, source=src,
-                   seconds_per_unit=seconds_per_unit)
+    mission = Mission(name=name or path.stem, cell_centres=centres, cell_sizes=size,
+                      requirements=req, bases=base_xy, arena=arena, source=src,
+                      seconds_per_unit=seconds_per_unit)
+    return _checked(mission, inferred=cell_size is None and not scattered, cell_ids=ids,
+                    cell_lines=[cell_lines[k] for k in ids], base_ids=base_ids,
+                    base_lines=[base_lines[k] for k in base_ids])
 
 
 def _parse_float(text: str, src: str, lineno: int, what: str) -> float:
@@ -401,12 +525,44 @@ def _cell_size(centres: np.ndarray, explicit, src: str) -> np.ndarray:
         return size
     pitch = []
     for axis in range(2):
-        u = np.unique(np.round(centres[:, axis], 9))
-        pitch.append(float(np.diff(u).min()) if len(u) > 1 else math.nan)
+        gaps, _ = _axis_gaps(centres[:, axis])
+        pitch.append(float(gaps.min()) if len(gaps) else math.nan)
     if all(math.isnan(p) for p in pitch):
         raise MissionError(f"{src}: cannot infer the cell size from a single cell; pass cell_size")
     pitch = [p if not math.isnan(p) else q for p, q in (pitch, pitch[::-1])]
     return np.asarray(pitch)
+
+
+def _is_scattered(centres: np.ndarray) -> bool:
+    """Whether no two of (at least two) centres share an x or a y coordinate (to 1e-9 m)."""
+    m = len(centres)
+    return m >= 2 and all(len(np.unique(np.round(centres[:, axis], 9))) == m for axis in range(2))
+
+
+def _scattered_cell_size(centres: np.ndarray, src: str, ids: list, lines: dict) -> np.ndarray:
+    """Square cells for scattered points (see the module docstring), or a MissionError."""
+    m = len(centres)
+    if m > SCATTER_MAX_CELLS:
+        raise MissionError(f"{src}: {m} scattered cell centres (no two share a row or column); more than "
+                           f"{SCATTER_MAX_CELLS} need an explicit cell_size")
+    nearest = np.empty(m)
+    partner = np.empty(m, dtype=np.int64)
+    for start in range(0, m, 256):  # O(256 M) memory at a time
+        block = centres[start:start + 256]
+        d = np.hypot(block[:, None, 0] - centres[None, :, 0], block[:, None, 1] - centres[None, :, 1])
+        d[np.arange(len(block)), np.arange(start, start + len(block))] = np.inf
+        partner[start:start + len(block)] = d.argmin(axis=1)
+        nearest[start:start + len(block)] = d.min(axis=1)
+    i = int(np.argmin(nearest))
+    j = int(partner[i])
+    median = float(np.median(nearest))
+    if nearest[i] < SCATTER_MIN_RATIO * median:
+        a, b = sorted((i, j), key=lambda k: lines[ids[k]])
+        raise MissionError(f"{src}:{lines[ids[b]]}: cell {ids[b]} is {nearest[i]:g} m from cell {ids[a]} (line "
+                           f"{lines[ids[a]]}), under {SCATTER_MIN_RATIO:g} x the median nearest-neighbour "
+                           f"distance {median:g} m of these scattered centres; it would shrink every cell to "
+                           f"{nearest[i] / math.sqrt(2):g} m: move it or pass cell_size")
+    return np.full(2, nearest[i] / math.sqrt(2))
 
 
 def _arena_around(centres: np.ndarray, size: np.ndarray, bases: np.ndarray,
@@ -489,18 +645,22 @@ def load_pneuma(path: str | os.PathLike, rows: int, cols: int, *,
         height = math.radians(lat1 - lat0) * _EARTH_RADIUS_M
         width = math.radians(lon1 - lon0) * _EARTH_RADIUS_M * math.cos(mid)
         cell_size_m = max(width / cols, height / rows)
+    if n_bases < 1:
+        raise MissionError(f"{path}: n_bases must be >= 1")
     req = counts.ravel()
     if scale_to is not None and req.max() > 0:
         req = req * (scale_to / req.max())
-    base = grid(rows, cols, "regular", cell_size_m=cell_size_m, n_bases=n_bases)
-    return replace(base, requirements=req, name=name or f"pneuma-{Path(path).stem}-{rows}x{cols}",
-                   source=str(path), time_limit_s=0.0)
+    cs = float(cell_size_m)
+    centres, bases, arena = _lattice(rows, cols, cs, n_bases, cs)
+    return _checked(Mission(name=name or f"pneuma-{Path(path).stem}-{rows}x{cols}",
+                            cell_centres=centres, cell_sizes=np.asarray((cs, cs)), requirements=req,
+                            bases=bases, arena=arena, source=str(path)))
 
 
 def _read_pneuma(path: Path, window_s: tuple[float, float] | None):
     src = str(path)
     try:
-        handle = path.open("r", encoding="utf-8")
+        handle = path.open("rb")  # decoded line by line, so that a bad byte is named by its line
     except OSError as exc:
         raise MissionError(f"{src}: cannot read the file ({exc.strerror or exc})") from None
     ids: list[np.ndarray] = []
@@ -508,7 +668,11 @@ def _read_pneuma(path: Path, window_s: tuple[float, float] | None):
     lons: list[np.ndarray] = []
     seen_data = False
     with handle:
-        for lineno, line in enumerate(handle, start=1):
+        for lineno, raw in enumerate(handle, start=1):
+            try:
+                line = raw.decode("utf-8")
+            except UnicodeDecodeError:
+                raise MissionError(f"{src}:{lineno}: not UTF-8 text (a binary file?)") from None
             fields = [f.strip() for f in line.split(";")]
             while fields and fields[-1] == "":
                 fields.pop()
@@ -520,11 +684,11 @@ def _read_pneuma(path: Path, window_s: tuple[float, float] | None):
             if len(fields) < 4 + 6 or (len(fields) - 4) % 6:
                 raise MissionError(f"{src}:{lineno}: expected track_id; type; traveled_d; "
                                    f"avg_speed; then groups of 6 values, got {len(fields)} fields")
+            track = _parse_int(fields[0], src, lineno, "track_id")
             try:
-                track = int(float(fields[0]))
                 values = np.asarray(fields[4:], dtype=np.float64).reshape(-1, 6)
             except ValueError:
-                bad = next(f for f in [fields[0], *fields[4:]] if not _is_number(f))
+                bad = next(f for f in fields[4:] if not _is_number(f))
                 raise MissionError(f"{src}:{lineno}: value {bad!r} is not a number") from None
             if not np.all(np.isfinite(values)):
                 raise MissionError(f"{src}:{lineno}: a position or time is not finite")

@@ -102,7 +102,8 @@ GOOD = HEADER + "SENSE,0,0,0,1,5\nSENSE,1,1,0,1,3\nBASE,0,-1,-1,0,0\n"
     (HEADER + "BASE,0,2,2,0,0\n", r"m\.csv: no cell \(no SENSE row\)"),
     (HEADER + "SENSE,0,0,0,1,1\nSENSE,1,1,0,1,1\n", r"m\.csv: no base \(no BASE row\)"),
     (HEADER + "SENSE,0,0,0,1,1\nSENSE,1,0.5,0,1,1\nSENSE,2,1.0,0,1,1\nSENSE,3,1.25,0,1,1\nBASE,0,-1,-1,0,0\n",
-     None),
+     r"m\.csv:3: cell centres are unevenly spaced along x: cell 1 is 0\.5 m from cell 0 \(line 2\), "
+     r"but cell 3 \(line 5\) is 0\.25 m from cell 2 \(line 4\)"),
     (HEADER + "SENSE,0,0,0,1,1\nSENSE,1,0,0,1,2\nBASE,0,-1,-1,0,0\n", r"m\.csv:3: cell 1 overlaps cell 0"),
     (HEADER + "SENSE,0,0,0,1,1\nBASE,0,-1,-1,0,0\n", r"m\.csv: cannot infer the cell size from a single cell"),
     (HEADER + "SENSE,0,0,0\n", r"m\.csv:2: 4 fields, expected 6"),
@@ -111,9 +112,6 @@ GOOD = HEADER + "SENSE,0,0,0,1,5\nSENSE,1,1,0,1,3\nBASE,0,-1,-1,0,0\n"
 ])
 def test_bad_mission_files_name_file_line_and_problem(tmp_path, text, pattern):
     path = write(tmp_path, text)
-    if pattern is None:  # irregular spacing: the pitch is the smallest gap, so no overlap
-        assert load_mset_csv(path).cell_sizes[0].tolist() == [0.25, 0.25]
-        return
     with pytest.raises(MissionError, match=pattern):
         load_mset_csv(path)
 
