@@ -13,6 +13,8 @@ Decentralised policies use only each drone's own observation (plus the plan they
 :func:`make_policy` finds policies by name in :data:`POLICIES`, which maps names to factories or to
 string entry points (``"mset_env.baselines.planned:EposPolicy"``) imported on first use, and
 trained models through the loaders in :data:`MODEL_LOADERS`; :func:`register_policy` adds names.
+Only what cannot run code loads by default: registered names and weights-only models; an entry
+point that is not registered, and a model file that unpickles, need ``trust=True``.
 """
 
 from __future__ import annotations
@@ -28,7 +30,8 @@ import numpy as np
 from ..rollout import run_episode
 
 __all__ = ["Policy", "RandomPolicy", "ScriptedPolicy", "make_policy", "POLICIES", "MODEL_LOADERS",
-           "register_policy", "run_episode", "check_trained_model", "training_settings"]
+           "register_policy", "run_episode", "check_trained_model", "training_settings", "UntrustedModelError",
+           "require_trust"]
 
 
 class Policy:
@@ -90,25 +93,46 @@ POLICIES: dict[str, str | Callable[..., Policy]] = {
 }
 
 # Loaders of trained-model files, tried in turn: each returns a policy, or None for a file that is
-# not its framework's; a loader whose framework is not installed is skipped.
-MODEL_LOADERS: list[str] = ["mset_env.train_sb3:load_sb3_policy", "mset_env.train_rllib:load_rllib_policy"]
+# not its kind, and takes ``trust``; a loader whose framework is not installed is skipped. The
+# package's own weights-only models come first and need no trust; the others unpickle.
+MODEL_LOADERS: list[str] = ["mset_env.models:load_weights_policy", "mset_env.train_sb3:load_sb3_policy",
+                            "mset_env.train_rllib:load_rllib_policy"]
+
+
+class UntrustedModelError(ValueError):
+    """Loading this policy would run code from outside the package; it needs ``trust=True``."""
+
+
+def require_trust(label, why: str, trust: bool) -> None:
+    """Raise :class:`UntrustedModelError` for ``label`` (whose loading ``why`` explains) unless
+    ``trust``."""
+    if not trust:
+        raise UntrustedModelError(f"{label}: {why}, which can run any code the file's author chose; "
+                                  f"pass trust=True (--trust-model on the command line) only for files you "
+                                  f"trust, or fly a weights-only model (model.npz + model.json, see "
+                                  f"`mset export-model`)")
 
 
 def register_policy(name: str, factory: str | Callable[..., Policy]) -> None:
     """Make ``make_policy(name, **kwargs)`` call ``factory(**kwargs)``; ``factory`` is a callable
-    or an entry point ``"package.module:factory"``, imported at the first use."""
+    or an entry point ``"package.module:factory"``, imported at the first use. Registering is the
+    trusting step: registered names need no trust flag."""
     POLICIES[name.lower()] = factory
 
 
-def make_policy(spec: str | Policy, **kwargs) -> Policy:
+def make_policy(spec: str | Policy, trust: bool = False, **kwargs) -> Policy:
     """A policy by name (``epos``, ``epos-ca``, ``epos-pf``, ``greedy-pf``, ``random`` or one given to
-    :func:`register_policy`), by entry point ``package.module:factory``, or by the path of a trained
-    model (SB3 ``.zip`` or an RLlib checkpoint folder, once the RL adapters are installed)."""
+    :func:`register_policy`), by the path of a weights-only model (``model.npz`` + ``model.json``,
+    what ``mset train sb3`` writes; see :mod:`mset_env.models`), or, with ``trust=True`` only, by
+    entry point ``package.module:factory`` (importing it runs its module) or by a file that
+    unpickles when loaded (an SB3 ``.zip``, an RLlib checkpoint folder; their frameworks
+    installed). Without ``trust`` those raise :class:`UntrustedModelError` before reading them."""
     if isinstance(spec, Policy):
         return spec
     text = str(spec)
     factory = POLICIES.get(text.lower())
     if factory is None and ":" in text and not os.path.exists(text):
+        require_trust(repr(text), "making this policy imports the module it names", trust)
         factory = text
     if factory is not None:
         if isinstance(factory, str):
@@ -123,14 +147,16 @@ def make_policy(spec: str | Policy, **kwargs) -> Policy:
     if os.path.exists(text):
         for loader in MODEL_LOADERS:
             try:
-                policy = _entry_point(loader)(text, **kwargs)
+                load = _entry_point(loader)
             except ImportError:  # the loader's framework is not installed
                 continue
+            policy = load(text, trust=trust, **kwargs)
             if policy is not None:
                 return policy
-        raise ValueError(f"{text}: not a model file this installation can load")
-    raise ValueError(f"unknown policy {spec!r}; choose one of {', '.join(sorted(POLICIES))}, an "
-                     f"entry point 'module:factory', or the path of a trained model")
+        raise ValueError(f"{text}: not a model file this installation can load (a weights-only model is "
+                         f"model.npz beside model.json)")
+    raise ValueError(f"unknown policy {spec!r}; choose one of {', '.join(sorted(POLICIES))}, the path of a "
+                     f"trained model, or (trusted) an entry point 'module:factory'")
 
 
 def _entry_point(text: str) -> Callable[..., Any]:

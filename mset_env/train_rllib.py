@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from .baselines.policy import Policy, check_trained_model, training_settings
+from .baselines.policy import Policy, check_trained_model, require_trust, training_settings
 
-__all__ = ["RLlibConfig", "train", "RLlibPolicy", "load_rllib_policy", "ENV_NAME"]
+__all__ = ["RLlibConfig", "train", "export_rllib", "RLlibPolicy", "load_rllib_policy", "ENV_NAME"]
 
 ENV_NAME = "mset_parallel"
 
@@ -74,7 +74,9 @@ def _shared(agent_id, *args, **kwargs) -> str:
 
 
 def train(config: RLlibConfig, out_dir: str | os.PathLike) -> Path:
-    """Train; write the checkpoint (``checkpoint/``), ``progress.csv`` and ``config.json``."""
+    """Train; write the checkpoint (``checkpoint/``, RLlib's own format), the shared module as a
+    weights-only model (``model.npz`` + ``model.json``, see :mod:`mset_env.models`),
+    ``progress.csv`` and ``config.json``. Returns the checkpoint's path."""
     import ray
 
     out = Path(out_dir).resolve()
@@ -98,6 +100,9 @@ def train(config: RLlibConfig, out_dir: str | os.PathLike) -> Path:
                 handle.flush()
         checkpoint = out / "checkpoint"
         algo.save(str(checkpoint))
+        module = algo.get_module("shared")
+        settings = {k: v for k, v in asdict(config).items() if k in _ENV_KEYS}
+        export_rllib(module, out / "model", settings, {**asdict(config), "seconds": round(time.perf_counter() - start, 2)})
         algo.stop()
         (out / "config.json").write_text(json.dumps({"framework": "rllib", "algorithm": "PPO",
                                                      "config": asdict(config)}, indent=2))
@@ -105,6 +110,44 @@ def train(config: RLlibConfig, out_dir: str | os.PathLike) -> Path:
     finally:
         if started:
             ray.shutdown()
+
+
+_ENV_KEYS = ("mission", "n_drones", "action_mode", "max_cycles", "action_repeat", "env_kwargs")
+
+
+def _greedy(module, obs: np.ndarray) -> np.ndarray:
+    """The module's greedy actions for ``(K, D)`` observations."""
+    import torch
+
+    with torch.no_grad():
+        logits = module.forward_inference({"obs": torch.as_tensor(obs)})["action_dist_inputs"].numpy()
+    space = module.action_space
+    if hasattr(space, "n"):
+        return np.argmax(logits, axis=1)
+    return np.clip(logits[:, :space.shape[0]], space.low, space.high).astype(np.float32)
+
+
+def export_rllib(module, stem: str | os.PathLike, env: dict, training: dict | None = None) -> Path:
+    """Write an RLlib PPO module (an MLP actor encoder and policy head) as a weights-only model and
+    check it takes the module's greedy actions; :class:`~mset_env.models.ModelError` otherwise."""
+    from .models import ModelError, check_same_actions, load_model, save_model, torch_mlp_layers
+
+    encoder = getattr(module, "encoder", None)
+    actor = getattr(encoder, "actor_encoder", encoder)
+    prefix = "encoder.actor_encoder" if actor is not encoder else "encoder"
+    try:
+        chain = [(f"{prefix}.net.mlp", actor.net.mlp), ("pi.net.mlp", module.pi.net.mlp)]
+    except AttributeError:
+        raise ModelError(f"{type(module).__name__}: only RLlib's default MLP PPO modules export as weights") from None
+    if not hasattr(module.action_space, "n"):
+        raise ModelError("RLlib modules export as weights only for discrete actions (the Gaussian's mean and "
+                         "log-std share one output)")
+    layers = torch_mlp_layers(chain)
+    arrays = {k: v.detach().cpu().numpy() for k, v in module.state_dict().items()}
+    path = save_model(stem, layers, arrays, module.observation_space, module.action_space, env, "rllib", "PPO",
+                      training)
+    check_same_actions(load_model(path), lambda obs: _greedy(module, obs))
+    return path
 
 
 class RLlibPolicy(Policy):
@@ -128,21 +171,17 @@ class RLlibPolicy(Policy):
                             self.path)
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, Any]:
-        import torch
-
         agents = list(observations)
-        with torch.no_grad():
-            out = self.module.forward_inference({"obs": torch.as_tensor(np.stack([observations[a] for a in agents]))})
-        logits = out["action_dist_inputs"].numpy()
-        space = self.module.action_space
-        if hasattr(space, "n"):
-            return {a: int(np.argmax(logits[i])) for i, a in enumerate(agents)}
-        dim = space.shape[0]
-        return {a: np.clip(logits[i, :dim], space.low, space.high).astype(np.float32) for i, a in enumerate(agents)}
+        actions = _greedy(self.module, np.stack([observations[a] for a in agents]))
+        if actions.ndim == 1:
+            return {a: int(actions[i]) for i, a in enumerate(agents)}
+        return {a: actions[i] for i, a in enumerate(agents)}
 
 
-def load_rllib_policy(path: str, **kwargs):
-    """A :class:`RLlibPolicy` when ``path`` is an RLlib checkpoint folder, else None."""
+def load_rllib_policy(path: str, trust: bool = False, **kwargs):
+    """A :class:`RLlibPolicy` when ``path`` is an RLlib checkpoint folder, else None. Restoring a
+    checkpoint unpickles its state, so it needs ``trust=True``."""
     if not (os.path.isdir(path) and os.path.exists(os.path.join(path, "rllib_checkpoint.json"))):
         return None
+    require_trust(path, "restoring an RLlib checkpoint unpickles its state", trust)
     return RLlibPolicy(path, **kwargs)

@@ -23,7 +23,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .baselines.policy import Policy, check_trained_model, training_settings
+from .baselines.policy import Policy, check_trained_model, require_trust, training_settings
 from .core import EnvSettings, SwarmCore, check_seed, make_settings
 from .parallel import drone_spaces
 
@@ -33,7 +33,7 @@ except ImportError as exc:
     raise ImportError("training needs the rl extra: pip install 'mset-env[rl]'") from exc
 
 __all__ = ["SB3Config", "RECIPE", "DroneSlotVecEnv", "make_vec_env", "make_supersuit_vec_env", "SeededVecEnv",
-           "make_ppo", "train", "SB3Policy", "load_sb3_policy"]
+           "make_ppo", "train", "export_sb3", "env_settings", "SB3Policy", "load_sb3_policy"]
 
 
 @dataclass
@@ -322,7 +322,9 @@ def SeededVecEnv(venv):  # noqa: N802 - behaves like a class for its users
 
 
 def train(config: SB3Config, out_dir: str | os.PathLike, progress: bool = False) -> Path:
-    """Train PPO; write ``model.zip``, ``config.json``, the training log and checkpoints."""
+    """Train PPO; write the weights-only model (``model.npz`` + ``model.json``, see
+    :mod:`mset_env.models`), the training log and, if asked, SB3 checkpoints. Returns the path
+    of ``model.npz``."""
     import torch
 
     out = Path(out_dir)
@@ -358,12 +360,41 @@ def _train(config: SB3Config, out: Path) -> Path:
                                             str(out / "checkpoints"), name_prefix="ppo"))
     start = time.perf_counter()
     model.learn(total_timesteps=config.timesteps, callback=callbacks or None, progress_bar=False)
-    model.save(out / "model.zip")
-    meta = {"framework": "stable-baselines3", "algorithm": "PPO", "config": asdict(config),
-            "train_seconds": round(time.perf_counter() - start, 2)}
-    (out / "config.json").write_text(json.dumps(meta, indent=2))
+    training = {**asdict(config), "train_seconds": round(time.perf_counter() - start, 2)}
+    path = export_sb3(model, out / "model", env_settings(config), training)
     env.close()
-    return out / "model.zip"
+    return path
+
+
+def env_settings(config: SB3Config) -> dict:
+    """The env settings a model trained with ``config`` flies in (``model.json``'s ``env``)."""
+    return {"mission": config.mission, "n_drones": config.n_drones, "action_mode": config.action_mode,
+            "max_cycles": config.max_cycles, "action_repeat": config.action_repeat,
+            "mission_seed": config.mission_seed, "env_kwargs": config.env_kwargs}
+
+
+def export_sb3(model, stem: str | os.PathLike, env: dict, training: dict | None = None) -> Path:
+    """Write an SB3 PPO model as a weights-only model (``<stem>.npz`` holds its policy's whole
+    ``state_dict``; the layers name the actor's) and check that it takes the same greedy actions
+    as ``model.predict``. Raises :class:`~mset_env.models.ModelError` for a policy other than an
+    MLP actor-critic on flat observations."""
+    from stable_baselines3.common.policies import ActorCriticPolicy
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    from .models import ModelError, check_same_actions, load_model, save_model, torch_mlp_layers
+
+    policy = model.policy
+    if not (isinstance(policy, ActorCriticPolicy) and isinstance(policy.pi_features_extractor, FlattenExtractor)
+            and not policy.squash_output and not getattr(policy, "use_sde", False)):
+        raise ModelError(f"{type(policy).__name__}: only MLP actor-critic policies on flat observations "
+                         f"(SB3's MlpPolicy without gSDE or squashing) export as weights")
+    layers = torch_mlp_layers([("mlp_extractor.policy_net", policy.mlp_extractor.policy_net),
+                               ("action_net", policy.action_net)])
+    arrays = {k: v.detach().cpu().numpy() for k, v in policy.state_dict().items()}
+    path = save_model(stem, layers, arrays, model.observation_space, model.action_space, env,
+                      "stable-baselines3", type(model).__name__, training)
+    check_same_actions(load_model(path), lambda obs: model.predict(obs, deterministic=True)[0])
+    return path
 
 
 class SB3Policy(Policy):
@@ -391,8 +422,9 @@ class SB3Policy(Policy):
                 for i, a in enumerate(agents)}
 
 
-def load_sb3_policy(path: str, **kwargs):
-    """A :class:`SB3Policy` when ``path`` is an SB3 model file, else None."""
+def load_sb3_policy(path: str, trust: bool = False, **kwargs):
+    """A :class:`SB3Policy` when ``path`` is an SB3 model file, else None. Loading one unpickles
+    its data, so it needs ``trust=True`` (the file is recognised from its zip listing alone)."""
     import zipfile
 
     if not (os.path.isfile(path) and zipfile.is_zipfile(path)):
@@ -400,4 +432,5 @@ def load_sb3_policy(path: str, **kwargs):
     with zipfile.ZipFile(path) as archive:
         if "policy.pth" not in archive.namelist():
             return None
+    require_trust(path, "an SB3 model file unpickles its data when it is loaded", trust)
     return SB3Policy(path, **kwargs)

@@ -2,7 +2,7 @@
 
     python scripts/train_testbed.py [--out mset-train-testbed] [--timesteps 150000] [--maps 40]
 
-Writes the model (``model.zip``, ``config.json``, ``logs/progress.csv``), the learning curve
+Writes the model (``model.npz`` + ``model.json``, weights-only; ``logs/progress.csv``), the learning curve
 (``learning-curve.png``: mean episode team return of the training rollouts against timesteps and
 minutes) and a benchmark folder (``bench/``) with the trained policy and ``random`` flown on the
 same seeded maps in the training env (waypoint actions held for 10 world steps, 60 decisions) for

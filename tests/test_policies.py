@@ -43,13 +43,15 @@ def test_scripted_policy_passes_the_interface():
 def test_make_policy_errors_name_the_problem(tmp_path):
     with pytest.raises(ValueError, match="unknown policy 'teleport'"):
         make_policy("teleport")
+    with pytest.raises(ValueError, match="'no_such_module:factory': making this policy imports the module"):
+        make_policy("no_such_module:factory")  # an entry point runs code: refused without trust
     with pytest.raises(ValueError, match="cannot load policy entry point"):
-        make_policy("no_such_module:factory")
+        make_policy("no_such_module:factory", trust=True)
     model = tmp_path / "model.bin"
     model.write_bytes(b"junk")
     with pytest.raises(ValueError, match="not a model file"):
         make_policy(str(model))
-    assert isinstance(make_policy("mset_env.baselines.policy:RandomPolicy"), RandomPolicy)
+    assert isinstance(make_policy("mset_env.baselines.policy:RandomPolicy", trust=True), RandomPolicy)
 
 
 def test_register_policy_takes_a_factory_or_an_entry_point():

@@ -22,20 +22,20 @@ LAND = 7  # the testbed's waypoint "go home and land" (M + 1, six cells)
 
 
 def _params(path):
-    from stable_baselines3 import PPO
-
-    return [p.detach().numpy().copy() for p in PPO.load(path, device="cpu").policy.parameters()]
+    with np.load(path, allow_pickle=False) as data:
+        return [data[name] for name in sorted(data.files)]
 
 
 def test_sb3_trains_and_the_saved_model_flies_in_mset_run(tmp_path, capsys):
     assert main(["train", "sb3", "--drones", "2", "--timesteps", "2048", "--max-cycles", "20",
                  "--out", str(tmp_path / "run")]) == 0
-    model = tmp_path / "run" / "model.zip"
+    model = tmp_path / "run" / "model.npz"  # weights-only: loads without the trust flag
     assert model.exists() and (tmp_path / "run" / "logs" / "progress.csv").exists()
-    meta = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert meta["config"]["timesteps"] == 2048
+    assert not list((tmp_path / "run").glob("*.zip"))
+    meta = json.loads((tmp_path / "run" / "model.json").read_text())
+    assert meta["training"]["timesteps"] == 2048 and meta["format"] == "mset-env-policy"
     capsys.readouterr()
-    assert meta["config"]["action_repeat"] == 10  # the recipe: one decision per second
+    assert meta["env"]["action_repeat"] == 10  # the recipe: one decision per second
     assert main(["run", "--policy", str(model), "--drones", "2", "--action-mode", "waypoint", "--max-cycles", "20",
                  "--env", "action_repeat=10", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["duration_s"] == pytest.approx(20.0)
@@ -162,17 +162,23 @@ def test_rllib_trains_one_iteration_and_its_checkpoint_flies(tmp_path, capsys):
     assert (checkpoint / "rllib_checkpoint.json").exists()
     assert (tmp_path / "rl" / "progress.csv").read_text().count("\n") == 2
     capsys.readouterr()
-    assert main(["run", "--policy", str(checkpoint), "--drones", "2", "--action-mode", "waypoint", "--max-cycles",
-                 "20", "--env", "action_repeat=10", "--json"]) == 0
-    assert json.loads(capsys.readouterr().out)["n_drones"] == 2
+    run = ["--drones", "2", "--action-mode", "waypoint", "--max-cycles", "20", "--env", "action_repeat=10", "--json"]
+    assert main(["run", "--policy", str(checkpoint), *run]) == 2  # a checkpoint unpickles: refused without trust
+    assert "--trust-model" in capsys.readouterr().err
+    assert main(["run", "--policy", str(checkpoint), "--trust-model", *run]) == 0
+    from_checkpoint = json.loads(capsys.readouterr().out)
+    assert from_checkpoint["n_drones"] == 2
+    assert main(["run", "--policy", str(tmp_path / "rl" / "model.npz"), *run]) == 0  # weights-only: no flag
+    assert json.loads(capsys.readouterr().out) == from_checkpoint  # the same greedy actions, the same flight
     env = mset_env.parallel_env("testbed", n_drones=2, action_mode="waypoint", max_cycles=50)
     env.reset(seed=0)
-    with pytest.raises(ValueError, match="trained with action_repeat=10"):
-        make_policy(str(checkpoint)).reset(env, seed=0)
+    for model in (str(checkpoint), str(tmp_path / "rl")):
+        with pytest.raises(ValueError, match="trained with action_repeat=10"):
+            make_policy(model, trust=True).reset(env, seed=0)
     env = mset_env.parallel_env("testbed", n_drones=2, action_mode="velocity", max_cycles=50)
     env.reset(seed=0)
     with pytest.raises(ValueError, match="acts in"):
-        make_policy(str(checkpoint)).reset(env, seed=0)
+        make_policy(str(checkpoint), trust=True).reset(env, seed=0)
 
 
 def test_one_policy_can_train_on_several_drone_counts(tmp_path, capsys):
@@ -185,6 +191,6 @@ def test_one_policy_can_train_on_several_drone_counts(tmp_path, capsys):
         make_vec_env(SB3Config(n_drones=(2, 0)))
     assert main(["train", "sb3", "--drones", "1", "2", "--timesteps", "300", "--max-cycles", "5",
                  "--out", str(tmp_path / "mixed")]) == 0
-    assert json.loads((tmp_path / "mixed" / "config.json").read_text())["config"]["n_drones"] == [1, 2]
+    assert json.loads((tmp_path / "mixed" / "model.json").read_text())["env"]["n_drones"] == [1, 2]
     assert main(["train", "rllib", "--drones", "1", "2", "--out", str(tmp_path / "r")]) == 2
     assert "--drones takes one count" in capsys.readouterr().err
