@@ -220,6 +220,7 @@ class World:
         self._bodies: list[list[pymunk.Body]] = [[] for _ in range(b)]
         self._controls: list[list[pymunk.Body]] = [[] for _ in range(b)]
         self._io: list[_SpaceIO | None] = [None] * b
+        self._force_io: dict[int, tuple[np.ndarray, pmb.Buffer]] = {}  # wind forces, per world
         # Velocities written to pymunk: drone rows (unchanged) and control rows (the commands), in
         # pymunk's native body order (found when the first space is built; the same in every
         # world), one block per world, shared with pymunk.batch without copies.
@@ -290,6 +291,11 @@ class World:
 
     def _build_space(self, w: int) -> None:
         cfg, p = self.config, self.preset
+        old = self.spaces[w]
+        if old is not None:
+            # A space and its collision handlers refer to each other; broken here, the old space
+            # is freed now instead of piling up until the cyclic collector runs.
+            getattr(old, "_handlers", {}).clear()
         space = pymunk.Space()
         space.collision_slop = cfg.collision_slop_m
         space.damping = 1.0
@@ -330,7 +336,8 @@ class World:
             self._body_layout(space, bodies, controls)
         self.spaces[w] = space
         self._bodies[w], self._shapes[w], self._controls[w] = bodies, shapes, controls
-        self._io[w] = None
+        if self._io[w] is not None:  # the world's buffers serve its new space (pymunk never frees them)
+            self._io[w].bind(space)
 
     def _body_layout(self, space: pymunk.Space, bodies, controls) -> None:
         buf = pmb.Buffer()
@@ -517,11 +524,18 @@ class World:
                     * self._gust_rng[w].standard_normal(2)
             rel = mean + self.gust[w] - self.vel[w]
             speed = np.sqrt(rel[:, 0] * rel[:, 0] + rel[:, 1] * rel[:, 1])[:, None]
-            force = np.zeros_like(self._vel_out[w])
+            force, buf = self._force_io.get(w) or self._new_force_io(w)
             force[self._drone_rows] = coef * speed * rel * (~self.landed[w])[:, None]
-            buf = pmb.Buffer()
-            buf.set_float_buf(force)
             pmb.set_space_bodies(self.spaces[w], pmb.BodyFields.FORCE, buf)
+
+    def _new_force_io(self, w: int) -> tuple[np.ndarray, pmb.Buffer]:
+        """World ``w``'s force array and the buffer that shares it with pymunk, made once (pymunk
+        never frees a buffer's native arrays); control bodies' rows stay zero."""
+        force = np.zeros_like(self._vel_out[w])
+        buf = pmb.Buffer()
+        buf.set_float_buf(force)
+        self._force_io[w] = (force, buf)
+        return force, buf
 
     def _sense(self, rows, pos: np.ndarray, hovering: np.ndarray) -> None:
         """Accrue sensing for hovering drones inside a cell and record each drone's cell."""
@@ -601,6 +615,7 @@ class World:
     def __getstate__(self):
         state = self.__dict__.copy()
         state["_io"] = [None] * self.b  # cffi buffers are rebuilt on demand
+        state["_force_io"] = {}
         del state["pos"], state["vel"]  # views of `state`, made again on unpickling
         return state
 
@@ -628,15 +643,17 @@ class _SpaceIO:
     batch library is reachable the iterator calls are made directly with buffers kept from call to
     call (what ``pymunk.batch.set_space_bodies`` / ``get_space_bodies`` do, without rebuilding
     their arguments each time); otherwise the public functions are used. Same data either way.
+
+    A world keeps one for its lifetime and :meth:`bind` s it to each new space: pymunk never frees
+    a ``pymunk.batch.Buffer``'s native arrays, so buffers made per episode would leak.
     """
 
     def __init__(self, space: pymunk.Space, velocities: np.ndarray) -> None:
-        self.space = space
         self.out = pmb.Buffer()
         self.out.set_float_buf(velocities)
         self.inp = pmb.Buffer()
         pmb.get_space_bodies(space, _POS_VEL, self.inp)  # sizes the read buffer once
-        self.handle = space._space if _CP_STEP is not None else space
+        self.bind(space)
         self._view = None
         if _FAST_IO and _CP_STEP is not None:
             ffi, lib = pmb.ffi, pmb.lib
@@ -653,6 +670,11 @@ class _SpaceIO:
             self._get.intArray = self.inp._int_arr
             arr = self.inp._float_arr
             self._view = np.frombuffer(ffi.buffer(arr.arr, 8 * arr.num), dtype=np.float64).reshape(-1, 4)
+
+    def bind(self, space: pymunk.Space) -> None:
+        """Serve ``space`` (a world's new space, with as many bodies as the last) from now on."""
+        self.space = space
+        self.handle = space._space if _CP_STEP is not None else space
 
     def advance(self, h: float, substeps: int) -> np.ndarray:
         """Write the velocities, step ``substeps`` times by ``h`` seconds, read the state."""
