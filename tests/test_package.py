@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import gc
 import pickle
+import subprocess
+import sys
 import tracemalloc
 
 import numpy as np
@@ -54,3 +56,52 @@ def test_a_hundred_episodes_do_not_grow_memory():
     tracemalloc.stop()
     env.close()
     assert grown < 512 * 1024, f"memory grew by {grown} bytes over 100 episodes"
+
+
+_NATIVE_GROWTH = """
+import ctypes, gc, sys
+import numpy as np
+import mset_env
+
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096
+
+try:
+    libc = ctypes.CDLL("libc.so.6")
+    class Info(ctypes.Structure):
+        _fields_ = [(n, ctypes.c_size_t) for n in
+                    "arena ordblks smblks hblks hblkhd usmblks fsmblks uordblks fordblks keepcost".split()]
+    libc.mallinfo2.restype = Info
+    def in_use():
+        return libc.mallinfo2().uordblks
+except (OSError, AttributeError):  # not glibc
+    def in_use():
+        return -1
+
+env = mset_env.parallel_env("testbed", n_drones=4, **eval(sys.argv[1]))
+acts = {a: np.full(2, 0.5, np.float32) for a in env.possible_agents}
+def run(k):
+    for s in range(k):
+        env.reset(seed=s)
+        env.step(acts)
+run(1000)
+gc.collect()
+r0, m0 = rss(), in_use()
+run(10_000)
+gc.collect()
+print(rss() - r0, in_use() - m0 if m0 >= 0 else -1)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads the process size from /proc")
+@pytest.mark.parametrize("config", ["{}", "{'wind_mps': (0.5, 0.0), 'gust_std_mps': 0.2}"])
+def test_ten_thousand_resets_do_not_grow_native_memory(config):
+    """pymunk's native memory (spaces, batch buffers) is not seen by tracemalloc: the process size is."""
+    out = subprocess.run([sys.executable, "-c", _NATIVE_GROWTH, config], capture_output=True, text=True,
+                         check=True, timeout=300).stdout.split()
+    rss_growth, malloc_growth = int(out[0]), int(out[1])
+    assert rss_growth < 2 * 1024 * 1024, f"10,000 resets grew the process by {rss_growth} bytes"
+    if malloc_growth != -1:
+        assert malloc_growth < 256 * 1024, f"10,000 resets left {malloc_growth} more bytes allocated"
