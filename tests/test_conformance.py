@@ -99,6 +99,8 @@ def test_gymnasium_check_env(env_id, warnings_as_errors):
 
 @pytest.mark.parametrize("action_mode", ["velocity", "waypoint"])
 def test_gymnasium_check_env_render(action_mode, warnings_as_errors):
+    pytest.importorskip("pygame", reason="Gymnasium's render check opens every render mode, 'human' needs "
+                                         "the render extra")
     env = gymnasium.make("mset/TestbedCentral-v1", action_mode=action_mode, render_mode="rgb_array")
     gym_check_env(env.unwrapped)
 
