@@ -113,7 +113,7 @@ class DryRunBackend(Backend):
         self.streaming = np.zeros(self.n_drones, bool)
         self.stopped = np.zeros(self.n_drones, bool)
         self.lost = np.zeros(self.n_drones, bool)
-        # State of charge: a full cell unless the trace says otherwise.
+        # State of charge: a full cell unless given (mset fly gives the lab's assumed start charge).
         self.soc = np.ones(self.n_drones) if battery_fraction is None else np.asarray(battery_fraction, float)
         self.resistance = float(internal_resistance_ohm)
         self._charge_c = capacity_c(preset)

@@ -28,6 +28,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -73,35 +74,66 @@ class VbatLogError(ValueError):
     """A voltage log that cannot be read; the message names the file, line and problem."""
 
 
+_CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")  # in no text log
+
+
+def _show(text: str, limit: int = 60) -> str:
+    return repr(text if len(text) <= limit else text[: limit - 3] + "...")
+
+
 def load_vbat_log(path: str | os.PathLike) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Per drone, sorted times (s) and battery voltages (V) of a log file."""
+    """Per drone, sorted times (s) and battery voltages (V) of a log file. A file that is not text,
+    a line cut short (a missing field, an unclosed quote or tuple) or a value that is not a number
+    or not a LiPo cell voltage raises :class:`VbatLogError` naming the file and the line."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        data = path.read_bytes()
     except OSError as exc:
         raise VbatLogError(f"{path}: cannot read the log ({exc.strerror or exc})") from None
-    rows = list(csv.reader(text.splitlines()))
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise VbatLogError(f"{path}:{line}: not a text log (byte 0x{data[exc.start]:02x} is not UTF-8)") from None
+    binary = _CONTROL.search(text)
+    if binary:
+        line = text.count("\n", 0, binary.start()) + 1
+        raise VbatLogError(f"{path}:{line}: not a text log (control character {binary.group()!r})")
+    reader = csv.reader(text.splitlines(), strict=True)
+    rows: list[tuple[int, list[str]]] = []
+    try:
+        for row in reader:
+            rows.append((reader.line_num, row))
+    except csv.Error as exc:
+        raise VbatLogError(f"{path}:{reader.line_num}: malformed CSV line ({exc}; cut short?)") from None
     series: dict[str, list[tuple[float, float]]] = {}
-    header = rows[0] if rows else []
+    header = rows[0][1] if rows else []
     telemetry = bool(header) and header[:4] == ["t_s", "drone", "uri", "vbat_v"]
-    for lineno, row in enumerate(rows[1:] if telemetry else rows, start=2 if telemetry else 1):
+    expected = "t_s,drone,uri,vbat_v,x_m,y_m,z_m" if telemetry else "elapsed_s,count,id,(vbat,),status"
+    for lineno, row in rows[1:] if telemetry else rows:
         if not row or not "".join(row).strip():
             continue
         try:
             if telemetry:
-                t, drone, v = float(row[0]), row[1], float(row[3])
-            else:
-                t, drone = float(row[0]), row[2].strip()
-                v = float(row[3].strip().strip("()").split(",")[0])
-        except (IndexError, ValueError):
-            raise VbatLogError(f"{path}:{lineno}: expected "
-                               f"{'t_s,drone,uri,vbat_v,...' if telemetry else 'elapsed_s,count,id,(vbat,),status'}"
-                               f", got {','.join(row)!r}") from None
-        if not (math.isfinite(t) and math.isfinite(v)) or not 0.0 < v < 5.0:
+                if len(row) != 7:
+                    raise ValueError
+                t, drone, v = float(row[0]), row[1].strip(), float(row[3])
+                for value in row[4:]:
+                    float(value)
+            else:  # the tuple "(3.81,)" is split by its comma: "(3.81", ")", then the status
+                if len(row) < 6 or not row[3].strip().startswith("(") or row[4].strip() != ")":
+                    raise ValueError
+                t, drone, v = float(row[0]), row[2].strip(), float(row[3].strip()[1:])
+                int(row[1])
+        except ValueError:
+            raise VbatLogError(f"{path}:{lineno}: expected {expected}, got {_show(','.join(row))}") from None
+        if not math.isfinite(t):
+            raise VbatLogError(f"{path}:{lineno}: time {row[0]!r} is not a finite number")
+        if not (math.isfinite(v) and 0.0 < v < 5.0):
             raise VbatLogError(f"{path}:{lineno}: battery voltage {v!r} V at t={t!r} is not a LiPo cell voltage")
         series.setdefault(drone, []).append((t, v))
     if not series:
-        raise VbatLogError(f"{path}: no voltage samples")
+        raise VbatLogError(f"{path}:{len(rows)}: no voltage samples in the log's {len(rows)} line(s)")
     out = {}
     for drone, samples in sorted(series.items(), key=lambda kv: (len(kv[0]), kv[0])):
         arr = np.array(sorted(samples))
@@ -169,6 +201,9 @@ def estimate_energy(times, volts, drone: str = "0", preset: DronePreset = CRAZYF
         last = t.size - 1  # still in the air when the log ends
     takeoff = float(0.5 * (t[first - 1] + t[first])) if first > 0 else float(t[0])
     landing = float(0.5 * (t[last] + t[last + 1])) if last + 1 < t.size else float(t[-1])
+    if not landing > takeoff:
+        raise ValueError(f"drone {drone}: the voltage sags at t = {takeoff:g} s and recovers at once; "
+                         f"no airborne time in this log")
     airborne = np.zeros(t.size, bool)
     airborne[first:last + 1] = True
     # The flight's samples, and the rest samples after landing that have relaxed.

@@ -1,8 +1,11 @@
 """Flying a plan: the command schedule, the logs and the safety behaviour.
 
-:func:`fly` arms every drone, takes off, sends each drone's ``go_to`` legs (or velocity setpoints)
-at their times, lands each drone at its landing time, and stops when all have landed. Two CSV
-logs are written line by line (each line flushed, so a crash loses nothing already logged):
+:func:`fly` first validates the plan in the lab (:func:`~mset_env.hardware.validate.check_plan`;
+a refused plan raises :class:`~mset_env.hardware.validate.PlanRejected` before any log is opened
+or any command is sent), then arms every drone, takes off, sends each drone's ``go_to`` legs (or
+velocity setpoints) at their times, lands each drone at its landing time, and stops when all have
+landed. Two CSV logs are written line by line (each line flushed, so a crash loses nothing
+already logged):
 
 - ``telemetry.csv``: ``t_s,drone,uri,vbat_v,x_m,y_m,z_m`` from the drones' logs (10 Hz default);
 - ``events.csv``: ``t_s,drone,uri,event,detail``: every command sent and every safety action.
@@ -30,6 +33,7 @@ import numpy as np
 
 from .backends import Backend
 from .plan import FlightPlan
+from .validate import TESTBED_LAB, Lab, check_plan
 
 __all__ = ["Safety", "FlightLog", "FlightResult", "fly", "schedule", "load_telemetry", "tracking_error"]
 
@@ -109,12 +113,13 @@ def schedule(plan: FlightPlan) -> list[tuple[float, int, str, tuple]]:
 
 
 def fly(plan: FlightPlan, backend: Backend, log_folder: str | os.PathLike, safety: Safety = Safety(),
-        clock=None) -> FlightResult:
-    """Fly ``plan`` on ``backend`` (see the module docstring)."""
+        clock=None, lab: Lab = TESTBED_LAB, allow_separation_below_floor: bool = False) -> FlightResult:
+    """Fly ``plan`` on ``backend`` once it passes the checks of ``lab`` (see the module docstring)."""
     clock = clock or backend.clock
     n = plan.n_drones
     if backend.n_drones != n:
         raise ValueError(f"the backend has {backend.n_drones} drones, the plan {n}")
+    check_plan(plan, backend.uris, lab, allow_separation_below_floor=allow_separation_below_floor)
     log = FlightLog(log_folder, backend.uris)
     flying = [False] * n  # took off and not yet told to land
     landing_until = [0.0] * n

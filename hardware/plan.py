@@ -11,7 +11,10 @@ Two kinds, both from a :class:`~mset_env.trace.Trace`:
 Every drone arms and takes off at t = 0 (to the preset's sensing altitude over its pad, taking
 ``takeoff_s``); trace time ``tau`` is flight time ``takeoff_s + tau``; a drone lands (``land_s``)
 when the trace has it land, or at the end. :meth:`FlightPlan.sample` gives the expected positions
-of every drone at any times, as the dry-run backend flies them; the validator checks those.
+of every drone at any times, as the dry-run backend flies them (in ``setpoints`` mode: the
+setpoints integrated, not the recorded positions); the validator checks those. Each drone's plan
+keeps the recorded path it replays (``reference``), so the validator can also measure how far the
+flight strays from it.
 """
 
 from __future__ import annotations
@@ -48,6 +51,7 @@ class DronePlan:
     legs: list[Leg] = field(default_factory=list)
     setpoints: np.ndarray | None = None  # (S, 2) world-frame velocities, one per control period
     land_at_s: float = 0.0  # flight time of the land command
+    reference: np.ndarray | None = None  # (K, 3): flight times (s) and the recorded (x, y) replayed
 
 
 @dataclass
@@ -74,11 +78,14 @@ class FlightPlan:
         """Expected positions ``(len(times), N, 3)`` (the dry-run trajectories)."""
         times = np.asarray(times, dtype=np.float64)
         out = np.empty((times.size, self.n_drones, 3))
-        for i, d in enumerate(self.drones):
-            out[:, i] = self._drone_path(d, times)
+        for i in range(self.n_drones):
+            out[:, i] = self.sample_drone(i, times)
         return out
 
-    def _drone_path(self, d: DronePlan, times: np.ndarray) -> np.ndarray:
+    def sample_drone(self, i: int, times) -> np.ndarray:
+        """Expected positions ``(len(times), 3)`` of drone ``i``."""
+        times = np.asarray(times, dtype=np.float64)
+        d = self.drones[i]
         x0, y0 = d.start
         # Knots: (time, x, y, z) where each motion ends; the motion into a knot is linear or smooth.
         knots = [(0.0, x0, y0, 0.0), (self.takeoff_s, x0, y0, self.altitude_m)]
@@ -118,6 +125,11 @@ def _check_positive(**values: float) -> None:
 def _landing_index(trace: Trace, i: int) -> int:
     landed = trace.landed[:, i]
     return int(np.argmax(landed)) if landed.any() else len(trace.times) - 1
+
+
+def _reference(trace: Trace, i: int, end: int, takeoff_s: float) -> np.ndarray:
+    """Drone ``i``'s recorded path up to step ``end`` as rows (flight time, x, y)."""
+    return np.column_stack([takeoff_s + trace.times[: end + 1] - trace.times[0], trace.positions[: end + 1, i]])
 
 
 def _compress(times: np.ndarray, xy: np.ndarray, tolerance_m: float, max_leg_s: float) -> list[int]:
@@ -165,7 +177,8 @@ def plan_waypoints(trace: Trace, tolerance_m: float = 0.02, takeoff_s: float = 2
         legs = [Leg(float(xy[b, 0]), float(xy[b, 1]), z, float(times[b] - times[a]))
                 for a, b in zip(keep[:-1], keep[1:])]
         drones.append(DronePlan(agent, (float(xy[0, 0]), float(xy[0, 1])), legs=legs,
-                                land_at_s=takeoff_s + float(times[-1])))
+                                land_at_s=takeoff_s + float(times[-1]),
+                                reference=_reference(trace, i, end, takeoff_s)))
     return FlightPlan("waypoints", drones, z, takeoff_s, land_s, trace.arena, trace.max_speed_mps, trace.dt_s,
                       linear=linear)
 
@@ -181,5 +194,6 @@ def plan_setpoints(trace: Trace, takeoff_s: float = 2.0, land_s: float = 2.0,
         sp = trace.commands[:end, i].copy()
         start = trace.positions[0, i]
         drones.append(DronePlan(agent, (float(start[0]), float(start[1])), setpoints=sp,
-                                land_at_s=takeoff_s + end * trace.dt_s))
+                                land_at_s=takeoff_s + end * trace.dt_s,
+                                reference=_reference(trace, i, end, takeoff_s)))
     return FlightPlan("setpoints", drones, z, takeoff_s, land_s, trace.arena, trace.max_speed_mps, trace.dt_s)

@@ -18,7 +18,8 @@ import numpy as np
 
 from .rollout import run_episode
 
-__all__ = ["TRACE_FORMAT", "Trace", "TraceError", "TraceRecorder", "record_episode", "load_trace"]
+__all__ = ["TRACE_FORMAT", "MIN_DT_S", "MAX_DT_S", "Trace", "TraceError", "TraceRecorder", "record_episode",
+           "load_trace"]
 
 TRACE_FORMAT = "mset-trace/1"
 
@@ -111,13 +112,35 @@ def record_episode(env, policy, seed: int | None = None, mission_seed: int | Non
     return recorder.finish(policy=str(getattr(policy, "name", policy)), seed=seed, mission_seed=mission_seed)
 
 
+# The bounds of a trace's control period: the env records at 0.1 s; a longer period would stream
+# setpoints too rarely to fly, a shorter one than 1 ms is no control loop a Crazyflie runs.
+MIN_DT_S, MAX_DT_S = 1e-3, 1.0
+_TIME_TOLERANCE_S = 1e-5  # times are written with 6 decimals
+_ARENA_TOLERANCE_M = 1e-3  # a disc's centre stays inside the walls; allow for the rounding
+
+
 def load_trace(path: str | os.PathLike) -> Trace:
-    """Read a trace file, checking its shape; :class:`TraceError` names what is wrong."""
+    """Read a trace file, checking every value; :class:`TraceError` names the file, the step, the
+    field, the drone and the value that is wrong.
+
+    Checked: the format; ``arena`` four finite numbers with ``xmin < xmax``, ``ymin < ymax``;
+    ``dt_s`` in ``[MIN_DT_S, MAX_DT_S]``; ``altitude_m`` and ``max_speed_mps`` positive; ``agents``
+    distinct names; at least two steps, each with ``t`` (finite, from 0 or later, one ``dt_s`` after
+    the step before), ``position`` (N x 2, inside the arena), ``velocity`` (N x 2), ``command``
+    (N x 2, no faster than ``max_speed_mps``), ``landed`` (N booleans; a landed drone stays
+    landed), ``sensing_s`` (N x M seconds, the same M every step, not negative) and ``battery``
+    (N fractions in [0, 1]); ``action`` on every step but the last (or on none), mapping each drone
+    to two finite numbers (velocity mode) or to a waypoint in 0..M+1; ``seed`` and
+    ``mission_seed`` integers or null. A trace that passes is well formed; whether it is safe to fly
+    is for the lab's validator (:mod:`mset_env.hardware.validate`) to say.
+    """
     path = Path(path)
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
+        data = json.loads(path.read_bytes().decode("utf-8"))
     except OSError as exc:
         raise TraceError(f"{path}: cannot read the trace ({exc.strerror or exc})") from None
+    except UnicodeDecodeError as exc:
+        raise TraceError(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
     except json.JSONDecodeError as exc:
         raise TraceError(f"{path}: not JSON ({exc.msg} at line {exc.lineno})") from None
     if not isinstance(data, dict) or data.get("format") != TRACE_FORMAT:
@@ -125,31 +148,156 @@ def load_trace(path: str | os.PathLike) -> Trace:
     for key in ("arena", "dt_s", "altitude_m", "max_speed_mps", "agents", "steps"):
         if key not in data:
             raise TraceError(f"{path}: missing {key!r}")
-    steps, n = data["steps"], len(data["agents"])
-    if len(steps) < 2:
-        raise TraceError(f"{path}: {len(steps)} step(s); a trace needs at least 2")
-    arrays = {}
-    first = np.asarray(steps[0].get("sensing_s", []), dtype=np.float64) if isinstance(steps[0], dict) else None
-    sensing_shape = (n,) + (first.shape[1:] if first is not None and first.ndim == 2 else ())
-    for key, shape in (("position", (n, 2)), ("velocity", (n, 2)), ("command", (n, 2)), ("landed", (n,)),
-                       ("sensing_s", sensing_shape), ("battery", (n,))):
-        for i, step in enumerate(steps):
-            try:
-                value = np.asarray(step[key], dtype=np.float64)
-                ok = value.shape == shape and np.isfinite(value).all()
-            except (KeyError, TypeError, ValueError):
-                ok = False
+    arena = data["arena"]
+    if not isinstance(arena, list) or len(arena) != 4:
+        raise TraceError(f"{path}: 'arena' must be [xmin, ymin, xmax, ymax] in metres, got {_show(arena)}")
+    xmin, ymin, xmax, ymax = (_number(path, f"'arena'[{k}]", v) for k, v in enumerate(arena))
+    if not (xmin < xmax and ymin < ymax):
+        raise TraceError(f"{path}: 'arena' {arena} is empty (needs xmin < xmax and ymin < ymax)")
+    dt_s = _number(path, "'dt_s'", data["dt_s"], MIN_DT_S, MAX_DT_S)
+    altitude_m = _number(path, "'altitude_m'", data["altitude_m"], 0.0, positive=True)
+    max_speed = _number(path, "'max_speed_mps'", data["max_speed_mps"], 0.0, positive=True)
+    agents = data["agents"]
+    if (not isinstance(agents, list) or not agents or not all(isinstance(a, str) and a for a in agents)
+            or len(set(agents)) != len(agents)):
+        raise TraceError(f"{path}: 'agents' must be a list of distinct drone names, got {_show(agents)}")
+    seeds = {k: data.get(k) for k in ("seed", "mission_seed")}
+    for key, value in seeds.items():
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
+            raise TraceError(f"{path}: {key!r} must be an integer or null, got {_show(value)}")
+    for key in ("mission", "policy"):
+        if not isinstance(data.get(key, ""), str):
+            raise TraceError(f"{path}: {key!r} must be a string, got {_show(data[key])}")
+    if not isinstance(data.get("report", {}), dict):
+        raise TraceError(f"{path}: 'report' must be an object, got {_show(data['report'])}")
+    steps, n = data["steps"], len(agents)
+    if not isinstance(steps, list) or len(steps) < 2:
+        got = f"{len(steps)} step(s)" if isinstance(steps, list) else _show(steps)
+        raise TraceError(f"{path}: 'steps' must be a list of at least 2 steps, got {got}")
+    for i, step in enumerate(steps):
+        if not isinstance(step, dict):
+            raise TraceError(f"{path}: step {i}: must be an object, got {_show(step)}")
+    first = steps[0].get("sensing_s")
+    n_cells = len(first[0]) if isinstance(first, list) and first and isinstance(first[0], list) else 0
+    fields = {"position": ((n, 2), f"(x, y) in metres for each of the {n} drones"),
+              "velocity": ((n, 2), f"(vx, vy) in m/s for each of the {n} drones"),
+              "command": ((n, 2), f"(vx, vy) in m/s for each of the {n} drones"),
+              "landed": ((n,), f"{n} booleans, one per drone"),
+              "sensing_s": ((n, max(n_cells, 1)), f"{n} lists (one per drone) of seconds sensed per cell, "
+                                                   "as many cells every step"),
+              "battery": ((n,), f"{n} battery fractions, one per drone")}
+    arrays = {key: np.stack([_step_array(path, i, key, step.get(key), shape, what, agents)
+                             for i, step in enumerate(steps)])
+              for key, (shape, what) in fields.items()}
+    times = np.array([_number(path, f"step {i}: 't'", step.get("t"), 0.0) for i, step in enumerate(steps)])
+    gaps = np.diff(times)
+    off = np.abs(gaps - dt_s) > _TIME_TOLERANCE_S + 1e-6 * dt_s
+    if off.any():
+        k = int(np.argmax(off)) + 1
+        raise TraceError(f"{path}: step {k}: 't' = {float(times[k])!r} s follows {float(times[k - 1])!r} s; "
+                         f"steps must be 'dt_s' = {dt_s!r} s apart, in increasing order")
+    pos = arrays["position"]
+    tol = _ARENA_TOLERANCE_M
+    _refuse(path, "position", agents, (pos[..., 0] < xmin - tol) | (pos[..., 0] > xmax + tol)
+            | (pos[..., 1] < ymin - tol) | (pos[..., 1] > ymax + tol), pos,
+            f"outside the trace's arena [{xmin:g}, {xmax:g}] x [{ymin:g}, {ymax:g}] m")
+    cmd = arrays["command"]
+    _refuse(path, "command", agents, np.hypot(cmd[..., 0], cmd[..., 1]) > max_speed + 1e-5, cmd,
+            f"faster than the trace's top speed {max_speed:g} m/s")
+    _refuse(path, "sensing_s", agents, (arrays["sensing_s"] < 0).any(axis=-1), arrays["sensing_s"], "negative")
+    battery = arrays["battery"]
+    _refuse(path, "battery", agents, (battery < 0) | (battery > 1), battery, "outside [0, 1]")
+    landed = arrays["landed"]
+    again = np.vstack([np.zeros((1, n), bool), landed[:-1] & ~landed[1:]])
+    _refuse(path, "landed", agents, again, landed, "false after it had landed (a landed drone stays landed)")
+    return Trace(mission=str(data.get("mission", "")), arena=(xmin, ymin, xmax, ymax), dt_s=dt_s,
+                 altitude_m=altitude_m, max_speed_mps=max_speed, agents=list(agents), times=times,
+                 positions=pos, velocities=arrays["velocity"], commands=cmd, landed=landed,
+                 sensing_s=arrays["sensing_s"], battery=battery, policy=str(data.get("policy", "")),
+                 seed=seeds["seed"], mission_seed=seeds["mission_seed"], report=data.get("report", {}),
+                 actions=_actions(path, steps, agents, n_cells))
+
+
+def _show(value, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _number(path: Path, where: str, value, low: float = -np.inf, high: float = np.inf,
+            positive: bool = False) -> float:
+    """``value`` as a float, refused unless it is a finite JSON number in ``[low, high]`` (above
+    ``low`` if ``positive``)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TraceError(f"{path}: {where} must be a number, got {_show(value)}")
+    if not _finite(value):
+        raise TraceError(f"{path}: {where} is {_show(value)}, not a finite number")
+    v = float(value)
+    if v < low or v > high or (positive and v <= low):
+        bound = ("positive" if positive else f">= {low:g}") if high == np.inf else f"in [{low:g}, {high:g}]"
+        raise TraceError(f"{path}: {where} is {v!r}, must be {bound}")
+    return v
+
+
+def _finite(value) -> bool:
+    try:
+        return bool(np.isfinite(float(value)))
+    except OverflowError:  # an integer too large for a float
+        return False
+
+
+def _step_array(path: Path, i: int, key: str, value, shape: tuple, what: str, agents: list[str]) -> np.ndarray:
+    """One step's field as an array of ``shape``: numbers (finite) or, for ``landed``, booleans."""
+    boolean = key == "landed"
+    try:
+        arr = np.asarray(value)
+    except (ValueError, TypeError):  # ragged lists
+        arr = np.empty(0, dtype=object)
+    if arr.shape != shape or arr.dtype.kind not in ("b" if boolean else "iuf"):
+        raise TraceError(f"{path}: step {i}: {key!r} must be {what}, got {_show(value)}")
+    if boolean:
+        return arr
+    arr = arr.astype(np.float64)
+    if not np.isfinite(arr).all():
+        drone = int(np.argwhere(~np.isfinite(arr))[0][0])
+        raise TraceError(f"{path}: step {i}: {key!r} of {agents[drone]} is {arr[drone].tolist()}, not finite")
+    return arr
+
+
+def _refuse(path: Path, key: str, agents: list[str], bad: np.ndarray, values: np.ndarray, problem: str) -> None:
+    """Raise naming the first (step, drone) where ``bad`` (T, N) is set."""
+    if bad.any():
+        step, drone = (int(v) for v in np.argwhere(bad)[0])
+        value = values[step, drone]
+        shown = value.round(6).tolist() if np.ndim(value) else value.item()
+        raise TraceError(f"{path}: step {step}: {key!r} of {agents[drone]} is {shown}, {problem}")
+
+
+def _actions(path: Path, steps: list[dict], agents: list[str], n_cells: int) -> list[dict]:
+    """The raw actions: on every step but the last, each drone's two finite numbers (velocity mode)
+    or waypoint in 0..M+1 (waypoint mode); or on no step."""
+    has = ["action" in step for step in steps]
+    if not any(has):
+        return []
+    if not all(has[:-1]) or has[-1]:
+        k = has.index(False) if not all(has[:-1]) else len(steps) - 1
+        raise TraceError(f"{path}: step {k}: {'no' if not has[k] else 'an'} 'action'; every step but the last "
+                         f"carries one (the action taken from it), or none does")
+    actions = [step["action"] for step in steps[:-1]]
+    names = set(agents)
+    waypoint = isinstance(actions[0], dict) and isinstance(actions[0].get(agents[0]), int)
+    for k, action in enumerate(actions):
+        if not isinstance(action, dict) or set(action) != names:
+            raise TraceError(f"{path}: step {k}: 'action' must map each of {', '.join(agents)} to its action, "
+                             f"got {_show(action)}")
+        for agent in agents:
+            value = action[agent]
+            if waypoint:
+                ok = isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= n_cells + 1
+                what = f"a waypoint in 0..{n_cells + 1} (hover, the {n_cells} cells, home)"
+            else:
+                ok = (isinstance(value, list) and len(value) == 2
+                      and all(isinstance(v, (int, float)) and not isinstance(v, bool) and _finite(v) for v in value))
+                what = "two finite numbers (a velocity action)"
             if not ok:
-                raise TraceError(f"{path}: step {i}: {key!r} must be finite with shape {shape} (one entry per drone)")
-        arrays[key] = np.array([step[key] for step in steps], dtype=np.float64)
-    times = np.array([s.get("t", np.nan) for s in steps], dtype=np.float64)
-    if not np.isfinite(times).all() or (np.diff(times) <= 0).any():
-        bad = int(np.argmax(~np.isfinite(times))) if not np.isfinite(times).all() else int(np.argmax(np.diff(times) <= 0)) + 1
-        raise TraceError(f"{path}: step {bad}: times must be finite and increasing")
-    return Trace(mission=str(data.get("mission", "")), arena=tuple(float(a) for a in data["arena"]),
-                 dt_s=float(data["dt_s"]), altitude_m=float(data["altitude_m"]),
-                 max_speed_mps=float(data["max_speed_mps"]), agents=list(data["agents"]), times=times,
-                 positions=arrays["position"], velocities=arrays["velocity"], commands=arrays["command"],
-                 landed=arrays["landed"] > 0.5, sensing_s=arrays["sensing_s"], battery=arrays["battery"],
-                 policy=str(data.get("policy", "")), seed=data.get("seed"), mission_seed=data.get("mission_seed"),
-                 report=data.get("report", {}), actions=[s["action"] for s in steps if "action" in s])
+                raise TraceError(f"{path}: step {k}: 'action' of {agent} is {_show(value)}, must be {what}")
+    return actions

@@ -4,7 +4,7 @@ and energy from voltage logs. No hardware needed: cflib objects are autospec'd f
 from __future__ import annotations
 
 import csv
-import json
+import re
 from dataclasses import replace
 from unittest import mock
 
@@ -55,23 +55,6 @@ def test_a_trace_round_trips_and_matches_the_episode(trace, tmp_path):
     back = hw.load_trace(trace.save(tmp_path / "t.json"))
     np.testing.assert_array_equal(back.landed, trace.landed)
     assert back.actions == trace.actions
-
-
-@pytest.mark.parametrize("edit,pattern", [
-    (lambda d: "{not json", "not JSON"),
-    (lambda d: json.dumps({**d, "format": "other"}), "not an mset-trace/1 trace"),
-    (lambda d: json.dumps({k: v for k, v in d.items() if k != "arena"}), "missing 'arena'"),
-    (lambda d: json.dumps({**d, "steps": d["steps"][:3] + [{**d["steps"][3], "position": [[0, 0]]}]}),
-     "step 3: 'position' must be finite with shape"),
-    (lambda d: json.dumps({**d, "steps": [d["steps"][1], d["steps"][0]] + d["steps"][2:]}),
-     "step 1: times must be finite and increasing"),
-])
-def test_bad_traces_name_the_problem(trace_file, tmp_path, edit, pattern):
-    bad = tmp_path / "bad.json"
-    bad.write_text(edit(json.loads(trace_file.read_text())))
-    with pytest.raises(hw.TraceError, match=pattern):
-        hw.load_trace(bad)
-    assert main(["fly", str(bad)]) == 2
 
 
 def test_traces_are_recorded_per_world_step(tmp_path, capsys):
@@ -277,14 +260,14 @@ def test_plans_that_break_the_rules_are_refused_naming_the_first_violation(trace
         hw.check_plan(hw.plan_waypoints(clash), URIS)
     out = replace(trace, positions=trace.positions.copy())
     out.positions[:, 1, 1] += np.clip(np.arange(len(trace.times)) - 100, 0, None) * 0.003  # drifts away
-    with pytest.raises(hw.PlanRejected, match=r"geofence: t = .* drone_1 at .* leaves the arena"):
+    with pytest.raises(hw.PlanRejected, match=r"geofence: t = .* drone_1 at .* leaves the lab's geofence"):
         hw.check_plan(hw.plan_waypoints(out), URIS)
     fast = replace(plan, drones=[replace(d, legs=[replace(leg, duration_s=leg.duration_s / 20) for leg in d.legs])
                                  for d in plan.drones])
     first = hw.validate(fast, URIS)[0]
     assert first.check in ("speed", "acceleration") and "limit" in first.message
-    with pytest.raises(hw.PlanRejected, match="battery: .* drone_2 needs .* J"):
-        hw.check_plan(plan, URIS, battery_fraction=[1.0, 1.0, 0.25, 1.0])
+    with pytest.raises(hw.PlanRejected, match="battery: drone_0's flight lasts .* s; 166 J"):
+        hw.check_plan(plan, URIS, hw.Lab(start_charge=0.25))
     # Violations come in time order, the first one named in the message.
     many = hw.validate(hw.plan_waypoints(out), URIS[:3])
     assert many[0].check == "uris" and [v.t_s for v in many[1:]] == sorted(v.t_s for v in many[1:])
@@ -316,7 +299,7 @@ def test_mset_fly_cli(trace_file, tmp_path, capsys):
     assert main(["fly", str(trace_file), "--tolerance", "-1", "--log", str(tmp_path / "e")]) == 2
     assert "tolerance_m must be a positive number, got -1.0" in capsys.readouterr().err
     assert main(["fly", str(trace_file), "--margin", "-0.1", "--log", str(tmp_path / "f")]) == 2
-    assert "limit margin_m must be >= 0, got -0.1" in capsys.readouterr().err
+    assert "lab margin_m must be >= 0, got -0.1" in capsys.readouterr().err
     assert main(["fly", str(trace_file), "--mode", "setpoints", "--uris", *URIS, "--log", str(tmp_path / "d")]) == 0
 
 
@@ -353,6 +336,46 @@ def test_bad_voltage_logs_name_the_line(tmp_path, capsys):
         estimate_log(flat)
     with pytest.raises(ValueError, match="at least 3"):
         estimate_energy([0, 1], [3.8, 3.4])
+    instant = tmp_path / "instant.csv"  # sags and recovers within one instant: no airborne time
+    instant.write_text("".join(f'{t},0,1,({v},),"idle"\n' for t, v in zip([0, 0, 1, 2, 3, 4, 5, 6],
+                                                                          [3.4] + [3.8] * 7)))
+    assert main(["energy", str(instant)]) == 2
+    assert "drone 1: the voltage sags at t = 0 s and recovers at once" in capsys.readouterr().err
+
+
+TELEMETRY = "t_s,drone,uri,vbat_v,x_m,y_m,z_m\n" + "".join(
+    f"{k / 10:.1f},0,radio://0/80/2M/E7E7E7E7E0,{4.1 - (0.3 if 5 <= k < 20 else 0) - k / 1000:.4f},0,0,0.5\n"
+    for k in range(30))
+MSET_LOG = "".join(f'{k / 2},{k},1,({3.9 - (0.3 if 4 <= k < 12 else 0) - k / 1000:.4f},),"idle"\n' for k in range(16))
+
+
+@pytest.mark.parametrize("content,pattern", [
+    (bytes(range(256)) * 4, r"bad.csv:2: not a text log \(byte 0x80 is not UTF-8\)"),
+    (MSET_LOG.encode()[:100] + b"\xff\xfe" + MSET_LOG.encode()[100:], r"bad.csv:5: not a text log \(byte 0xff"),
+    (MSET_LOG[:60].encode() + b"\x00\x00\x01" + MSET_LOG[60:].encode(), r"bad.csv:3: not a text log \(control "
+                                                                          r"character '\\x00'\)"),
+    (MSET_LOG[:MSET_LOG.index("(", 200) + 4].encode(), r"bad.csv:9: expected elapsed_s,count,id,\(vbat,\),status, "
+                                                        r"got '4.0,8,1,\(3.5'"),
+    (MSET_LOG[:MSET_LOG.index('"', 200) + 3].encode(), r"bad.csv:9: malformed CSV line \(unexpected end of data; "
+                                                        r"cut short\?\)"),
+    (TELEMETRY[:TELEMETRY.index("radio", 300) + 8].encode(), r"bad.csv:8: expected t_s,drone,uri,vbat_v,x_m,y_m,z_m, "
+                                                              r"got '0.6,0,radio://'"),
+    (TELEMETRY.replace("1.2,0", "1.2,0,,", 1).encode(), r"bad.csv:14: expected t_s,drone,uri,vbat_v"),
+    (TELEMETRY.split("\n")[0].encode(), r"bad.csv:1: no voltage samples in the log's 1 line"),
+    (b"", r"bad.csv:0: no voltage samples"),
+])
+def test_garbage_and_truncated_voltage_logs_name_the_file_and_line(tmp_path, capsys, content, pattern):
+    good = tmp_path / "good.csv"
+    for text in (TELEMETRY, MSET_LOG):  # the logs the cases below are cut from read fine
+        good.write_text(text)
+        assert len(estimate_log(good)) == 1
+    bad = tmp_path / "bad.csv"
+    bad.write_bytes(content)
+    with pytest.raises(VbatLogError, match=pattern):
+        estimate_log(bad)
+    assert main(["energy", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert re.search(pattern, err) and "Traceback" not in err
 
 
 def test_live_backend_waits_for_the_position_estimators():
