@@ -2,39 +2,215 @@
 
 A sweep is a list of runs, each ``(method, mission, n_drones, map, seed)``: the mission with the
 map's seeded requirements (``mission_seed=map``), flown once by the method with the episode seed
-``seed * 100003 + map``. Every finished run is appended at once to ``runs.jsonl`` in the output
-folder (one JSON object per line, flushed and synced), so an interrupted sweep loses nothing; a
-rerun skips the runs already there and the results table never holds a run twice. At the end the
-runs are written as ``results.csv`` (and ``results.parquet`` when pyarrow is installed) with one
-row per run and the whole report flattened, ``provenance.json`` (package version, git revision,
-configuration, seeds, machine), the paper's four-panel figure and a summary table.
+``seed * 100003 + map``. A run's key names these five (and the action mode and env settings when
+they are not the defaults). What a sweep folder guarantees:
+
+- Each run once. A configuration lists every method, mission, drone count, map and seed once (a
+  value given twice is refused: :class:`SweepConfigError`), so no key is planned twice; a key
+  already in ``runs.jsonl`` is skipped.
+- Nothing finished is lost. Every finished run is appended at once to ``runs.jsonl`` (one JSON
+  object per line, synced), so an interrupted, killed or failing sweep keeps what it flew and a
+  rerun resumes. A line cut off by an interruption (or a garbled or repeated one) is dropped when
+  the next sweep opens the folder, which rewrites the file whole; that run runs again.
+- One sweep at a time per folder: a sweep holds an ``flock`` on ``.lock`` (released by the
+  operating system when its process ends, however it ends); a second sweep fails at once with
+  :class:`SweepBusyError`, naming the holder's pid. Ray workers do not take the lock (only the
+  process that writes does).
+- Whole files. ``results.csv`` (and ``results.parquet`` with pyarrow), ``provenance.json``
+  (package version, git revision, configuration, seeds, machine), ``summary.md`` and the figures
+  are written to a temporary file in the folder, synced and renamed over the old one, so a crash or
+  a full disk leaves the previous version whole. An I/O error or an unusable folder raises
+  :class:`OutputError`, which names the file and keeps every finished run.
+- Local worker processes end with the sweep's process, even when it is killed (each watches the
+  parent's sentinel, which the operating system makes ready when the parent dies).
+- Sizes are bounded (:data:`LIMITS`): a configuration is checked on construction, whether it comes
+  from Python, a JSON file or the command line.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
+import errno
 import json
+import math
 import os
 import platform
+import re
+import secrets
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable
+from typing import Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 
-__all__ = ["SweepConfig", "PRESETS", "Run", "RunError", "plan_runs", "run_one", "check_config", "sweep", "load_results",
-           "summary_rows", "summary_markdown", "plot_figure"]
+try:
+    import fcntl
+except ImportError:  # Windows: msvcrt locks instead
+    fcntl = None
+
+__all__ = ["SweepConfig", "SweepLimits", "LIMITS", "PRESETS", "Run", "RunError", "SweepConfigError",
+           "OutputError", "SweepBusyError", "parse_maps", "plan_runs", "run_one", "check_config", "sweep",
+           "load_results", "atomic_output", "summary_rows", "summary_text", "summary_markdown", "plot_figure",
+           "figure_path", "write_report"]
 
 METHODS = ("epos", "epos-ca", "epos-pf", "greedy-pf")
+ACTION_MODES = ("velocity", "waypoint")
+
+
+@dataclass(frozen=True)
+class SweepLimits:
+    """Bounds on a sweep's settings, checked before anything is planned or flown."""
+
+    max_runs: int = 100_000  # methods x missions x drone counts x maps x seeds
+    max_maps: int = 100_000
+    max_map_id: int = 2**31 - 1  # a map is the seed of the mission's requirements
+    max_drones: int = 256  # drones per mission
+    max_seeds: int = 10_000
+    max_seed: int = 2**31 - 1
+    max_cycles: int = 1_000_000  # decisions per episode
+
+
+LIMITS = SweepLimits()
+
+# Set by the sweep for each run; an ``env`` setting may not override them.
+_RUN_ARGUMENTS = ("mission", "n_drones", "mission_seed", "max_cycles", "action_mode")
+
+
+class SweepConfigError(ValueError):
+    """A sweep setting is invalid; the message names the setting and the value."""
+
+
+class RunError(RuntimeError):
+    """A run of the sweep failed; the message names the run."""
+
+
+class OutputError(RuntimeError):
+    """The output folder cannot be used or written; the message names it and what is kept."""
+
+
+class SweepBusyError(OutputError):
+    """Another sweep is writing to the same output folder."""
+
+
+# ----------------------------------------------------------------------------- configuration
+
+def _whole(key: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise SweepConfigError(f"{key}: {value!r} is not a whole number")
+    return int(value)
+
+
+def _distinct(key: str, values: tuple) -> tuple:
+    seen = set()
+    for value in values:
+        if value in seen:
+            raise SweepConfigError(f"{key}: {value!r} is given twice; list each value once (each run is "
+                                   f"flown once)")
+        seen.add(value)
+    return values
+
+
+def _numbers(key: str, value, low: int, high: int, max_count: int) -> tuple[int, ...]:
+    """Distinct whole numbers in ``low..high``, at most ``max_count`` of them."""
+    if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, Iterable):
+        raise SweepConfigError(f"{key}: expected a list of whole numbers, got {value!r}")
+    if hasattr(value, "__len__") and len(value) > max_count:  # before a huge range is materialised
+        raise SweepConfigError(f"{key}: {len(value)} values, more than the limit of {max_count}")
+    numbers = tuple(_whole(key, v) for v in value)
+    if not numbers:
+        raise SweepConfigError(f"{key}: the list is empty")
+    if len(numbers) > max_count:
+        raise SweepConfigError(f"{key}: {len(numbers)} values, more than the limit of {max_count}")
+    for n in numbers:
+        if not low <= n <= high:
+            raise SweepConfigError(f"{key}: {n} is outside {low}..{high}")
+    return _distinct(key, numbers)
+
+
+def _names(key: str, value) -> tuple[str, ...]:
+    if not isinstance(value, (list, tuple)):
+        raise SweepConfigError(f"{key}: expected a list of names, got {value!r}")
+    if not value:
+        raise SweepConfigError(f"{key}: the list is empty")
+    for name in value:
+        if not isinstance(name, str) or not name.strip():
+            raise SweepConfigError(f"{key}: {name!r} is not a name")
+        if "|" in name:
+            raise SweepConfigError(f"{key}: {name!r} contains '|', which separates the fields of a run's key")
+    return tuple(value)
+
+
+def _methods(value) -> tuple[str, ...]:
+    names = _names("methods", value)
+    if any(name != name.lower() for name in names):  # make_policy reads registered names in any case
+        from mset_env.baselines.policy import POLICIES
+
+        names = tuple(name.lower() if name.lower() in POLICIES else name for name in names)
+    return _distinct("methods", names)
+
+
+def _env_settings(value) -> dict:
+    if not isinstance(value, Mapping):
+        raise SweepConfigError(f"env: expected an object of env arguments, got {value!r}")
+    for key in value:
+        if not isinstance(key, str) or not key.isidentifier():
+            raise SweepConfigError(f"env: {key!r} is not an argument name")
+        if key in _RUN_ARGUMENTS:
+            raise SweepConfigError(f"env: {key!r} is set by the sweep for each run; use the sweep's own "
+                                   f"settings (missions, drones, maps, max_cycles, action_mode)")
+    try:
+        json.dumps(dict(value), sort_keys=True)
+    except (TypeError, ValueError) as exc:
+        raise SweepConfigError(f"env: the values must be JSON data ({exc})") from None
+    return dict(value)
+
+
+_COUNT = re.compile(r"-?[0-9]+")  # a sign, so that "-1" is refused as a count
+_RANGE = re.compile(r"([0-9]+)-([0-9]+)")
+_LIST = re.compile(r"[0-9]+(,[0-9]+)+")
+
+
+def parse_maps(value) -> tuple[int, ...]:
+    """The map ids a ``maps`` setting names: a count (``40``: maps 0 to 39), a range
+    (``"1000-1039"``, both ends included), a list (``"3,7,9"``) or a sequence of ids."""
+    if isinstance(value, str):
+        text = value.strip()
+        if _COUNT.fullmatch(text):
+            value = int(text)
+        elif match := _RANGE.fullmatch(text):
+            first, last = int(match[1]), int(match[2])
+            if last < first:
+                raise SweepConfigError(f"maps: the range {text!r} ends before it starts")
+            value = range(first, last + 1)
+        elif _LIST.fullmatch(text):
+            value = [int(part) for part in text.split(",")]
+        else:
+            raise SweepConfigError(f"maps: {value!r} is not a count (40), a range (1000-1039) or a list (3,7,9)")
+    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+        if not 1 <= value <= LIMITS.max_maps:
+            raise SweepConfigError(f"maps: a count of {value} maps is outside 1..{LIMITS.max_maps}")
+        value = range(int(value))
+    elif isinstance(value, (float, bool)) or value is None:
+        raise SweepConfigError(f"maps: {value!r} is not a count (40), a range (1000-1039) or a list of map ids")
+    return _numbers("maps", value, 0, LIMITS.max_map_id, LIMITS.max_maps)
 
 
 @dataclass(frozen=True)
 class SweepConfig:
-    """What to run. ``missions`` are mission names (see :func:`mset_env.missions.resolve_mission`)."""
+    """What to run. ``missions`` are mission names (see :func:`mset_env.missions.resolve_mission`),
+    ``maps`` map ids (or anything :func:`parse_maps` reads), ``env`` more keyword arguments of
+    :func:`mset_env.parallel_env`.
+
+    Every setting is checked on construction (:class:`SweepConfigError` names the setting and the
+    value): the types; lists non-empty, each value once; drones, maps, seeds, ``max_cycles`` (or
+    ``None``: the mission's time limit) and the number of runs within :data:`LIMITS`.
+    """
 
     methods: tuple[str, ...] = METHODS
     drones: tuple[int, ...] = (1, 2, 3, 4)
@@ -43,20 +219,45 @@ class SweepConfig:
     missions: tuple[str, ...] = ("testbed",)
     max_cycles: int | None = None
     action_mode: str = "velocity"
-    env: dict = field(default_factory=dict)  # more keyword arguments of parallel_env
+    env: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        settings = {
+            "methods": _methods(self.methods),
+            "missions": _distinct("missions", _names("missions", self.missions)),
+            "drones": _numbers("drones", self.drones, 1, LIMITS.max_drones, LIMITS.max_drones),
+            "maps": parse_maps(self.maps),
+            "seeds": _numbers("seeds", self.seeds, 0, LIMITS.max_seed, LIMITS.max_seeds),
+            "env": _env_settings(self.env),
+        }
+        for key, value in settings.items():
+            object.__setattr__(self, key, value)  # the checked, normalised form
+        if self.max_cycles is not None:
+            cycles = _whole("max_cycles", self.max_cycles)
+            if not 1 <= cycles <= LIMITS.max_cycles:
+                raise SweepConfigError(f"max_cycles: {cycles} is outside 1..{LIMITS.max_cycles} "
+                                       f"(or null for the mission's time limit)")
+            object.__setattr__(self, "max_cycles", cycles)
+        if self.action_mode not in ACTION_MODES:
+            raise SweepConfigError(f"action_mode: {self.action_mode!r} is not one of {', '.join(ACTION_MODES)}")
+        sizes = {"methods": len(self.methods), "missions": len(self.missions), "drone counts": len(self.drones),
+                 "maps": len(self.maps), "seeds": len(self.seeds)}
+        n_runs = math.prod(sizes.values())
+        if n_runs > LIMITS.max_runs:
+            raise SweepConfigError(f"the sweep has {n_runs} runs ({' x '.join(f'{n} {k}' for k, n in sizes.items())}), "
+                                   f"more than the limit of {LIMITS.max_runs}; split it into several sweeps")
 
     @classmethod
-    def from_dict(cls, data: dict) -> "SweepConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
+    def from_dict(cls, data: Mapping) -> "SweepConfig":
+        """A configuration from JSON-like settings: the keys of this class (unknown keys are refused),
+        lists for the list settings; ``maps`` as :func:`parse_maps` reads it."""
+        if not isinstance(data, Mapping):
+            raise SweepConfigError(f"the sweep settings must be an object of settings, got {type(data).__name__}")
+        known = [f.name for f in dataclasses.fields(cls)]
+        unknown = set(data) - set(known)
         if unknown:
-            raise ValueError(f"unknown sweep setting(s) {sorted(unknown)}; known: {sorted(known)}")
-        out = {}
-        for key, value in data.items():
-            if key == "maps" and isinstance(value, int):
-                value = range(value)
-            out[key] = value if key in ("max_cycles", "action_mode", "env") else tuple(value) if not isinstance(value, str) else (value,)
-        return cls(**out)
+            raise SweepConfigError(f"unknown sweep setting(s) {sorted(map(str, unknown))}; known: {', '.join(known)}")
+        return cls(**data)
 
 
 PRESETS = {
@@ -69,6 +270,9 @@ PRESETS = {
 
 @dataclass(frozen=True, order=True)
 class Run:
+    """One mission flown once. ``trust`` lets the method be one whose loading runs code (an entry
+    point, a model that unpickles: see :func:`mset_env.baselines.policy.make_policy`)."""
+
     method: str
     mission: str
     n_drones: int
@@ -77,6 +281,7 @@ class Run:
     max_cycles: int | None = field(default=None, compare=False)
     action_mode: str = field(default="velocity", compare=False)
     env: dict = field(default_factory=dict, compare=False)
+    trust: bool = field(default=False, compare=False)
 
     @property
     def key(self) -> str:
@@ -92,9 +297,18 @@ class Run:
         return self.seed * 100003 + self.map
 
 
-def plan_runs(config: SweepConfig) -> list[Run]:
-    return [Run(m, mission, n, k, s, config.max_cycles, config.action_mode, dict(config.env)) for mission in config.missions for n in config.drones
-            for m in config.methods for k in config.maps for s in config.seeds]
+def plan_runs(config: SweepConfig, trust: bool = False) -> list[Run]:
+    """Every run of ``config``, each key once (the configuration lists each value once)."""
+    env = dict(config.env)
+    return [Run(m, mission, n, k, s, config.max_cycles, config.action_mode, env, trust) for mission in config.missions
+            for n in config.drones for m in config.methods for k in config.maps for s in config.seeds]
+
+
+def _policy(method: str, trust: bool):
+    """The one place a sweep makes its policies (the runs and :func:`check_config`)."""
+    from mset_env.baselines.policy import make_policy
+
+    return make_policy(method, trust=trust)
 
 
 def _sweep_env(mission: str, n_drones: int, mission_seed: int | None, max_cycles: int | None,
@@ -108,12 +322,11 @@ def _sweep_env(mission: str, n_drones: int, mission_seed: int | None, max_cycles
 
 def run_one(run: Run) -> dict:
     """Fly one run and return its result row (the run's fields plus the flattened report)."""
-    from mset_env.baselines.policy import make_policy
     from mset_env.rollout import run_episode
 
     start = time.perf_counter()
     env = _sweep_env(run.mission, run.n_drones, run.map, run.max_cycles, run.action_mode, run.env)
-    report = run_episode(env, make_policy(run.method), seed=run.episode_seed)
+    report = run_episode(env, _policy(run.method, run.trust), seed=run.episode_seed)
     env.close()
     row = {"key": run.key, "method": run.method, "mission": run.mission, "n_drones": run.n_drones,
            "map": run.map, "seed": run.seed, "action_mode": run.action_mode,
@@ -125,21 +338,190 @@ def run_one(run: Run) -> dict:
     return row
 
 
-def _read_jsonl(path: Path) -> dict[str, dict]:
-    done: dict[str, dict] = {}
-    if not path.exists():
-        return done
-    with path.open("r", encoding="utf-8") as handle:
-        for line in handle:
-            line = line.strip()
-            if not line:
-                continue
+def _run_named(run: Run) -> dict:
+    try:
+        return run_one(run)
+    except Exception as exc:  # noqa: BLE001 - re-raised with the run's name
+        raise RunError(f"run {run.key} failed: {type(exc).__name__}: {exc}") from exc
+
+
+def check_config(config: SweepConfig, trust: bool = False) -> None:
+    """Raise ``ValueError`` before any run starts if a method is unknown or cannot fly the sweep's
+    env (e.g. a trained model whose observation or action space differs)."""
+    for mission in config.missions:
+        n = min(config.drones)
+        try:
+            env = _sweep_env(mission, n, config.maps[0], config.max_cycles, config.action_mode, config.env)
+        except TypeError as exc:
+            raise ValueError(f"sweep env settings {config.env}: {exc}") from None
+        for method in config.methods:
+            policy = _policy(method, trust)
+            env.reset(seed=0)
             try:
-                row = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut off by an interruption: that run is redone
-            done[row["key"]] = row
-    return done
+                policy.reset(env, seed=0)
+            except ValueError as exc:
+                raise ValueError(f"method {method!r} cannot fly {mission} with {n} drones in "
+                                 f"{config.action_mode} mode: {exc}") from None
+        env.close()
+
+
+# ----------------------------------------------------------------------------- the output folder
+
+_TEMPORARY = ".*.tmp-*"
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write to; when the block ends without error the file is
+    synced and renamed over ``path`` (a reader sees the old file or the new one, never a part),
+    otherwise it is removed. The temporary name keeps the suffix, for writers that go by it."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp-{secrets.token_hex(4)}{path.suffix}")
+    try:
+        yield tmp
+        fd = os.open(tmp, os.O_RDWR)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.errno is not None:  # name the file meant, not the temporary one
+            raise OSError(exc.errno, exc.strerror, str(path)) from exc
+        raise
+    _sync_folder(path.parent)
+
+
+def _sync_folder(folder: Path) -> None:
+    """Make a rename in ``folder`` durable (POSIX; Windows cannot open a folder)."""
+    if os.name == "posix":
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _prepare_folder(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise OutputError(f"{out}: not a folder (a file of that name exists); choose another output folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{out}: cannot create the output folder: {exc.strerror or exc}") from None
+
+
+@contextlib.contextmanager
+def _sweep_lock(out: Path) -> Iterator[None]:
+    """Hold ``out/.lock`` (with this process's pid in it) for the block; the operating system drops
+    the lock when the process ends, however it ends."""
+    path = out / ".lock"
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise OutputError(f"{out}: cannot write in the output folder: {exc.strerror or exc}") from None
+    try:
+        try:
+            if fcntl is not None:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            else:
+                import msvcrt
+
+                msvcrt.locking(fd, msvcrt.LK_NBLCK, 1)
+        except OSError as exc:
+            if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK, errno.EDEADLK):
+                raise OutputError(f"{path}: cannot lock the output folder: {exc.strerror or exc}") from None
+            holder = _lock_holder(path)
+            raise SweepBusyError(f"{out} is in use by another sweep ({f'pid {holder}' if holder else 'pid unknown'}); "
+                                 f"wait for it to end or choose another output folder") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        yield
+    finally:
+        os.close(fd)
+
+
+def _lock_holder(path: Path) -> str | None:
+    try:
+        text = path.read_text().strip()
+    except OSError:
+        return None
+    return text if text.isdigit() else None
+
+
+class _RunStore:
+    """``runs.jsonl``: the finished runs, one JSON object per line, appended and synced one by one.
+
+    Opening it drops what an interruption can leave behind (a cut last line, a garbled line, a key
+    written twice by an older version) by rewriting the file whole, so every append starts on a
+    new line; the runs of dropped lines run again.
+    """
+
+    def __init__(self, path: Path, note: Callable[[str], None]) -> None:
+        self.path = path
+        self.rows, dropped, clean_end = _read_runs(path)
+        if dropped or not clean_end:
+            for line in dropped:
+                note(f"{path}:{line}: a cut, garbled or repeated line, dropped (that run runs again)")
+            with atomic_output(path) as tmp:
+                tmp.write_text("".join(json.dumps(row) + "\n" for row in self.rows.values()), encoding="utf-8")
+        self._file = open(path, "ab", buffering=0)
+
+    def append(self, row: dict) -> None:
+        """Write ``row`` and sync it; on an I/O error the file is cut back to its last whole line."""
+        data = memoryview((json.dumps(row) + "\n").encode("utf-8"))
+        end = self._file.seek(0, os.SEEK_END)
+        try:
+            while data:
+                data = data[self._file.write(data):]
+            os.fsync(self._file.fileno())
+        except OSError:
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._file.fileno(), end)
+            raise
+        self.rows[row["key"]] = row
+
+    def rows_of(self, runs: list[Run]) -> list[dict]:
+        """The rows of those of ``runs`` that are finished."""
+        return [self.rows[r.key] for r in runs if r.key in self.rows]
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _read_runs(path: Path) -> tuple[dict[str, dict], list[int], bool]:
+    """The rows of a ``runs.jsonl`` by key (the first of each key), the numbers of the lines dropped,
+    and whether the file ends with a newline (or is empty)."""
+    rows: dict[str, dict] = {}
+    dropped: list[int] = []
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return rows, dropped, True
+    for number, line in enumerate(data.split(b"\n"), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except ValueError:  # cut off by an interruption, or not UTF-8
+            row = None
+        if not isinstance(row, dict) or not isinstance(row.get("key"), str) or row["key"] in rows:
+            dropped.append(number)
+            continue
+        rows[row["key"]] = row
+    return rows, dropped, data.endswith(b"\n") or not data
+
+
+def load_results(out_dir: str | os.PathLike) -> list[dict]:
+    """The rows of a sweep folder (from ``runs.jsonl``)."""
+    return list(_read_runs(Path(out_dir) / "runs.jsonl")[0].values())
+
+
+def _kept(store: _RunStore) -> str:
+    return (f"the {len(store.rows)} finished run(s) are kept in {store.path}, and a rerun of the same sweep "
+            f"resumes from them")
 
 
 class _Progress:
@@ -151,6 +533,10 @@ class _Progress:
     def step(self) -> None:
         self.done += 1
         self.show()
+
+    def interrupted(self) -> None:
+        if self.done < self.total:  # end the bar's line before the error's
+            self.stream.write("\n")
 
     def show(self) -> None:
         if not self.total:
@@ -165,91 +551,113 @@ class _Progress:
 
 
 def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | None = None, use_ray: bool = False,
-          ray_address: str | None = None, progress: bool = True, limit: int | None = None) -> list[dict]:
+          ray_address: str | None = None, progress: bool = True, limit: int | None = None, trust: bool = False,
+          report: bool = False) -> list[dict]:
     """Run every run of ``config`` not yet in ``out_dir/runs.jsonl``; write the results.
 
     Args:
         workers: local processes (default: the machine's cores); 1 runs in this process.
         use_ray: run as Ray tasks, on ``ray_address`` (a cluster) or a local Ray.
+        progress: show a progress bar and notes on stderr.
         limit: stop after this many new runs (the rest are left for a rerun).
+        trust: allow methods whose loading runs code (see :func:`mset_env.baselines.policy.make_policy`).
+        report: also write ``summary.md`` and the figure of each mission (:func:`write_report`).
+
+    Returns the rows of ``config``'s runs. Raises :class:`SweepBusyError` if another sweep holds
+    the folder, :class:`OutputError` if the folder cannot be used or written (every finished run is
+    kept in ``runs.jsonl``), :class:`RunError` if a run fails (the others finished are kept).
     """
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    store = out / "runs.jsonl"
-    done = _read_jsonl(store)
-    runs = plan_runs(config)
-    missing = [r for r in runs if r.key not in done]
-    todo = missing if limit is None else missing[:limit]
-    bar = _Progress(len(runs), len(runs) - len(missing)) if progress else None
-    with store.open("a", encoding="utf-8") as handle:
-        def keep(row: dict) -> None:
-            handle.write(json.dumps(row) + "\n")
-            handle.flush()
-            os.fsync(handle.fileno())
-            done[row["key"]] = row
-            if bar:
-                bar.step()
-
+    _prepare_folder(out)
+    note = (lambda text: print(f"note: {text}", file=sys.stderr)) if progress else (lambda text: None)
+    with _sweep_lock(out):
+        for stale in out.glob(_TEMPORARY):  # left by a sweep that died while writing
+            with contextlib.suppress(OSError):
+                stale.unlink()
         try:
-            if use_ray:
-                _run_ray(todo, keep, ray_address)
-            elif (workers or os.cpu_count() or 1) <= 1 or len(todo) <= 1:
-                for run in todo:
-                    keep(_run_named(run))
-            else:
-                _run_processes(todo, keep, workers or os.cpu_count() or 1)
-        finally:  # the finished runs are written even when one run fails
-            rows = [done[r.key] for r in runs if r.key in done]
-            _write_results(out, rows, config)
+            store = _RunStore(out / "runs.jsonl", note)
+        except OSError as exc:
+            raise OutputError(f"{out / 'runs.jsonl'}: cannot open the finished runs: {exc.strerror or exc}; "
+                              f"the file is unchanged") from None
+        with contextlib.closing(store):
+            runs = plan_runs(config, trust)
+            missing = [r for r in runs if r.key not in store.rows]
+            todo = missing if limit is None else missing[:limit]
+            bar = _Progress(len(runs), len(runs) - len(missing)) if progress else None
+
+            def keep(row: dict) -> None:
+                try:
+                    store.append(row)
+                except OSError as exc:
+                    raise OutputError(f"{store.path}: cannot append the run {row['key']}: {exc.strerror or exc}; "
+                                      + _kept(store)) from None
+                if bar:
+                    bar.step()
+
+            try:
+                _execute(todo, keep, workers or os.cpu_count() or 1, use_ray, ray_address)
+            except BaseException:  # the finished runs are written even when a run or a write fails
+                if bar:
+                    bar.interrupted()
+                with contextlib.suppress(OSError):  # if this fails too, results.csv keeps its last version
+                    _write_results(out, store.rows_of(runs), config)
+                raise
+            rows = store.rows_of(runs)
+            try:
+                _write_results(out, rows, config)
+                if report:
+                    write_report(rows, out)
+            except OSError as exc:
+                raise OutputError(f"{out}: cannot write the results: {exc.strerror or exc}"
+                                  + (f" ({exc.filename})" if exc.filename else "") + "; " + _kept(store)
+                                  + " without flying them again") from None
     return rows
 
 
-class RunError(RuntimeError):
-    """A run of the sweep failed; the message names the run."""
+def _execute(todo: list[Run], keep: Callable[[dict], None], workers: int, use_ray: bool,
+             ray_address: str | None) -> None:
+    if use_ray:
+        _run_ray(todo, keep, ray_address)
+    elif workers <= 1 or len(todo) <= 1:
+        for run in todo:
+            keep(_run_named(run))
+    else:
+        _run_processes(todo, keep, workers)
 
 
-def _run_named(run: Run) -> dict:
-    try:
-        return run_one(run)
-    except Exception as exc:  # noqa: BLE001 - re-raised with the run's name
-        raise RunError(f"run {run.key} failed: {type(exc).__name__}: {exc}") from exc
+def _end_with_parent() -> None:
+    """Worker initialiser: end this worker when the sweep's process ends, however it ends (a killed
+    parent cannot shut its pool down). The parent's sentinel is ready once the parent is gone: a
+    pipe end the operating system closes on POSIX, the parent's process handle on Windows."""
+    import multiprocessing
+    import multiprocessing.connection
+
+    parent = multiprocessing.parent_process()
+    if parent is None or parent.sentinel is None:
+        return
+
+    def watch() -> None:
+        multiprocessing.connection.wait([parent.sentinel])
+        os._exit(1)
+
+    threading.Thread(target=watch, name="mset-bench-parent-watch", daemon=True).start()
 
 
-def check_config(config: SweepConfig) -> None:
-    """Raise ``ValueError`` before any run starts if a method is unknown or cannot fly the sweep's
-    env (e.g. a trained model whose observation or action space differs)."""
-    from mset_env.baselines.policy import make_policy
-
-    for mission in config.missions:
-        n = min(config.drones)
-        try:
-            env = _sweep_env(mission, n, config.maps[0] if config.maps else None, config.max_cycles,
-                             config.action_mode, config.env)
-        except TypeError as exc:
-            raise ValueError(f"sweep env settings {config.env}: {exc}") from None
-        for method in config.methods:
-            policy = make_policy(method)
-            env.reset(seed=0)
-            try:
-                policy.reset(env, seed=0)
-            except ValueError as exc:
-                raise ValueError(f"method {method!r} cannot fly {mission} with {n} drones in "
-                                 f"{config.action_mode} mode: {exc}") from None
-        env.close()
-
-
-def _run_processes(todo, keep, workers: int) -> None:
+def _run_processes(todo: list[Run], keep: Callable[[dict], None], workers: int) -> None:
     import concurrent.futures as cf
     import multiprocessing
 
-    ctx = multiprocessing.get_context("spawn")
-    with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+    pool = cf.ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
+                                  initializer=_end_with_parent)
+    try:
         futures = [pool.submit(_run_named, run) for run in todo]
         for future in cf.as_completed(futures):
             keep(future.result())
+    finally:  # on an error, the runs not started are dropped, not flown for nothing
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _run_ray(todo, keep, address: str | None) -> None:
+def _run_ray(todo: list[Run], keep: Callable[[dict], None], address: str | None) -> None:
     try:
         import ray
     except ImportError as exc:
@@ -277,7 +685,7 @@ def _write_results(out: Path, rows: list[dict], config: SweepConfig) -> None:
         for k in row:
             if k not in columns:
                 columns.append(k)
-    with (out / "results.csv").open("w", newline="", encoding="utf-8") as handle:
+    with atomic_output(out / "results.csv") as tmp, tmp.open("w", newline="", encoding="utf-8") as handle:
         writer = csv.DictWriter(handle, fieldnames=columns)
         writer.writeheader()
         writer.writerows(rows)
@@ -288,8 +696,10 @@ def _write_results(out: Path, rows: list[dict], config: SweepConfig) -> None:
         pass
     else:
         table = pa.Table.from_pylist([{c: r.get(c) for c in columns} for r in rows])
-        pq.write_table(table, out / "results.parquet")
-    (out / "provenance.json").write_text(json.dumps(_provenance(config, len(rows)), indent=2))
+        with atomic_output(out / "results.parquet") as tmp:
+            pq.write_table(table, tmp)
+    with atomic_output(out / "provenance.json") as tmp:
+        tmp.write_text(json.dumps(_provenance(config, len(rows)), indent=2), encoding="utf-8")
 
 
 def _provenance(config: SweepConfig, n_rows: int) -> dict:
@@ -314,11 +724,6 @@ def _provenance(config: SweepConfig, n_rows: int) -> dict:
                       "pettingzoo": pettingzoo.__version__},
         "written": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-
-
-def load_results(out_dir: str | os.PathLike) -> list[dict]:
-    """The rows of a sweep folder (from ``runs.jsonl``)."""
-    return list(_read_jsonl(Path(out_dir) / "runs.jsonl").values())
 
 
 # ----------------------------------------------------------------------------- tables and figures
@@ -409,6 +814,25 @@ def plot_figure(rows: Iterable[dict], path: str | os.PathLike, mission: str | No
     fig.suptitle(f"mset-env benchmark{' - ' + mission if mission else ''}: medians, shaded 25-75 %")
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        with atomic_output(path) as tmp:
+            fig.savefig(tmp, dpi=110)
+    finally:
+        plt.close(fig)
     return path
+
+
+def figure_path(out_dir: str | os.PathLike, mission: str) -> Path:
+    """Where :func:`write_report` puts the figure of ``mission`` (a mission file's path becomes a
+    plain file name)."""
+    return Path(out_dir) / f"figure-{re.sub(r'[^A-Za-z0-9_.-]+', '_', mission)}.png"
+
+
+def write_report(rows: list[dict], out_dir: str | os.PathLike) -> list[Path]:
+    """Write ``summary.md`` (the medians table) and the figure of each mission into ``out_dir``,
+    each atomically; return the figures' paths."""
+    out = Path(out_dir)
+    with atomic_output(out / "summary.md") as tmp:
+        tmp.write_text(summary_markdown(rows) + "\n", encoding="utf-8")
+    return [plot_figure(rows, figure_path(out, mission), mission=mission)
+            for mission in sorted({r["mission"] for r in rows})]

@@ -1,10 +1,15 @@
-"""The benchmark: resumable sweeps, the same results on processes and on Ray, figures."""
+"""The benchmark: resumable sweeps, the same results on processes and on Ray, figures; each run once,
+one sweep per folder, whole files, clear errors, workers that end with the sweep."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import dataclasses
+import errno
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -145,7 +150,319 @@ def test_a_failing_run_is_named_and_the_finished_runs_are_kept(tmp_path):
                             max_cycles=20)
     with pytest.raises(bench.RunError, match=r"run tests.test_bench:_FailsOnMap2\|testbed\|1\|2\|0 failed: "
                                              r"RuntimeError: motor fault"):
-        bench.sweep(cfg, tmp_path, workers=1, progress=False)
+        bench.sweep(cfg, tmp_path, workers=1, progress=False, trust=True)
     with (tmp_path / "results.csv").open() as handle:
         assert [int(r["map"]) for r in csv.DictReader(handle)] == [0, 1]
     assert len((tmp_path / "runs.jsonl").read_text().splitlines()) == 2
+
+
+# ----------------------------------------------------------------------------- integrity of a sweep folder
+
+TINY = bench.SweepConfig(methods=("greedy-pf",), drones=(1, 2), maps=(0, 1), max_cycles=20)
+GATED = bench.SweepConfig(methods=("tests.test_bench:_Gated",), drones=(1,), maps=(0, 1, 2), max_cycles=20)
+
+
+class _Gated(RandomPolicy):
+    """A random policy that waits in reset until the file named by $MSET_TEST_GATE exists."""
+
+    def reset(self, env, seed=None):
+        gate = os.environ["MSET_TEST_GATE"]
+        while not os.path.exists(gate):
+            time.sleep(0.02)
+        super().reset(env, seed)
+
+
+def _keys(config):
+    return {run.key for run in bench.plan_runs(config)}
+
+
+def _results_keys(out):
+    """The keys of results.csv, asserting that none is there twice."""
+    with (out / "results.csv").open(newline="") as handle:
+        keys = [row["key"] for row in csv.DictReader(handle)]
+    assert len(keys) == len(set(keys)), "a run is in results.csv twice"
+    return set(keys)
+
+
+def _store_keys(out):
+    """The keys of runs.jsonl, asserting that every line is whole and none is there twice."""
+    lines = (out / "runs.jsonl").read_text().splitlines()
+    keys = [json.loads(line)["key"] for line in lines]
+    assert len(keys) == len(set(keys)), "a run is in runs.jsonl twice"
+    return set(keys)
+
+
+def _start_gated_sweep(out, gate, workers):
+    code = (f"import sys; sys.path[:0] = {sys.path!r}\n"
+            "from tests.test_bench import GATED, bench\n"
+            f"bench.sweep(GATED, {str(out)!r}, workers={workers}, progress=False, trust=True)\n")
+    return subprocess.Popen([sys.executable, "-c", code], env={**os.environ, "MSET_TEST_GATE": str(gate)},
+                            start_new_session=True)
+
+
+def _wait_for(condition, what, timeout_s=60.0):
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert time.monotonic() < deadline, f"timed out waiting for {what}"
+        time.sleep(0.05)
+
+
+def test_a_value_given_twice_is_refused_and_no_run_is_planned_twice(tmp_path, capsys):
+    for settings, message in [({"methods": ("epos", "epos")}, "methods: 'epos' is given twice"),
+                              ({"methods": ("EPOS", "epos")}, "methods: 'epos' is given twice"),
+                              ({"seeds": (0, 0)}, "seeds: 0 is given twice"),
+                              ({"maps": "0,1,1"}, "maps: 1 is given twice"),
+                              ({"drones": (2, 2)}, "drones: 2 is given twice"),
+                              ({"missions": ("testbed", "testbed")}, "missions: 'testbed' is given twice")]:
+        with pytest.raises(bench.SweepConfigError, match=message):
+            bench.SweepConfig(**settings)
+    assert main(["bench", "--methods", "epos", "epos", "--seeds", "0", "0", "--out", str(tmp_path / "x")]) == 2
+    assert "methods: 'epos' is given twice" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    cfg = bench.SweepConfig(methods=("greedy-pf", "random"), drones=(1, 2), maps="0-1", seeds=(0, 3), max_cycles=20)
+    runs = bench.plan_runs(cfg)
+    assert len(runs) == len({r.key for r in runs}) == 2 * 2 * 2 * 2
+    # An older runs.jsonl that holds a key twice: the copy is dropped, the table holds the run once.
+    bench.sweep(TINY, tmp_path / "old", workers=1, progress=False)
+    store = tmp_path / "old" / "runs.jsonl"
+    first = store.read_text().splitlines()[0]
+    store.write_text(store.read_text() + first + "\n")
+    rows = bench.sweep(TINY, tmp_path / "old", workers=1, progress=False)
+    assert len(rows) == 4 and _results_keys(tmp_path / "old") == _store_keys(tmp_path / "old") == _keys(TINY)
+
+
+@pytest.mark.parametrize("settings, message", [
+    ({"maps": -1}, "maps: a count of -1 maps is outside 1..100000"),
+    ({"maps": 0}, "maps: a count of 0 maps is outside"),
+    ({"maps": 1e9}, "maps: 1000000000.0 is not a count"),
+    ({"maps": 1_000_000_000}, "maps: a count of 1000000000 maps is outside 1..100000"),
+    ({"maps": "5-2"}, "maps: the range '5-2' ends before it starts"),
+    ({"maps": "all"}, "maps: 'all' is not a count"),
+    ({"maps": [0, -3]}, r"maps: -3 is outside 0\.\.2147483647"),
+    ({"methods": []}, "methods: the list is empty"),
+    ({"methods": "epos"}, "methods: expected a list of names, got 'epos'"),
+    ({"methods": ["epos|x"]}, "contains '|'"),
+    ({"max_cycles": -1}, r"max_cycles: -1 is outside 1\.\.1000000"),
+    ({"max_cycles": 2.5}, "max_cycles: 2.5 is not a whole number"),
+    ({"drones": [0]}, r"drones: 0 is outside 1\.\.256"),
+    ({"drones": [1000]}, r"drones: 1000 is outside 1\.\.256"),
+    ({"drones": ["2"]}, "drones: '2' is not a whole number"),
+    ({"drones": [True]}, "drones: True is not a whole number"),
+    ({"seeds": [-1]}, r"seeds: -1 is outside 0\.\."),
+    ({"seeds": []}, "seeds: the list is empty"),
+    ({"action_mode": "fly"}, "action_mode: 'fly' is not one of velocity, waypoint"),
+    ({"env": {"n_drones": 3}}, "env: 'n_drones' is set by the sweep for each run"),
+    ({"env": [1]}, "env: expected an object of env arguments"),
+    ({"maps": 100_000}, r"the sweep has 1600000 runs \(4 methods x 1 missions x 4 drone counts x 100000 maps x 1 seeds\), more "
+                         r"than the limit of 100000"),
+    ({"speed": 3}, r"unknown sweep setting\(s\) \['speed'\]"),
+])
+def test_a_bad_configuration_file_is_refused_before_any_run(tmp_path, capsys, settings, message):
+    cfg = tmp_path / "sweep.json"
+    cfg.write_text(json.dumps(settings))
+    assert main(["bench", "--config", str(cfg), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"mset bench: {cfg}: ") and re.search(message, err), err
+    assert "Traceback" not in err and not (tmp_path / "out").exists()
+
+
+def test_the_options_are_checked_as_the_configuration_file_is(tmp_path, capsys):
+    cfg = tmp_path / "sweep.json"
+    for option, settings in [(["--maps=-1"], {"maps": -1}), (["--max-cycles", "0"], {"max_cycles": 0}),
+                             (["--drones", "300"], {"drones": [300]}), (["--seeds=-2"], {"seeds": [-2]}),
+                             (["--maps", "7-3"], {"maps": "7-3"}), (["--env", "mission_seed=4"], {"env": {"mission_seed": 4}})]:
+        assert main(["bench", *option, "--out", str(tmp_path / "out")]) == 2
+        from_option = capsys.readouterr().err.removeprefix("mset bench: ")
+        cfg.write_text(json.dumps(settings))
+        assert main(["bench", "--config", str(cfg), "--out", str(tmp_path / "out")]) == 2
+        assert capsys.readouterr().err.removeprefix(f"mset bench: {cfg}: ") == from_option
+    cfg.write_text("[1, 2]")
+    assert main(["bench", "--config", str(cfg), "--out", str(tmp_path / "out")]) == 2
+    assert "must be an object of settings, got list" in capsys.readouterr().err
+    cfg.write_text('{"maps": 2,')
+    assert main(["bench", "--config", str(cfg), "--out", str(tmp_path / "out")]) == 2
+    assert "cannot read the sweep settings" in capsys.readouterr().err and not (tmp_path / "out").exists()
+    # Maps as a range or a list, from the command line or a file.
+    assert bench.SweepConfig.from_dict({"maps": "1000-1003"}).maps == (1000, 1001, 1002, 1003)
+    assert bench.SweepConfig.from_dict({"maps": "3,7,9"}).maps == bench.SweepConfig(maps=[3, 7, 9]).maps == (3, 7, 9)
+    assert main(["bench", "--methods", "greedy-pf", "--drones", "1", "--maps", "4,6", "--max-cycles", "20",
+                 "--workers", "1", "--out", str(tmp_path / "ok")]) == 0
+    assert {int(r["map"]) for r in bench.load_results(tmp_path / "ok")} == {4, 6}
+
+
+def test_code_loading_methods_need_the_trust_flag(tmp_path, capsys):
+    args = ["bench", "--methods", "tests.test_bench:_FailsOnMap2", "--drones", "1", "--maps", "2",
+            "--max-cycles", "20", "--workers", "1"]
+    assert main([*args, "--out", str(tmp_path / "x")]) == 2
+    assert "--trust-model" in capsys.readouterr().err and not (tmp_path / "x").exists()
+    assert main([*args, "--trust-model", "--out", str(tmp_path / "y")]) == 0
+    assert len(_results_keys(tmp_path / "y")) == 2
+
+
+def test_a_second_sweep_on_a_busy_folder_is_refused(tmp_path, capsys, monkeypatch):
+    out, gate = tmp_path / "out", tmp_path / "gate"
+    proc = _start_gated_sweep(out, gate, workers=1)
+    try:
+        lock = out / ".lock"
+        _wait_for(lambda: lock.exists() and lock.read_text().strip() == str(proc.pid), "the first sweep's lock")
+        with pytest.raises(bench.SweepBusyError, match=f"{re.escape(str(out))} is in use by another sweep "
+                                                       f"\\(pid {proc.pid}\\)"):
+            bench.sweep(GATED, out, workers=1, progress=False, trust=True)
+        assert main(["bench", "--methods", "greedy-pf", "--drones", "1", "--maps", "1", "--max-cycles", "20",
+                     "--workers", "1", "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert f"in use by another sweep (pid {proc.pid})" in err and "Traceback" not in err
+        assert not (out / "runs.jsonl").read_text()  # the first sweep is still waiting; nothing was flown
+        gate.touch()
+        assert proc.wait(timeout=120) == 0
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert _results_keys(out) == _store_keys(out) == _keys(GATED)
+    monkeypatch.setenv("MSET_TEST_GATE", str(gate))
+    assert len(bench.sweep(GATED, out, workers=1, progress=False, trust=True)) == 3  # the lock was released
+    assert _results_keys(out) == _store_keys(out) == _keys(GATED)
+
+
+class _DiskFull:
+    """Stands for the ``os`` module inside mset_env.bench: ``fsync`` of a file for which
+    ``fails(fd)`` is true raises ENOSPC, as a full disk does."""
+
+    def __init__(self, fails):
+        self.fails = fails
+
+    def __getattr__(self, name):
+        return getattr(os, name)
+
+    def fsync(self, fd):
+        if self.fails(fd):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        os.fsync(fd)
+
+
+def test_a_full_disk_is_a_clear_error_that_keeps_every_finished_run(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "out"
+    store = out / "runs.jsonl"
+    appends = []
+
+    def third_append(fd):
+        if store.exists() and os.path.samestat(os.fstat(fd), os.stat(store)):
+            appends.append(fd)
+            return len(appends) == 3
+        return False
+
+    monkeypatch.setattr(bench, "os", _DiskFull(third_append))
+    args = ["bench", "--methods", "greedy-pf", "--drones", "1", "2", "--maps", "2", "--max-cycles", "20",
+            "--workers", "1", "--out", str(out)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "No space left on device" in err and "the 2 finished run(s) are kept" in err and "Traceback" not in err
+    assert len(_store_keys(out)) == 2 and _results_keys(out) == _store_keys(out)  # the cut append was undone
+    # The disk stays full: the next append fails, so does rewriting the results; the last results.csv
+    # stays whole and no temporary file is left.
+    before = (out / "results.csv").read_bytes()
+    monkeypatch.setattr(bench, "os", _DiskFull(lambda fd: True))
+    with pytest.raises(bench.OutputError, match="cannot append the run .*: No space left on device; the 2 finished"):
+        bench.sweep(TINY, out, workers=1, progress=False)
+    assert (out / "results.csv").read_bytes() == before and not list(out.glob(".*tmp*"))
+    assert len(_store_keys(out)) == 2
+    # Everything is flown but the results cannot be written.
+    monkeypatch.setattr(bench, "os", os)
+    bench.sweep(TINY, out, workers=1, progress=False)
+    before = (out / "results.csv").read_bytes()
+    monkeypatch.setattr(bench, "os", _DiskFull(lambda fd: True))
+    with pytest.raises(bench.OutputError, match="cannot write the results: No space left on device .*results.csv"):
+        bench.sweep(dataclasses.replace(TINY, drones=(2,)), out, workers=1, progress=False)
+    assert (out / "results.csv").read_bytes() == before and not list(out.glob(".*tmp*"))
+    monkeypatch.setattr(bench, "os", os)
+    assert len(bench.sweep(TINY, out, workers=1, progress=False)) == 4
+    assert _results_keys(out) == _store_keys(out) == _keys(TINY)
+
+
+def test_a_cut_last_line_is_dropped_and_that_run_flown_again(tmp_path, capsys):
+    out = tmp_path / "out"
+    rows = bench.sweep(TINY, out, workers=1, progress=False, limit=3)
+    store = out / "runs.jsonl"
+    text = store.read_text()
+    store.write_text(text[:-40])  # the last run was being written when the process died
+    again = bench.sweep(TINY, out, workers=1, progress=True)
+    assert f"{store}:3: a cut, garbled or repeated line, dropped" in capsys.readouterr().err
+    by_key = {r["key"]: r for r in again}
+    assert all(by_key[r["key"]] == r for r in rows[:2])  # the good rows were kept, not flown again
+    assert _results_keys(out) == _store_keys(out) == _keys(TINY)
+    # A last line cut just before its newline is whole: kept, and the next run starts on its own line.
+    store.write_text(store.read_text().rstrip("\n"))
+    wider = dataclasses.replace(TINY, maps=(0, 1, 2))
+    assert len(bench.sweep(wider, out, workers=1, progress=False)) == 6
+    assert _results_keys(out) == _store_keys(out) == _keys(wider)
+
+
+def test_a_bad_out_is_a_clear_error_that_keeps_what_is_done(tmp_path, capsys):
+    args = ["bench", "--methods", "greedy-pf", "--drones", "1", "--maps", "2", "--max-cycles", "20", "--workers", "1"]
+    afile = tmp_path / "afile"
+    afile.write_text("mine")
+    assert main([*args, "--out", str(afile)]) == 2
+    err = capsys.readouterr().err
+    assert f"{afile}: not a folder" in err and "Traceback" not in err and afile.read_text() == "mine"
+    assert main([*args, "--out", str(afile / "sub")]) == 2
+    assert "cannot create the output folder" in capsys.readouterr().err
+    if os.name == "posix" and os.geteuid() != 0:  # root writes anywhere
+        locked = tmp_path / "locked"
+        locked.mkdir(mode=0o500)
+        assert main([*args, "--out", str(locked)]) == 2
+        assert "cannot write in the output folder: Permission denied" in capsys.readouterr().err
+    # A folder whose results.csv cannot be replaced: the runs are flown and kept in runs.jsonl.
+    out = tmp_path / "out"
+    (out / "results.csv").mkdir(parents=True)
+    assert main([*args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "cannot write the results" in err and "results.csv" in err and "Traceback" not in err
+    assert len(_store_keys(out)) == 2
+    (out / "results.csv").rmdir()
+    assert main([*args, "--out", str(out)]) == 0 and len(_results_keys(out)) == 2
+
+
+def _children(pid):
+    """The pids of the live processes whose parent is ``pid`` (Linux /proc)."""
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                stat = open(f"/proc/{entry}/stat").read()
+            except OSError:
+                continue
+            state, ppid = stat.rsplit(")", 1)[1].split()[:2]
+            if int(ppid) == pid and state != "Z":
+                found.append(int(entry))
+    return found
+
+
+def _alive(pid):
+    try:
+        stat = open(f"/proc/{pid}/stat").read()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has ended
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="reads processes from /proc")
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_workers_end_with_a_killed_sweep(tmp_path, monkeypatch, sig):
+    out, gate = tmp_path / "out", tmp_path / "gate"
+    proc = _start_gated_sweep(out, gate, workers=2)
+    try:
+        def workers():
+            return [p for p in _children(proc.pid) if "spawn_main" in open(f"/proc/{p}/cmdline").read()]
+
+        _wait_for(lambda: len(workers()) == 2, "two worker processes")
+        family = set(_children(proc.pid))
+        family |= {grandchild for p in family for grandchild in _children(p)}
+        os.kill(proc.pid, sig)  # the sweep's process only, as an OOM killer or `kill` would
+        proc.wait(timeout=30)
+        _wait_for(lambda: not any(_alive(p) for p in family), "the workers to end", timeout_s=15)
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)  # whatever is left, if the test fails
+    gate.touch()
+    monkeypatch.setenv("MSET_TEST_GATE", str(gate))
+    assert len(bench.sweep(GATED, out, workers=1, progress=False, trust=True)) == 3
+    assert _results_keys(out) == _store_keys(out) == _keys(GATED)
