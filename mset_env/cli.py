@@ -59,17 +59,21 @@ def _build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--config", type=Path, default=None, help="a JSON file of sweep settings")
     bench.add_argument("--methods", nargs="+", default=None,
                        help="methods (epos epos-ca epos-pf greedy-pf random, a model path, module:factory)")
-    bench.add_argument("--drones", type=_positive_int, nargs="+", default=None)
-    bench.add_argument("--maps", type=_positive_int, default=None, help="number of seeded maps")
-    bench.add_argument("--seeds", type=int, nargs="+", default=None)
+    bench.add_argument("--trust-model", action="store_true",
+                       help="allow methods whose loading can run code (SB3 zip, RLlib checkpoint, module:factory)")
+    bench.add_argument("--drones", type=int, nargs="+", default=None, help="drone counts (1..256)")
+    bench.add_argument("--maps", default=None,
+                       help="seeded maps: a count (40: maps 0-39), a range (1000-1039) or a list (3,7,9)")
+    bench.add_argument("--seeds", type=int, nargs="+", default=None, help="episode seeds (>= 0)")
     bench.add_argument("--missions", nargs="+", default=None)
     bench.add_argument("--action-mode", choices=["velocity", "waypoint"], default=None,
                        help="the env's action mode (default velocity; trained waypoint models need waypoint)")
-    bench.add_argument("--max-cycles", type=_positive_int, default=None,
+    bench.add_argument("--max-cycles", type=int, default=None,
                        help="episode length in steps (default: the mission's time limit)")
     bench.add_argument("--env", type=_key_value, nargs="+", default=None, metavar="KEY=VALUE",
                        help="more env arguments, e.g. action_repeat=10 reward_mode=individual")
-    bench.add_argument("--out", type=Path, default=Path("mset-bench"))
+    bench.add_argument("--out", type=Path, default=Path("mset-bench"),
+                       help="the sweep's folder (one sweep at a time; a rerun resumes)")
     bench.add_argument("--workers", type=_positive_int, default=None, help="local processes (default: all cores)")
     bench.add_argument("--ray", action="store_true", help="run the sweep as Ray tasks")
     bench.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
@@ -82,6 +86,8 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="the env's action mode (the paper's methods fly in velocity mode)")
     run.add_argument("--policy", default="epos-pf",
                      help="epos, epos-ca, epos-pf, greedy-pf, random, module:factory or a model path")
+    run.add_argument("--trust-model", action="store_true",
+                     help="allow a policy whose loading can run code (SB3 zip, RLlib checkpoint, module:factory)")
     run.add_argument("--seed", type=int, default=0, help="episode and planning seed")
     run.add_argument("--max-cycles", type=_positive_int, default=None,
                      help="episode length in steps (default: the mission's time limit)")
@@ -128,15 +134,30 @@ def _build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--smooth", action="store_true", help="smooth (non-linear) go_to legs")
     fly.add_argument("--takeoff-s", type=float, default=2.0)
     fly.add_argument("--land-s", type=float, default=2.0)
-    fly.add_argument("--margin", type=float, default=0.3, help="geofence margin around the arena (m)")
-    fly.add_argument("--min-separation", type=float, default=0.25, help="minimum separation (m)")
-    fly.add_argument("--max-speed", type=float, default=1.0, help="speed limit (m/s)")
+    fly.add_argument("--lab", type=Path, default=None,
+                     help="the lab configuration, a JSON object of settings (default: the M-SET testbed)")
+    fly.add_argument("--margin", type=float, default=None, help="geofence margin around the lab's arena (m)")
+    fly.add_argument("--min-separation", type=float, default=None, help="minimum separation (m)")
+    fly.add_argument("--allow-separation-below-floor", action="store_true",
+                     help="accept a minimum separation below the 0.15 m floor (never 0 or less)")
+    fly.add_argument("--max-speed", type=float, default=None, help="speed limit (m/s)")
+    fly.add_argument("--max-accel", type=float, default=None, help="acceleration limit (m/s^2)")
+    fly.add_argument("--start-charge", type=float, default=None,
+                     help="battery charge assumed at take-off, a fraction of full (default 1)")
+    fly.add_argument("--battery-reserve", type=float, default=None, help="battery fraction never planned")
+    fly.add_argument("--max-deviation", type=float, default=None,
+                     help="how far the flight may stray from the recorded positions (m)")
     fly.add_argument("--low-battery-v", type=float, default=3.0, help="land a drone below this vbat (V)")
     fly.add_argument("--on-link-lost", choices=["land", "continue"], default="land")
     fly.add_argument("--log", type=Path, default=Path("mset-flight"), help="folder for the flight logs")
     energy = sub.add_parser("energy", help="energy per drone from a pm.vbat log, against the power model")
     energy.add_argument("log", type=Path, help="M-SET's executor log or a telemetry.csv of `mset fly`")
     energy.add_argument("--json", action="store_true")
+    export = sub.add_parser("export-model", help="write a trusted SB3 zip or RLlib checkpoint as a weights-only model")
+    export.add_argument("source", type=Path, help="an SB3 model .zip or an RLlib checkpoint folder")
+    export.add_argument("out", type=Path, help="the new model's stem: OUT.npz and OUT.json (or a folder)")
+    export.add_argument("--trust-model", action="store_true", required=True,
+                        help="required: reading the source unpickles it, which can run code")
     ids = sub.add_parser("ids", help="list the registered environment ids")
     ids.add_argument("--gymnasium", action="store_true", help="list the centralised Gymnasium ids")
     return parser
@@ -145,7 +166,7 @@ def _build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
     commands = {"demo": _demo, "bench": _bench, "epos": _epos, "run": _run, "train": _train, "fly": _fly,
-                "energy": _energy, "ids": _ids}
+                "energy": _energy, "ids": _ids, "export-model": _export_model}
     return commands[args.command](args)
 
 
@@ -190,6 +211,30 @@ def _train(args) -> int:
     return 0
 
 
+def _export_model(args) -> int:
+    from mset_env.baselines.policy import make_policy
+    from mset_env.models import model_paths
+
+    out = args.out / "model" if args.out.is_dir() else args.out
+    try:
+        policy = make_policy(str(args.source), trust=args.trust_model)
+        if hasattr(policy, "model"):  # SB3
+            from mset_env.train_sb3 import export_sb3
+
+            path = export_sb3(policy.model, out, policy.trained_with, {"source": str(args.source)})
+        elif hasattr(policy, "module"):  # RLlib
+            from mset_env.train_rllib import export_rllib
+
+            path = export_rllib(policy.module, out, policy.trained_with, {"source": str(args.source)})
+        else:
+            raise ValueError(f"{args.source}: already a weights-only model")
+    except (ImportError, ValueError) as exc:
+        print(f"mset export-model: {exc}", file=sys.stderr)
+        return 2
+    print(f"weights-only model in {path} and {model_paths(path)[1]}")
+    return 0
+
+
 def _run(args) -> int:
     import mset_env
     from mset_env.baselines.policy import make_policy
@@ -202,7 +247,7 @@ def _run(args) -> int:
                                     action_mode=args.action_mode, max_cycles=args.max_cycles,
                                     render_mode="rgb_array" if args.render else None, **dict(args.env or ()))
         kwargs = {"plans": str(args.plans)} if args.plans else {}
-        policy = make_policy(args.policy, **kwargs)
+        policy = make_policy(args.policy, trust=args.trust_model, **kwargs)
         recorder = TraceRecorder(env) if args.record else None
     except (ValueError, TypeError) as exc:
         print(f"mset run: {exc}", file=sys.stderr)
@@ -236,9 +281,16 @@ def _run(args) -> int:
 
 
 def _fly(args) -> int:
+    from dataclasses import replace
+
     from mset_env import hardware as hw
 
+    given = {"margin_m": args.margin, "min_separation_m": args.min_separation, "max_speed_mps": args.max_speed,
+             "max_accel_mps2": args.max_accel, "start_charge": args.start_charge,
+             "battery_reserve": args.battery_reserve, "max_deviation_m": args.max_deviation}
     try:
+        lab = replace(hw.load_lab(args.lab) if args.lab else hw.TESTBED_LAB,
+                      **{k: v for k, v in given.items() if v is not None})
         trace = hw.load_trace(args.trace)
         if args.mode == "waypoints":
             plan = hw.plan_waypoints(trace, tolerance_m=args.tolerance, takeoff_s=args.takeoff_s,
@@ -251,12 +303,11 @@ def _fly(args) -> int:
             uris = [f"radio://0/80/2M/E7E7E7E7{i:02X}" for i in range(plan.n_drones)]  # placeholders
         else:
             uris = list(args.uris)
-        limits = hw.Limits(margin_m=args.margin, min_separation_m=args.min_separation, max_speed_mps=args.max_speed)
-        hw.check_plan(plan, uris, limits, battery_fraction=list(trace.battery[0]))
+        hw.check_plan(plan, uris, lab, allow_separation_below_floor=args.allow_separation_below_floor)
         safety = hw.Safety(low_battery_v=args.low_battery_v, on_link_lost=args.on_link_lost)
         backend = (hw.CflibBackend(uris) if args.live
                    else hw.DryRunBackend(uris, [d.start for d in plan.drones],
-                                         battery_fraction=list(trace.battery[0])))
+                                         battery_fraction=[lab.start_charge] * plan.n_drones))
     except (ValueError, ImportError) as exc:
         print(f"mset fly: {exc}", file=sys.stderr)
         return 2
@@ -264,7 +315,8 @@ def _fly(args) -> int:
     print(f"{'LIVE flight' if args.live else 'dry run'}: {plan.n_drones} drones, {plan.duration_s:.1f} s, "
           + (f"{legs} go_to legs" if legs is not None else f"setpoints every {plan.dt_s:g} s") + f"; logs in {args.log}")
     try:
-        result = hw.fly(plan, backend, args.log, safety)
+        result = hw.fly(plan, backend, args.log, safety, lab=lab,
+                        allow_separation_below_floor=args.allow_separation_below_floor)
     except KeyboardInterrupt:
         print("mset fly: interrupted; every drone was told to land (see events.csv)", file=sys.stderr)
         return 130
@@ -317,28 +369,29 @@ def _presets():
 
 
 def _bench_config(args):
-    from dataclasses import asdict, replace
+    """The sweep of ``mset bench``: the preset, then the ``--config`` file's settings, then the
+    options; all checked by :class:`mset_env.bench.SweepConfig`, as a Python caller's would be."""
+    from dataclasses import asdict
 
     from mset_env.bench import PRESETS, SweepConfig
 
-    config = PRESETS[args.preset]
+    settings = asdict(PRESETS[args.preset])
     if args.config is not None:
         try:
-            data = json.loads(args.config.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
+            data = json.loads(args.config.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise ValueError(f"{args.config}: cannot read the sweep settings ({exc})") from None
-        config = SweepConfig.from_dict({**asdict(config), **data})
-    overrides = {k: tuple(v) for k, v in (("methods", args.methods), ("drones", args.drones),
-                                          ("seeds", args.seeds), ("missions", args.missions)) if v}
-    if args.maps:
-        overrides["maps"] = tuple(range(args.maps))
-    if args.action_mode:
-        overrides["action_mode"] = args.action_mode
-    if args.max_cycles:
-        overrides["max_cycles"] = args.max_cycles
+        try:
+            SweepConfig.from_dict(data if not isinstance(data, dict) else {**settings, **data})
+        except ValueError as exc:
+            raise ValueError(f"{args.config}: {exc}") from None
+        settings.update(data)
+    options = {"methods": args.methods, "drones": args.drones, "maps": args.maps, "seeds": args.seeds,
+               "missions": args.missions, "action_mode": args.action_mode, "max_cycles": args.max_cycles}
+    settings.update({k: v for k, v in options.items() if v is not None})
     if args.env:
-        overrides["env"] = {**config.env, **dict(args.env)}
-    return replace(config, **overrides)
+        settings["env"] = {**settings["env"], **dict(args.env)}
+    return SweepConfig.from_dict(settings)
 
 
 def _bench(args) -> int:
@@ -346,17 +399,30 @@ def _bench(args) -> int:
 
     try:
         config = _bench_config(args)
-        bench.check_config(config)  # unknown methods and mismatched models fail before any run
+        bench.check_config(config, trust=args.trust_model)  # unknown methods and mismatched models fail first
     except (ValueError, TypeError) as exc:
         print(f"mset bench: {exc}", file=sys.stderr)
         return 2
+    return _sweep_and_report("bench", config, args.out, workers=args.workers, use_ray=args.ray,
+                             ray_address=args.address, trust=args.trust_model)
+
+
+def _sweep_and_report(command: str, config, out: Path, **options) -> int:
+    """Run the sweep into ``out`` (its summary and figures included) and print the table; a busy or
+    unwritable folder, an I/O error or a failing run is one line on stderr and exit status 2."""
+    from mset_env import bench
+
     start = time.perf_counter()
     try:
-        rows = bench.sweep(config, args.out, workers=args.workers, use_ray=args.ray, ray_address=args.address)
-    except RuntimeError as exc:
-        print(f"mset bench: {exc}", file=sys.stderr)
+        rows = bench.sweep(config, out, report=True, **options)
+    except RuntimeError as exc:  # OutputError, SweepBusyError, RunError, a missing Ray
+        print(f"mset {command}: {exc}", file=sys.stderr)
         return 2
-    _report_sweep(rows, args.out, time.perf_counter() - start)
+    except KeyboardInterrupt:
+        print(f"mset {command}: interrupted; the finished runs are kept in {out / 'runs.jsonl'} (rerun to resume)",
+              file=sys.stderr)
+        return 130
+    _report_sweep(rows, out, time.perf_counter() - start)
     return 0
 
 
@@ -364,10 +430,8 @@ def _report_sweep(rows, out: Path, elapsed: float) -> None:
     from mset_env import bench
 
     print(bench.summary_text(rows))
-    (out / "summary.md").write_text(bench.summary_markdown(rows) + "\n")
     for mission in sorted({r["mission"] for r in rows}):
-        path = bench.plot_figure(rows, out / f"figure-{mission}.png", mission=mission)
-        print(f"figure in {path}")
+        print(f"figure in {bench.figure_path(out, mission)}")
     print(f"{len(rows)} runs in {out} ({elapsed:.1f} s this time)")
 
 
@@ -378,16 +442,22 @@ def _demo(args) -> int:
     from mset_env.render import save_animation
     from mset_env.rollout import run_episode
 
-    start = time.perf_counter()
-    rows = bench.sweep(bench.PRESETS["quick"], args.out, workers=args.workers)
-    _report_sweep(rows, args.out, time.perf_counter() - start)
-    if not args.no_animation:
-        env = mset_env.parallel_env("testbed", n_drones=4, mission_seed=1, render_mode="rgb_array")
-        frames = []
-        run_episode(env, make_policy("epos-pf"), seed=1,
-                    on_step=lambda e, _: frames.append(e.render()) if e.unwrapped.num_cycles % 5 == 0 else None)
-        print(f"EPOS-PF animation in {save_animation(frames, args.out / 'epos-pf.gif', fps=20)}")
-        env.close()
+    code = _sweep_and_report("demo", bench.PRESETS["quick"], args.out, workers=args.workers)
+    if code or args.no_animation:
+        return code
+    env = mset_env.parallel_env("testbed", n_drones=4, mission_seed=1, render_mode="rgb_array")
+    frames = []
+    run_episode(env, make_policy("epos-pf"), seed=1,
+                on_step=lambda e, _: frames.append(e.render()) if e.unwrapped.num_cycles % 5 == 0 else None)
+    env.close()
+    path = args.out / "epos-pf.gif"
+    try:
+        with bench.atomic_output(path) as tmp:
+            save_animation(frames, tmp, fps=20)
+    except OSError as exc:
+        print(f"mset demo: cannot write {path}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    print(f"EPOS-PF animation in {path}")
     return 0
 
 
