@@ -8,7 +8,8 @@ standard deviation of the selected plans' local costs.
 
 Tree: a complete k-ary heap in reverse agent order. Vertex (heap slot) ``r`` holds peer
 ``N - 1 - r``; the children of slot ``r`` are slots ``k r + 1 .. k r + k``. Peer ``p`` carries the
-plans of agent ``mapping[p]`` (the identity in simulation 0; later simulations reshuffle it).
+plans of agent ``mapping[p]`` (the identity, or a given mapping, shuffled ``shuffle`` times
+for simulation 0; each later simulation reshuffles it once more).
 
 Iteration 0 is a greedy bottom-up pass: every agent picks the plan minimising the cost of its
 children's aggregate plus the plan. Iteration t >= 1, bottom-up: an inner node scores all 2^k ways
@@ -23,10 +24,10 @@ only agents with exact ties fall back to a scalar scan (to draw their tie-breaks
 
 ``java_compat=True`` reproduces the Java program (github.com/epournaras/EPOS, release 0.0.4)
 exactly: Java's ``java.util.Random`` per agent for tie-breaking (seeded from ``Random(0)``), its
-``Collections.shuffle`` between simulations, its arithmetic order, its goal scaling (the goal is
-always standardised for RSS), and its initial "previous plan" (plan 0's local cost is subtracted
-once at iteration 0). The default mode keeps the algorithm and uses NumPy's RNG, the documented
-goal scaling and no such offset.
+``Collections.shuffle`` for the initial ``shuffle`` passes and between simulations, its arithmetic
+order, its goal scaling (the goal is always standardised for RSS), and its initial "previous
+plan" (plan 0's local cost is subtracted once at iteration 0). The default mode keeps the
+algorithm and uses NumPy's RNG, the documented goal scaling and no such offset.
 """
 
 from __future__ import annotations
@@ -107,7 +108,7 @@ class EposResult:
 def solve(plans, target=None, *, local_costs=None, iterations: int = 40, children: int = 2,
           alpha: float = 0.0, beta: float = 0.0, cost: str = "rss", scaling: str = "unit-length",
           simulations: int = 1, seed: int = 0, java_compat: bool = False, scores=None,
-          local_cost: str = "INDEX") -> EposResult:
+          local_cost: str = "INDEX", mapping=None, shuffle: int = 0) -> EposResult:
     """Run I-EPOS.
 
     Args:
@@ -125,6 +126,13 @@ def solve(plans, target=None, *, local_costs=None, iterations: int = 40, childre
         java_compat: reproduce the Java program exactly (see the module docstring).
         scores: ``(N, P)`` plan scores, for the ``DISC`` and ``PREF`` local costs.
         local_cost: ``INDEX`` (plan position), ``DISC`` (score) or ``PREF`` (1 - score).
+        mapping: ``(N,)`` initial agent-to-vertex mapping, a permutation of ``0..N-1``: vertex
+            (peer) ``p`` carries the plans of agent ``mapping[p]`` (default: the identity).
+        shuffle: passes of a shuffle applied to ``mapping`` before simulation 0 (Java's key
+            ``shuffle``): with ``java_compat``, ``Collections.shuffle`` with one
+            ``java.util.Random(0)`` for all passes; in the default mode, permutations drawn from
+            ``numpy.random.default_rng(seed)``, the generator that then reshuffles the later
+            simulations.
 
     Returns:
         An :class:`EposResult`.
@@ -141,6 +149,15 @@ def solve(plans, target=None, *, local_costs=None, iterations: int = 40, childre
         raise ValueError(f"children must be an integer >= 1, got {children!r}")
     if not (isinstance(simulations, (int, np.integer)) and simulations >= 1):
         raise ValueError(f"simulations must be an integer >= 1, got {simulations!r}")
+    if not (isinstance(shuffle, (int, np.integer)) and shuffle >= 0):
+        raise ValueError(f"shuffle must be an integer >= 0, got {shuffle!r}")
+    if mapping is None:
+        mapping = np.arange(n)
+    else:
+        mapping = np.asarray(mapping)
+        if mapping.shape != (n,) or not np.array_equal(np.sort(mapping), np.arange(n)):
+            raise ValueError(f"mapping must be a permutation of 0..{n - 1} (one agent per vertex)")
+        mapping = mapping.astype(np.int64)
     if not (0 <= alpha <= 1 and 0 <= beta <= 1 and alpha + beta <= 1):
         raise ValueError(f"need 0 <= alpha, beta and alpha + beta <= 1, got alpha={alpha}, beta={beta}")
     cost_name, scaling_name = cost.upper(), scaling.upper()
@@ -167,13 +184,17 @@ def solve(plans, target=None, *, local_costs=None, iterations: int = 40, childre
 
     run = _Run(plans, lc, global_cost, Tree(n, int(children)), alpha=float(alpha), beta=float(beta),
                iterations=int(iterations), java_compat=java_compat)
-    mapping = np.arange(n)
     if java_compat:
         master = JavaRandom(0)
         shuffle_rng = None
+        initial_rng = JavaRandom(0)
+        for _ in range(shuffle):
+            mapping = np.asarray(java_shuffle(mapping.tolist(), initial_rng))
     else:
         master = None
         shuffle_rng = np.random.default_rng(seed)
+        for _ in range(shuffle):
+            mapping = shuffle_rng.permutation(mapping)
     records = []
     for s in range(simulations):
         if s > 0:
@@ -198,7 +219,7 @@ def solve(plans, target=None, *, local_costs=None, iterations: int = 40, childre
         best_simulation=best,
         config=dict(iterations=int(iterations), children=int(children), alpha=alpha, beta=beta,
                     cost=cost_name, scaling=scaling_name, simulations=int(simulations), seed=seed,
-                    java_compat=java_compat),
+                    java_compat=java_compat, shuffle=int(shuffle)),
     )
 
 

@@ -117,12 +117,16 @@ def _build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--seed", type=int, default=0)
     rl.add_argument("--out", type=Path, default=Path("mset-train-rllib"))
     epos = sub.add_parser("epos", help="run I-EPOS on a Java EPOS configuration (drop-in replacement)")
-    epos.add_argument("conf", type=Path, help="an epos.properties file; its dataset folder lies beside it")
+    epos.add_argument("conf", type=Path, nargs="?", default=Path("conf") / "epos.properties",
+                      help="an epos.properties file (default: conf/epos.properties); datasets/<dataset>/ "
+                           "is looked up in the working directory, as the Java tool does, then beside it")
     epos.add_argument("--out", type=Path, default=None,
-                      help="output folder (default: output/ beside the configuration)")
+                      help="output folder (default: output/<dataset>_<unix-seconds>/ in the working directory)")
     epos.add_argument("--numpy-rng", action="store_true",
                       help="use the default mode (NumPy RNG, documented goal scaling) instead of "
                            "reproducing the Java program exactly")
+    epos.add_argument("--seed", type=int, default=None,
+                      help="seed of the --numpy-rng mode's shuffles and tie-breaks (default 0)")
     fly = sub.add_parser("fly", help="replay a recorded trace on Crazyflies (a dry run unless --live)")
     fly.add_argument("trace", type=Path, help="a trace written by `mset run --record`")
     fly.add_argument("--uris", nargs="+", default=None,
@@ -350,10 +354,18 @@ def _energy(args) -> int:
 def _epos(args) -> int:
     from mset_env.baselines.epos_io import EposFileError, run_config
 
+    if args.seed is not None and not args.numpy_rng:
+        print("mset epos: --seed seeds the --numpy-rng mode; the Java mode uses the Java tool's seeds",
+              file=sys.stderr)
+        return 2
     try:
-        result, out = run_config(args.conf, args.out, java_compat=not args.numpy_rng)
+        result, out = run_config(args.conf, args.out, java_compat=not args.numpy_rng,
+                                 seed=args.seed or 0)
     except (EposFileError, ValueError) as exc:
         print(f"mset epos: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"mset epos: cannot write the outputs ({exc})", file=sys.stderr)
         return 2
     s, t, n = result.selections.shape
     print(f"I-EPOS: {n} agents, {t} iterations, {s} simulation(s); final global cost "

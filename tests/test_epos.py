@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import itertools
 import json
+import re
+import time
 from pathlib import Path
 
 import numpy as np
@@ -72,6 +74,11 @@ def test_mset_epos_is_a_drop_in_replacement(case, tmp_path, capsys):
     assert "outputs in" in capsys.readouterr().out
     result, _ = _solve_case(case)
     _assert_matches_java(case, tmp_path, result)
+    java = REFERENCE / case / "java-output"
+    # Every CSV the Java tool writes, and these two byte for byte.
+    assert {f.name for f in tmp_path.iterdir()} == {f.name for f in java.glob("*.csv")}
+    for name in ("agents-position.csv", "indexes-histogram.csv", "selected-plans.csv", "termination.csv"):
+        assert (tmp_path / name).read_text() == (java / name).read_text(), name
 
 
 @pytest.mark.parametrize("case", json.loads((DATA / "epos_default_golden.json").read_text()),
@@ -187,6 +194,9 @@ def test_local_costs_and_weights_steer_the_selection():
     (dict(target=np.zeros(9)), "target has 9 values"),
     (dict(cost="rss", target=None), "needs a goal"),
     (dict(local_cost="DISC"), "needs plan scores"),
+    (dict(shuffle=-1), "shuffle must be an integer >= 0"),
+    (dict(mapping=[0, 0, 1]), r"mapping must be a permutation of 0\.\.2"),
+    (dict(mapping=[0, 1]), r"mapping must be a permutation of 0\.\.2"),
 ])
 def test_bad_arguments_are_named(kwargs, message):
     args = dict(plans=np.ones((3, 2, 4)), target=np.ones(4))
@@ -229,23 +239,253 @@ def test_plan_and_goal_files_round_trip(tmp_path):
         read_plans(tmp_path / "agent_3.plans")
 
 
-def test_mset_epos_on_a_layout_of_our_own(tmp_path, capsys):
-    rng = np.random.default_rng(0)
-    data = tmp_path / "datasets" / "mine"
-    data.mkdir(parents=True)
-    for i in range(5):
-        write_plans(data / f"agent_{i}.plans", rng.random((4, 3)), rng.random(4))
-    write_goal(data / "goal.target", [1.0, 2.0, 3.0])
-    conf = tmp_path / "epos.properties"
-    conf.write_text("dataset=mine\nnumAgents=5\nnumPlans=4\nplanDim=3\nnumIterations=6\n"
-                    "globalCostFunction=RSS\nscaling=\"UNIT-LENGTH\"\nlocalCostFunction=INDEX\n")
-    assert main(["epos", str(conf)]) == 0
-    out = tmp_path / "output"
-    assert (out / "selected-plans.csv").read_text().splitlines()[0] == "Run,Iteration," + ",".join(
+
+# ----------------------------------------------------------------------------- Java layout and mapping
+
+class _Random:
+    """``java.util.Random`` written out again from its specification, so that the expected
+    agent-to-vertex mappings below do not come from the package's own generator."""
+
+    def __init__(self, seed: int) -> None:
+        self.seed = (seed ^ 0x5DEECE66D) % 2**48
+
+    def next(self, bits: int) -> int:
+        self.seed = (self.seed * 0x5DEECE66D + 0xB) % 2**48
+        value = self.seed >> (48 - bits)
+        return value - 2**32 if bits == 32 and value >= 2**31 else value
+
+    def next_int(self, bound: int) -> int:
+        if bound & (bound - 1) == 0:
+            return (bound * self.next(31)) >> 31
+        while True:
+            bits = self.next(31)
+            value = bits % bound
+            if bits - value + bound - 1 < 2**31:
+                return value
+
+
+def _collections_shuffle(items, rnd: _Random) -> list:
+    items = list(items)
+    for size in range(len(items), 1, -1):
+        j = rnd.next_int(size)
+        items[size - 1], items[j] = items[j], items[size - 1]
+    return items
+
+
+def test_the_test_random_is_java_random():
+    assert _Random(0).next(32) == -1155484576  # new Random(0).nextInt()
+    rnd = _Random(42)
+    assert [rnd.next_int(10) for _ in range(5)] == [0, 3, 8, 4, 0]
+    assert _collections_shuffle(range(6), _Random(1)) == [4, 2, 0, 1, 5, 3]
+
+
+def _java_mappings(initial, shuffle: int, simulations: int) -> list[list[int]]:
+    """The reference README's mapping: ``shuffle`` passes with one Random(0), then simulation s
+    shuffles the previous mapping once with Random(s)."""
+    rnd = _Random(0)
+    mapping = list(initial)
+    for _ in range(shuffle):
+        mapping = _collections_shuffle(mapping, rnd)
+    out = [mapping]
+    for s in range(1, simulations):
+        out.append(_collections_shuffle(out[-1], _Random(s)))
+    return out
+
+
+def _java_layout(root: Path, props: str, agents: int = 5, vectors=None, scores=None):
+    """A folder laid out as the Java tool's: ``conf/epos.properties`` and ``datasets/mine/``.
+    Plans are small integers (many exact ties) unless given."""
+    rng = np.random.default_rng(len(props) + agents)
+    vectors = rng.integers(0, 3, (agents, 4, 3)).astype(float) if vectors is None else vectors
+    scores = rng.integers(0, 1000, (agents, 4)) / 1000 if scores is None else scores
+    data = root / "datasets" / "mine"
+    data.mkdir(parents=True, exist_ok=True)
+    for i in range(len(vectors)):
+        write_plans(data / f"agent_{i}.plans", vectors[i], scores[i])
+    (root / "conf").mkdir(exist_ok=True)
+    conf = root / "conf" / "epos.properties"
+    conf.write_text("dataset=mine\n" + props)
+    return conf, vectors, scores
+
+
+JAVA_FILES = {"global-cost.csv", "local-cost.csv", "unfairness.csv", "global-complex-cost.csv",
+              "selected-plans.csv", "global-response.csv", "termination.csv", "agents-position.csv",
+              "indexes-histogram.csv"}
+
+
+def test_mset_epos_runs_in_a_java_layout_and_writes_output_dataset_seconds(tmp_path, monkeypatch, capsys):
+    conf, _, _ = _java_layout(tmp_path, "numAgents=5\nnumPlans=4\nplanDim=3\nnumIterations=6\n"
+                                        "globalCostFunction=RSS\nscaling=\"UNIT-LENGTH\"\n")
+    write_goal(tmp_path / "datasets" / "mine" / "goal.target", [1.0, 2.0, 3.0])
+    monkeypatch.chdir(tmp_path)
+    before = int(time.time())
+    assert main(["epos"]) == 0  # conf/epos.properties, as the Java tool reads by default
+    assert main(["epos", "conf/epos.properties"]) == 0
+    after = int(time.time())
+    runs = sorted((tmp_path / "output").iterdir())
+    assert runs and all(re.fullmatch(r"mine_\d+", run.name) for run in runs)
+    assert all(before <= int(run.name.split("_")[1]) <= after for run in runs)
+    assert f"outputs in {runs[-1]}" in capsys.readouterr().out
+    assert {f.name for f in runs[0].iterdir()} == JAVA_FILES
+    assert (runs[0] / "selected-plans.csv").read_text().splitlines()[0] == "Run,Iteration," + ",".join(
         f"agent-{i}" for i in range(5))
-    assert (out / "global-response.csv").read_text().splitlines()[1] == "-1,-1,1.0,2.0,3.0"
-    result, _ = run_config(conf, tmp_path / "again")
-    assert result.selections.shape == (1, 6, 5)
+    assert (runs[0] / "global-response.csv").read_text().splitlines()[1] == "-1,-1,1.0,2.0,3.0"
+    assert main(["epos", "--out", "mine-out"]) == 0
+    assert {f.name for f in (tmp_path / "mine-out").iterdir()} == JAVA_FILES
+    assert len(list((tmp_path / "output").iterdir())) == len(runs)
     conf.write_text("dataset=missing\n")
-    assert main(["epos", str(conf)]) == 2
-    assert "dataset folder not found" in capsys.readouterr().err
+    assert main(["epos"]) == 2
+    err = capsys.readouterr().err
+    assert "epos.properties:1: dataset folder not found" in err and str(tmp_path / "datasets" / "missing") in err
+
+
+def test_the_working_directory_wins_over_the_folder_beside_the_configuration(tmp_path, monkeypatch):
+    _java_layout(tmp_path / "run", "", agents=4)
+    conf, _, _ = _java_layout(tmp_path / "checkout", "", agents=6)
+    monkeypatch.chdir(tmp_path / "run")
+    cfg = read_config(conf)
+    assert cfg.dataset_dir.resolve() == (tmp_path / "run" / "datasets" / "mine").resolve() and cfg.num_agents == 4
+    monkeypatch.chdir(tmp_path)  # no datasets/ here: the checkout's, beside its conf/ folder
+    cfg = read_config(conf)
+    assert cfg.dataset_dir.resolve() == (tmp_path / "checkout" / "datasets" / "mine").resolve()
+    assert cfg.num_agents == 6
+    flat = tmp_path / "checkout" / "conf" / "flat.properties"  # datasets/ beside the file itself
+    flat.write_text("dataset=mine\n")
+    (tmp_path / "checkout" / "datasets").rename(tmp_path / "checkout" / "conf" / "datasets")
+    assert read_config(flat).num_agents == 6
+
+
+def _relabelled_run(root: Path, props: str, vectors, scores, mapping, monkeypatch):
+    """The same problem with agent file p holding the plans of agent mapping[p], unshuffled."""
+    _java_layout(root, props, vectors=vectors[mapping], scores=scores[mapping])
+    monkeypatch.chdir(root)
+    return run_config("conf/epos.properties", "out")
+
+
+def _run_rows(path: Path, run: int) -> list[str]:
+    return [row for row in path.read_text().splitlines()[1:] if row.startswith(f"{run},")]
+
+
+def _assert_vertex_p_carries_agent(result, out, relabelled, mapping):
+    """Simulation 0 equals the relabelled run: selections by agent through the mapping, and
+    ``selected-plans.csv`` run 0 by vertex (the Java quirk), hence the same text."""
+    plain, plain_out = relabelled
+    assert np.array_equal(result.selections[0][:, mapping], plain.selections[0])
+    np.testing.assert_array_equal(result.global_cost[0], plain.global_cost[0])
+    assert _run_rows(out / "selected-plans.csv", 0) == _run_rows(plain_out / "selected-plans.csv", 0)
+
+
+def test_shuffle_maps_agents_to_vertices_as_the_java_tool(tmp_path, monkeypatch):
+    n, common = 7, "numPlans=4\nplanDim=3\nnumIterations=8\nglobalCostFunction=VAR\n"
+    _, vectors, scores = _java_layout(tmp_path, f"numAgents={n}\nnumSimulations=3\nshuffle=3\n" + common,
+                                      agents=n)
+    monkeypatch.chdir(tmp_path)
+    result, out = run_config("conf/epos.properties")
+    expected = _java_mappings(range(n), 3, 3)
+    assert expected[0] != list(range(n))
+    assert result.mappings.tolist() == expected
+    rows = (out / "agents-position.csv").read_text().splitlines()
+    assert rows[1:] == ["1," + "".join(f"{v}," for v in range(n))] + [
+        f"{s + 1}," + "".join(f"{v}," for v in m) for s, m in enumerate(expected) if s > 0]
+    # Runs >= 1 of selected-plans.csv are by agent.
+    assert _run_rows(out / "selected-plans.csv", 2)[-1] == ",".join(map(str, [2, 7, *result.selections[2, -1]]))
+    _assert_vertex_p_carries_agent(result, out, _relabelled_run(tmp_path / "plain", common, vectors, scores,
+                                                                expected[0], monkeypatch), expected[0])
+
+
+@pytest.mark.parametrize("shuffle", [None, 0, 2])
+def test_shuffle_file_sets_the_initial_mapping(tmp_path, monkeypatch, shuffle):
+    n, common = 6, "numPlans=4\nnumIterations=8\nglobalCostFunction=VAR\n"
+    props = f"numAgents={n}\nnumSimulations=2\nshuffleFile=perms/perm.csv\n" + common
+    props += "" if shuffle is None else f"shuffle={shuffle}\n"
+    _, vectors, scores = _java_layout(tmp_path, props, agents=n)
+    (tmp_path / "perms").mkdir()
+    (tmp_path / "perms" / "perm.csv").write_text("3\n0,\n 5 \n+1\n4\n2\n\n")  # spellings Java parses
+    monkeypatch.chdir(tmp_path)
+    result, out = run_config("conf/epos.properties")
+    expected = _java_mappings([3, 0, 5, 1, 4, 2], shuffle or 0, 2)
+    assert result.mappings.tolist() == expected
+    _assert_vertex_p_carries_agent(result, out, _relabelled_run(tmp_path / "plain", common, vectors, scores,
+                                                                expected[0], monkeypatch), expected[0])
+
+
+@pytest.mark.parametrize("props, keys", [
+    ("shuffleFile=perm.csv\n", 5),  # read from the file, not shuffled: the file's 5 vertices
+    ("shuffleFile=perm.csv\nshuffle=0\n", 100),  # shuffling spans numAgents (Java default 100)
+    ("", 100),
+    ("numAgents=5\nshuffle=0\nshuffle_file=\"missing.csv\"\n", 5),  # the shipped spelling is ignored
+])
+def test_agents_position_lists_the_java_mappings_keys_for_run_0(tmp_path, monkeypatch, props, keys):
+    _java_layout(tmp_path, "numIterations=3\nnumSimulations=2\n" + props)
+    (tmp_path / "perm.csv").write_text("4\n3\n2\n1\n0\n")
+    monkeypatch.chdir(tmp_path)
+    result, out = run_config("conf/epos.properties")
+    assert result.mappings[0].tolist() == ([4, 3, 2, 1, 0] if "perm.csv" in props else list(range(5)))
+    assert (out / "agents-position.csv").read_text().splitlines()[1] == "1," + "".join(f"{v}," for v in range(keys))
+
+
+def test_shuffle_with_fewer_agents_than_files_uses_the_first_agents(tmp_path, monkeypatch):
+    _java_layout(tmp_path, "numAgents=4\nnumIterations=3\nshuffle=2\n", agents=6)
+    monkeypatch.chdir(tmp_path)
+    result, _ = run_config("conf/epos.properties")
+    assert result.mappings.tolist() == _java_mappings(range(4), 2, 1)
+
+
+def test_default_mode_shuffles_with_the_seeded_numpy_rng(tmp_path, monkeypatch):
+    n = 7
+    _java_layout(tmp_path, f"numAgents={n}\nnumIterations=5\nnumSimulations=2\nshuffle=3\n", agents=n)
+    monkeypatch.chdir(tmp_path)
+    rng = np.random.default_rng(5)
+    mapping = np.arange(n)
+    for _ in range(3):
+        mapping = rng.permutation(mapping)
+    expected = [mapping.tolist(), rng.permutation(mapping).tolist()]
+    result, out = run_config("conf/epos.properties", "a", java_compat=False, seed=5)
+    assert result.mappings.tolist() == expected
+    assert run_config("conf/epos.properties", "b", java_compat=False, seed=6)[0].mappings.tolist() != expected
+    # No Java logging quirks: run 0 is by agent and shows its mapping.
+    assert _run_rows(out / "selected-plans.csv", 0)[-1] == ",".join(map(str, [0, 4, *result.selections[0, -1]]))
+    assert (out / "agents-position.csv").read_text().splitlines()[1] == "1," + "".join(f"{v}," for v in expected[0])
+    assert main(["epos", "--numpy-rng", "--seed", "5", "--out", "c"]) == 0
+    assert (tmp_path / "c" / "selected-plans.csv").read_text() == (out / "selected-plans.csv").read_text()
+    assert main(["epos", "--seed", "5", "--out", "d"]) == 2
+
+
+MINE = r"conf[/\\]epos\.properties"
+
+
+@pytest.mark.parametrize("props, perm, pattern", [
+    ("numAgents=5\nshuffle=-1\n", None, MINE + r":3: shuffle = '-1' must be an integer >= 0"),
+    ("numAgents=5\nshuffle=1.5\n", None, MINE + r":3: shuffle = '1\.5' must be an integer >= 0"),
+    ("numAgents=5\nshuffle=\n", None, MINE + r":3: shuffle = '' must be an integer >= 0"),
+    ("shuffle=3\n", None, MINE + r":2: shuffle = 3 needs numAgents <= the 5 agent_<i>\.plans files in .*mine, "
+                                 r"but numAgents is not set \(the Java default is 100\)"),
+    ("numAgents=9\nshuffle=3\n", None, MINE + r":3: shuffle = 3 needs numAgents <= the 5 agent_<i>\.plans "
+                                              r"files in .*, but numAgents = 9 \(.*" + MINE + r":2\)"),
+    ("shuffleFile=nope.csv\n", None, MINE + r":2: shuffleFile 'nope\.csv' not found \(looked in .*nope\.csv"),
+    ("shuffleFile=\"\"\n", None, MINE + r":2: shuffleFile is empty"),
+    ("shuffleFile=perm.csv\n", "0\n1\n2\n3\n", r"perm\.csv:4: the file ends after 4 agent indices, expected 5, "
+                                                r"one per agent \(shuffleFile at .*" + MINE + r":2\)"),
+    ("shuffleFile=perm.csv\n", "0\n1\n2\n3\n4\n0\n", r"perm\.csv:6: more than the 5 agent indices, one per agent "
+                                                      r"\(shuffleFile at .*" + MINE + r":2\)"),
+    ("shuffleFile=perm.csv\n", "0\n1\n1\n3\n4\n", r"perm\.csv:3: agent index 1 is given twice \(also on line 2\) "
+                                                   r"\(shuffleFile at .*" + MINE + r":2\)"),
+    ("shuffleFile=perm.csv\n", "0\n1.0\n2\n3\n4\n", r"perm\.csv:2: '1\.0' is not an agent index, an integer per line"),
+    ("shuffleFile=perm.csv\n", "0\n1\n2 3\n4\n", r"perm\.csv:3: '2 3' is not an agent index"),
+    ("shuffleFile=perm.csv\n", "0\n\n2\n3\n4\n", r"perm\.csv:2: '' is not an agent index"),
+    ("shuffleFile=perm.csv\n", "0\n1\n2\n3\n5\n", r"perm\.csv:5: agent index 5 is out of range 0\.\.4 for 5 agents "
+                                                   r"\(shuffleFile at .*" + MINE + r":2\)"),
+    ("shuffleFile=perm.csv\n", "-1\n1\n2\n3\n4\n", r"perm\.csv:1: agent index -1 is out of range 0\.\.4"),
+    ("shuffleFile=perm.csv\n", "\n\n", r"perm\.csv: no agent index in the file \(shuffleFile at .*" + MINE + r":2\)"),
+])
+def test_bad_shuffle_settings_name_file_line_and_key(tmp_path, monkeypatch, capsys, props, perm, pattern):
+    _java_layout(tmp_path, props)
+    if perm is not None:
+        (tmp_path / "perm.csv").write_text(perm)
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(EposFileError, match=pattern):
+        read_config("conf/epos.properties")
+    assert main(["epos"]) == 2
+    err = capsys.readouterr().err
+    assert re.search(pattern, err) and "Traceback" not in err
+    assert not (tmp_path / "output").exists()
