@@ -163,6 +163,14 @@ _COUNTS = {"numAgents": 100, "numPlans": 16, "planDim": None, "numIterations": 2
 taken from the dataset). ``numAgents`` and ``numPlans`` beyond what the dataset holds are reduced
 to it, as the Java tool does."""
 
+_COUNT_LIMITS = {"numAgents": 10_000_000, "numPlans": 100_000, "planDim": 10_000_000, "numIterations": 100_000,
+                 "numSimulations": 10_000, "numChildren": 1_000}
+"""Largest value of each count: beyond these a run could not finish (or allocate its logs)."""
+MAX_SHUFFLE = 10_000
+"""Largest ``shuffle``: each pass is one permutation of every agent."""
+MAX_LOGGED = 10_000_000
+"""Largest ``numSimulations * numIterations``: the cost logs hold one number per iteration."""
+
 
 def _candidates(relative: str | Path, conf_dir: Path) -> list[Path]:
     """Where a path named in an ``epos.properties`` may be, first where the Java tool looks."""
@@ -244,9 +252,14 @@ def read_config(path: str | os.PathLike) -> EposConfig:
         value = props[key][0]
         if not re.fullmatch(r"\+?[0-9]+", value) or int(value) < 1:
             raise EposFileError(f"{at(key)}: {key} = {value!r} must be an integer >= 1")
+        if int(value) > _COUNT_LIMITS[key]:
+            raise EposFileError(f"{at(key)}: {key} = {value} is above the largest supported, {_COUNT_LIMITS[key]}")
         return int(value)
 
     counts = {key: count(key) for key in _COUNTS}
+    if counts["numSimulations"] * counts["numIterations"] > MAX_LOGGED:
+        raise EposFileError(f"{at('numIterations')}: numSimulations x numIterations = "
+                            f"{counts['numSimulations'] * counts['numIterations']} is above {MAX_LOGGED}")
     dataset = get("dataset", "")
     base = path.parent
     candidates = _candidates(Path("datasets") / dataset, base) if dataset else []
@@ -292,6 +305,8 @@ def read_config(path: str | os.PathLike) -> EposConfig:
         if not re.fullmatch(r"\+?[0-9]+", value):
             raise EposFileError(f"{at('shuffle')}: shuffle = {value!r} must be an integer >= 0")
         shuffle = int(value)
+        if shuffle > MAX_SHUFFLE:
+            raise EposFileError(f"{at('shuffle')}: shuffle = {shuffle} is above the largest supported, {MAX_SHUFFLE}")
         if shuffle > 0 and requested > n_files:
             told = (f"numAgents = {requested} ({at('numAgents')})" if "numAgents" in props
                     else f"numAgents is not set (the Java default is {requested})")

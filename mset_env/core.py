@@ -25,7 +25,8 @@ from .energy import CRAZYFLIE_2_1, DronePreset
 from .metrics import Metrics
 from .missions import Mission, is_generated, resolve_mission
 from .report import MissionReport
-from .task import DEFAULT_REWARD_WEIGHTS, SENSED_CAP, Observer, episode_end, individual_reward, mismatch, team_reward
+from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, SENSED_CAP, Observer, episode_end, individual_reward,
+                   mismatch, team_reward)
 from .world import World, WorldConfig
 
 __all__ = ["ACTION_MODES", "EnvSettings", "make_settings", "SwarmCore", "check_seed", "env_and_drone"]
@@ -53,9 +54,17 @@ class EnvSettings:
     world: WorldConfig = field(default_factory=WorldConfig)
 
 
-def _count(name: str, value, minimum: int) -> int:
+MAX_DRONES = 100_000  # drones of one world
+MAX_NEIGHBORS = 64  # neighbours in an observation
+MAX_ACTION_REPEAT = 100_000
+MAX_OBSERVATION_VALUES = 500_000_000  # B x N x observation size: 2 GB of float32 observations
+
+
+def _count(name: str, value, minimum: int, maximum: int | None = None) -> int:
     if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= minimum):
         raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{name} must be at most {maximum}, got {value!r}")
     return int(value)
 
 
@@ -94,9 +103,9 @@ def make_settings(owner: str, mission: str | Mission = "testbed", n_drones: int 
         raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
     if reward_mode not in REWARD_MODES:
         raise ValueError(f"reward_mode must be 'team' or 'individual', got {reward_mode!r}")
-    n_drones = _count("n_drones", n_drones, 1)
-    action_repeat = _count("action_repeat", action_repeat, 1)
-    n_neighbors = _count("n_neighbors", n_neighbors, 0)
+    n_drones = _count("n_drones", n_drones, 1, MAX_DRONES)
+    action_repeat = _count("action_repeat", action_repeat, 1, MAX_ACTION_REPEAT)
+    n_neighbors = _count("n_neighbors", n_neighbors, 0, MAX_NEIGHBORS)
     if mission_seed is not None:
         mission_seed = _count("mission_seed", mission_seed, 0)
     if not isinstance(preset, DronePreset):
@@ -148,6 +157,10 @@ class SwarmCore:
         self.settings = s = settings
         self.b = b = _count("num_envs", num_worlds, 1)
         self.n = n = s.n_drones
+        values = b * n * (OWN + 2 * s.mission.n_cells + NEIGHBOUR * s.n_neighbors)
+        if values > MAX_OBSERVATION_VALUES:
+            raise ValueError(f"{b} world(s) x {n} drones x {s.mission.n_cells} cells make {values} observation values "
+                             f"per step, more than {MAX_OBSERVATION_VALUES} (2 GB): use fewer worlds, drones or cells")
         self.agents = [f"drone_{i}" for i in range(n)]
         self.label = label or _drone_name
         self.world = World(s.mission, n, b, s.preset, s.world)

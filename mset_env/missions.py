@@ -31,6 +31,7 @@ from __future__ import annotations
 import csv
 import math
 import os
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
@@ -46,6 +47,10 @@ __all__ = [
     "PITCH_RTOL",
     "BASE_REACH_PITCHES",
     "SCATTER_MIN_RATIO",
+    "MAX_CELLS",
+    "MAX_COORD_M",
+    "MAX_REQUIREMENT",
+    "MAX_CELL_ASPECT",
     "SCATTER_MAX_CELLS",
     "Mission",
     "testbed",
@@ -66,6 +71,14 @@ PITCH_RTOL = 0.05
 """Relative spread allowed between the gaps of centre coordinates when the cell size is inferred."""
 BASE_REACH_PITCHES = 3.0
 """How far outside the cells' enclosing rectangle a base may lie, in pitches along each axis."""
+MAX_CELLS = 100_000
+"""Cells a mission may have (loaded or generated): every drone observes every cell."""
+MAX_COORD_M = 1e6
+"""Largest coordinate magnitude of a cell or base, in metres (1,000 km)."""
+MAX_REQUIREMENT = 1e9
+"""Largest requirement of one cell (in the file's units)."""
+MAX_CELL_ASPECT = 10.0
+"""An inferred cell may be at most this many times longer than it is wide (else pass cell_size)."""
 SCATTER_MIN_RATIO = 0.5
 """Scattered points: the smallest nearest-neighbour distance over the median one, at least."""
 SCATTER_MAX_CELLS = 5000
@@ -237,6 +250,8 @@ def grid(rows: int, cols: int, field: str = "random", *, seed: int = 0, cell_siz
     """
     if rows < 1 or cols < 1:
         raise MissionError(f"grid: rows and cols must be >= 1, got {rows}x{cols}")
+    if rows * cols > MAX_CELLS:
+        raise MissionError(f"grid: {rows}x{cols} is {rows * cols} cells, more than the {MAX_CELLS} a mission may have")
     if field not in GRID_FIELDS:
         raise MissionError(f"grid: unknown field {field!r}; choose one of {', '.join(GRID_FIELDS)}")
     if n_bases < 1:
@@ -425,6 +440,10 @@ def load_mset_csv(path: str | os.PathLike, *, cell_size: Sequence[float] | float
     if missing:
         raise MissionError(f"{src}:{header_no + 1}: missing column(s) {', '.join(missing)} "
                            f"(expected type,id,x,y,z,value)")
+    repeated = sorted({c for c in header if c and header.count(c) > 1})
+    if repeated:
+        raise MissionError(f"{src}:{header_no + 1}: column {repeated[0]!r} appears {header.count(repeated[0])} times "
+                           f"in the header")
     col = {c: header.index(c) for c in header}
     k_type, k_id, k_x, k_y, k_value = (col[c] for c in required)
     cells: dict[int, tuple[float, float, float]] = {}
@@ -443,7 +462,9 @@ def load_mset_csv(path: str | os.PathLike, *, cell_size: Sequence[float] | float
         try:
             number = float(row[k_id])
             x, y, value = float(row[k_x]), float(row[k_y]), float(row[k_value])
-            plain = number == int(number) and math.isfinite(x + y + value)
+            fields = row[k_id] + row[k_x] + row[k_y] + row[k_value]
+            plain = (number == int(number) and math.isfinite(x + y + value) and fields.isascii()
+                     and "_" not in fields)  # float() also takes "1_000" and non-ASCII digits
         except (ValueError, OverflowError):
             plain = False
         if plain:
@@ -475,9 +496,23 @@ def load_mset_csv(path: str | os.PathLike, *, cell_size: Sequence[float] | float
     if not bases:
         raise MissionError(f"{src}: no base (no BASE row)")
     ids, base_ids = sorted(cells), sorted(bases)
+    if len(ids) > MAX_CELLS:
+        raise MissionError(f"{src}: {len(ids)} cells, more than the {MAX_CELLS} a mission may have")
     centres = np.array([cells[k][:2] for k in ids])
     req = np.array([cells[k][2] for k in ids])
     base_xy = np.array([bases[k] for k in base_ids])
+    for what, points, keys, where in (("cell", centres, ids, cell_lines), ("base", base_xy, base_ids, base_lines)):
+        far = np.flatnonzero(np.abs(points).max(axis=1) > MAX_COORD_M)
+        if len(far):
+            k = keys[int(far[0])]
+            raise MissionError(f"{src}:{where[k]}: {what} {k} at ({points[far[0], 0]:g}, {points[far[0], 1]:g}) lies "
+                               f"beyond {MAX_COORD_M:g} m of the origin")
+    big = np.flatnonzero(req > MAX_REQUIREMENT)
+    if len(big):
+        k = ids[int(big[0])]
+        raise MissionError(f"{src}:{cell_lines[k]}: value {req[big[0]]:g} of cell {k} is above {MAX_REQUIREMENT:g}")
+    if not req.any():
+        raise MissionError(f"{src}: every requirement is 0: the mission has nothing to sense")
     _, first, inverse = np.unique(np.round(centres, 9), axis=0, return_index=True, return_inverse=True)
     dup = np.flatnonzero(first[inverse.ravel()] != np.arange(len(ids)))
     if len(dup):
@@ -495,12 +530,18 @@ def load_mset_csv(path: str | os.PathLike, *, cell_size: Sequence[float] | float
     mission = Mission(name=name or path.stem, cell_centres=centres, cell_sizes=size,
                       requirements=req, bases=base_xy, arena=arena, source=src,
                       seconds_per_unit=seconds_per_unit)
-    return _checked(mission, inferred=cell_size is None and not scattered, cell_ids=ids,
-                    cell_lines=[cell_lines[k] for k in ids], base_ids=base_ids,
-                    base_lines=[base_lines[k] for k in base_ids])
+    mission = _checked(mission, inferred=cell_size is None and not scattered, cell_ids=ids,
+                       cell_lines=[cell_lines[k] for k in ids], base_ids=base_ids,
+                       base_lines=[base_lines[k] for k in base_ids])
+    if cell_size is None and size.max() > MAX_CELL_ASPECT * size.min():
+        raise MissionError(f"{src}: the inferred cells would be {size[0]:g} x {size[1]:g} m, more than "
+                           f"{MAX_CELL_ASPECT:g} times longer than wide; pass cell_size")
+    return mission
 
 
 def _parse_float(text: str, src: str, lineno: int, what: str) -> float:
+    if not _NUMBER.fullmatch(text):
+        raise MissionError(f"{src}:{lineno}: {what} {text!r} is not a number")
     try:
         value = float(text)
     except ValueError:
@@ -508,6 +549,9 @@ def _parse_float(text: str, src: str, lineno: int, what: str) -> float:
     if not math.isfinite(value):
         raise MissionError(f"{src}:{lineno}: {what} {text!r} is not finite")
     return value
+
+
+_NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|[+-]?(inf|infinity|nan)", re.IGNORECASE | re.ASCII)
 
 
 def _parse_int(text: str, src: str, lineno: int, what: str) -> int:
@@ -723,7 +767,7 @@ def _builtin(mission) -> tuple | None:
     if key.startswith("grid"):
         size, _, kind = key[4:].partition("-")
         r, _, c = size.partition("x")
-        if r.isdigit() and c.isdigit():
+        if r.isascii() and c.isascii() and r.isdigit() and c.isdigit():
             return ("grid", int(r), int(c), kind or "random")
     return None
 

@@ -264,6 +264,19 @@ def test_counts_must_be_integers_of_at_least_one(tmp_path, key, value):
         read_config(conf)
 
 
+@pytest.mark.parametrize("props, message", [
+    ("numChildren=100000000000000000000\n", "numChildren = 100000000000000000000 is above the largest supported, 1000"),
+    ("numIterations=1000000000000\n", "numIterations = 1000000000000 is above the largest supported, 100000"),
+    ("numSimulations=100000000000\n", "numSimulations = 100000000000 is above the largest supported, 10000"),
+    ("numSimulations=10000\nnumIterations=10000\n", "numSimulations x numIterations = 100000000 is above 10000000"),
+    ("shuffle=100000000000000000000\n", "shuffle = 100000000000000000000 is above the largest supported, 10000"),
+])
+def test_counts_too_large_to_finish_are_refused(tmp_path, props, message):
+    conf, _ = epos_case(tmp_path, "numAgents=3\n" + props)
+    with pytest.raises(EposFileError, match=r"epos\.properties:\d+: " + message):
+        read_config(conf)
+
+
 def test_a_negative_num_plans_does_not_drop_plans_through_the_cli(tmp_path, capsys):
     conf, _ = epos_case(tmp_path, "numPlans=-1\n")
     assert main(["epos", str(conf)]) == 2
@@ -360,3 +373,30 @@ def test_read_goal_skips_leading_blank_lines(tmp_path):
     path = tmp_path / "goal.target"
     path.write_text("\n1.5,2.5\n")
     assert read_goal(path).tolist() == [1.5, 2.5]
+
+
+@pytest.mark.parametrize("rows, message", [
+    (["SENSE,٠,0,0,1,1", "SENSE,1,1,0,1,1"], r"m\.csv:2: id '٠' is not a number"),
+    (["SENSE,0,1_000,0,1,1", "SENSE,1,1,0,1,1"], r"m\.csv:2: x '1_000' is not a number"),
+    (["SENSE,0,1e308,0,1,1", "SENSE,1,1.5e308,0,1,1"], r"m\.csv:2: cell 0 at \(1e\+308, 0\) lies beyond 1e\+06 m"),
+    (["SENSE,0,0,0,1,1e308", "SENSE,1,1,0,1,1"], r"m\.csv:2: value 1e\+308 of cell 0 is above 1e\+09"),
+    (["SENSE,0,0,0,1,0", "SENSE,1,1,0,1,0"], r"m\.csv: every requirement is 0: the mission has nothing to sense"),
+    (["SENSE,0,0,0,1,1", "SENSE,1,100,0,1,1", "SENSE,2,0,0.1,1,1", "SENSE,3,100,0.1,1,1"],
+     r"m\.csv: the inferred cells would be 100 x 0\.1 m, more than 10 times longer than wide; pass cell_size"),
+])
+def test_values_a_mission_cannot_mean_are_refused(tmp_path, rows, message):
+    path = tmp_path / "m.csv"
+    path.write_text(HEADER + "\n".join(rows + ["BASE,0,-1,0,0,0"]) + "\n")
+    with pytest.raises(MissionError, match=message):
+        load_mset_csv(path)
+
+
+def test_a_repeated_header_column_and_oversized_maps_are_refused(tmp_path):
+    path = tmp_path / "m.csv"
+    path.write_text("type,type,id,x,y,value\nSENSE,BASE,0,0,0,1\n")
+    with pytest.raises(MissionError, match=r"m\.csv:1: column 'type' appears 2 times in the header"):
+        load_mset_csv(path)
+    with pytest.raises(MissionError, match="grid: 1000x1000 is 1000000 cells, more than the 100000"):
+        resolve_mission("grid1000x1000")
+    with pytest.raises(MissionError, match="unknown mission 'grid²x²'"):
+        resolve_mission("grid²x²")

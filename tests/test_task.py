@@ -104,6 +104,9 @@ def test_infos_hold_only_numbers_and_the_report_numbers_at_the_end():
     ({"n_drones": True}, "n_drones must be an integer >= 1"),
     ({"action_repeat": 0}, "action_repeat must be an integer >= 1"),
     ({"n_neighbors": -1}, "n_neighbors must be an integer >= 0"),
+    ({"n_neighbors": 10**8}, "n_neighbors must be at most 64, got 100000000"),
+    ({"n_drones": 10**6}, "n_drones must be at most 100000"),
+    ({"action_repeat": 10**9}, "action_repeat must be at most 100000"),
     ({"mission_seed": -3}, "mission_seed must be an integer >= 0"),
     ({"dt_s": float("inf")}, "dt_s must be a positive number"),
     ({"dt_s": -0.1}, "dt_s must be a positive number"),
@@ -122,6 +125,12 @@ def test_infos_hold_only_numbers_and_the_report_numbers_at_the_end():
 def test_bad_constructor_values_name_the_argument(kwargs, message):
     with pytest.raises(ValueError, match=message):
         mset_env.parallel_env(**kwargs)
+
+
+def test_observations_too_large_for_memory_are_refused_before_allocating():
+    with pytest.raises(ValueError, match=r"1024 world\(s\) x 100 drones x 10000 cells make 2051584000 observation "
+                                         r"values per step, more than 500000000"):
+        mset_env.vector_env("grid100x100", 100, num_envs=1024)
 
 
 @pytest.mark.parametrize("factory", [mset_env.parallel_env, mset_env.vector_env])
