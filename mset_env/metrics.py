@@ -36,14 +36,24 @@ __all__ = ["RISK_TYPES", "HEAD_ON_COS", "classify_encounter", "Metrics"]
 HEAD_ON_COS = math.cos(math.radians(30))
 
 
-def classify_encounter(pos_a, pos_b, vel_a, vel_b, hover_a, hover_b, *, head_on_cos: float = HEAD_ON_COS,
-                       parallel_needs_motion: bool = False) -> np.ndarray:
+def classify_encounter(pos_a, pos_b, vel_a, vel_b, hover_a, hover_b, *, rule: str = "head-on",
+                       head_on_cos: float = HEAD_ON_COS, parallel_needs_motion: bool = False) -> np.ndarray:
     """Type of the encounters of drone pairs ``(a, b)`` as they start: ``destination_occupied`` when
-    exactly one of the two hovers (one waits or senses, the other arrives), ``parallel`` when they
-    fly head-on (headings within ``acos(head_on_cos)`` of opposite, ``a`` heading along the line to
-    ``b``), else ``cross``. The metrics' risk events use the default rule; the scheduler's conflicts
-    pass ``parallel_needs_motion=True`` (two hovering drones are never head-on). Arrays ``(P, 2)``
-    and ``(P,)``; returns ``(P,)`` strings."""
+    exactly one of the two hovers (one waits or senses, the other arrives), ``parallel`` by
+    ``rule``, else ``cross``. Headings are opposite when within ``acos(head_on_cos)`` of opposite.
+
+    Rules for ``parallel``:
+
+    - ``"head-on"`` (the metrics' risk events): opposite headings, ``a`` heading along the line to
+      ``b``;
+    - ``"opposing"`` (the scheduler's conflicts, as M-SET types them): opposite headings, whatever
+      the line between the two: drones within the radius on opposite headings fly the same
+      stretch both ways, so their paths overlap.
+
+    ``parallel_needs_motion=True``: two hovering drones are never parallel. Arrays ``(P, 2)`` and
+    ``(P,)``; returns ``(P,)`` strings."""
+    if rule not in ("head-on", "opposing"):
+        raise ValueError(f"unknown encounter rule {rule!r}; use 'head-on' or 'opposing'")
     pos_a, pos_b = np.atleast_2d(pos_a), np.atleast_2d(pos_b)
     vel_a, vel_b = np.atleast_2d(vel_a), np.atleast_2d(vel_b)
     hover_a, hover_b = np.atleast_1d(hover_a), np.atleast_1d(hover_b)
@@ -51,15 +61,16 @@ def classify_encounter(pos_a, pos_b, vel_a, vel_b, hover_a, hover_b, *, head_on_
     sb = np.linalg.norm(vel_b, axis=1)
     line = pos_b - pos_a
     ln = np.linalg.norm(line, axis=1)
-    moving = (sa > 0) & (sb > 0) & (ln > 0)
+    moving = (sa > 0) & (sb > 0)
     if parallel_needs_motion:
         moving &= ~hover_a & ~hover_b
     with np.errstate(invalid="ignore", divide="ignore"):
         ua = vel_a / sa[:, None]
         ub = vel_b / sb[:, None]
-        opposite = np.einsum("pk,pk->p", ua, ub) < -head_on_cos
-        along = np.einsum("pk,pk->p", ua, line) / ln > head_on_cos
-    kind = np.where(moving & opposite & along, "parallel", "cross").astype(object)
+        parallel = moving & (np.einsum("pk,pk->p", ua, ub) < -head_on_cos)
+        if rule == "head-on":
+            parallel &= (ln > 0) & (np.einsum("pk,pk->p", ua, line) / ln > head_on_cos)
+    kind = np.where(parallel, "parallel", "cross").astype(object)
     kind[hover_a != hover_b] = "destination_occupied"
     return kind
 

@@ -153,14 +153,14 @@ def _occupied(seed):
     return mset_env.parallel_env(m, n_drones=2), plans
 
 
-def test_destination_occupied_epos_ca_waits():
+def test_epos_ca_makes_one_of_two_drones_bound_for_one_cell_wait_its_turn():
     env, plans = _occupied(0)
     policy = make_policy("epos-ca", plans=plans)
     report = run_episode(env, policy, seed=0)
-    assert policy.schedule.waits >= 1
-    arriving_waits = policy.schedule.waypoints[1][0].hover_s > 0 or len(policy.schedule.waypoints[1]) > 2
-    assert arriving_waits
-    assert report.contacts == 0 and report.completed
+    # The waiting drone waits at its pad, before it sets off, until the other has sensed and left.
+    at_pad = [w[0].hover_s if w[0].cell is None else 0.0 for w in policy.schedule.waypoints]
+    assert policy.schedule.waits == 1 and min(at_pad) == 0.0 and max(at_pad) > 5.0
+    assert report.contacts == 0 and report.risk_events_total == 0 and report.completed
 
 
 def test_destination_occupied_epos_pf_pushes_and_the_pushed_drone_finishes():
