@@ -17,7 +17,7 @@ import numpy as np
 
 from .epos import solve
 from .execution import PlanFollower, Waypoint, approach_speed, waypoints_for_route
-from .plans import generate_plans
+from .plans import cached_plans
 from .policy import Policy
 
 __all__ = ["PlannedPolicy", "EposPolicy", "load_mset_plan_file", "MsetPlanError"]
@@ -70,6 +70,10 @@ class PlannedPolicy(Policy):
         plans: fly these instead of planning: a path of an M-SET plan file, or per drone a list of
             :class:`Waypoint` (without the start; the final one should be the pad).
         max_cells: most cells in one generated plan.
+
+    Generated plans come from the process-local plan cache
+    (:func:`~mset_env.baselines.plans.cached_plans`): the methods flown on one map with one seed
+    in one process generate its plans once.
     """
 
     name = "planned"
@@ -111,9 +115,9 @@ class PlannedPolicy(Policy):
             if len(plans) != n:
                 raise ValueError(f"the plans are for {len(plans)} drones, the environment has {n}")
             return [list(p) for p in plans]
-        plan_set = generate_plans(self.mission, n, n_plans=self.n_plans, max_cells=self.max_cells,
-                                  preset=self.preset, starts=self.start["start_positions"],
-                                  battery_reserve=self.config.battery_reserve, seed=self.seed)
+        plan_set = cached_plans(self.mission, n, n_plans=self.n_plans, max_cells=self.max_cells,
+                                preset=self.preset, starts=self.start["start_positions"],
+                                battery_reserve=self.config.battery_reserve, seed=self.seed)
         if self.selection == "greedy":
             chosen = np.argmin(plan_set.costs, axis=1)
         else:

@@ -21,15 +21,27 @@ How the plans make the requirements reachable, in proportion and in amount:
   margin, fits; a cell whose flight alone does not fit is dropped (and a plan with no cell left is
   replaced by one to the nearest reachable cell).
 
-Routes visit their cells in the order of a short tour: exact for ``k <= 7`` (all orders), nearest
-neighbour plus 2-opt beyond. Everything is seeded: the same seed gives the same plans.
+Routes visit their cells in the order of a short tour (:func:`tour_order`): exact for
+``k <= EXACT_TOUR_MAX_CELLS`` (7; every order), nearest neighbour plus 2-opt beyond
+(:func:`heuristic_tour`; on random cases of 5 to 12 points its tours are 0.1 to 1.6 % longer than
+the shortest on average, under 8 % in 95 % of cases: ``scripts/bench_plans.py --quality``).
+Everything is seeded: the same seed gives the same plans.
+
+:func:`cached_plans` is :func:`generate_plans` through a process-local cache of the last
+``PLAN_CACHE_SIZE`` (64) plan sets, keyed on the data (cells, requirements, start positions,
+drones, seed and plan settings), so that the methods flown on one map in one process generate its
+plans once; the arrays it returns are read-only, shared by every caller.
 """
 
 from __future__ import annotations
 
 import functools
+import inspect
 import itertools
 import math
+import threading
+from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,7 +50,13 @@ from mset_env.energy import CRAZYFLIE_2_1, DronePreset
 from mset_env.geometry import start_positions
 from mset_env.missions import Mission
 
-__all__ = ["Route", "PlanSet", "generate_plans", "tour_order", "route_length"]
+__all__ = ["Route", "PlanSet", "generate_plans", "cached_plans", "plan_cache_info", "clear_plan_cache",
+           "tour_order", "exact_tour", "heuristic_tour", "route_length", "EXACT_TOUR_MAX_CELLS", "PLAN_CACHE_SIZE"]
+
+EXACT_TOUR_MAX_CELLS = 7  # tours of up to this many cells try every order (7! = 5040)
+PLAN_CACHE_SIZE = 64  # plan sets kept by cached_plans (about 2.5 MB each at 64 drones x 16 plans x 100 cells)
+
+Tour = Callable[[np.ndarray, np.ndarray], list[int]]  # (start (2,), points (k, 2)) -> visiting order
 
 
 @dataclass(frozen=True)
@@ -79,47 +97,125 @@ def route_length(start: np.ndarray, points: np.ndarray) -> float:
 
 
 def tour_order(start: np.ndarray, points: np.ndarray) -> list[int]:
-    """A short closed tour from ``start`` through ``points``: exact up to 7 points (every order,
-    vectorised), nearest neighbour plus 2-opt beyond."""
+    """A short closed tour from ``start`` through ``points`` (``(k, 2)``), as indices into
+    ``points``: :func:`exact_tour` up to ``EXACT_TOUR_MAX_CELLS`` points, :func:`heuristic_tour`
+    beyond."""
+    if len(points) <= EXACT_TOUR_MAX_CELLS:
+        return exact_tour(start, points)
+    return heuristic_tour(start, points)
+
+
+def exact_tour(start: np.ndarray, points: np.ndarray) -> list[int]:
+    """The shortest closed tour from ``start`` through ``points`` (at most 8), by trying every
+    order at once."""
+    k = len(points)
+    if k > 8:
+        raise ValueError(f"exact_tour tries all k! orders; {k} points is too many (at most 8)")
+    if k <= 1:
+        return list(range(k))
+    dist = _distances(start, points)
+    perms = _permutations(k) + 1  # node indices; 0 is the start
+    length = dist[0, perms[:, 0]] + dist[perms[:, -1], 0]
+    length += dist[perms[:, :-1], perms[:, 1:]].sum(axis=1)
+    return (perms[int(np.argmin(length))] - 1).tolist()
+
+
+def heuristic_tour(start: np.ndarray, points: np.ndarray) -> list[int]:
+    """A short closed tour from ``start`` through ``points``: nearest neighbour from the start
+    (ties to the earlier point), then 2-opt.
+
+    The 2-opt scans the pairs of tour positions ``a < b`` in order and reverses ``a..b`` at once
+    whenever that shortens the tour by more than ``1e-12`` m, resuming the scan after the pair;
+    passes repeat until one changes nothing. It is deterministic and needs no seed. Each step
+    finds the next improving pair among all the remaining ones with one NumPy comparison; the
+    distances are kept in tour order, so a reversal permutes their rows and columns and only the
+    rows of the pairs it changes are recomputed.
+    """
     k = len(points)
     if k <= 1:
         return list(range(k))
-    nodes = np.vstack([start, points])
-    dist = np.linalg.norm(nodes[:, None] - nodes[None], axis=2)
-    if k <= 7:
-        perms = _permutations(k) + 1  # node indices; 0 is the start
-        length = dist[0, perms[:, 0]] + dist[perms[:, -1], 0]
-        length += dist[perms[:, :-1], perms[:, 1:]].sum(axis=1)
-        return (perms[int(np.argmin(length))] - 1).tolist()
-    order, left = [], set(range(1, k + 1))
+    dist = _distances(start, points)
+    return (_two_opt(dist, _nearest_neighbour(dist)) - 1).tolist()
+
+
+def _distances(start: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``(k + 1, k + 1)`` distances between the start (node 0) and the points (nodes 1..k)."""
+    start, points = np.asarray(start, dtype=np.float64), np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    x = np.concatenate(([start[0]], points[:, 0]))
+    y = np.concatenate(([start[1]], points[:, 1]))
+    dx, dy = np.subtract.outer(x, x), np.subtract.outer(y, y)
+    return np.sqrt(dx * dx + dy * dy)
+
+
+def _nearest_neighbour(dist: np.ndarray) -> np.ndarray:
+    """Nodes 1..k in nearest-neighbour order from node 0; ties go to the lower node."""
+    k = len(dist) - 1
+    visited = np.zeros(k + 1)  # infinity once visited
+    visited[0] = np.inf
+    order = np.empty(k, dtype=np.int64)
     here = 0
-    while left:
-        here = min(left, key=lambda j: dist[here, j])
-        order.append(here)
-        left.remove(here)
+    for step in range(k):
+        here = int((dist[here] + visited).argmin())
+        visited[here] = np.inf
+        order[step] = here
+    return order
 
-    def closed(o):
-        return dist[0, o[0]] + dist[o[-1], 0] + sum(dist[a, b] for a, b in zip(o, o[1:]))
 
-    improved = True
-    while improved:
-        improved = False
-        for a in range(len(order) - 1):
-            for b in range(a + 1, len(order)):
-                cand = order[:a] + order[a:b + 1][::-1] + order[b + 1:]
-                if closed(cand) < closed(order) - 1e-12:
-                    order, improved = cand, True
-    return [j - 1 for j in order]
+def _two_opt(dist: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """2-opt of the closed tour 0 -> ``order`` -> 0 (see :func:`heuristic_tour`)."""
+    n = len(order)
+    nodes = np.concatenate(([0], order, [0]))  # the node at each tour position
+    d = dist[np.ix_(nodes, nodes)]  # distances between tour positions
+    # change[a, b]: how much longer the tour gets when order[a..b] (positions a+1..b+1) is reversed
+    change = np.empty((n - 1, n))
+    below = _below_diagonal(1 << (n - 1).bit_length())[:n - 1, :n]  # cached per power of two
+
+    def refresh(r0: int, r1: int) -> None:
+        edge = d.diagonal(1)  # edge[p]: position p -> p + 1
+        rows = change[r0:r1]
+        np.add(d[r0:r1, 1:n + 1], d[r0 + 1:r1 + 1, 2:n + 2], out=rows)
+        rows -= edge[r0:r1, None]
+        rows -= edge[None, 1:]
+        rows += below[r0:r1]
+
+    refresh(0, n - 1)
+    a, b, improved = 0, 0, False  # the scan resumes at pair (a, b + 1)
+    while True:
+        hit = (change[a:].ravel()[b + 1:] < -1e-12).nonzero()[0]
+        if hit.size:
+            flat = b + 1 + int(hit[0])
+            a, b = a + flat // n, flat % n
+            d[a + 1:b + 2] = d[b + 1:a:-1].copy()
+            d[:, a + 1:b + 2] = d[:, b + 1:a:-1].copy()
+            nodes[a + 1:b + 2] = nodes[b + 1:a:-1].copy()
+            # Pairs in rows past b + 1 only involve positions past the reversed ones: still valid.
+            # Rows before a are not looked at again before the next pass, which refreshes them all.
+            refresh(a, min(b + 2, n - 1))
+            improved = True
+        elif improved:
+            refresh(0, n - 1)
+            a, b, improved = 0, 0, False
+        else:
+            return nodes[1:-1]
 
 
 @functools.lru_cache(maxsize=8)
-def _permutations(k: int) -> np.ndarray:
+def _permutations(k: int) -> np.ndarray:  # (k!, k); k = 8 is 40320 orders, 2.6 MB
     return np.asarray(list(itertools.permutations(range(k))), dtype=np.int64)
+
+
+@functools.lru_cache(maxsize=8)
+def _below_diagonal(size: int) -> np.ndarray:
+    """``(size, size)``: 0 where column > row, else infinity (pairs ``a >= b`` are not segments)."""
+    mask = np.where(np.arange(size)[None, :] > np.arange(size)[:, None], 0.0, np.inf)
+    mask.setflags(write=False)
+    return mask
 
 
 def generate_plans(mission: Mission, n_drones: int, *, n_plans: int = 16, max_cells: int | None = None,
                    preset: DronePreset = CRAZYFLIE_2_1, starts: np.ndarray | None = None,
-                   battery_reserve: float = 0.0, margin: float = 0.1, seed: int = 0) -> PlanSet:
+                   battery_reserve: float = 0.0, margin: float = 0.1, seed: int = 0,
+                   tour: Tour = tour_order) -> PlanSet:
     """Generate ``n_plans`` battery-feasible plans for each of ``n_drones`` drones.
 
     Args:
@@ -129,12 +225,12 @@ def generate_plans(mission: Mission, n_drones: int, *, n_plans: int = 16, max_ce
         battery_reserve: fraction of the battery kept unused, as in the environment.
         margin: extra fraction of the usable battery left for avoidance manoeuvres.
         seed: the same seed gives the same plans.
+        tour: orders each route's cells: ``tour(start (2,), points (k, 2))`` returns the visiting
+            order as indices into ``points``.
     """
-    if n_drones < 1 or n_plans < 1:
-        raise ValueError("n_drones and n_plans must be >= 1")
-    if starts is None:
-        starts = start_positions(mission, n_drones, preset.radius_m)
-    starts = np.asarray(starts, dtype=np.float64).reshape(n_drones, 2)
+    starts = _starts(mission, n_drones, preset, starts)
+    if n_plans < 1:
+        raise ValueError(f"n_plans must be >= 1, got {n_plans}")
     m = mission.n_cells
     max_cells = m if max_cells is None else max(1, min(int(max_cells), m))
     required = mission.required_s
@@ -164,7 +260,7 @@ def generate_plans(mission: Mission, n_drones: int, *, n_plans: int = 16, max_ce
                 k = int(rng.integers(1, max_cells + 1))
                 chosen = rng.choice(m, size=k, replace=False, p=weights if np.count_nonzero(weights) >= k else None).tolist()
                 share = rng.uniform(0.5, 1.5, size=m) / c_bar
-            route = _feasible_route(mission, start, chosen, required * share, fly_w, hover_w, cruise, budget_j)
+            route = _feasible_route(mission, start, chosen, required * share, fly_w, hover_w, cruise, budget_j, tour)
             if route is None:
                 raise ValueError(f"drone {i} cannot reach any cell within its battery from {start.tolist()}")
             mine.append(route)
@@ -174,11 +270,71 @@ def generate_plans(mission: Mission, n_drones: int, *, n_plans: int = 16, max_ce
     return PlanSet(plans=plans, costs=costs, routes=routes, starts=starts)
 
 
-def _feasible_route(mission, start, chosen, hover_target, fly_w, hover_w, cruise, budget_j) -> Route | None:
+_PLAN_ARGUMENTS = inspect.signature(generate_plans)
+_cache: OrderedDict[tuple, PlanSet] = OrderedDict()
+_cache_lock = threading.Lock()
+_cache_counts = {"hits": 0, "misses": 0}
+
+
+def cached_plans(mission: Mission, n_drones: int, **settings) -> PlanSet:
+    """:func:`generate_plans` (the same arguments) through the process-local plan cache.
+
+    The key is the data the plans depend on: the cells' centres and requirements, the start
+    positions, and every argument with its default filled in; a mission rebuilt with the same
+    values hits, a changed requirement misses. The cache keeps the ``PLAN_CACHE_SIZE`` plan sets
+    used last. Each call returns a new :class:`PlanSet` whose arrays are the cached ones, made
+    read-only (copy them to modify), and whose route lists are the caller's own.
+    """
+    args = _PLAN_ARGUMENTS.bind(mission, n_drones, **settings)
+    args.apply_defaults()
+    kwargs = args.arguments
+    kwargs["starts"] = _starts(mission, n_drones, kwargs["preset"], kwargs["starts"]).copy()
+    key = (mission.cell_centres.tobytes(), mission.required_s.tobytes(), kwargs["starts"].tobytes(),
+           *((name, value) for name, value in kwargs.items() if name not in ("mission", "starts")))
+    with _cache_lock:
+        plan_set = _cache.get(key)
+        if plan_set is not None:
+            _cache.move_to_end(key)
+            _cache_counts["hits"] += 1
+    if plan_set is None:
+        plan_set = generate_plans(**kwargs)
+        for array in (plan_set.plans, plan_set.costs, plan_set.starts):
+            array.setflags(write=False)
+        with _cache_lock:
+            _cache_counts["misses"] += 1
+            _cache[key] = plan_set
+            while len(_cache) > PLAN_CACHE_SIZE:
+                _cache.popitem(last=False)
+    return PlanSet(plans=plan_set.plans, costs=plan_set.costs, routes=[list(r) for r in plan_set.routes],
+                   starts=plan_set.starts)
+
+
+def plan_cache_info() -> dict[str, int]:
+    """``hits``, ``misses`` (plan sets generated), ``size`` and ``maxsize`` of the plan cache."""
+    with _cache_lock:
+        return {**_cache_counts, "size": len(_cache), "maxsize": PLAN_CACHE_SIZE}
+
+
+def clear_plan_cache() -> None:
+    """Empty the plan cache and reset its counts."""
+    with _cache_lock:
+        _cache.clear()
+        _cache_counts.update(hits=0, misses=0)
+
+
+def _starts(mission: Mission, n_drones: int, preset: DronePreset, starts: np.ndarray | None) -> np.ndarray:
+    if n_drones < 1:
+        raise ValueError(f"n_drones must be >= 1, got {n_drones}")
+    if starts is None:
+        starts = start_positions(mission, n_drones, preset.radius_m)
+    return np.asarray(starts, dtype=np.float64).reshape(n_drones, 2)
+
+
+def _feasible_route(mission, start, chosen, hover_target, fly_w, hover_w, cruise, budget_j, tour) -> Route | None:
     cells = list(chosen)
     while cells:
         pts = mission.cell_centres[cells]
-        order = tour_order(start, pts)
+        order = tour(start, pts)
         cells = [cells[j] for j in order]
         length = route_length(start, mission.cell_centres[cells])
         fly_j = fly_w * length / cruise
