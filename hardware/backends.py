@@ -124,8 +124,16 @@ class DryRunBackend(Backend):
         self._on_telemetry = self._on_link_lost = None
 
     def open(self, on_telemetry, on_link_lost) -> None:
+        """Connect: the first telemetry (every drone on its pad, at rest) is reported at once."""
         self._on_telemetry, self._on_link_lost = on_telemetry, on_link_lost
-        self._t = self._next_log = self.clock.now()
+        self._t = self.clock.now()
+        self._report(self._t, loaded_voltage(self.soc, 0.0, self.resistance))
+        self._next_log = self._t + self.period
+
+    def _report(self, t: float, vbat: np.ndarray) -> None:
+        for i in range(self.n_drones):
+            if not self.lost[i]:
+                self._on_telemetry(i, t, float(vbat[i]), *self.pos[i])
 
     def _record(self, i: int, name: str, *args) -> None:
         if self.lost[i]:
@@ -168,7 +176,7 @@ class DryRunBackend(Backend):
     def poll(self, now: float) -> None:
         """Advance the simulation to ``now`` in log periods, reporting telemetry."""
         while self._t < now - 1e-12:
-            t = min(self._next_log, now)  # step to the next log time (the first step logs the start)
+            t = min(self._next_log, now)  # step to the next log time
             dt = t - self._t
             prev = self.pos.copy()
             for i in range(self.n_drones):
@@ -190,9 +198,7 @@ class DryRunBackend(Backend):
                     self.motion[i] = _Motion(t, self.pos[i].copy(), t + 2.0, (*self.pos[i, :2], 0.0), True)
                     self._on_link_lost(i, "simulated link failure")
             if t >= self._next_log - 1e-12:
-                for i in range(self.n_drones):
-                    if not self.lost[i]:
-                        self._on_telemetry(i, t, float(vbat[i]), *self.pos[i])
+                self._report(t, vbat)
                 self._next_log += self.period
 
     def close(self) -> None:

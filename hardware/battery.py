@@ -35,9 +35,10 @@ from pathlib import Path
 import numpy as np
 
 from ..energy import CRAZYFLIE_2_1, DronePreset
+from ..trace import read_bounded
 
-__all__ = ["LIPO_OCV", "ocv", "soc_from_ocv", "loaded_voltage", "capacity_c", "VbatLogError", "load_vbat_log",
-           "DroneEnergy",
+__all__ = ["LIPO_OCV", "MAX_LOG_BYTES", "ocv", "soc_from_ocv", "loaded_voltage", "capacity_c", "VbatLogError",
+           "load_vbat_log", "DroneEnergy",
            "estimate_energy", "estimate_log", "ModelComparison", "compare_with_model"]
 
 # A typical 1S LiPo discharge curve at rest: state of charge -> open-circuit voltage (V).
@@ -74,6 +75,7 @@ class VbatLogError(ValueError):
     """A voltage log that cannot be read; the message names the file, line and problem."""
 
 
+MAX_LOG_BYTES = 256 * 2**20  # 64 drones logged at 10 Hz for an hour take about 150 MB
 _CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f]")  # in no text log
 
 
@@ -82,12 +84,13 @@ def _show(text: str, limit: int = 60) -> str:
 
 
 def load_vbat_log(path: str | os.PathLike) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Per drone, sorted times (s) and battery voltages (V) of a log file. A file that is not text,
-    a line cut short (a missing field, an unclosed quote or tuple) or a value that is not a number
-    or not a LiPo cell voltage raises :class:`VbatLogError` naming the file and the line."""
+    """Per drone, times (s) and battery voltages (V) of a log file. A file that is not a regular
+    text file of at most :data:`MAX_LOG_BYTES`, a line cut short (a missing field, an unclosed
+    quote or tuple), a value that is not a number or not a LiPo cell voltage, or a drone's time
+    that does not increase raises :class:`VbatLogError` naming the file and the line."""
     path = Path(path)
     try:
-        data = path.read_bytes()
+        data = read_bounded(path, MAX_LOG_BYTES)
     except OSError as exc:
         raise VbatLogError(f"{path}: cannot read the log ({exc.strerror or exc})") from None
     try:
@@ -131,12 +134,16 @@ def load_vbat_log(path: str | os.PathLike) -> dict[str, tuple[np.ndarray, np.nda
             raise VbatLogError(f"{path}:{lineno}: time {row[0]!r} is not a finite number")
         if not (math.isfinite(v) and 0.0 < v < 5.0):
             raise VbatLogError(f"{path}:{lineno}: battery voltage {v!r} V at t={t!r} is not a LiPo cell voltage")
-        series.setdefault(drone, []).append((t, v))
+        samples = series.setdefault(drone, [])
+        if samples and t <= samples[-1][0]:
+            raise VbatLogError(f"{path}:{lineno}: time {row[0].strip()!r} s of drone {drone} does not follow its "
+                               f"previous sample at {samples[-1][0]!r} s; a log's times increase")
+        samples.append((t, v))
     if not series:
         raise VbatLogError(f"{path}:{len(rows)}: no voltage samples in the log's {len(rows)} line(s)")
     out = {}
     for drone, samples in sorted(series.items(), key=lambda kv: (len(kv[0]), kv[0])):
-        arr = np.array(sorted(samples))
+        arr = np.array(samples)
         out[drone] = (arr[:, 0], arr[:, 1])
     return out
 

@@ -4,16 +4,20 @@ Every limit comes from the lab (:class:`Lab`: its arena and geofence, altitude b
 speed and acceleration limits, battery capacity and reserve, and the charge the drones are assumed
 to take off with; the M-SET testbed by default, or a JSON file read by :func:`load_lab`), never
 from the trace the plan was made of: a trace's arena and altitude are checked against the lab, and
-its battery fractions are not used at all.
+its battery fractions are not used at all. Every lab setting has a physical range
+(:data:`LAB_RANGES`); a value outside it is refused.
 
 Checks, in this order; the first three need no sampling, and a plan that fails them is refused
 before any sampling array is built:
 
 1. one URI per drone (as many URIs as drones, no repeats, each a cflib link URI);
-2. the plan's numbers: every time, position, leg and setpoint finite; take-off, landing, legs and
-   the control period positive; every drone's landing after its last command; the flight altitude
-   (and every leg's) inside the lab's altitude band; the trace's arena inside the lab's geofence;
-   the separation setting not below :data:`SEPARATION_FLOOR_M` unless explicitly allowed;
+2. the plan's numbers: at most the lab's ``max_drones`` drones; every time, position, leg and
+   setpoint finite; every command on a tick of the flight loop (take-off, every ``go_to`` leg and
+   the setpoint period whole numbers of ticks, so the loop sends each command on time and never
+   two of a drone at once); every drone's landing after its last command; the flight altitude
+   (and every leg's) inside the lab's altitude band; the trace's arena inside the lab's arena (the
+   margin around it is a safety buffer, not room to plan in); the separation setting not below
+   :data:`SEPARATION_FLOOR_M` unless explicitly allowed;
 3. flight length: no drone's flight (take-off to landed) may last longer than its battery (the
    lab's capacity at the assumed start charge, less the reserve) keeps it in the air at the power
    model's least power. This bounds the samples below to ``sample_hz`` times a few hundred seconds
@@ -21,12 +25,16 @@ before any sampling array is built:
 4. on the timed trajectories of :meth:`FlightPlan.sample` at ``sample_hz`` (what the dry run
    flies; in setpoints mode the setpoints integrated, not the recorded positions): the geofence
    (the lab's arena plus its margin, below its ceiling); the minimum separation between every pair
-   of drones of which at least one is airborne (above :data:`AIRBORNE_M`); speed and acceleration
-   (finite differences; accelerations of velocities averaged over ``accel_window_s``); the
-   commanded speeds exactly (each ``go_to`` leg's, 15/8 of its mean for smooth legs, and each
-   setpoint's, so fast commands between samples cannot hide); the battery (the power model over
+   of drones of which at least one is airborne (above :data:`AIRBORNE_M`); downwash (for the same
+   pairs, the minimum separation horizontally while one is less than :data:`DOWNWASH_HEIGHT_M`
+   above the other: the separation is a vertical cylinder, not a sphere); speed; acceleration
+   (the total variation of the velocity within any ``accel_window_s``, divided by the window, so
+   back-and-forth commands cannot cancel out); the commanded speeds exactly (each ``go_to``
+   leg's, 15/8 of its mean for smooth legs, and each setpoint's, so fast commands between samples
+   cannot hide); the battery (the power model over
    each drone's whole flight); and how far each drone strays from the recorded positions it
-   replays (``max_deviation_m``).
+   replays (``max_deviation_m``). Pairs are checked a block of samples at a time, so memory stays
+   bounded whatever the number of drones the lab allows.
 
 :func:`validate` returns every violation in time order; :func:`check_plan` raises
 :class:`PlanRejected` naming the first one.
@@ -44,10 +52,11 @@ from pathlib import Path
 import numpy as np
 
 from ..energy import CRAZYFLIE_2_1, DronePreset
-from .plan import FlightPlan
+from ..trace import read_bounded
+from .plan import FLIGHT_PERIOD_S, FlightPlan, on_ticks
 
-__all__ = ["SEPARATION_FLOOR_M", "AIRBORNE_M", "Lab", "TESTBED_LAB", "LabError", "load_lab", "Violation",
-           "PlanRejected", "validate", "check_plan"]
+__all__ = ["SEPARATION_FLOOR_M", "AIRBORNE_M", "DOWNWASH_HEIGHT_M", "LAB_RANGES", "ARENA_LIMIT_M", "MAX_LAB_BYTES",
+           "Lab", "TESTBED_LAB", "LabError", "load_lab", "Violation", "PlanRejected", "validate", "check_plan"]
 
 _URI = re.compile(r"^(radio|udp|usb|debug|serial|tcp)://\S+$")
 
@@ -57,7 +66,31 @@ _URI = re.compile(r"^(radio|udp|usb|debug|serial|tcp)://\S+$")
 # plans contacts and needs an explicit override.
 SEPARATION_FLOOR_M = 0.15
 AIRBORNE_M = 0.1  # above this height a drone is airborne (below it: on or leaving its pad)
-_MAX_PAIR_SAMPLES = 1 << 18  # pairwise distances are computed in chunks of this many values
+# A Crazyflie's downwash pushes down a drone below it well beyond the separation distance: while
+# either of two drones is airborne, one less than this far above the other must still be the
+# minimum separation away horizontally.
+DOWNWASH_HEIGHT_M = 1.0
+ARENA_LIMIT_M = 50.0  # every coordinate of a lab's arena lies within this of the origin
+MAX_LAB_BYTES = 64 * 2**10  # a lab configuration is a few lines of JSON
+_MAX_PAIR_SAMPLES = 1 << 18  # pairwise distances are computed in blocks of this many values
+
+# The physical range of every numeric lab setting: (low, high, whether low itself is allowed, unit).
+LAB_RANGES: dict[str, tuple[float, float, bool, str]] = {
+    "margin_m": (0.0, 1.0, True, "m"),
+    "ceiling_m": (AIRBORNE_M, 10.0, False, "m"),
+    "min_altitude_m": (AIRBORNE_M, 10.0, False, "m"),
+    "max_altitude_m": (AIRBORNE_M, 10.0, False, "m"),
+    "min_separation_m": (0.0, 5.0, False, "m"),
+    "max_speed_mps": (0.0, 3.0, False, "m/s"),
+    "max_accel_mps2": (0.0, 10.0, False, "m/s^2"),
+    "accel_window_s": (0.1, 1.0, True, "s"),
+    "battery_j": (CRAZYFLIE_2_1.battery_j / 2, CRAZYFLIE_2_1.battery_j * 2, True, "J"),
+    "battery_reserve": (0.0, 0.9, True, ""),
+    "start_charge": (0.0, 1.0, False, ""),
+    "max_deviation_m": (0.0, 1.0, False, "m"),
+    "sample_hz": (10.0, 100.0, True, "Hz"),
+    "max_drones": (1, 64, True, ""),
+}
 
 
 def _is_number(value) -> bool:
@@ -69,27 +102,60 @@ def _is_number(value) -> bool:
         return False
 
 
+def _shown(value, limit: int = 40) -> str:
+    """``repr(value)``, cut short (a 300-digit integer, a long list)."""
+    try:
+        text = repr(value)
+    except RecursionError:
+        return "a value nested too deeply"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _num(value: float, decimals: int) -> str:
+    """``value`` with ``decimals`` decimals, or in ``g`` form if it is huge."""
+    return f"{value:.{decimals}f}" if abs(value) < 1e6 else f"{value:.6g}"
+
+
+def _pair(value: float, limit: float, decimals: int) -> tuple[str, str]:
+    """``value`` and ``limit`` with ``decimals`` decimals, or with as many more as tell them apart
+    (``0.24999 m apart (minimum 0.25000 m)``, not ``0.250 m apart (minimum 0.250 m)``)."""
+    for d in range(decimals, 13):
+        a, b = _num(value, d), _num(limit, d)
+        if a != b:
+            break
+    return a, b
+
+
+def _interval(low: float, high: float, low_ok: bool, unit: str) -> str:
+    return f"{'[' if low_ok else '('}{low:g}, {high:g}]{' ' + unit if unit else ''}"
+
+
 @dataclass(frozen=True)
 class Lab:
     """The lab a plan must be safe in. The defaults are the M-SET testbed: the walls around the 2x3
     screen, the 0.5 m sensing altitude inside a 0.3 to 1.5 m band, M-SET's 0.25 m minimum
     separation between Crazyflies, Crazyflie 2.1 batteries (3330 J) charged full.
 
-    Attributes:
-        arena: ``(xmin, ymin, xmax, ymax)`` of the flying area, metres, in the position system's frame.
-        margin_m: the geofence is the arena grown by this margin on every side.
-        ceiling_m: no drone may climb above this height.
+    Attributes (each in its range of :data:`LAB_RANGES`):
+        arena: ``(xmin, ymin, xmax, ymax)`` of the flying area, metres, in the position system's
+            frame, within :data:`ARENA_LIMIT_M` of the origin. A trace's arena must lie inside it.
+        margin_m: the geofence is the arena grown by this margin on every side ([0, 1] m).
+        ceiling_m: no drone may climb above this height ((0.1, 10] m).
         min_altitude_m, max_altitude_m: the band the plan's flight altitude must lie in
-            (``min_altitude_m`` above the airborne threshold :data:`AIRBORNE_M`).
+            (above the airborne threshold :data:`AIRBORNE_M`, at most ``ceiling_m``).
         min_separation_m: the least centre-to-centre distance between two drones while either is
-            airborne; below :data:`SEPARATION_FLOOR_M` only with an explicit override.
-        max_speed_mps, max_accel_mps2: speed and acceleration limits; accelerations are those of
-            velocities averaged over ``accel_window_s`` (the drones' controllers smooth a leg's
-            sudden change of velocity over a fraction of a second).
-        battery_j: the energy of a full battery; ``battery_reserve`` the fraction never planned.
-        start_charge: the charge the drones are assumed to take off with (fraction of full).
-        max_deviation_m: how far the flown path may stray from the recorded positions it replays.
-        sample_hz: the rate at which the trajectories are checked.
+            airborne ((0, 5] m); below :data:`SEPARATION_FLOOR_M` only with an explicit override.
+        max_speed_mps, max_accel_mps2: speed and acceleration limits ((0, 3] m/s, (0, 10] m/s^2);
+            the acceleration is the total variation of the velocity within any ``accel_window_s``
+            ([0.1, 1] s) over that window (the drones' controllers smooth a leg's sudden change
+            of velocity over a fraction of a second, but cannot undo many of them).
+        battery_j: the energy of a full battery (within a factor of 2 of the Crazyflie 2.1's
+            3330 J); ``battery_reserve`` the fraction never planned ([0, 0.9]).
+        start_charge: the charge the drones are assumed to take off with (fraction of full, (0, 1]).
+        max_deviation_m: how far the flown path may stray from the recorded positions it replays
+            ((0, 1] m); a dry run or flight that strays further is stopped.
+        sample_hz: the rate at which the trajectories are checked ([10, 100] Hz).
+        max_drones: the most drones the lab flies at once (1 to 64).
     """
 
     arena: tuple[float, float, float, float] = (-1.1, -0.75, 1.1, 0.75)
@@ -106,13 +172,16 @@ class Lab:
     start_charge: float = 1.0
     max_deviation_m: float = 0.1
     sample_hz: float = 20.0
+    max_drones: int = 64
 
     def __post_init__(self) -> None:
         arena = self.arena
         if (isinstance(arena, (str, bytes)) or not hasattr(arena, "__len__") or len(arena) != 4
                 or not all(_is_number(v) for v in arena)):
-            raise ValueError(f"lab arena must be four finite numbers [xmin, ymin, xmax, ymax], got {arena!r}")
+            raise ValueError(f"lab arena must be four finite numbers [xmin, ymin, xmax, ymax], got {_shown(arena)}")
         xmin, ymin, xmax, ymax = (float(v) for v in arena)
+        if max(abs(xmin), abs(ymin), abs(xmax), abs(ymax)) > ARENA_LIMIT_M:
+            raise ValueError(f"lab arena {_shown(list(arena))} must lie within {ARENA_LIMIT_M:g} m of the origin")
         if not (xmin < xmax and ymin < ymax):
             raise ValueError(f"lab arena {list(arena)} is empty (needs xmin < xmax and ymin < ymax)")
         object.__setattr__(self, "arena", (xmin, ymin, xmax, ymax))
@@ -120,24 +189,17 @@ class Lab:
             if f.name == "arena":
                 continue
             value = getattr(self, f.name)
-            if not _is_number(value):
-                raise ValueError(f"lab {f.name} must be a finite number, got {value!r}")
-            zero_ok = f.name in ("margin_m", "battery_reserve")
-            if value < 0 or (value == 0 and not zero_ok):
-                raise ValueError(f"lab {f.name} must be {'>= 0' if zero_ok else 'positive'}, got {value!r}")
-            object.__setattr__(self, f.name, float(value))
-        if self.min_altitude_m <= AIRBORNE_M:
-            raise ValueError(f"lab min_altitude_m must be above the airborne threshold {AIRBORNE_M} m, "
-                             f"got {self.min_altitude_m!r}")
+            low, high, low_ok, unit = LAB_RANGES[f.name]
+            whole = f.name == "max_drones"
+            if not _is_number(value) or (whole and not isinstance(value, (int, np.integer))):
+                raise ValueError(f"lab {f.name} must be a finite {'whole ' if whole else ''}number, got "
+                                 f"{_shown(value)}")
+            if not (low < value <= high or (low_ok and value == low)):
+                raise ValueError(f"lab {f.name} must be in {_interval(low, high, low_ok, unit)}, got {_shown(value)}")
+            object.__setattr__(self, f.name, int(value) if whole else float(value))
         if not self.min_altitude_m <= self.max_altitude_m <= self.ceiling_m:
             raise ValueError(f"lab altitudes must satisfy min_altitude_m <= max_altitude_m <= ceiling_m, got "
                              f"{self.min_altitude_m!r}, {self.max_altitude_m!r}, {self.ceiling_m!r}")
-        if self.battery_reserve >= 1:
-            raise ValueError(f"lab battery_reserve must be below 1, got {self.battery_reserve!r}")
-        if self.start_charge > 1:
-            raise ValueError(f"lab start_charge must be at most 1 (a full battery), got {self.start_charge!r}")
-        if not 1.0 <= self.sample_hz <= 1000.0:
-            raise ValueError(f"lab sample_hz must be in [1, 1000], got {self.sample_hz!r}")
 
     @property
     def geofence(self) -> tuple[float, float, float, float]:
@@ -159,24 +221,37 @@ class LabError(ValueError):
     """A lab configuration file that cannot be used; the message names the file and the key."""
 
 
+def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
+    keys = [k for k, _ in pairs]
+    twice = sorted({k for k in keys if keys.count(k) > 1})
+    if twice:
+        raise ValueError(f"key(s) {', '.join(map(repr, twice))} given more than once")
+    return dict(pairs)
+
+
 def load_lab(path: str | os.PathLike) -> Lab:
-    """Read a lab configuration: a JSON object with any of :class:`Lab`'s fields (the rest keep the
-    testbed's values); unknown keys are refused."""
+    """Read a lab configuration: a regular file of at most :data:`MAX_LAB_BYTES` holding a JSON
+    object with any of :class:`Lab`'s fields, each once (the rest keep the testbed's values);
+    unknown keys are refused."""
     path = Path(path)
     try:
-        data = json.loads(path.read_bytes().decode("utf-8"))
+        data = json.loads(read_bounded(path, MAX_LAB_BYTES).decode("utf-8"), object_pairs_hook=_unique_keys)
     except OSError as exc:
         raise LabError(f"{path}: cannot read the lab configuration ({exc.strerror or exc})") from None
     except UnicodeDecodeError as exc:
         raise LabError(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
     except json.JSONDecodeError as exc:
         raise LabError(f"{path}:{exc.lineno}: not JSON ({exc.msg})") from None
+    except RecursionError:
+        raise LabError(f"{path}: JSON nested too deeply to be a lab configuration") from None
+    except ValueError as exc:  # a repeated key
+        raise LabError(f"{path}: {exc}") from None
     if not isinstance(data, dict):
         raise LabError(f"{path}: a lab configuration is a JSON object of settings, got {type(data).__name__}")
     known = [f.name for f in fields(Lab)]
     unknown = sorted(set(data) - set(known))
     if unknown:
-        raise LabError(f"{path}: unknown key(s) {', '.join(map(repr, unknown))}; a lab configuration takes "
+        raise LabError(f"{path}: unknown key(s) {', '.join(map(_shown, unknown))}; a lab configuration takes "
                        f"{', '.join(known)}")
     try:
         return Lab(**data)
@@ -204,11 +279,12 @@ class PlanRejected(ValueError):
 
 
 def validate(plan: FlightPlan, uris: list[str], lab: Lab = TESTBED_LAB, preset: DronePreset = CRAZYFLIE_2_1,
-             allow_separation_below_floor: bool = False) -> list[Violation]:
+             allow_separation_below_floor: bool = False, period_s: float = FLIGHT_PERIOD_S) -> list[Violation]:
     """Every violation of ``plan`` in ``lab``, in time order (see the module docstring); ``preset``
-    gives the power model. ``allow_separation_below_floor`` accepts a lab whose minimum separation
-    lies below :data:`SEPARATION_FLOOR_M` (never 0 or less: :class:`Lab` refuses those)."""
-    out = _check_uris(plan, uris) + _check_numbers(plan, lab)
+    gives the power model, ``period_s`` the flight loop's tick. ``allow_separation_below_floor``
+    accepts a lab whose minimum separation lies below :data:`SEPARATION_FLOOR_M` (never 0 or less:
+    :class:`Lab` refuses those)."""
+    out = _check_uris(plan, uris) + _check_numbers(plan, lab, period_s)
     if lab.min_separation_m < SEPARATION_FLOOR_M and not allow_separation_below_floor:
         out.append(Violation("separation", f"the minimum separation {lab.min_separation_m:.3f} m is below the "
                              f"{SEPARATION_FLOOR_M:.2f} m floor at which Crazyflies touch propellers; allow it "
@@ -221,9 +297,9 @@ def validate(plan: FlightPlan, uris: list[str], lab: Lab = TESTBED_LAB, preset: 
 
 
 def check_plan(plan: FlightPlan, uris: list[str], lab: Lab = TESTBED_LAB, preset: DronePreset = CRAZYFLIE_2_1,
-               allow_separation_below_floor: bool = False) -> None:
+               allow_separation_below_floor: bool = False, period_s: float = FLIGHT_PERIOD_S) -> None:
     """Raise :class:`PlanRejected` naming the first violation, if any."""
-    violations = validate(plan, uris, lab, preset, allow_separation_below_floor)
+    violations = validate(plan, uris, lab, preset, allow_separation_below_floor, period_s)
     if violations:
         raise PlanRejected(violations)
 
@@ -232,7 +308,8 @@ def _check_uris(plan: FlightPlan, uris: list[str]) -> list[Violation]:
     out = []
     names = [d.agent for d in plan.drones]
     if len(uris) != plan.n_drones:
-        out.append(Violation("uris", f"{len(uris)} URI(s) for {plan.n_drones} drones ({', '.join(names)})"))
+        shown = ", ".join(names[:8]) + (", ..." if len(names) > 8 else "")
+        out.append(Violation("uris", f"{len(uris)} URI(s) for {plan.n_drones} drones ({shown})"))
     seen: dict[str, int] = {}
     for k, uri in enumerate(uris):
         if not isinstance(uri, str) or not _URI.match(uri):
@@ -244,7 +321,7 @@ def _check_uris(plan: FlightPlan, uris: list[str]) -> list[Violation]:
 
 
 def _box(b) -> str:
-    return f"[{b[0]:.2f}, {b[2]:.2f}] x [{b[1]:.2f}, {b[3]:.2f}] m"
+    return f"[{_num(b[0], 2)}, {_num(b[2], 2)}] x [{_num(b[1], 2)}, {_num(b[3], 2)}] m"
 
 
 def _finite(*values) -> bool:
@@ -254,7 +331,12 @@ def _finite(*values) -> bool:
         return False
 
 
-def _check_numbers(plan: FlightPlan, lab: Lab) -> list[Violation]:
+def _whole_ticks(duration_s: float, period_s: float) -> bool:
+    """At least one tick, and a whole number of them."""
+    return duration_s >= period_s * (1 - 1e-6) and on_ticks(duration_s, period_s)
+
+
+def _check_numbers(plan: FlightPlan, lab: Lab, period_s: float) -> list[Violation]:
     """The plan's own numbers, before anything is sampled from them."""
     out = []
 
@@ -265,6 +347,10 @@ def _check_numbers(plan: FlightPlan, lab: Lab) -> list[Violation]:
         bad(f"mode {plan.mode!r} is neither 'waypoints' nor 'setpoints'")
     if plan.n_drones < 1:
         bad("the plan has no drone")
+    if plan.n_drones > lab.max_drones:
+        bad(f"the plan has {plan.n_drones} drones; the lab flies at most {lab.max_drones} (max_drones)")
+    if not (_finite(period_s) and 0 < period_s):
+        bad(f"the flight loop's period must be a positive number of seconds, got {period_s!r}")
     for name in ("takeoff_s", "land_s", "dt_s"):
         value = getattr(plan, name)
         if not (_finite(value) and value > 0):
@@ -273,23 +359,37 @@ def _check_numbers(plan: FlightPlan, lab: Lab) -> list[Violation]:
     if not (_finite(plan.altitude_m) and lo <= plan.altitude_m <= hi):
         bad(f"the flight altitude {plan.altitude_m!r} m is outside the lab's altitude band [{lo:.2f}, {hi:.2f}] m",
             check="altitude")
-    fence = lab.geofence
+    room = lab.arena
     arena = plan.arena
     if not (isinstance(arena, (tuple, list)) and len(arena) == 4 and _finite(*arena)):
-        bad(f"the trace's arena {arena!r} is not four finite numbers", check="arena")
-    elif not (fence[0] <= arena[0] < arena[2] <= fence[2] and fence[1] <= arena[1] < arena[3] <= fence[3]):
-        bad(f"the trace's arena {_box(arena)} does not lie inside the lab's geofence {_box(fence)}", check="arena")
+        bad(f"the trace's arena {_shown(arena)} is not four finite numbers", check="arena")
+    elif not (room[0] - 1e-9 <= arena[0] < arena[2] <= room[2] + 1e-9
+              and room[1] - 1e-9 <= arena[1] < arena[3] <= room[3] + 1e-9):
+        bad(f"the trace's arena {_box(arena)} does not lie inside the lab's arena {_box(room)} (the "
+            f"{lab.margin_m:.2f} m margin around it is a safety buffer, not room to plan in)", check="arena")
     if out:
-        return out  # the per-drone times below are measured from take-off
+        return out  # the per-drone times below are measured from take-off, in ticks
+    ticks = f"a whole number of the flight loop's {period_s:g} s ticks"
+    if not on_ticks(plan.takeoff_s, period_s):
+        bad(f"takeoff_s = {plan.takeoff_s!r} s is not {ticks}")
+    if plan.mode == "setpoints" and not _whole_ticks(plan.dt_s, period_s):
+        bad(f"setpoints every {plan.dt_s:g} s are not {ticks}: the loop sends one command per drone a tick, so "
+            "of several setpoints due at once only the last would count (plan_setpoints resamples a trace to the "
+            "tick)")
     for d in plan.drones:
         if not (isinstance(d.start, (tuple, list)) and len(d.start) == 2 and _finite(*d.start)):
-            bad(f"{d.agent}'s start {d.start!r} is not a finite (x, y)", d.agent)
+            bad(f"{d.agent}'s start {_shown(d.start)} is not a finite (x, y)", d.agent)
         last = plan.takeoff_s
         if plan.mode == "waypoints":
             for k, leg in enumerate(d.legs):
                 if not (_finite(leg.x, leg.y, leg.z, leg.duration_s) and leg.duration_s > 0):
                     bad(f"{d.agent}'s go_to leg {k} ({leg.x!r}, {leg.y!r}, {leg.z!r}) m in {leg.duration_s!r} s "
                         "needs finite numbers and a positive duration", d.agent)
+                    break
+                if not _whole_ticks(leg.duration_s, period_s):
+                    bad(f"{d.agent}'s go_to leg {k} lasts {leg.duration_s:g} s, not {ticks}: the loop would send "
+                        "it late, or with the next leg in the same tick (plan_waypoints makes legs of whole ticks)",
+                        d.agent)
                     break
                 if not lo <= leg.z <= hi:
                     bad(f"{d.agent}'s go_to leg {k} flies at {leg.z!r} m, outside the lab's altitude band "
@@ -303,7 +403,9 @@ def _check_numbers(plan: FlightPlan, lab: Lab) -> list[Violation]:
             else:
                 last += len(sp) * plan.dt_s
         if not (_finite(d.land_at_s) and d.land_at_s >= last - 1e-9):
-            bad(f"{d.agent} lands at {d.land_at_s!r} s, before its last command ends at {last:.2f} s", d.agent)
+            bad(f"{d.agent} lands at {d.land_at_s!r} s, before its last command ends at {_num(last, 2)} s", d.agent)
+        elif not on_ticks(d.land_at_s, period_s):
+            bad(f"{d.agent} lands at {d.land_at_s:g} s, not on one of the flight loop's {period_s:g} s ticks", d.agent)
         ref = d.reference
         if ref is not None and not (isinstance(ref, np.ndarray) and ref.ndim == 2 and ref.shape[1] == 3
                                     and np.isfinite(ref).all()):
@@ -314,6 +416,11 @@ def _check_numbers(plan: FlightPlan, lab: Lab) -> list[Violation]:
 def _least_power_w(lab: Lab, preset: DronePreset) -> float:
     """The power model's least power at any speed the lab allows (W)."""
     return float(np.min(preset.power.power_w(np.linspace(0.0, lab.max_speed_mps, 201))))
+
+
+def _battery_words(lab: Lab) -> str:
+    return (f"a {lab.battery_j:.0f} J battery at {lab.start_charge:.0%} less a {lab.battery_reserve:.0%} "
+            "reserve")
 
 
 def _check_flight_length(plan: FlightPlan, lab: Lab, preset: DronePreset) -> list[Violation]:
@@ -327,73 +434,98 @@ def _check_flight_length(plan: FlightPlan, lab: Lab, preset: DronePreset) -> lis
     for d in plan.drones:
         flight_s = d.land_at_s + plan.land_s
         if flight_s > longest_s:
-            out.append(Violation("battery", f"{d.agent}'s flight lasts {flight_s:.1f} s; {lab.usable_j:.0f} J "
-                                 f"(a {lab.battery_j:.0f} J battery at {lab.start_charge:.0%} less a "
-                                 f"{lab.battery_reserve:.0%} reserve) last at most {longest_s:.1f} s even at the "
-                                 f"least power of {least_w:.2f} W", drone=d.agent))
+            lasts, most = _pair(flight_s, longest_s, 1)
+            out.append(Violation("battery", f"{d.agent}'s flight lasts {lasts} s; {lab.usable_j:.0f} J "
+                                 f"({_battery_words(lab)}) last at most {most} s even at the least power of "
+                                 f"{least_w:.2f} W", drone=d.agent))
     return out
-
-
-def _first_per_drone(mask: np.ndarray) -> list[tuple[int, int]]:
-    """(time index, drone) of the first True per drone."""
-    return [(int(np.argmax(mask[:, i])), i) for i in range(mask.shape[1]) if mask[:, i].any()]
 
 
 def _check_trajectories(plan: FlightPlan, lab: Lab, preset: DronePreset) -> list[Violation]:
-    """Geofence, separation, speed, acceleration and battery on the sampled trajectories."""
+    """Geofence, speed, acceleration and battery per drone, then separation and downwash."""
     out = []
     names = [d.agent for d in plan.drones]
-    n = plan.n_drones
     dt = 1.0 / lab.sample_hz
     times = np.arange(0.0, plan.duration_s + dt / 2, dt)
-    pos = plan.sample(times)
+    paths = [plan.trajectory(i) for i in range(plan.n_drones)]
     xmin, ymin, xmax, ymax = lab.geofence
-    outside = ((pos[..., 0] < xmin) | (pos[..., 0] > xmax) | (pos[..., 1] < ymin) | (pos[..., 1] > ymax)
-               | (pos[..., 2] > lab.ceiling_m))
-    for k, i in _first_per_drone(outside):
-        x, y, z = pos[k, i]
-        out.append(Violation("geofence", f"{names[i]} at ({x:.2f}, {y:.2f}, {z:.2f}) m leaves the lab's geofence "
-                             f"[{xmin:.2f}, {xmax:.2f}] x [{ymin:.2f}, {ymax:.2f}] x [0, {lab.ceiling_m:.2f}] m",
-                             float(times[k]), names[i]))
-
-    airborne = pos[..., 2] > AIRBORNE_M
-    if n > 1:
-        iu, ju = np.triu_indices(n, 1)
-        chunk = max(1, _MAX_PAIR_SAMPLES // len(iu))
-        for a in range(0, len(times), chunk):
-            p = pos[a:a + chunk]
-            d = np.linalg.norm(p[:, iu] - p[:, ju], axis=-1)
-            close = (d < lab.min_separation_m) & (airborne[a:a + chunk, iu] | airborne[a:a + chunk, ju])
-            if close.any():
-                k, q = np.argwhere(close)[0]
-                out.append(Violation("separation", f"{names[iu[q]]} and {names[ju[q]]} are {d[k, q]:.3f} m apart "
-                                     f"(minimum {lab.min_separation_m:.3f} m)", float(times[a + k]), names[iu[q]]))
-                break
-
-    vel = np.diff(pos, axis=0) / dt
-    speed = np.linalg.norm(vel, axis=-1)
-    for k, i in _first_per_drone(speed > lab.max_speed_mps):
-        out.append(Violation("speed", f"{names[i]} flies at {speed[k, i]:.2f} m/s (limit "
-                             f"{lab.max_speed_mps:.2f} m/s)", float(times[k]), names[i]))
     w = max(1, int(round(lab.accel_window_s / dt)))
-    if len(vel) > w:
-        csum = np.cumsum(np.concatenate([np.zeros((1,) + vel.shape[1:]), vel]), axis=0)
-        smooth = (csum[w:] - csum[:-w]) / w
-        acc = np.linalg.norm(smooth[w:] - smooth[:-w], axis=-1) / (w * dt)
-        for k, i in _first_per_drone(acc > lab.max_accel_mps2):
-            out.append(Violation("acceleration", f"{names[i]} accelerates at {acc[k, i]:.2f} m/s^2 (limit "
-                                 f"{lab.max_accel_mps2:.2f} m/s^2)", float(times[k + w]), names[i]))
+    for i, (path, name) in enumerate(zip(paths, names)):
+        pos = path.at(times)
+        outside = ((pos[:, 0] < xmin) | (pos[:, 0] > xmax) | (pos[:, 1] < ymin) | (pos[:, 1] > ymax)
+                   | (pos[:, 2] > lab.ceiling_m))
+        if outside.any():
+            k = int(np.argmax(outside))
+            x, y, z = pos[k]
+            out.append(Violation("geofence", f"{name} at ({x:.2f}, {y:.2f}, {z:.2f}) m leaves the lab's geofence "
+                                 f"[{xmin:.2f}, {xmax:.2f}] x [{ymin:.2f}, {ymax:.2f}] x [0, {lab.ceiling_m:.2f}] m",
+                                 float(times[k]), name))
+        vel = np.diff(pos, axis=0) / dt
+        speed = np.linalg.norm(vel, axis=-1)
+        fast = speed > lab.max_speed_mps + 1e-9
+        if fast.any():
+            k = int(np.argmax(fast))
+            value, limit = _pair(speed[k], lab.max_speed_mps, 2)
+            out.append(Violation("speed", f"{name} flies at {value} m/s (limit {limit} m/s)", float(times[k]), name))
+        # The velocity's total variation over every window of w samples: changes of direction add up.
+        change = np.linalg.norm(np.diff(vel, axis=0), axis=-1)
+        if change.size:
+            span = min(w, change.size)
+            total = np.concatenate([[0.0], np.cumsum(change)])
+            acc = (total[span:] - total[:-span]) / (w * dt)
+            hard = acc > lab.max_accel_mps2 + 1e-9
+            if hard.any():
+                k = int(np.argmax(hard))
+                value, limit = _pair(acc[k], lab.max_accel_mps2, 2)
+                out.append(Violation("acceleration", f"{name} accelerates at {value} m/s^2 over {w * dt:g} s, counting "
+                                     f"every change of velocity (limit {limit} m/s^2)", float(times[k + span]), name))
+        # The motors run from take-off until the landing ends, whatever height the plan says.
+        flying = times[1:] <= plan.drones[i].land_at_s + plan.land_s
+        power = np.asarray(preset.power.power_w(np.minimum(np.linalg.norm(vel[:, :2], axis=-1), 5.0)))
+        energy = float((power * flying).sum() * dt)
+        if energy > lab.usable_j:
+            need, usable = _pair(energy, lab.usable_j, 0)
+            out.append(Violation("battery", f"{name} needs {need} J, {usable} J are usable ({_battery_words(lab)})",
+                                 float(times[-1]), name))
+    return out + _check_pairs(paths, names, times, lab)
 
-    # The motors run from take-off until the landing ends, whatever height the plan says.
-    flying = times[1:, None] <= np.array([d.land_at_s + plan.land_s for d in plan.drones])[None, :]
-    horizontal = np.linalg.norm(vel[..., :2], axis=-1)
-    power = np.asarray(preset.power.power_w(np.minimum(horizontal, 5.0)))
-    energy = (power * flying).sum(axis=0) * dt
-    for i in np.nonzero(energy > lab.usable_j)[0]:
-        out.append(Violation("battery", f"{names[i]} needs {energy[i]:.0f} J, {lab.usable_j:.0f} J are usable "
-                             f"(a {lab.battery_j:.0f} J battery at {lab.start_charge:.0%} less a "
-                             f"{lab.battery_reserve:.0%} reserve)", float(times[-1]), names[i]))
-    return out
+
+def _check_pairs(paths, names: list[str], times: np.ndarray, lab: Lab) -> list[Violation]:
+    """The first separation and the first downwash violation, a block of samples at a time."""
+    n = len(paths)
+    if n < 2:
+        return []
+    iu, ju = np.triu_indices(n, 1)
+    sep = lab.min_separation_m
+    block = max(1, _MAX_PAIR_SAMPLES // len(iu))
+    found: dict[str, Violation] = {}
+    for a in range(0, len(times), block):
+        t = times[a:a + block]
+        pos = np.stack([path.at(t) for path in paths], axis=1)  # (block, N, 3)
+        airborne = pos[..., 2] > AIRBORNE_M
+        gap = pos[:, iu] - pos[:, ju]
+        across = np.hypot(gap[..., 0], gap[..., 1])
+        distance = np.hypot(across, gap[..., 2])
+        either = airborne[:, iu] | airborne[:, ju]
+        close = (distance < sep) & either
+        # Downwash: less than DOWNWASH_HEIGHT_M above or below another, a drone keeps the separation across.
+        under = (across < sep) & (np.abs(gap[..., 2]) < DOWNWASH_HEIGHT_M) & either & ~close
+        if "separation" not in found and close.any():
+            k, q = np.argwhere(close)[0]
+            value, limit = _pair(distance[k, q], sep, 3)
+            found["separation"] = Violation("separation", f"{names[iu[q]]} and {names[ju[q]]} are {value} m apart "
+                                            f"(minimum {limit} m)", float(t[k]), names[iu[q]])
+        if "downwash" not in found and under.any():
+            k, q = np.argwhere(under)[0]
+            upper, lower = (iu[q], ju[q]) if gap[k, q, 2] > 0 else (ju[q], iu[q])
+            value, limit = _pair(across[k, q], sep, 3)
+            found["downwash"] = Violation(
+                "downwash", f"{names[upper]} is {abs(gap[k, q, 2]):.2f} m above {names[lower]} and {value} m from it "
+                f"across (less than {DOWNWASH_HEIGHT_M:g} m above or below another, a drone keeps the {limit} m "
+                "separation across)", float(t[k]), names[lower])
+        if len(found) == 2:
+            break
+    return list(found.values())
 
 
 def _check_commanded_speeds(plan: FlightPlan, lab: Lab) -> list[Violation]:
@@ -416,8 +548,9 @@ def _check_commanded_speeds(plan: FlightPlan, lab: Lab) -> list[Violation]:
         fast = speed > lab.max_speed_mps + 1e-9
         if fast.any():
             k = int(np.argmax(fast))
-            out.append(Violation("speed", f"{d.agent}'s {what} {k} commands {speed[k]:.2f} m/s (limit "
-                                 f"{lab.max_speed_mps:.2f} m/s)", float(begin[k]), d.agent))
+            value, limit = _pair(speed[k], lab.max_speed_mps, 2)
+            out.append(Violation("speed", f"{d.agent}'s {what} {k} commands {value} m/s (limit {limit} m/s)",
+                                 float(begin[k]), d.agent))
     return out
 
 
@@ -432,8 +565,9 @@ def _check_deviation(plan: FlightPlan, lab: Lab) -> list[Violation]:
         far = err > lab.max_deviation_m
         if far.any():
             k = int(np.argmax(far))
-            out.append(Violation("deviation", f"{d.agent} would fly {err[k]:.3f} m from its recorded position "
-                                 f"(the lab allows {lab.max_deviation_m:.3f} m): its "
+            value, limit = _pair(err[k], lab.max_deviation_m, 3)
+            out.append(Violation("deviation", f"{d.agent} would fly {value} m from its recorded position "
+                                 f"(the lab allows {limit} m): its "
                                  f"{'setpoints do not produce' if plan.mode == 'setpoints' else 'legs do not follow'}"
                                  " the recorded path", float(d.reference[k, 0]), d.agent))
     return out

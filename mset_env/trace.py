@@ -11,15 +11,17 @@ from __future__ import annotations
 
 import json
 import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .missions import MAX_CELLS
 from .rollout import run_episode
 
-__all__ = ["TRACE_FORMAT", "MIN_DT_S", "MAX_DT_S", "Trace", "TraceError", "TraceRecorder", "record_episode",
-           "load_trace"]
+__all__ = ["TRACE_FORMAT", "MIN_DT_S", "MAX_DT_S", "MAX_TRACE_BYTES", "Trace", "TraceError", "TraceRecorder",
+           "record_episode", "load_trace", "read_bounded"]
 
 TRACE_FORMAT = "mset-trace/1"
 
@@ -115,6 +117,9 @@ def record_episode(env, policy, seed: int | None = None, mission_seed: int | Non
 # The bounds of a trace's control period: the env records at 0.1 s; a longer period would stream
 # setpoints too rarely to fly, a shorter one than 1 ms is no control loop a Crazyflie runs.
 MIN_DT_S, MAX_DT_S = 1e-3, 1.0
+# The largest trace file read: 64 drones flying 340 s (a full battery) at 0.1 s steps over a
+# 16-cell mission take about 50 MB.
+MAX_TRACE_BYTES = 64 * 2**20
 _TIME_TOLERANCE_S = 1e-5  # times are written with 6 decimals
 _ARENA_TOLERANCE_M = 1e-3  # a disc's centre stays inside the walls; allow for the rounding
 
@@ -123,10 +128,11 @@ def load_trace(path: str | os.PathLike) -> Trace:
     """Read a trace file, checking every value; :class:`TraceError` names the file, the step, the
     field, the drone and the value that is wrong.
 
-    Checked: the format; ``arena`` four finite numbers with ``xmin < xmax``, ``ymin < ymax``;
-    ``dt_s`` in ``[MIN_DT_S, MAX_DT_S]``; ``altitude_m`` and ``max_speed_mps`` positive; ``agents``
-    distinct names; at least two steps, each with ``t`` (finite, from 0 or later, one ``dt_s`` after
-    the step before), ``position`` (N x 2, inside the arena), ``velocity`` (N x 2), ``command``
+    Checked: a regular file of at most :data:`MAX_TRACE_BYTES`; the format; ``arena`` four finite
+    numbers with ``xmin < xmax``, ``ymin < ymax``; ``dt_s`` in ``[MIN_DT_S, MAX_DT_S]``;
+    ``altitude_m`` and ``max_speed_mps`` positive; ``agents`` distinct names; at least two steps
+    (of at most the missions' ``MAX_CELLS`` cells), each with ``t`` (finite, from 0 or later, one
+    ``dt_s`` after the step before), ``position`` (N x 2, inside the arena), ``velocity`` (N x 2), ``command``
     (N x 2, no faster than ``max_speed_mps``), ``landed`` (N booleans; a landed drone stays
     landed), ``sensing_s`` (N x M seconds, the same M every step, not negative) and ``battery``
     (N fractions in [0, 1]); ``action`` on every step but the last (or on none), mapping each drone
@@ -136,13 +142,15 @@ def load_trace(path: str | os.PathLike) -> Trace:
     """
     path = Path(path)
     try:
-        data = json.loads(path.read_bytes().decode("utf-8"))
+        data = json.loads(read_bounded(path, MAX_TRACE_BYTES).decode("utf-8"))
     except OSError as exc:
         raise TraceError(f"{path}: cannot read the trace ({exc.strerror or exc})") from None
     except UnicodeDecodeError as exc:
         raise TraceError(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
     except json.JSONDecodeError as exc:
         raise TraceError(f"{path}: not JSON ({exc.msg} at line {exc.lineno})") from None
+    except RecursionError:
+        raise TraceError(f"{path}: JSON nested too deeply to be a trace") from None
     if not isinstance(data, dict) or data.get("format") != TRACE_FORMAT:
         raise TraceError(f"{path}: not an {TRACE_FORMAT} trace (write one with `mset run --record`)")
     for key in ("arena", "dt_s", "altitude_m", "max_speed_mps", "agents", "steps"):
@@ -179,6 +187,9 @@ def load_trace(path: str | os.PathLike) -> Trace:
             raise TraceError(f"{path}: step {i}: must be an object, got {_show(step)}")
     first = steps[0].get("sensing_s")
     n_cells = len(first[0]) if isinstance(first, list) and first and isinstance(first[0], list) else 0
+    if n_cells > MAX_CELLS:
+        raise TraceError(f"{path}: step 0: 'sensing_s' has {n_cells} cells per drone, more than the {MAX_CELLS} "
+                         "a mission may have")
     fields = {"position": ((n, 2), f"(x, y) in metres for each of the {n} drones"),
               "velocity": ((n, 2), f"(vx, vy) in m/s for each of the {n} drones"),
               "command": ((n, 2), f"(vx, vy) in m/s for each of the {n} drones"),
@@ -218,8 +229,27 @@ def load_trace(path: str | os.PathLike) -> Trace:
                  actions=_actions(path, steps, agents, n_cells))
 
 
+def read_bounded(path: Path, max_bytes: int) -> bytes:
+    """The bytes of the regular file ``path``, refused (``OSError``) if it is a device, a pipe or a
+    folder (``/dev/zero`` would be read forever, a pipe would block) or larger than ``max_bytes``."""
+    if not stat.S_ISREG(path.stat().st_mode):  # follows symbolic links; a missing file raises OSError
+        raise OSError(0, "not a regular file, but a device, a pipe or a folder")
+    with path.open("rb") as handle:
+        data = handle.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise OSError(0, f"larger than the {_size(max_bytes)} limit")
+    return data
+
+
+def _size(n_bytes: int) -> str:
+    return f"{n_bytes / 2**20:g} MB" if n_bytes >= 2**20 else f"{n_bytes / 2**10:g} KB"
+
+
 def _show(value, limit: int = 60) -> str:
-    text = repr(value)
+    try:
+        text = repr(value)
+    except RecursionError:
+        return "a value nested too deeply"
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
@@ -252,7 +282,9 @@ def _step_array(path: Path, i: int, key: str, value, shape: tuple, what: str, ag
         arr = np.asarray(value)
     except (ValueError, TypeError):  # ragged lists
         arr = np.empty(0, dtype=object)
-    if arr.shape != shape or arr.dtype.kind not in ("b" if boolean else "iuf"):
+    # NumPy reads [true, 0.5] as [1.0, 0.5]: a boolean among numbers must be looked for.
+    if (arr.shape != shape or arr.dtype.kind not in ("b" if boolean else "iuf")
+            or (not boolean and _has_bool(value, len(shape)))):
         raise TraceError(f"{path}: step {i}: {key!r} must be {what}, got {_show(value)}")
     if boolean:
         return arr
@@ -261,6 +293,12 @@ def _step_array(path: Path, i: int, key: str, value, shape: tuple, what: str, ag
         drone = int(np.argwhere(~np.isfinite(arr))[0][0])
         raise TraceError(f"{path}: step {i}: {key!r} of {agents[drone]} is {arr[drone].tolist()}, not finite")
     return arr
+
+
+def _has_bool(value: list, depth: int) -> bool:
+    """Whether the nested lists ``value`` (``depth`` levels, as checked) hold a JSON true or false."""
+    flat = value if depth == 1 else (v for row in value for v in row)
+    return any(type(v) is bool for v in flat)
 
 
 def _refuse(path: Path, key: str, agents: list[str], bad: np.ndarray, values: np.ndarray, problem: str) -> None:

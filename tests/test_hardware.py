@@ -4,6 +4,9 @@ and energy from voltage logs. No hardware needed: cflib objects are autospec'd f
 from __future__ import annotations
 
 import csv
+import json
+import math
+import os
 import re
 from dataclasses import replace
 from unittest import mock
@@ -111,13 +114,34 @@ def _fake_factory():
     return Factory(), made
 
 
-def _cflib_flight(trace):
-    """A plan of the trace and a cflib backend on fakes, with a simulated clock."""
+class PadEstimates(hw.SimulatedClock):
+    """A simulated clock whose first tick delivers each fake drone's position estimate through its
+    log configuration, as a Crazyflie on its pad would (``pads`` by URI; None sends nothing)."""
+
+    def __init__(self, made, pads):
+        super().__init__()
+        self.made, self.pads, self.sent = made, pads, False
+
+    def sleep(self, seconds):
+        super().sleep(seconds)
+        if not self.sent:
+            self.sent = True
+            for uri, pad in self.pads.items():
+                if pad is not None:
+                    conf = self.made[uri].cf.log.add_config.call_args.args[0]
+                    conf.data_received_cb.call(0, {"pm.vbat": 4.1, "stateEstimate.x": pad[0],
+                                                   "stateEstimate.y": pad[1], "stateEstimate.z": 0.0}, conf)
+
+
+def _cflib_flight(trace, pads=None):
+    """A plan of the trace and a cflib backend on fakes, with a simulated clock; the drones report
+    positions ``pads`` (by URI) before arming, their planned starts by default."""
     pytest.importorskip("cflib")
     factory, made = _fake_factory()
-    clock = hw.SimulatedClock()
+    plan = hw.plan_waypoints(trace)
+    clock = PadEstimates(made, pads or {uri: d.start for uri, d in zip(URIS, plan.drones)})
     backend = hw.CflibBackend(URIS, factory=factory, clock=clock, reset_estimators=False)
-    return hw.plan_waypoints(trace), backend, clock, made
+    return plan, backend, clock, made
 
 
 def test_cflib_backend_sends_the_exact_command_sequence(trace, tmp_path):
@@ -149,10 +173,12 @@ def test_cflib_backend_sends_the_exact_command_sequence(trace, tmp_path):
         assert conf.period_in_ms == 100 and [v.name for v in conf.variables] == [
             "pm.vbat", "stateEstimate.x", "stateEstimate.y", "stateEstimate.z"]
         cf.loc.send_emergency_stop.assert_not_called()
-    # Commands leave in time order: every go_to of a drone at the end of its previous leg.
+    # Commands leave in time order, on time: every go_to of a drone at the end of its previous leg
+    # (legs last whole ticks of the flight loop), counted from take-off.
+    assert result.start_s == pytest.approx(0.05)  # the pre-arm check waited one tick for the estimates
     sent = [e for e in _events(tmp_path / "live") if e["event"] == "go_to" and e["drone"] == "1"]
     starts = np.cumsum([0.0] + [leg.duration_s for leg in plan.drones[1].legs[:-1]]) + plan.takeoff_s
-    np.testing.assert_allclose([float(e["t_s"]) for e in sent], starts, atol=0.051)  # the flight loop ticks every 50 ms
+    np.testing.assert_allclose([float(e["t_s"]) - result.start_s for e in sent], starts, atol=1e-3)
 
 
 def test_an_exception_mid_flight_lands_every_drone_and_keeps_the_logs(trace, tmp_path):
@@ -262,10 +288,18 @@ def test_plans_that_break_the_rules_are_refused_naming_the_first_violation(trace
     out.positions[:, 1, 1] += np.clip(np.arange(len(trace.times)) - 100, 0, None) * 0.003  # drifts away
     with pytest.raises(hw.PlanRejected, match=r"geofence: t = .* drone_1 at .* leaves the lab's geofence"):
         hw.check_plan(hw.plan_waypoints(out), URIS)
-    fast = replace(plan, drones=[replace(d, legs=[replace(leg, duration_s=leg.duration_s / 20) for leg in d.legs])
-                                 for d in plan.drones])
-    first = hw.validate(fast, URIS)[0]
+    def faster(factor, ticks):
+        """The plan with every leg ``factor`` times shorter, rounded up to whole ticks if ``ticks``."""
+        def duration(s):
+            return max(1, math.ceil(s / factor / 0.05 - 1e-6)) * 0.05 if ticks else s / factor
+        return replace(plan, drones=[replace(d, legs=[replace(leg, duration_s=duration(leg.duration_s))
+                                                      for leg in d.legs], land_at_s=plan.takeoff_s
+                                             + sum(duration(leg.duration_s) for leg in d.legs)) for d in plan.drones])
+
+    first = hw.validate(faster(20, ticks=True), URIS)[0]
     assert first.check in ("speed", "acceleration") and "limit" in first.message
+    first = hw.validate(faster(20, ticks=False), URIS)[0]
+    assert first.check == "plan" and "not a whole number of the flight loop's 0.05 s ticks" in first.message
     with pytest.raises(hw.PlanRejected, match="battery: drone_0's flight lasts .* s; 166 J"):
         hw.check_plan(plan, URIS, hw.Lab(start_charge=0.25))
     # Violations come in time order, the first one named in the message.
@@ -297,9 +331,9 @@ def test_mset_fly_cli(trace_file, tmp_path, capsys):
     assert main(["fly", str(trace_file), "--live", "--log", str(tmp_path / "c")]) == 2
     assert "--live needs --uris" in capsys.readouterr().err
     assert main(["fly", str(trace_file), "--tolerance", "-1", "--log", str(tmp_path / "e")]) == 2
-    assert "tolerance_m must be a positive number, got -1.0" in capsys.readouterr().err
+    assert "tolerance_m must be a number in (0, 1], got -1.0" in capsys.readouterr().err
     assert main(["fly", str(trace_file), "--margin", "-0.1", "--log", str(tmp_path / "f")]) == 2
-    assert "lab margin_m must be >= 0, got -0.1" in capsys.readouterr().err
+    assert "lab margin_m must be in [0, 1] m, got -0.1" in capsys.readouterr().err
     assert main(["fly", str(trace_file), "--mode", "setpoints", "--uris", *URIS, "--log", str(tmp_path / "d")]) == 0
 
 
@@ -336,11 +370,14 @@ def test_bad_voltage_logs_name_the_line(tmp_path, capsys):
         estimate_log(flat)
     with pytest.raises(ValueError, match="at least 3"):
         estimate_energy([0, 1], [3.8, 3.4])
-    instant = tmp_path / "instant.csv"  # sags and recovers within one instant: no airborne time
-    instant.write_text("".join(f'{t},0,1,({v},),"idle"\n' for t, v in zip([0, 0, 1, 2, 3, 4, 5, 6],
-                                                                          [3.4] + [3.8] * 7)))
+    # Sags and recovers within one instant: a log cannot say so (its times increase), an array can.
+    times, volts = [0, 0, 1, 2, 3, 4, 5, 6], [3.4] + [3.8] * 7
+    with pytest.raises(ValueError, match="drone 0: the voltage sags at t = 0 s and recovers at once"):
+        estimate_energy(times, volts)
+    instant = tmp_path / "instant.csv"
+    instant.write_text("".join(f'{t},0,1,({v},),"idle"\n' for t, v in zip(times, volts)))
     assert main(["energy", str(instant)]) == 2
-    assert "drone 1: the voltage sags at t = 0 s and recovers at once" in capsys.readouterr().err
+    assert "instant.csv:2: time '0' s of drone 1 does not follow its previous sample" in capsys.readouterr().err
 
 
 TELEMETRY = "t_s,drone,uri,vbat_v,x_m,y_m,z_m\n" + "".join(
@@ -395,3 +432,146 @@ def test_live_backend_waits_for_the_position_estimators():
     made[URIS[0]].cf.connection_lost.add_callback.assert_called_once()
     backend.close()
     made[URIS[1]].close_link.assert_called_once_with()
+
+
+def test_the_pre_arm_check_refuses_a_drone_off_its_pad_and_arms_nothing(trace, tmp_path, capsys):
+    starts = [d.start for d in hw.plan_waypoints(trace).drones]
+    off = dict(zip(URIS, starts))
+    off[URIS[2]] = (starts[2][0] + 0.3, starts[2][1])  # put on the wrong spot
+    plan, backend, clock, made = _cflib_flight(trace, off)
+    with pytest.raises(hw.FlightRefused, match=r"pre-arm check: drone_2 \(radio://0/80/2M/E7E7E7E7E2\) is at "
+                                               r"\(.*\) m, 0.300 m from its pad at .* nothing was armed"):
+        hw.fly(plan, backend, tmp_path / "off", clock=clock)
+    for uri in URIS:
+        made[uri].cf.platform.send_arming_request.assert_not_called()
+        assert made[uri].cf.high_level_commander.mock_calls == []
+        made[uri].close_link.assert_called_once_with()
+    assert [e["event"] for e in _events(tmp_path / "off")] == ["refused"]
+    silent = dict(zip(URIS, starts))
+    silent[URIS[3]] = None  # no position estimate ever arrives
+    plan, backend, clock, made = _cflib_flight(trace, silent)
+    with pytest.raises(hw.FlightRefused, match=r"no position estimate from drone_3 \(radio://0/80/2M/E7E7E7E7E3\) "
+                                               r"within 10 s; nothing was armed"):
+        hw.fly(plan, backend, tmp_path / "silent", clock=clock)
+    assert clock.now() == pytest.approx(10.0, abs=0.06)
+    # The dry run starts its drones where they are put, not necessarily on the plan's pads.
+    moved = hw.DryRunBackend(URIS, [starts[0], starts[2], starts[1], starts[3]])
+    with pytest.raises(hw.FlightRefused, match="drone_1 .* from its pad"):
+        hw.fly(plan, moved, tmp_path / "swapped")
+    assert [c[2] for c in moved.commands] == []
+
+
+class Stuck(hw.DryRunBackend):
+    """Simulated drones that ignore go_to legs (a stale position estimate, a controller fault)."""
+
+    def go_to(self, i, x, y, z, duration_s, linear):
+        self._record(i, "go_to", x, y, z, duration_s, linear)
+
+
+class Drifting(hw.DryRunBackend):
+    """Simulated drones whose legs end ``offset`` (x, y) beyond where they were sent."""
+
+    offset = (0.0, 0.0)
+
+    def go_to(self, i, x, y, z, duration_s, linear):
+        super().go_to(i, x + self.offset[0], y + self.offset[1], z, duration_s, linear)
+
+
+def test_a_flight_that_strays_from_its_plan_lands_everyone_and_fails(trace, trace_file, tmp_path, capsys,
+                                                                     monkeypatch):
+    plan = hw.plan_waypoints(trace)
+    starts = [d.start for d in plan.drones]
+    stuck = Stuck(URIS, starts)
+    result = hw.fly(plan, stuck, tmp_path / "stuck")
+    assert not result.completed and result.failures
+    assert all(re.match(r"drone_\d is 0.1\d\d m from its recorded path at t = \d+.\d\d s \(the lab allows "
+                        r"0.100 m\)", f) for f in result.failures)
+    failed_at = next(float(e["t_s"]) for e in _events(tmp_path / "stuck") if e["event"] == "failure")
+    assert failed_at < 20.0 and sorted(c[1] for c in stuck.commands if c[2] == "land") == [0, 1, 2, 3]
+    assert all(c[0] <= failed_at + 0.1 for c in stuck.commands if c[2] == "land")
+    assert np.allclose(stuck.pos[:, 2], 0.0)
+    # Out of the geofence: every leg ends 0.7 m north, so the drones starting north of the centre
+    # cross the fence (1.05 m) while within the widened path allowance.
+    drifting = Drifting(URIS, starts)
+    drifting.offset = (0.0, 0.7)
+    result = hw.fly(plan, drifting, tmp_path / "fence", lab=hw.Lab(max_deviation_m=1.0))
+    north = {f"drone_{i}" for i, (_, y) in enumerate(starts) if y > 0}
+    assert not result.completed and result.failures
+    for failure in result.failures:
+        assert failure.split()[0] in north and "left the lab's geofence [-1.40, 1.40] x [-1.05, 1.05]" in failure
+    # The CLI's dry run says so and exits 1.
+    monkeypatch.setattr(hw.DryRunBackend, "go_to", Stuck.go_to)
+    assert main(["fly", str(trace_file), "--log", str(tmp_path / "cli")]) == 1
+    captured = capsys.readouterr()
+    assert "ended early" in captured.out
+    assert re.search(r"mset fly: failed: drone_\d is 0.1\d\d m from its recorded path", captured.err)
+
+
+def test_the_log_folder_is_checked_before_anything_moves(trace_file, tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    assert main(["fly", str(trace_file), "--log", str(blocker / "logs")]) == 2
+    err = capsys.readouterr().err
+    assert f"mset fly: cannot write the log folder {blocker / 'logs'} (Not a directory); nothing flew" in err
+    assert "told to land" not in err
+    assert main(["fly", str(trace_file), "--log", str(blocker)]) == 2
+    assert "is a file, not a folder" in capsys.readouterr().err
+    first = tmp_path / "first"
+    assert main(["fly", str(trace_file), "--log", str(first)]) == 0
+    before = (first / "events.csv").read_text()
+    assert main(["fly", str(trace_file), "--log", str(first), "--mode", "setpoints"]) == 2
+    assert f"mset fly: the log folder {first} is not empty" in capsys.readouterr().err
+    assert (first / "events.csv").read_text() == before  # the earlier flight's logs are kept
+    assert main(["fly", str(trace_file), "--log", str(first), "--mode", "setpoints", "--overwrite-log"]) == 0
+    assert (first / "events.csv").read_text() != before
+
+
+@pytest.mark.parametrize("kind", ["device", "pipe", "folder", "huge"])
+def test_files_that_are_not_bounded_regular_files_are_refused(tmp_path, capsys, kind):
+    path = tmp_path / f"{kind}.json"
+    if kind == "device":
+        path.symlink_to("/dev/zero")
+    elif kind == "pipe":
+        os.mkfifo(path)
+    elif kind == "folder":
+        path.mkdir()
+    else:
+        with path.open("wb") as handle:
+            handle.truncate(64 * 2**20 + 1)  # sparse: one byte over the limit
+    reason = "larger than the 64 MB limit" if kind == "huge" else "not a regular file, but a device, a pipe or a folder"
+    assert main(["fly", str(path), "--log", str(tmp_path / "log")]) == 2
+    assert f"{path}: cannot read the trace ({reason})" in capsys.readouterr().err
+    if kind != "huge":
+        assert main(["fly", "unused.json", "--lab", str(path)]) == 2
+        assert f"{path}: cannot read the lab configuration ({reason})" in capsys.readouterr().err
+        assert main(["energy", str(path)]) == 2
+        assert f"{path}: cannot read the log ({reason})" in capsys.readouterr().err
+    assert not (tmp_path / "log").exists()
+
+
+def test_a_trace_with_more_cells_than_a_mission_may_have_is_refused(tmp_path):
+    from mset_env.missions import MAX_CELLS
+
+    step = {"t": 0.0, "position": [[0.0, 0.0]], "velocity": [[0.0, 0.0]], "command": [[0.0, 0.0]],
+            "landed": [False], "sensing_s": [[0] * (MAX_CELLS + 1)], "battery": [1.0]}
+    data = {"format": "mset-trace/1", "arena": [-1, -1, 1, 1], "dt_s": 0.1, "altitude_m": 0.5, "max_speed_mps": 1.0,
+            "agents": ["drone_0"], "steps": [step, {**step, "t": 0.1}]}
+    path = tmp_path / "cells.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(hw.TraceError, match=rf"step 0: 'sensing_s' has {MAX_CELLS + 1} cells per drone, more than "
+                                            rf"the {MAX_CELLS} a mission may have"):
+        hw.load_trace(path)
+
+
+def test_voltage_logs_whose_times_do_not_increase_are_refused(tmp_path, capsys):
+    negated = tmp_path / "negated.csv"
+    rows = TELEMETRY.splitlines()
+    negated.write_text("\n".join([rows[0]] + [("-" + r) if not r.startswith("0.0,") else r for r in rows[1:]]) + "\n")
+    with pytest.raises(VbatLogError, match=r"negated.csv:3: time '-0.1' s of drone 0 does not follow its previous "
+                                           r"sample at 0.0 s; a log's times increase"):
+        load_vbat_log(negated)
+    assert main(["energy", str(negated)]) == 2
+    assert "negated.csv:3: time '-0.1' s" in capsys.readouterr().err
+    good = tmp_path / "good.csv"
+    good.write_text(TELEMETRY)
+    assert len(estimate_log(good)) == 1

@@ -112,8 +112,8 @@ TAMPERED = [
     ("arena-inf", lambda d: d["arena"].__setitem__(2, INF), r"'arena'\[2\] is inf, not a finite number"),
     ("arena-empty", _top("arena", [1.1, -0.75, -1.1, 0.75]), "'arena' .* is empty"),
     ("arena-wide", _top("arena", [-10, -10, 10, 10]), r"arena: the trace's arena \[-10.00, 10.00\] x \[-10.00, "
-                                                      r"10.00\] m does not lie inside the lab's geofence "
-                                                      r"\[-1.40, 1.40\] x \[-1.05, 1.05\] m"),
+                                                      r"10.00\] m does not lie inside the lab's arena "
+                                                      r"\[-1.10, 1.10\] x \[-0.75, 0.75\] m"),
     ("arena-length", _top("arena", [-1.1, -0.75, 1.1]), r"'arena' must be \[xmin, ymin, xmax, ymax\]"),
     ("arena-type", _top("arena", "testbed"), r"'arena' must be \[xmin, ymin, xmax, ymax\]"),
     ("dt-nan", _top("dt_s", NAN), "'dt_s' is nan, not a finite number"),
@@ -197,6 +197,13 @@ TAMPERED += [
      "step 5: 'action' must map each of drone_0, drone_1 to its action"),
     ("action-missing", _no_action_at_s, "step 5: no 'action'; every step but the last carries one"),
     ("action-on-last", _action_on_last, r"step 150: an 'action'; every step but the last carries one"),
+    # NumPy would read a JSON true as the number 1.
+    ("position-bools", _entry("position", 1, [True, False]), r"step 5: 'position' must be \(x, y\) in metres"),
+    ("position-bool", _entry("position", 1, True, 0), r"step 5: 'position' must be \(x, y\) in metres"),
+    ("battery-bool", _entry("battery", 0, True), "step 5: 'battery' must be 2 battery fractions"),
+    ("sensing-bool", _entry("sensing_s", 0, False, 0), "step 5: 'sensing_s' must be 2 lists"),
+    ("deep", lambda d: '{"format": "mset-trace/1", "arena": ' + "[" * 100_000 + "]" * 100_000 + "}",
+     "JSON nested too deeply to be a trace"),
 ]
 
 
@@ -252,7 +259,7 @@ def _wander(d, arena):
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("arena,pattern", [
     ([NAN, NAN, NAN, NAN], r"'arena'\[0\] is nan"),
-    ([-10, -10, 10, 10], r"arena: the trace's arena \[-10.00, 10.00\] x .* does not lie inside the lab's geofence"),
+    ([-10, -10, 10, 10], r"arena: the trace's arena \[-10.00, 10.00\] x .* does not lie inside the lab's arena"),
     ([-1.1, -0.75, 1.1, 0.75], r"step \d+: 'position' of drone_1 is \[-1.1\d*, .*\], outside the trace's arena"),
 ])
 def test_a_drone_wandering_off_is_refused_whatever_the_arena_claims(capsys, tmp_path, data, mode, arena, pattern):
@@ -318,7 +325,7 @@ def test_setpoints_are_validated_from_the_commands_not_the_recorded_positions(ca
     assert {v.check for v in violations} == {"deviation", "geofence"}
     assert next(v for v in violations if v.check == "geofence").message.startswith("drone_1 at (1.40")
     _refused(capsys, tmp_path, away, "setpoints", r"geofence: t = 7.\d+ s: drone_1 at \(1.40, .*\) m leaves the "
-                                                  r"lab's geofence", "--max-deviation", "5")
+                                                  r"lab's geofence", "--max-deviation", "1")
     code, err = _fly(capsys, tmp_path, away, "waypoints")
     assert code == 0, err
 
@@ -327,12 +334,12 @@ def test_setpoints_faster_than_the_samples_are_still_caught(data, tmp_path):
     path = tmp_path / "t.json"
     path.write_text(json.dumps(data))
     trace = hw.load_trace(path)
-    # 3 m/s back and forth every 25 ms: each 50 ms sample sees the drone where it was.
+    # 3 m/s back and forth every 50 ms: each sample, 0.1 s apart, sees the drone where it was.
     commands = np.zeros_like(trace.commands)
     commands[:-1, 0] = [[3.0, 0.0], [-3.0, 0.0]] * (len(commands) // 2)
     hover = np.broadcast_to(trace.positions[:1], trace.positions.shape)  # recorded: hovering at the pads
-    fast = replace(trace, dt_s=0.025, times=np.arange(len(trace.times)) * 0.025, commands=commands, positions=hover)
-    violations = hw.validate(hw.plan_setpoints(fast), URIS)
+    fast = replace(trace, dt_s=0.05, times=np.arange(len(trace.times)) * 0.05, commands=commands, positions=hover)
+    violations = hw.validate(hw.plan_setpoints(fast), URIS, hw.Lab(sample_hz=10, max_deviation_m=0.2))
     assert [str(v) for v in violations] == ["speed: t = 2.00 s: drone_0's setpoint 0 commands 3.00 m/s "
                                             "(limit 1.00 m/s)"]
 
@@ -371,15 +378,18 @@ def test_landing_onto_a_landed_drone_breaks_the_separation():
             DronePlan("drone_1", (0.5, 0.0), legs=[Leg(0.5, 0.0, 0.5, 6.0), Leg(0.0, 0.0, 0.5, 5.0)],
                       land_at_s=13.0)]
     plan = FlightPlan("waypoints", pads, 0.5, 2.0, 2.0, (-1.1, -0.75, 1.1, 0.75), 0.1, 0.1)
-    [v] = hw.validate(plan, URIS)
-    assert v.check == "separation" and 13.0 < v.t_s < 15.0 and "drone_0 and drone_1" in v.message
+    # drone_1 first flies over landed drone_0 (downwash), then lands onto it (separation).
+    over, onto = hw.validate(plan, URIS)
+    assert over.check == "downwash" and over.t_s == pytest.approx(10.55) and over.message.startswith(
+        "drone_1 is 0.50 m above drone_0 and 0.245 m from it across")
+    assert onto.check == "separation" and 13.0 < onto.t_s < 15.0 and "drone_0 and drone_1" in onto.message
 
 
 @pytest.mark.parametrize("mode", MODES)
 def test_the_separation_floor_needs_the_override_and_zero_is_never_allowed(capsys, tmp_path, data, mode):
     for value in ("0", "-0.1"):
         for extra in ((), ("--allow-separation-below-floor",)):
-            _refused(capsys, tmp_path, data, mode, f"lab min_separation_m must be positive, got {float(value)}",
+            _refused(capsys, tmp_path, data, mode, rf"lab min_separation_m must be in \(0, 5\] m, got {float(value)}",
                      "--min-separation", value, *extra)
     _refused(capsys, tmp_path, data, mode, r"separation: the minimum separation 0.100 m is below the 0.15 m floor "
                                            r".*--allow-separation-below-floor", "--min-separation", "0.1")
@@ -392,7 +402,7 @@ def test_the_lab_comes_from_a_file_and_options_override_it(capsys, tmp_path, dat
     lab = tmp_path / "lab.json"
     lab.write_text(json.dumps({"arena": [-0.5, -0.5, 0.5, 0.5]}))
     _refused(capsys, tmp_path, data, mode, r"the trace's arena \[-1.10, 1.10\] x \[-0.75, 0.75\] m does not lie "
-             r"inside the lab's geofence \[-0.80, 0.80\] x \[-0.80, 0.80\] m", "--lab", str(lab))
+             r"inside the lab's arena \[-0.50, 0.50\] x \[-0.50, 0.50\] m", "--lab", str(lab))
     lab.write_text(json.dumps({"min_separation_m": 0.3, "min_altitude_m": 0.6}))
     _refused(capsys, tmp_path, data, mode, r"altitude band \[0.60, 1.50\] m", "--lab", str(lab))
     lab.write_text(json.dumps({"arena": [-2, -2, 2, 2], "min_altitude_m": 0.4}))
@@ -407,11 +417,11 @@ def test_the_lab_comes_from_a_file_and_options_override_it(capsys, tmp_path, dat
     ({"battery_j": True}, "lab.json: lab battery_j must be a finite number, got True"),
     ({"arena": [0, 0, 0, 0]}, r"lab.json: lab arena \[0, 0, 0, 0\] is empty"),
     ({"arena": [0, 0, 1]}, "lab.json: lab arena must be four finite numbers"),
-    ({"min_altitude_m": 0.05}, "lab min_altitude_m must be above the airborne threshold 0.1 m"),
+    ({"min_altitude_m": 0.05}, r"lab min_altitude_m must be in \(0.1, 10\] m, got 0.05"),
     ({"max_altitude_m": 3.0}, "lab altitudes must satisfy min_altitude_m <= max_altitude_m <= ceiling_m"),
-    ({"start_charge": 1.5}, "lab start_charge must be at most 1"),
-    ({"battery_reserve": 1}, "lab battery_reserve must be below 1"),
-    ({"sample_hz": 1e6}, r"lab sample_hz must be in \[1, 1000\]"),
+    ({"start_charge": 1.5}, r"lab start_charge must be in \(0, 1\], got 1.5"),
+    ({"battery_reserve": 1}, r"lab battery_reserve must be in \[0, 0.9\], got 1"),
+    ({"sample_hz": 1e6}, r"lab sample_hz must be in \[10, 100\] Hz, got 1000000.0"),
     ([0.3], "lab.json: a lab configuration is a JSON object of settings, got list"),
     ("{", "lab.json:1: not JSON"),
 ])
@@ -431,18 +441,216 @@ def test_the_validated_trajectory_is_the_one_the_dry_run_flies(data, tmp_path):
     for plan in (hw.plan_waypoints(trace), hw.plan_setpoints(trace)):
         hw.fly(plan, hw.DryRunBackend(URIS, [d.start for d in plan.drones]), tmp_path / plan.mode, safety)
         for i, rows in load_telemetry(tmp_path / plan.mode / "telemetry.csv").items():
-            # The flight loop hands a command to the dry run at its tick, up to one tick early (legs
-            # fly within 5 % of the top speed).
-            lag_m = 1.05 * trace.max_speed_mps * safety.period_s
-            assert np.abs(rows[:, 2:] - plan.sample_drone(i, rows[:, 0])).max() <= lag_m + 1e-4
+            # Every command is sent on its tick and acts from then on: the dry run flies the validated
+            # path exactly (the log rounds positions to 0.1 mm).
+            assert np.abs(rows[:, 2:] - plan.sample_drone(i, rows[:, 0])).max() <= 1e-4
 
 
 @pytest.mark.parametrize("field,value,pattern", [
-    ("margin_m", -0.1, "lab margin_m must be >= 0, got -0.1"),
-    ("max_speed_mps", 0.0, "lab max_speed_mps must be positive, got 0.0"),
+    ("margin_m", -0.1, r"lab margin_m must be in \[0, 1\] m, got -0.1"),
+    ("max_speed_mps", 0.0, r"lab max_speed_mps must be in \(0, 3\] m/s, got 0.0"),
     ("ceiling_m", INF, "lab ceiling_m must be a finite number, got inf"),
     ("arena", "testbed", "lab arena must be four finite numbers"),
 ])
 def test_lab_settings_are_checked(field, value, pattern):
     with pytest.raises(ValueError, match=pattern):
         hw.Lab(**{field: value})
+
+
+def _made(positions, dt_s=0.1, commands=None, arena=(-1.1, -0.75, 1.1, 0.75)) -> dict:
+    """A trace's JSON from positions ``(T, N, 2)``; commands are the positions' differences unless given."""
+    pos = np.asarray(positions, dtype=np.float64)
+    if commands is None:
+        commands = np.zeros_like(pos)
+        commands[:-1] = np.diff(pos, axis=0) / dt_s
+    n = pos.shape[1]
+    steps = [{"t": round(k * dt_s, 6), "position": pos[k].tolist(), "velocity": commands[k].tolist(),
+              "command": commands[k].tolist(), "landed": [False] * n, "sensing_s": [[0.0]] * n,
+              "battery": [1.0] * n} for k in range(len(pos))]
+    return {"format": "mset-trace/1", "mission": "made", "arena": list(arena), "dt_s": dt_s, "altitude_m": 0.5,
+            "max_speed_mps": 1.0, "agents": [f"drone_{i}" for i in range(n)], "steps": steps}
+
+
+def _burst(dt_s=0.01, seconds=3.0):
+    """One drone whose every 5th command is 1 m/s east and the rest 0.3 m/s west: its recorded path
+    drifts west (to x = -0.2 m at 0.01 s steps), but only the last command of a tick would fly."""
+    k = int(round(seconds / dt_s))
+    commands = np.zeros((k + 1, 1, 2))
+    commands[:-1, 0, 0] = np.where(np.arange(k) % 5 == 0, 1.0, -0.3)
+    pos = np.vstack([np.zeros((1, 1, 2)), np.cumsum(commands[:-1] * dt_s, axis=0)])
+    return pos, commands
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_commands_faster_than_the_flight_loop_fly_as_validated(capsys, tmp_path, mode):
+    pos, commands = _burst()
+    assert pos[-1, 0, 0] == pytest.approx(-0.12)
+    code, err = _fly(capsys, tmp_path, _made(pos, 0.01, commands), mode)
+    assert code == 0, err
+    path = tmp_path / "trace.json"
+    trace = hw.load_trace(path)
+    plan = hw.plan_setpoints(trace) if mode == "setpoints" else hw.plan_waypoints(trace, tolerance_m=0.00005)
+    # Resampled to the loop's 50 ms tick: one command per drone a tick, none shorter.
+    if mode == "setpoints":
+        assert plan.dt_s == 0.05 and np.allclose(plan.drones[0].setpoints[:, 0], 0.2 * 1.0 + 0.8 * -0.3)
+    else:
+        durations = np.array([leg.duration_s for leg in plan.drones[0].legs])
+        assert durations.min() >= 0.05 - 1e-9 and np.allclose(durations / 0.05, np.round(durations / 0.05))
+    rows = load_telemetry(tmp_path / "log" / "telemetry.csv")[0]
+    landed = rows[-1, 2:4]
+    assert np.hypot(*(landed - pos[-1, 0])) < 0.01  # it flew where the validator said it would
+    np.testing.assert_allclose(rows[:, 2:], plan.sample_drone(0, rows[:, 0]), atol=2e-4)
+
+
+@pytest.mark.parametrize("dt_s", [0.01, 0.07])
+def test_a_plan_whose_commands_are_not_whole_ticks_is_refused(dt_s):
+    one = DronePlan("drone_0", (0.0, 0.0), setpoints=np.full((100, 2), 0.1), land_at_s=2.0 + 100 * dt_s)
+    plan = FlightPlan("setpoints", [one], 0.5, 2.0, 2.0, (-1.1, -0.75, 1.1, 0.75), 1.0, dt_s)
+    [v] = hw.validate(plan, URIS[:1])
+    assert str(v).startswith(f"plan: setpoints every {dt_s:g} s are not a whole number of the flight loop's "
+                             "0.05 s ticks")
+    legs = DronePlan("drone_0", (0.0, 0.0), legs=[Leg(0.001 * k, 0.0, 0.5, 0.01) for k in range(1, 101)],
+                     land_at_s=3.0)
+    [v] = hw.validate(replace(plan, mode="waypoints", drones=[legs]), URIS[:1])
+    assert v.message.startswith("drone_0's go_to leg 0 lasts 0.01 s, not a whole number of the flight loop's")
+    [v] = hw.validate(replace(plan, mode="waypoints", drones=[replace(legs, legs=[Leg(0, 0, 0.5, 1.0)],
+                                                                      land_at_s=3.05)], takeoff_s=2.03), URIS[:1])
+    assert "takeoff_s = 2.03 s is not a whole number" in str(v)
+
+
+def test_a_random_flight_at_20_ms_steps_stays_within_the_labs_deviation(tmp_path, capsys):
+    path = tmp_path / "random.json"
+    assert main(["run", "--policy", "random", "--drones", "1", "--mission-seed", "0", "--env", "dt_s=0.02",
+                 "--max-cycles", "1000", "--record", str(path), "--json"]) == 0
+    for mode in MODES:
+        capsys.readouterr()
+        assert main(["fly", str(path), "--mode", mode, "--log", str(tmp_path / mode)]) == 0
+        largest = float(re.search(r"largest (\d+\.\d) cm", capsys.readouterr().out).group(1))
+        assert largest <= 10.0  # the lab's max_deviation_m; the dry run would have failed beyond it
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_back_and_forth_cannot_hide_an_acceleration(capsys, tmp_path, mode):
+    # +-0.99 m/s, reversing every 0.25 s: the velocity averaged over 0.5 s is zero, its changes are not.
+    dt_s, k = 0.05, 200
+    vx = np.where((np.arange(k) // 5) % 2 == 0, 0.99, -0.99)
+    x = np.concatenate([[0.0], np.cumsum(vx * dt_s)])
+    err = _refused(capsys, tmp_path, _made(np.stack([x, np.zeros_like(x)], -1)[:, None], dt_s), mode,
+                   r"plan refused: acceleration: t = 2.\d+ s: drone_0 accelerates at (\d+\.\d+) m/s\^2 over 0.5 s")
+    assert float(re.search(r"accelerates at (\d+\.\d+)", err).group(1)) > 2.0
+    [worst] = [v for v in hw.validate(hw.plan_setpoints(hw.load_trace(tmp_path / "trace.json")), URIS[:1],
+                                      hw.Lab(max_accel_mps2=7.9)) if v.check == "acceleration"]
+    assert "accelerates at 7.92 m/s^2" in worst.message  # two reversals of 1.98 m/s in every 0.5 s
+    assert hw.validate(hw.plan_setpoints(hw.load_trace(tmp_path / "trace.json")), URIS[:1],
+                       hw.Lab(max_accel_mps2=8.0)) == []
+
+
+def test_a_drone_passing_low_over_a_landing_one_breaks_the_downwash_rule():
+    # drone_1 lands slowly (5 s) at the origin; drone_0 crosses right over it when it is at z = 0.16 m.
+    drones = [DronePlan("drone_0", (-1.0, 0.0), legs=[Leg(-1.0, 0.0, 0.5, 7.0), Leg(1.0, 0.0, 0.5, 4.0)],
+                        land_at_s=13.0),
+              DronePlan("drone_1", (0.0, 0.0), legs=[Leg(0.0, 0.0, 0.5, 6.0)], land_at_s=8.0)]
+    plan = FlightPlan("waypoints", drones, 0.5, 2.0, 5.0, (-1.1, -0.75, 1.1, 0.75), 1.0, 0.1)
+    [v] = hw.validate(plan, URIS)
+    assert v.check == "downwash" and 10.5 < v.t_s < 11.0
+    assert re.match(r"drone_0 is 0.\d\d m above drone_1 and 0.2\d\d m from it across \(less than 1 m above or "
+                    r"below another, a drone keeps the 0.250 m separation across\)", v.message)
+    at = plan.sample([11.0])[0]
+    assert np.linalg.norm(at[0] - at[1]) == pytest.approx(0.34, abs=0.01)  # a sphere would let it pass
+    high = replace(plan, drones=[replace(drones[0], legs=[Leg(-1.0, 0.0, 0.5, 7.0), Leg(1.0, 0.0, 0.5, 4.0)]),
+                                 replace(drones[1], start=(0.0, 0.3), legs=[Leg(0.0, 0.3, 0.5, 6.0)])])  # aside
+    assert hw.validate(high, URIS) == []
+
+
+def _separation_at(distance_m):
+    drones = [DronePlan(f"drone_{i}", (0.0, y), legs=[Leg(0.0, y, 0.5, 1.0)], land_at_s=3.0)
+              for i, y in enumerate((0.0, distance_m))]
+    return FlightPlan("waypoints", drones, 0.5, 2.0, 2.0, (-1.1, -0.75, 1.1, 0.75), 1.0, 0.1)
+
+
+def test_messages_show_enough_digits_and_huge_numbers_briefly(capsys, tmp_path, data):
+    [v] = hw.validate(_separation_at(0.2499), URIS)
+    assert "are 0.2499 m apart (minimum 0.2500 m)" in v.message
+    data["arena"] = [-1e308, -1e308, 1e308, 1e308]
+    err = _refused(capsys, tmp_path, data, "waypoints", r"the trace's arena \[-1e\+308, 1e\+308\] x \[-1e\+308, "
+                                                        r"1e\+308\] m does not lie inside the lab's arena")
+    assert len(err) < 300
+
+
+@pytest.mark.parametrize("options,pattern", [
+    (("--low-battery-v", "nan"), r"low_battery_v must be a number in \[2.8, 4.2\] V, got nan"),
+    (("--low-battery-v", "-5"), r"low_battery_v must be a number in \[2.8, 4.2\] V, got -5.0"),
+    (("--max-speed", "1e308"), r"lab max_speed_mps must be in \(0, 3\] m/s, got 1e\+308"),
+    (("--max-accel", "1e308"), r"lab max_accel_mps2 must be in \(0, 10\] m/s\^2, got 1e\+308"),
+    (("--max-deviation", "1e9"), r"lab max_deviation_m must be in \(0, 1\] m, got 1000000000.0"),
+    (("--margin", "1e308"), r"lab margin_m must be in \[0, 1\] m, got 1e\+308"),
+    (("--min-separation", "50"), r"lab min_separation_m must be in \(0, 5\] m, got 50.0"),
+    (("--battery-reserve", "0.95"), r"lab battery_reserve must be in \[0, 0.9\], got 0.95"),
+    (("--takeoff-s", "1e308"), r"takeoff_s must be a number in \[0.5, 30\] s, got 1e\+308"),
+    (("--tolerance", "5"), r"tolerance_m must be a number in \(0, 1\], got 5.0"),
+])
+def test_safety_options_outside_their_physical_range_are_refused(capsys, tmp_path, data, options, pattern):
+    _refused(capsys, tmp_path, data, "waypoints", pattern, *options)
+
+
+@pytest.mark.parametrize("content,pattern", [
+    ({"accel_window_s": 1000}, r"lab accel_window_s must be in \[0.1, 1\] s, got 1000"),
+    ({"sample_hz": 1}, r"lab sample_hz must be in \[10, 100\] Hz, got 1"),
+    ({"battery_j": 1e12}, r"lab battery_j must be in \[1665, 6660\] J, got 1000000000000.0"),
+    ({"arena": [-1e308, -1e308, 1e308, 1e308]}, r"lab arena \[-1e\+308, -1e\+308, 1e\+308, 1e\+308\] must lie "
+                                                r"within 50 m of the origin"),
+    ({"ceiling_m": 100}, r"lab ceiling_m must be in \(0.1, 10\] m, got 100"),
+    ({"max_drones": 1000}, r"lab max_drones must be in \[1, 64\], got 1000"),
+    ({"max_drones": 2.5}, r"lab max_drones must be a finite whole number, got 2.5"),
+    ({"max_speed_mps": 10**400}, r"lab max_speed_mps must be a finite number, got 10{36}\.\.\.$"),
+    ('{"margin_m": 0.1, "margin_m": 0.5}', r"lab.json: key\(s\) 'margin_m' given more than once"),
+    ('{"arena": ' + "[" * 20_000 + "]" * 20_000 + "}", "lab.json: JSON nested too deeply"),
+    (" " * (64 * 1024) + "{}", "lab.json: cannot read the lab configuration \\(larger than the 64 KB limit\\)"),
+])
+def test_lab_values_outside_their_physical_range_are_refused(capsys, tmp_path, data, content, pattern):
+    lab = tmp_path / "lab.json"
+    lab.write_text(content if isinstance(content, str) else json.dumps(content))
+    with pytest.raises(hw.LabError, match=pattern):
+        hw.load_lab(lab)
+    _refused(capsys, tmp_path, data, "setpoints", pattern, "--lab", str(lab))
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_the_traces_arena_must_lie_inside_the_labs_not_its_geofence(capsys, tmp_path, data, mode):
+    # The arena grown to the geofence: the drone may then plan to fly in the 0.3 m safety margin.
+    data["arena"] = [-1.4, -1.05, 1.4, 1.05]
+    _refused(capsys, tmp_path, data, mode, r"arena: the trace's arena \[-1.40, 1.40\] x \[-1.05, 1.05\] m does not "
+                                           r"lie inside the lab's arena \[-1.10, 1.10\] x \[-0.75, 0.75\] m \(the "
+                                           r"0.30 m margin around it is a safety buffer")
+
+
+def test_more_drones_than_the_lab_flies_are_refused_before_any_pair_is_formed(tmp_path):
+    many = [DronePlan(f"drone_{i}", (0.0, 0.0), legs=[Leg(0.0, 0.0, 0.5, 1.0)], land_at_s=3.0) for i in range(20_000)]
+    plan = FlightPlan("waypoints", many, 0.5, 2.0, 2.0, (-1.1, -0.75, 1.1, 0.75), 1.0, 0.1)
+    uris = [f"radio://0/80/2M/{i:010X}" for i in range(20_000)]
+    tracemalloc.start()
+    try:
+        violations = hw.validate(plan, uris)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert [str(v) for v in violations] == ["plan: the plan has 20000 drones; the lab flies at most 64 (max_drones)"]
+    assert peak < 20_000_000
+    assert [str(v) for v in hw.validate(replace(plan, drones=many[:5]), uris[:5], hw.Lab(max_drones=4))] == [
+        "plan: the plan has 5 drones; the lab flies at most 4 (max_drones)"]
+
+
+def test_the_pair_checks_of_the_most_drones_a_lab_flies_use_bounded_memory():
+    # 64 drones on an 8 x 8 grid 0.3 m apart (a 2.1 x 2.1 m arena), hovering for 60 s: 2016 pairs.
+    grid = [(-1.05 + 0.3 * (i % 8), -1.05 + 0.3 * (i // 8)) for i in range(64)]
+    drones = [DronePlan(f"drone_{i}", xy, legs=[Leg(*xy, 0.5, 60.0)], land_at_s=62.0) for i, xy in enumerate(grid)]
+    plan = FlightPlan("waypoints", drones, 0.5, 2.0, 2.0, (-1.1, -1.1, 1.1, 1.1), 1.0, 0.1)
+    lab = hw.Lab(arena=(-1.1, -1.1, 1.1, 1.1), sample_hz=100)
+    uris = [f"radio://0/80/2M/{i:010X}" for i in range(64)]
+    tracemalloc.start()
+    try:
+        assert hw.validate(plan, uris, lab) == []
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 40_000_000  # all pairs at once would take 6400 samples x 2016 pairs x 3 x 8 B = 310 MB
