@@ -155,6 +155,8 @@ def make_policy(spec: str | Policy, trust: bool = False, **kwargs) -> Policy:
                 return policy
         raise ValueError(f"{text}: not a model file this installation can load (a weights-only model is "
                          f"model.npz beside model.json)")
+    if any(sep in text for sep in (os.sep, os.altsep) if sep) or Path(text).suffix in (".npz", ".json", ".zip"):
+        raise ValueError(f"{text}: no such file or folder (the path of a trained model was expected)")
     raise ValueError(f"unknown policy {spec!r}; choose one of {', '.join(sorted(POLICIES))}, the path of a "
                      f"trained model, or (trusted) an entry point 'module:factory'")
 
@@ -176,18 +178,23 @@ def training_settings(config_json) -> dict:
 
 def check_trained_model(env, observation_space, action_space, settings: dict, label) -> None:
     """Refuse an env a trained model cannot fly: another observation shape, another action space
-    (type, size or shape), or another decision period than the one in its training ``settings``."""
+    (type, size, start, shape or bounds), or another decision period than the one in its training
+    ``settings`` (whose ``action_repeat``, when given, must be a whole number >= 1)."""
     agent = env.possible_agents[0]
     shape = env.observation_space(agent).shape
     if shape != observation_space.shape:
         raise ValueError(f"{label}: the model expects observations of shape {observation_space.shape}, "
                          f"the environment gives {shape}")
     act = env.action_space(agent)
-    if (type(act) is not type(action_space) or getattr(act, "n", None) != getattr(action_space, "n", None)
-            or act.shape != action_space.shape):
+    if act != action_space:  # Gymnasium compares the type, size, start, shape, dtype and bounds
         raise ValueError(f"{label}: the model acts in {action_space}, the environment expects {act} "
                          f"(action mode {env.action_mode!r})")
     repeat = settings.get("action_repeat")
-    if repeat is not None and repeat != env.action_repeat:
+    if repeat is None:
+        return
+    if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
+        raise ValueError(f"{label}: the model's training setting action_repeat is {repeat!r}, not a whole number "
+                         f">= 1")
+    if repeat != env.action_repeat:
         raise ValueError(f"{label}: the model was trained with action_repeat={repeat}, the environment has "
                          f"action_repeat={env.action_repeat} (pass --env action_repeat={repeat})")

@@ -3,15 +3,19 @@
 A sweep is a list of runs, each ``(method, mission, n_drones, map, seed)``: the mission with the
 map's seeded requirements (``mission_seed=map``), flown once by the method with the episode seed
 ``seed * 100003 + map``. A run's key names these five (and the action mode and env settings when
-they are not the defaults). What a sweep folder guarantees:
+they are not the defaults); a trained model's runs are keyed by its files' content too (see
+:func:`model_digest`), so a model retrained into the same path is flown again, never reported with
+the old one's results. What a sweep folder guarantees:
 
 - Each run once. A configuration lists every method, mission, drone count, map and seed once (a
-  value given twice is refused: :class:`SweepConfigError`), so no key is planned twice; a key
-  already in ``runs.jsonl`` is skipped.
+  value given twice is refused: :class:`SweepConfigError`; registered methods and built-in missions
+  are named in any case, a path in any spelling: ``m``, ``./m/`` and ``m/model.json`` name the one
+  model ``m/model.npz``), so no key is planned twice; a key already in ``runs.jsonl`` is skipped.
 - Nothing finished is lost. Every finished run is appended at once to ``runs.jsonl`` (one JSON
   object per line, synced), so an interrupted, killed or failing sweep keeps what it flew and a
-  rerun resumes. A line cut off by an interruption (or a garbled or repeated one) is dropped when
-  the next sweep opens the folder, which rewrites the file whole; that run runs again.
+  rerun resumes. A line cut off by an interruption (or a garbled or repeated one, or a row without
+  the fields and types of a result) is dropped when the next sweep opens the folder, which rewrites
+  the file whole and notes each line dropped; that run runs again.
 - One sweep at a time per folder: a sweep holds an ``flock`` on ``.lock`` (released by the
   operating system when its process ends, however it ends); a second sweep fails at once with
   :class:`SweepBusyError`, naming the holder's pid. Ray workers do not take the lock (only the
@@ -24,7 +28,7 @@ they are not the defaults). What a sweep folder guarantees:
 - Local worker processes end with the sweep's process, even when it is killed (each watches the
   parent's sentinel, which the operating system makes ready when the parent dies).
 - Sizes are bounded (:data:`LIMITS`): a configuration is checked on construction, whether it comes
-  from Python, a JSON file or the command line.
+  from Python, a JSON file (:func:`read_config_file`) or the command line.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ import contextlib
 import csv
 import dataclasses
 import errno
+import hashlib
 import json
 import math
 import os
@@ -55,7 +60,8 @@ except ImportError:  # Windows: msvcrt locks instead
     fcntl = None
 
 __all__ = ["SweepConfig", "SweepLimits", "LIMITS", "PRESETS", "Run", "RunError", "SweepConfigError",
-           "OutputError", "SweepBusyError", "parse_maps", "plan_runs", "run_one", "check_config", "sweep",
+           "OutputError", "SweepBusyError", "parse_maps", "check_settings", "read_config_file", "model_digest",
+           "plan_runs", "run_one", "check_config", "sweep",
            "load_results", "atomic_output", "summary_rows", "summary_text", "summary_markdown", "plot_figure",
            "figure_path", "write_report"]
 
@@ -74,6 +80,7 @@ class SweepLimits:
     max_seeds: int = 10_000
     max_seed: int = 2**31 - 1
     max_cycles: int = 1_000_000  # decisions per episode
+    max_config_bytes: int = 16 * 2**20  # a JSON file of settings
 
 
 LIMITS = SweepLimits()
@@ -106,13 +113,16 @@ def _whole(key: str, value) -> int:
     return int(value)
 
 
-def _distinct(key: str, values: tuple) -> tuple:
-    seen = set()
+def _distinct(key: str, values: tuple, identity: Callable = lambda value: value) -> tuple:
+    """``values``, refused if two have one ``identity`` (the same file, for paths)."""
+    seen: dict = {}
     for value in values:
-        if value in seen:
-            raise SweepConfigError(f"{key}: {value!r} is given twice; list each value once (each run is "
-                                   f"flown once)")
-        seen.add(value)
+        same = identity(value)
+        if same in seen:
+            first = seen[same]
+            twice = f"{value!r} is given twice" if first == value else f"{first!r} and {value!r} are the same file"
+            raise SweepConfigError(f"{key}: {twice}; list each value once (each run is flown once)")
+        seen[same] = value
     return values
 
 
@@ -120,8 +130,12 @@ def _numbers(key: str, value, low: int, high: int, max_count: int) -> tuple[int,
     """Distinct whole numbers in ``low..high``, at most ``max_count`` of them."""
     if isinstance(value, (str, bytes, Mapping)) or not isinstance(value, Iterable):
         raise SweepConfigError(f"{key}: expected a list of whole numbers, got {value!r}")
-    if hasattr(value, "__len__") and len(value) > max_count:  # before a huge range is materialised
-        raise SweepConfigError(f"{key}: {len(value)} values, more than the limit of {max_count}")
+    try:
+        count = len(value) if hasattr(value, "__len__") else 0
+    except OverflowError:  # a range longer than any list
+        raise SweepConfigError(f"{key}: more values than the limit of {max_count}") from None
+    if count > max_count:  # before a huge range is materialised
+        raise SweepConfigError(f"{key}: {count} values, more than the limit of {max_count}")
     numbers = tuple(_whole(key, v) for v in value)
     if not numbers:
         raise SweepConfigError(f"{key}: the list is empty")
@@ -146,13 +160,35 @@ def _names(key: str, value) -> tuple[str, ...]:
     return tuple(value)
 
 
-def _methods(value) -> tuple[str, ...]:
-    names = _names("methods", value)
-    if any(name != name.lower() for name in names):  # make_policy reads registered names in any case
-        from mset_env.baselines.policy import POLICIES
+def _path_name(name: str) -> str:
+    """An existing path as one spelling (``./m/`` as ``m``), other names as given."""
+    return os.path.normpath(name) if os.path.exists(name) else name
 
-        names = tuple(name.lower() if name.lower() in POLICIES else name for name in names)
-    return _distinct("methods", names)
+
+def _same_file(name: str) -> str:
+    """What two names of one file share (their real path); other names stand for themselves."""
+    return os.path.realpath(name) if os.path.exists(name) else name
+
+
+def _methods(value) -> tuple[str, ...]:
+    """Registered policies in lower case (make_policy reads them in any case); a weights-only model
+    as its ``.npz`` (its folder and either file name one model); other paths normalised."""
+    from mset_env.baselines.policy import POLICIES
+    from mset_env.models import is_model, model_paths
+
+    names = _names("methods", value)
+    names = tuple(name.lower() if name.lower() in POLICIES
+                  else _path_name(str(model_paths(name)[0]) if is_model(name) else name) for name in names)
+    return _distinct("methods", names, _same_file)
+
+
+def _missions(value) -> tuple[str, ...]:
+    """Built-in missions in lower case (the registry reads them in any case), files normalised."""
+    from mset_env.missions import is_generated
+
+    names = _names("missions", value)
+    names = tuple(name.strip().lower() if is_generated(name) else _path_name(name) for name in names)
+    return _distinct("missions", names, _same_file)
 
 
 def _env_settings(value) -> dict:
@@ -164,16 +200,42 @@ def _env_settings(value) -> dict:
         if key in _RUN_ARGUMENTS:
             raise SweepConfigError(f"env: {key!r} is set by the sweep for each run; use the sweep's own "
                                    f"settings (missions, drones, maps, max_cycles, action_mode)")
+        if key == "render_mode":  # a window per run would wait for a display; `mset run --render` draws one
+            raise SweepConfigError("env: 'render_mode' is not for sweeps, whose runs are not drawn (mset run "
+                                   "--render draws one mission)")
     try:
         json.dumps(dict(value), sort_keys=True)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, RecursionError) as exc:
         raise SweepConfigError(f"env: the values must be JSON data ({exc})") from None
     return dict(value)
+
+
+def _max_cycles(value) -> int | None:
+    if value is None:
+        return None
+    cycles = _whole("max_cycles", value)
+    if not 1 <= cycles <= LIMITS.max_cycles:
+        raise SweepConfigError(f"max_cycles: {cycles} is outside 1..{LIMITS.max_cycles} "
+                               f"(or null for the mission's time limit)")
+    return cycles
+
+
+def _action_mode(value) -> str:
+    if value not in ACTION_MODES:
+        raise SweepConfigError(f"action_mode: {value!r} is not one of {', '.join(ACTION_MODES)}")
+    return value
 
 
 _COUNT = re.compile(r"-?[0-9]+")  # a sign, so that "-1" is refused as a count
 _RANGE = re.compile(r"([0-9]+)-([0-9]+)")
 _LIST = re.compile(r"[0-9]+(,[0-9]+)+")
+
+
+def _map_number(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:  # more digits than Python converts (4300)
+        raise SweepConfigError(f"maps: a number of {len(text)} digits is outside 0..{LIMITS.max_map_id}") from None
 
 
 def parse_maps(value) -> tuple[int, ...]:
@@ -182,14 +244,16 @@ def parse_maps(value) -> tuple[int, ...]:
     if isinstance(value, str):
         text = value.strip()
         if _COUNT.fullmatch(text):
-            value = int(text)
+            value = _map_number(text)
         elif match := _RANGE.fullmatch(text):
-            first, last = int(match[1]), int(match[2])
+            first, last = _map_number(match[1]), _map_number(match[2])
             if last < first:
                 raise SweepConfigError(f"maps: the range {text!r} ends before it starts")
+            if last > LIMITS.max_map_id:
+                raise SweepConfigError(f"maps: {last} is outside 0..{LIMITS.max_map_id}")
             value = range(first, last + 1)
         elif _LIST.fullmatch(text):
-            value = [int(part) for part in text.split(",")]
+            value = [_map_number(part) for part in text.split(",")]
         else:
             raise SweepConfigError(f"maps: {value!r} is not a count (40), a range (1000-1039) or a list (3,7,9)")
     if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
@@ -222,24 +286,9 @@ class SweepConfig:
     env: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        settings = {
-            "methods": _methods(self.methods),
-            "missions": _distinct("missions", _names("missions", self.missions)),
-            "drones": _numbers("drones", self.drones, 1, LIMITS.max_drones, LIMITS.max_drones),
-            "maps": parse_maps(self.maps),
-            "seeds": _numbers("seeds", self.seeds, 0, LIMITS.max_seed, LIMITS.max_seeds),
-            "env": _env_settings(self.env),
-        }
+        settings = check_settings({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
         for key, value in settings.items():
             object.__setattr__(self, key, value)  # the checked, normalised form
-        if self.max_cycles is not None:
-            cycles = _whole("max_cycles", self.max_cycles)
-            if not 1 <= cycles <= LIMITS.max_cycles:
-                raise SweepConfigError(f"max_cycles: {cycles} is outside 1..{LIMITS.max_cycles} "
-                                       f"(or null for the mission's time limit)")
-            object.__setattr__(self, "max_cycles", cycles)
-        if self.action_mode not in ACTION_MODES:
-            raise SweepConfigError(f"action_mode: {self.action_mode!r} is not one of {', '.join(ACTION_MODES)}")
         sizes = {"methods": len(self.methods), "missions": len(self.missions), "drone counts": len(self.drones),
                  "maps": len(self.maps), "seeds": len(self.seeds)}
         n_runs = math.prod(sizes.values())
@@ -251,13 +300,75 @@ class SweepConfig:
     def from_dict(cls, data: Mapping) -> "SweepConfig":
         """A configuration from JSON-like settings: the keys of this class (unknown keys are refused),
         lists for the list settings; ``maps`` as :func:`parse_maps` reads it."""
-        if not isinstance(data, Mapping):
-            raise SweepConfigError(f"the sweep settings must be an object of settings, got {type(data).__name__}")
-        known = [f.name for f in dataclasses.fields(cls)]
-        unknown = set(data) - set(known)
-        if unknown:
-            raise SweepConfigError(f"unknown sweep setting(s) {sorted(map(str, unknown))}; known: {', '.join(known)}")
-        return cls(**data)
+        return cls(**check_settings(data))
+
+
+# Each setting's check, in the order of SweepConfig's fields: the value checked and normalised.
+_CHECKS: dict[str, Callable] = {
+    "methods": _methods,
+    "drones": lambda value: _numbers("drones", value, 1, LIMITS.max_drones, LIMITS.max_drones),
+    "maps": parse_maps,
+    "seeds": lambda value: _numbers("seeds", value, 0, LIMITS.max_seed, LIMITS.max_seeds),
+    "missions": _missions,
+    "max_cycles": _max_cycles,
+    "action_mode": _action_mode,
+    "env": _env_settings,
+}
+
+
+def check_settings(data: Mapping) -> dict:
+    """``data``'s sweep settings (any of :class:`SweepConfig`'s keys; unknown keys are refused),
+    each checked and normalised as :class:`SweepConfig` does. The number of runs, which needs
+    every setting, is left to :class:`SweepConfig`."""
+    if not isinstance(data, Mapping):
+        raise SweepConfigError(f"the sweep settings must be an object of settings, got {type(data).__name__}")
+    unknown = set(data) - set(_CHECKS)
+    if unknown:
+        raise SweepConfigError(f"unknown sweep setting(s) {sorted(map(str, unknown))}; known: {', '.join(_CHECKS)}")
+    return {key: check(data[key]) for key, check in _CHECKS.items() if key in data}
+
+
+class _RepeatedKey(ValueError):
+    """A JSON object names a key twice (the message is the key)."""
+
+
+def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
+    """A JSON object, refused if it names a key twice (``json`` would keep the last one silently)."""
+    obj: dict = {}
+    for key, value in pairs:
+        if key in obj:
+            raise _RepeatedKey(key)
+        obj[key] = value
+    return obj
+
+
+def read_config_file(path: str | os.PathLike) -> dict:
+    """The sweep settings of a JSON file (an object of :class:`SweepConfig`'s keys, each once, at most
+    :attr:`SweepLimits.max_config_bytes`), checked by :func:`check_settings`. Raises
+    :class:`SweepConfigError` naming the file; the settings may be completed (by a preset, by
+    options) before :class:`SweepConfig` checks the sweep as a whole."""
+    path = Path(path)
+    if path.exists() and not path.is_file():  # a FIFO or a device would block or never end
+        raise SweepConfigError(f"{path}: not a regular file; the sweep settings are a JSON file")
+    try:
+        with path.open("rb") as handle:
+            data = handle.read(LIMITS.max_config_bytes + 1)
+    except OSError as exc:
+        raise SweepConfigError(f"{path}: cannot read the sweep settings ({exc.strerror or exc})") from None
+    if len(data) > LIMITS.max_config_bytes:
+        raise SweepConfigError(f"{path}: more than {LIMITS.max_config_bytes} bytes, larger than sweep settings can be")
+    try:
+        settings = json.loads(data.decode("utf-8"), object_pairs_hook=_unique_keys)
+    except _RepeatedKey as exc:
+        raise SweepConfigError(f"{path}: {str(exc)!r} is given twice in one object; give each setting once") from None
+    except RecursionError:
+        raise SweepConfigError(f"{path}: cannot read the sweep settings (nested too deeply)") from None
+    except ValueError as exc:  # not UTF-8, not JSON
+        raise SweepConfigError(f"{path}: cannot read the sweep settings ({exc})") from None
+    try:
+        return check_settings(settings)
+    except SweepConfigError as exc:
+        raise SweepConfigError(f"{path}: {exc}") from None
 
 
 PRESETS = {
@@ -271,7 +382,9 @@ PRESETS = {
 @dataclass(frozen=True, order=True)
 class Run:
     """One mission flown once. ``trust`` lets the method be one whose loading runs code (an entry
-    point, a model that unpickles: see :func:`mset_env.baselines.policy.make_policy`)."""
+    point, a model that unpickles: see :func:`mset_env.baselines.policy.make_policy`); ``model`` is
+    the :func:`model_digest` of a trained model's files (part of the key; the run refuses to fly a
+    model whose files have changed since)."""
 
     method: str
     mission: str
@@ -282,10 +395,13 @@ class Run:
     action_mode: str = field(default="velocity", compare=False)
     env: dict = field(default_factory=dict, compare=False)
     trust: bool = field(default=False, compare=False)
+    model: str | None = field(default=None, compare=False)
 
     @property
     def key(self) -> str:
         key = f"{self.method}|{self.mission}|{self.n_drones}|{self.map}|{self.seed}"
+        if self.model is not None:
+            key += f"|model={self.model}"
         if self.action_mode != "velocity":
             key += f"|{self.action_mode}"
         if self.env:
@@ -298,10 +414,44 @@ class Run:
 
 
 def plan_runs(config: SweepConfig, trust: bool = False) -> list[Run]:
-    """Every run of ``config``, each key once (the configuration lists each value once)."""
+    """Every run of ``config``, each key once (the configuration lists each value once). Reads the
+    trained models' files for their digests; :class:`RunError` if one cannot be read."""
     env = dict(config.env)
-    return [Run(m, mission, n, k, s, config.max_cycles, config.action_mode, env, trust) for mission in config.missions
-            for n in config.drones for m in config.methods for k in config.maps for s in config.seeds]
+    digests = {m: model_digest(m) for m in config.methods}
+    return [Run(m, mission, n, k, s, config.max_cycles, config.action_mode, env, trust, digests[m])
+            for mission in config.missions for n in config.drones for m in config.methods for k in config.maps
+            for s in config.seeds]
+
+
+def model_digest(method: str) -> str | None:
+    """The first 16 hex digits of a SHA-256 of a trained model's files, or None for a method that
+    names no file (a registered policy, an entry point). The files are a weights-only model's
+    ``.npz`` and ``.json``, a model file (an SB3 zip), or every file of a model folder (an RLlib
+    checkpoint), each with its name and size. Raises :class:`RunError` if one cannot be read."""
+    from mset_env.baselines.policy import POLICIES
+    from mset_env.models import is_model, model_paths
+
+    if method.lower() in POLICIES:
+        return None
+    if is_model(method):
+        files, root = list(model_paths(method)), None
+    elif os.path.isdir(method):
+        files, root = sorted(p for p in Path(method).rglob("*") if p.is_file()), Path(method)
+    elif os.path.isfile(method):
+        files, root = [Path(method)], None
+    else:
+        return None
+    digest = hashlib.sha256()
+    try:
+        for path in files:
+            name = path.relative_to(root).as_posix() if root else path.name
+            digest.update(f"{name}\0{path.stat().st_size}\0".encode())
+            with path.open("rb") as handle:
+                for block in iter(lambda: handle.read(1 << 20), b""):
+                    digest.update(block)
+    except OSError as exc:
+        raise RunError(f"{method}: cannot read the model's files to key its runs: {exc.strerror or exc}") from None
+    return digest.hexdigest()[:16]
 
 
 def _policy(method: str, trust: bool):
@@ -325,11 +475,15 @@ def run_one(run: Run) -> dict:
     from mset_env.rollout import run_episode
 
     start = time.perf_counter()
+    if run.model is not None and model_digest(run.method) != run.model:
+        raise RuntimeError(f"the model {run.method} has changed since the sweep was planned; run the sweep "
+                           f"again to fly the new one")
     env = _sweep_env(run.mission, run.n_drones, run.map, run.max_cycles, run.action_mode, run.env)
     report = run_episode(env, _policy(run.method, run.trust), seed=run.episode_seed)
     env.close()
     row = {"key": run.key, "method": run.method, "mission": run.mission, "n_drones": run.n_drones,
            "map": run.map, "seed": run.seed, "action_mode": run.action_mode,
+           **({"model_digest": run.model} if run.model is not None else {}),
            "team_return": round(env.unwrapped.team_return, 6),
            "wall_s": round(time.perf_counter() - start, 3)}
     flat = report.to_dict()
@@ -455,16 +609,17 @@ class _RunStore:
     """``runs.jsonl``: the finished runs, one JSON object per line, appended and synced one by one.
 
     Opening it drops what an interruption can leave behind (a cut last line, a garbled line, a key
-    written twice by an older version) by rewriting the file whole, so every append starts on a
-    new line; the runs of dropped lines run again.
+    written twice by an older version) and any row without a result's fields (:func:`_row_problem`)
+    by rewriting the file whole, so every append starts on a new line; the runs of dropped lines
+    run again.
     """
 
     def __init__(self, path: Path, note: Callable[[str], None]) -> None:
         self.path = path
         self.rows, dropped, clean_end = _read_runs(path)
         if dropped or not clean_end:
-            for line in dropped:
-                note(f"{path}:{line}: a cut, garbled or repeated line, dropped (that run runs again)")
+            for line, why in dropped:
+                note(f"{path}:{line}: {why}, dropped (that run runs again)")
             with atomic_output(path) as tmp:
                 tmp.write_text("".join(json.dumps(row) + "\n" for row in self.rows.values()), encoding="utf-8")
         self._file = open(path, "ab", buffering=0)
@@ -491,11 +646,37 @@ class _RunStore:
         self._file.close()
 
 
-def _read_runs(path: Path) -> tuple[dict[str, dict], list[int], bool]:
-    """The rows of a ``runs.jsonl`` by key (the first of each key), the numbers of the lines dropped,
-    and whether the file ends with a newline (or is empty)."""
+# What the tables and figures read from every row, by type (a bool is no number here).
+_ROW_FIELDS = {"key": str, "method": str, "mission": str, "n_drones": int, "map": int, "seed": int,
+               "action_mode": str, "completed": bool}
+_ROW_NUMBERS = ("energy_j", "risk_ratio", "risk_events_total", "risk_events_cross", "risk_events_parallel",
+                "risk_events_destination_occupied", "risk_events_multi", "contacts", "mismatch_rss", "mismatch_pct",
+                "distance_m")
+
+
+def _row_problem(row: dict) -> str | None:
+    """Why a JSON object of ``runs.jsonl`` is not a result row, or None if it is one: a field missing
+    or of another type, or a key that does not name the row's method, mission, drones, map and seed."""
+    for name, kind in _ROW_FIELDS.items():
+        value = row.get(name)
+        if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
+            return f"a row whose {name!r} is missing or not of type {kind.__name__}"
+    optional = ("team_return",) if "team_return" in row else ()  # older rows lack it
+    for name in _ROW_NUMBERS + optional:
+        value = row.get(name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            return f"a row whose {name!r} is missing or not a number"
+    named = [row["method"], row["mission"], str(row["n_drones"]), str(row["map"]), str(row["seed"])]
+    if row["key"].split("|")[:5] != named:
+        return "a row whose key does not name its method, mission, drones, map and seed"
+    return None
+
+
+def _read_runs(path: Path) -> tuple[dict[str, dict], list[tuple[int, str]], bool]:
+    """The rows of a ``runs.jsonl`` by key (the first of each key), the lines dropped (number and
+    why), and whether the file ends with a newline (or is empty)."""
     rows: dict[str, dict] = {}
-    dropped: list[int] = []
+    dropped: list[tuple[int, str]] = []
     try:
         data = path.read_bytes()
     except FileNotFoundError:
@@ -505,12 +686,14 @@ def _read_runs(path: Path) -> tuple[dict[str, dict], list[int], bool]:
             continue
         try:
             row = json.loads(line)
-        except ValueError:  # cut off by an interruption, or not UTF-8
+        except (ValueError, RecursionError):  # cut off by an interruption, not UTF-8, absurdly nested
             row = None
         if not isinstance(row, dict) or not isinstance(row.get("key"), str) or row["key"] in rows:
-            dropped.append(number)
-            continue
-        rows[row["key"]] = row
+            dropped.append((number, "a cut, garbled or repeated line"))
+        elif problem := _row_problem(row):
+            dropped.append((number, problem))
+        else:
+            rows[row["key"]] = row
     return rows, dropped, data.endswith(b"\n") or not data
 
 
@@ -567,6 +750,8 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
     the folder, :class:`OutputError` if the folder cannot be used or written (every finished run is
     kept in ``runs.jsonl``), :class:`RunError` if a run fails (the others finished are kept).
     """
+    if not os.fspath(out_dir):  # Path("") would be the working directory
+        raise OutputError("the output folder is an empty path; name the sweep's folder")
     out = Path(out_dir)
     _prepare_folder(out)
     note = (lambda text: print(f"note: {text}", file=sys.stderr)) if progress else (lambda text: None)

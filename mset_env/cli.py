@@ -27,10 +27,20 @@ def _key_value(text: str) -> tuple[str, object]:
     key, sep, value = text.partition("=")
     if not sep or not key.isidentifier():
         raise argparse.ArgumentTypeError(f"{text!r} is not KEY=VALUE")
+    if len(value) > 10_000:
+        raise argparse.ArgumentTypeError(f"the value of {key} is {len(value)} characters long (at most 10000)")
     try:
         return key, json.loads(value)
     except json.JSONDecodeError:
         return key, value  # a plain string
+    except RecursionError:
+        raise argparse.ArgumentTypeError(f"the value of {key} is nested too deeply") from None
+
+
+def _out_folder(text: str) -> Path:
+    if not text.strip():
+        raise argparse.ArgumentTypeError("the output folder must not be empty")
+    return Path(text)
 
 
 def _training_env_args(parser: argparse.ArgumentParser) -> None:
@@ -49,7 +59,7 @@ def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mset", description="M-SET drone-swarm sensing environments")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="quick benchmark on the embedded testbed: table, figure, animation")
-    demo.add_argument("--out", type=Path, default=Path("mset-demo"),
+    demo.add_argument("--out", type=_out_folder, default=Path("mset-demo"),
                       help="folder for results, figure and animation (default ./mset-demo)")
     demo.add_argument("--workers", type=_positive_int, default=None, help="processes (default: all cores)")
     demo.add_argument("--no-animation", action="store_true", help="skip the GIF")
@@ -72,7 +82,7 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="episode length in steps (default: the mission's time limit)")
     bench.add_argument("--env", type=_key_value, nargs="+", default=None, metavar="KEY=VALUE",
                        help="more env arguments, e.g. action_repeat=10 reward_mode=individual")
-    bench.add_argument("--out", type=Path, default=Path("mset-bench"),
+    bench.add_argument("--out", default="mset-bench",
                        help="the sweep's folder (one sweep at a time; a rerun resumes)")
     bench.add_argument("--workers", type=_positive_int, default=None, help="local processes (default: all cores)")
     bench.add_argument("--ray", action="store_true", help="run the sweep as Ray tasks")
@@ -151,9 +161,11 @@ def _build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--battery-reserve", type=float, default=None, help="battery fraction never planned")
     fly.add_argument("--max-deviation", type=float, default=None,
                      help="how far the flight may stray from the recorded positions (m)")
-    fly.add_argument("--low-battery-v", type=float, default=3.0, help="land a drone below this vbat (V)")
+    fly.add_argument("--low-battery-v", type=float, default=3.0, help="land a drone below this vbat (V, 2.8 to 4.2)")
     fly.add_argument("--on-link-lost", choices=["land", "continue"], default="land")
-    fly.add_argument("--log", type=Path, default=Path("mset-flight"), help="folder for the flight logs")
+    fly.add_argument("--log", type=Path, default=Path("mset-flight"),
+                     help="folder for the flight logs (refused if it holds files, unless --overwrite-log)")
+    fly.add_argument("--overwrite-log", action="store_true", help="overwrite the logs of an earlier flight")
     energy = sub.add_parser("energy", help="energy per drone from a pm.vbat log, against the power model")
     energy.add_argument("log", type=Path, help="M-SET's executor log or a telemetry.csv of `mset fly`")
     energy.add_argument("--json", action="store_true")
@@ -221,7 +233,13 @@ def _export_model(args) -> int:
 
     out = args.out / "model" if args.out.is_dir() else args.out
     try:
+        if not args.source.exists():
+            raise ValueError(f"{args.source}: no such file or folder")
         policy = make_policy(str(args.source), trust=args.trust_model)
+    except (ImportError, ValueError, OSError) as exc:
+        print(f"mset export-model: {exc}", file=sys.stderr)
+        return 2
+    try:
         if hasattr(policy, "model"):  # SB3
             from mset_env.train_sb3 import export_sb3
 
@@ -234,6 +252,11 @@ def _export_model(args) -> int:
             raise ValueError(f"{args.source}: already a weights-only model")
     except (ImportError, ValueError) as exc:
         print(f"mset export-model: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # the source was read: writing the model failed
+        target = model_paths(out)[0]
+        where = f" ({exc.filename})" if exc.filename and str(exc.filename) != str(target) else ""
+        print(f"mset export-model: cannot write the model {target}: {exc.strerror or exc}{where}", file=sys.stderr)
         return 2
     print(f"weights-only model in {path} and {model_paths(path)[1]}")
     return 0
@@ -274,8 +297,7 @@ def _run(args) -> int:
     print(report.to_json(indent=2) if args.json else report.as_table())
     schedule = getattr(policy, "schedule", None)
     if schedule is not None and not args.json:
-        print(f"schedule: {schedule.waits} waits, {schedule.detours} detours, "
-              f"{len(schedule.leftover)} conflict(s) left after {schedule.iterations} iterations")
+        print(f"schedule: {schedule.summary()}")
     if args.render:
         print(f"animation in {save_animation(frames, args.render, fps=20)}")
     if args.record:
@@ -293,6 +315,7 @@ def _fly(args) -> int:
              "max_accel_mps2": args.max_accel, "start_charge": args.start_charge,
              "battery_reserve": args.battery_reserve, "max_deviation_m": args.max_deviation}
     try:
+        safety = hw.Safety(low_battery_v=args.low_battery_v, on_link_lost=args.on_link_lost)
         lab = replace(hw.load_lab(args.lab) if args.lab else hw.TESTBED_LAB,
                       **{k: v for k, v in given.items() if v is not None})
         trace = hw.load_trace(args.trace)
@@ -308,7 +331,6 @@ def _fly(args) -> int:
         else:
             uris = list(args.uris)
         hw.check_plan(plan, uris, lab, allow_separation_below_floor=args.allow_separation_below_floor)
-        safety = hw.Safety(low_battery_v=args.low_battery_v, on_link_lost=args.on_link_lost)
         backend = (hw.CflibBackend(uris) if args.live
                    else hw.DryRunBackend(uris, [d.start for d in plan.drones],
                                          battery_fraction=[lab.start_charge] * plan.n_drones))
@@ -320,7 +342,11 @@ def _fly(args) -> int:
           + (f"{legs} go_to legs" if legs is not None else f"setpoints every {plan.dt_s:g} s") + f"; logs in {args.log}")
     try:
         result = hw.fly(plan, backend, args.log, safety, lab=lab,
-                        allow_separation_below_floor=args.allow_separation_below_floor)
+                        allow_separation_below_floor=args.allow_separation_below_floor,
+                        overwrite_log=args.overwrite_log)
+    except hw.FlightRefused as exc:  # before anything moved
+        print(f"mset fly: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print("mset fly: interrupted; every drone was told to land (see events.csv)", file=sys.stderr)
         return 130
@@ -331,10 +357,13 @@ def _fly(args) -> int:
     print(f"{'completed' if result.completed else 'ended early'} in {result.duration_s:.1f} s"
           + (f"; landed early: {result.landed_early}" if result.landed_early else "")
           + (f"; links lost: {result.lost}" if result.lost else ""))
+    for failure in result.failures:
+        print(f"mset fly: failed: {failure}; every drone was told to land", file=sys.stderr)
     if not args.live:
         from mset_env.hardware.flight import load_telemetry, tracking_error
 
-        for agent, e in tracking_error(trace, plan, load_telemetry(args.log / "telemetry.csv")).items():
+        telemetry = load_telemetry(args.log / "telemetry.csv")
+        for agent, e in tracking_error(trace, plan, telemetry, result.start_s).items():
             print(f"  {agent}: RMS {100 * e['rms_m']:.1f} cm from the trace, largest {100 * e['max_m']:.1f} cm")
     return 0 if result.completed else 1
 
@@ -382,40 +411,40 @@ def _presets():
 
 def _bench_config(args):
     """The sweep of ``mset bench``: the preset, then the ``--config`` file's settings, then the
-    options; all checked by :class:`mset_env.bench.SweepConfig`, as a Python caller's would be."""
+    options. The file's settings (an error names the file) and the options are checked one by one,
+    then the whole sweep (its number of runs), as :class:`mset_env.bench.SweepConfig` checks a
+    Python caller's."""
     from dataclasses import asdict
 
-    from mset_env.bench import PRESETS, SweepConfig
+    from mset_env.bench import PRESETS, SweepConfig, check_settings, read_config_file
 
     settings = asdict(PRESETS[args.preset])
     if args.config is not None:
-        try:
-            data = json.loads(args.config.read_text(encoding="utf-8"))
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ValueError(f"{args.config}: cannot read the sweep settings ({exc})") from None
-        try:
-            SweepConfig.from_dict(data if not isinstance(data, dict) else {**settings, **data})
-        except ValueError as exc:
-            raise ValueError(f"{args.config}: {exc}") from None
-        settings.update(data)
+        settings.update(read_config_file(args.config))
     options = {"methods": args.methods, "drones": args.drones, "maps": args.maps, "seeds": args.seeds,
                "missions": args.missions, "action_mode": args.action_mode, "max_cycles": args.max_cycles}
-    settings.update({k: v for k, v in options.items() if v is not None})
+    options = {k: v for k, v in options.items() if v is not None}
     if args.env:
-        settings["env"] = {**settings["env"], **dict(args.env)}
-    return SweepConfig.from_dict(settings)
+        options["env"] = {**settings["env"], **dict(args.env)}
+    settings.update(check_settings(options))
+    try:
+        return SweepConfig.from_dict(settings)
+    except ValueError as exc:  # every setting is valid: the sweep as a whole is refused (its size)
+        raise ValueError(f"{args.config}: {exc}" if args.config is not None else str(exc)) from None
 
 
 def _bench(args) -> int:
     from mset_env import bench
 
     try:
+        if not args.out:  # Path("") would be the working directory
+            raise ValueError("--out is an empty path; name the sweep's folder")
         config = _bench_config(args)
         bench.check_config(config, trust=args.trust_model)  # unknown methods and mismatched models fail first
     except (ValueError, TypeError) as exc:
         print(f"mset bench: {exc}", file=sys.stderr)
         return 2
-    return _sweep_and_report("bench", config, args.out, workers=args.workers, use_ray=args.ray,
+    return _sweep_and_report("bench", config, Path(args.out), workers=args.workers, use_ray=args.ray,
                              ray_address=args.address, trust=args.trust_model)
 
 

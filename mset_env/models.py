@@ -3,8 +3,9 @@
 A model is two files with one stem, written by ``mset train sb3`` (and by ``mset export-model``
 from a trusted SB3 or RLlib file):
 
-- ``model.npz``: the policy network's arrays, read with ``numpy.load(..., allow_pickle=False)``
-  (so an array of Python objects, the only way an ``.npz`` can carry a pickle, is refused);
+- ``model.npz``: the policy network's arrays, an archive of ``.npy`` files as ``numpy.savez`` writes
+  them, read without unpickling anything, as ``numpy.load(..., allow_pickle=False)`` reads (so an
+  array of Python objects, the only way an ``.npz`` can carry a pickle, is refused);
 - ``model.json``: what the arrays mean and where the model may fly::
 
     {"format": "mset-env-policy", "version": 1, "framework": "stable-baselines3", "algorithm": "PPO",
@@ -23,9 +24,13 @@ stable-baselines3's ``predict(..., deterministic=True)`` does: the arg-max of th
 space's bounds. Arrays in the ``.npz`` that no layer names (a value network, say) are kept but
 not used. Flying a model needs NumPy alone, no deep-learning framework.
 
-Everything in both files is checked on loading: known keys and types, finite numbers, array
-shapes that chain from the observation size to the action space. Errors name the file and the
-entry (:class:`ModelError`).
+Everything in both files is checked on loading: known keys and types (each key once), finite
+numbers, array shapes that chain from the observation size to the action space. Sizes are bounded
+before anything large is read, so a hostile file cannot exhaust memory: ``model.json`` is at most
+:data:`MAX_JSON_BYTES`; the archive's member list, each member's declared size and each ``.npy``
+header (numeric dtype and shape) are checked before any array data is decompressed, and the
+arrays hold at most :data:`MAX_ELEMENTS` numbers in all. Errors name the file and the entry
+(:class:`ModelError`, the only exception a bad file raises).
 """
 
 from __future__ import annotations
@@ -33,8 +38,10 @@ from __future__ import annotations
 import json
 import math
 import os
+import struct
 import tempfile
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -49,7 +56,13 @@ FORMAT = "mset-env-policy"
 VERSION = 1
 ACTIVATIONS = {"tanh": np.tanh, "relu": lambda x: np.maximum(x, 0.0, dtype=np.float32), None: lambda x: x}
 MAX_ARRAYS = 256  # more arrays than any perceptron of the package needs: the file is refused
-MAX_ELEMENTS = 50_000_000  # 200 MB of float32 weights
+MAX_ELEMENTS = 50_000_000  # numbers in all the arrays together (200 MB of float32 weights)
+MAX_BYTES = 8 * MAX_ELEMENTS  # the arrays' data as stored, in all (float64 at most, in effect)
+MAX_SPACE_SIZE = 1_000_000  # observation size and number of discrete actions
+MAX_JSON_BYTES = 64 * 2**20  # model.json; an observation space of MAX_SPACE_SIZE bounds fits
+_MAX_NPY_HEADER = 10_000  # numpy's own limit on an .npy header
+_MAX_DIRECTORY_BYTES = MAX_ARRAYS * 1024  # the zip's list of members, read whole by zipfile
+_EOCD = struct.Struct("<4s4H2LH")  # a zip's end-of-central-directory record
 
 _KEYS = {"format", "version", "framework", "algorithm", "observation_space", "action_space", "network", "env",
          "training"}
@@ -100,22 +113,23 @@ def _space_from_json(data: Any, label: str):
     kind = data.get("type")
     if kind == "Discrete":
         _only(data, {"type", "n", "start"}, label)
-        n, start = _integer(data.get("n"), f"{label}.n", 1), _integer(data.get("start", 0), f"{label}.start", None)
+        n = _integer(data.get("n"), f"{label}.n", 1, MAX_SPACE_SIZE)
+        start = _integer(data.get("start", 0), f"{label}.start", -2**31, 2**31 - 1)
         return spaces.Discrete(n, start=start)
     if kind == "Box":
         _only(data, {"type", "shape", "low", "high", "dtype"}, label)
         shape = data.get("shape")
         if not (isinstance(shape, list) and len(shape) == 1):
-            raise ModelError(f"{label}.shape must be a list of one integer, got {shape!r}")
-        size = _integer(shape[0], f"{label}.shape[0]", 1)
+            raise ModelError(f"{label}.shape must be a list of one integer, got {_show(shape)}")
+        size = _integer(shape[0], f"{label}.shape[0]", 1, MAX_SPACE_SIZE)
         if data.get("dtype", "float32") != "float32":
-            raise ModelError(f"{label}.dtype must be 'float32', got {data.get('dtype')!r}")
-        low = _numbers(data.get("low"), size, f"{label}.low", allow_inf=True)
-        high = _numbers(data.get("high"), size, f"{label}.high", allow_inf=True)
+            raise ModelError(f"{label}.dtype must be 'float32', got {_show(data.get('dtype'))}")
+        low = _numbers(data.get("low"), size, f"{label}.low")
+        high = _numbers(data.get("high"), size, f"{label}.high")
         if not (low <= high).all():
             raise ModelError(f"{label}: low must not exceed high")
         return spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
-    raise ModelError(f"{label}.type must be 'Box' or 'Discrete', got {kind!r}")
+    raise ModelError(f"{label}.type must be 'Box' or 'Discrete', got {_show(kind)}")
 
 
 def _only(data: dict, keys: set, label: str) -> None:
@@ -124,20 +138,34 @@ def _only(data: dict, keys: set, label: str) -> None:
         raise ModelError(f"{label}: unknown key {unknown[0]!r} (known: {', '.join(sorted(keys))})")
 
 
-def _integer(value: Any, label: str, minimum: int | None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or (minimum is not None and value < minimum):
-        raise ModelError(f"{label} must be an integer{'' if minimum is None else f' >= {minimum}'}, got {value!r}")
+def _show(value: Any, width: int = 60) -> str:
+    """``repr(value)``, cut to ``width`` characters: a file's value in a one-line message."""
+    text = repr(value)
+    return text if len(text) <= width else text[:width - 3] + "..."
+
+
+def _integer(value: Any, label: str, minimum: int, maximum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or not minimum <= value <= maximum:
+        raise ModelError(f"{label} must be an integer in {minimum}..{maximum}, got {_show(value)}")
     return value
 
 
-def _numbers(values: Any, size: int, label: str, allow_inf: bool = False) -> np.ndarray:
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def _numbers(values: Any, size: int, label: str) -> np.ndarray:
+    """``size`` float32 numbers or infinities (a space's bounds)."""
     if not isinstance(values, list) or len(values) != size:
         raise ModelError(f"{label} must be a list of {size} numbers")
     if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
         raise ModelError(f"{label} must hold numbers only")
+    # Compared as Python numbers: an integer of any size, never converted to a float that overflows.
+    big = next((v for v in values if abs(v) > _FLOAT32_MAX and not (isinstance(v, float) and math.isinf(v))), None)
+    if big is not None:
+        raise ModelError(f"{label}: {_show(big)} is beyond the float32 range (use Infinity for no bound)")
     arr = np.asarray(values, np.float64)
-    if np.isnan(arr).any() or (not allow_inf and np.isinf(arr).any()):
-        raise ModelError(f"{label} must be finite numbers")
+    if np.isnan(arr).any():
+        raise ModelError(f"{label} must be numbers or infinities, not NaN")
     return arr
 
 
@@ -177,10 +205,7 @@ def load_model(path: str | os.PathLike) -> PolicyNetwork:
     for p in (npz_path, json_path):
         if not p.is_file():
             raise ModelError(f"{p}: no such model file (a model is model.npz plus model.json)")
-    try:
-        meta = json.loads(json_path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise ModelError(f"{json_path}: not a readable JSON model description ({exc})") from None
+    meta = _read_json(json_path)
     label = str(json_path)
     if not isinstance(meta, dict):
         raise ModelError(f"{label}: the description must be a JSON object")
@@ -189,9 +214,11 @@ def load_model(path: str | os.PathLike) -> PolicyNetwork:
     if missing:
         raise ModelError(f"{label}: missing key {missing[0]!r}")
     if meta["format"] != FORMAT:
-        raise ModelError(f"{label}: format is {meta['format']!r}, expected {FORMAT!r}")
-    if meta["version"] != VERSION:
-        raise ModelError(f"{label}: version {meta['version']!r} is not one this installation reads ({VERSION})")
+        raise ModelError(f"{label}: format is {_show(meta['format'])}, expected {FORMAT!r}")
+    version = meta["version"]
+    if isinstance(version, bool) or not isinstance(version, int) or version != VERSION:
+        raise ModelError(f"{label}: version {_show(version)} is not one this installation reads (the integer "
+                         f"{VERSION})")
     for key in ("env", "training"):
         if not isinstance(meta.get(key, {}), dict):
             raise ModelError(f"{label}: {key} must be an object")
@@ -202,27 +229,141 @@ def load_model(path: str | os.PathLike) -> PolicyNetwork:
     return PolicyNetwork(layers, obs_space, act_space, meta, npz_path)
 
 
-def _read_arrays(path: Path) -> dict[str, np.ndarray]:
+class _RepeatedKey(ValueError):
+    """A JSON object names a key twice (the message is the key)."""
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
+    """A JSON object, refused if it names a key twice (``json`` would keep the last one silently)."""
+    obj: dict = {}
+    for key, value in pairs:
+        if key in obj:
+            raise _RepeatedKey(key)
+        obj[key] = value
+    return obj
+
+
+def _read_json(path: Path) -> Any:
+    """``model.json`` parsed: at most :data:`MAX_JSON_BYTES`, UTF-8, each key of an object once."""
     try:
-        with zipfile.ZipFile(path) as archive:
-            names = archive.namelist()
-        if len(names) > MAX_ARRAYS:
-            raise ModelError(f"{path}: {len(names)} arrays, more than the {MAX_ARRAYS} a model may hold")
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {}
-            for name in data.files:
-                arr = data[name]
-                if arr.dtype.kind not in "fiu" or arr.size > MAX_ELEMENTS:
-                    raise ModelError(f"{path}: array {name!r} is not a numeric array of at most {MAX_ELEMENTS} "
-                                     f"numbers ({arr.dtype}, {arr.size} elements)")
-                arrays[name] = arr
+        with path.open("rb") as handle:
+            size = os.fstat(handle.fileno()).st_size
+            data = None if size > MAX_JSON_BYTES else handle.read(size)
+    except OSError as exc:
+        raise ModelError(f"{path}: not a readable JSON model description ({exc})") from None
+    if data is None:
+        raise ModelError(f"{path}: more than {MAX_JSON_BYTES} bytes, larger than a model description can be")
+    try:
+        return json.loads(data.decode("utf-8"), object_pairs_hook=_unique_keys)
+    except _RepeatedKey as exc:
+        raise ModelError(f"{path}: key {_show(str(exc))} is given twice in one object") from None
+    except RecursionError:
+        raise ModelError(f"{path}: nested too deeply to be a model description") from None
+    except ValueError as exc:  # not UTF-8, not JSON, an integer of more than 4300 digits
+        raise ModelError(f"{path}: not a readable JSON model description ({exc})") from None
+
+
+def _read_arrays(path: Path) -> dict[str, np.ndarray]:
+    """The arrays of an ``.npz``, each checked from the archive's directory and its ``.npy`` header
+    before its data is decompressed."""
+    try:
+        with path.open("rb") as handle:
+            _check_directory(handle, path)
+            with zipfile.ZipFile(handle) as archive:
+                return _read_members(archive, path)
     except ModelError:
         raise
-    except ValueError as exc:  # object arrays: np.load refuses to unpickle them
-        raise ModelError(f"{path}: refused: {exc}") from None
-    except (OSError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+    # What zipfile, zlib and numpy's header reader raise for a damaged or crafted file.
+    except (OSError, EOFError, ValueError, KeyError, RuntimeError, NotImplementedError, struct.error, zlib.error,
+            zipfile.BadZipFile) as exc:
         raise ModelError(f"{path}: not a readable .npz archive ({exc})") from None
+
+
+def _check_directory(handle, path: Path) -> None:
+    """Refuse an archive whose member list (which ``zipfile`` reads whole, as long as the archive's
+    end record says) is larger than a model's can be, before ``zipfile`` reads it. A model never
+    needs a zip64 end record (numpy writes one only past 65,535 members or 4 GB), so one is refused."""
+    size = handle.seek(0, os.SEEK_END)
+    tail_len = min(size, 20 + _EOCD.size + 0xFFFF)  # zip64 locator, end record, longest comment
+    handle.seek(size - tail_len)
+    tail = handle.read(tail_len)
+    at = len(tail) - _EOCD.size  # where zipfile looks first: a record without comment at the very end
+    if not (tail[at:at + 4] == b"PK\x05\x06" and tail.endswith(b"\0\0")):
+        at = tail.rfind(b"PK\x05\x06")
+    if at < 0 or len(tail) - at < _EOCD.size:
+        return  # no end record: zipfile refuses the file
+    if at >= 20 and tail[at - 20:at - 16] == b"PK\x06\x07":
+        raise ModelError(f"{path}: a zip64 archive, which a model's arrays never need")
+    entries, directory_bytes = _EOCD.unpack_from(tail, at)[4:6]
+    if entries > MAX_ARRAYS or directory_bytes > _MAX_DIRECTORY_BYTES:
+        raise ModelError(f"{path}: the archive lists {entries} members in {directory_bytes} bytes, more than the "
+                         f"{MAX_ARRAYS} arrays a model may hold")
+    handle.seek(0)
+
+
+def _read_members(archive: zipfile.ZipFile, path: Path) -> dict[str, np.ndarray]:
+    infos = archive.infolist()
+    if len(infos) > MAX_ARRAYS:
+        raise ModelError(f"{path}: {len(infos)} arrays, more than the {MAX_ARRAYS} a model may hold")
+    room = MAX_BYTES + len(infos) * _MAX_NPY_HEADER  # the data, and a header per array
+    for info in infos:
+        if not info.filename.endswith(".npy"):
+            raise ModelError(f"{path}: member {_show(info.filename)} is not an .npy array (an .npz holds only those)")
+        if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
+            raise ModelError(f"{path}: member {_show(info.filename)} is compressed with method {info.compress_type}; "
+                             f"numpy writes stored or deflated members only")
+        if info.file_size > room:
+            raise ModelError(f"{path}: member {_show(info.filename)} declares {info.file_size} bytes, more than a "
+                             f"model's arrays may take ({MAX_BYTES} bytes of data in all)")
+    declared = sum(info.file_size for info in infos)
+    if declared > room:
+        raise ModelError(f"{path}: the members declare {declared} bytes in all, more than a model's arrays may take "
+                         f"({MAX_BYTES} bytes of data)")
+    arrays: dict[str, np.ndarray] = {}
+    elements = stored = 0
+    for info in infos:
+        name = info.filename[:-len(".npy")]
+        if name in arrays:
+            raise ModelError(f"{path}: array {_show(name)} is in the archive twice")
+        with archive.open(info) as member:
+            shape, dtype, order = _npy_header(member, path, name)
+            count = math.prod(shape)
+            nbytes = count * dtype.itemsize
+            elements, stored = elements + count, stored + nbytes
+            if elements > MAX_ELEMENTS or stored > MAX_BYTES:
+                raise ModelError(f"{path}: array {_show(name)} of shape {_show(shape)} takes the arrays past "
+                                 f"{MAX_ELEMENTS} numbers or {MAX_BYTES} bytes in all, more than a model may hold")
+            if info.file_size != member.tell() + nbytes:
+                raise ModelError(f"{path}: array {_show(name)}: its header announces {nbytes} bytes of data, the "
+                                 f"archive holds {info.file_size - member.tell()}")
+            data = member.read(nbytes)
+        if len(data) != nbytes:
+            raise ModelError(f"{path}: array {_show(name)} is cut short ({len(data)} of {nbytes} bytes)")
+        arrays[name] = np.frombuffer(data, dtype, count).reshape(shape, order=order)
     return arrays
+
+
+def _npy_header(member, path: Path, name: str) -> tuple[tuple[int, ...], np.dtype, str]:
+    """``(shape, dtype, order)`` of an ``.npy`` stream, read and checked before its data."""
+    try:
+        version = np.lib.format.read_magic(member)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(member)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(member)
+        else:
+            raise ModelError(f"{path}: array {_show(name)} is in .npy format {version[0]}.{version[1]}; numpy "
+                             f"writes arrays of numbers in 1.0 or 2.0")
+    except ModelError:
+        raise
+    except ValueError as exc:  # a wrong magic string, a header too long or not a literal
+        raise ModelError(f"{path}: member {_show(name + '.npy')} is not a readable .npy array ({exc})") from None
+    if dtype.kind not in "fiu":  # object arrays would be unpickled; structured ones are no weights
+        raise ModelError(f"{path}: refused: array {_show(name)} is of dtype {dtype}, not numbers (models are read "
+                         f"without unpickling)")
+    if any(n < 0 for n in shape):
+        raise ModelError(f"{path}: array {_show(name)} has the shape {_show(shape)}")
+    return shape, dtype, "F" if fortran else "C"
 
 
 def _layers(network: Any, arrays: dict, obs_space, act_space, label: str, npz: str) -> list:
@@ -230,27 +371,30 @@ def _layers(network: Any, arrays: dict, obs_space, act_space, label: str, npz: s
         raise ModelError(f"{label}: network must be an object")
     _only(network, {"layers"}, f"{label}: network")
     specs = network.get("layers")
-    if not isinstance(specs, list) or not specs:
-        raise ModelError(f"{label}: network.layers must be a non-empty list")
+    if not isinstance(specs, list) or not specs or len(specs) > MAX_ARRAYS // 2:
+        raise ModelError(f"{label}: network.layers must be a list of 1 to {MAX_ARRAYS // 2} layers")
     width = obs_space.shape[0]
     out = []
+    as_float32: dict[str, np.ndarray] = {}  # each array converted once, however many layers share it
     for k, spec in enumerate(specs):
         where = f"{label}: network.layers[{k}]"
         if not isinstance(spec, dict):
             raise ModelError(f"{where} must be an object")
         _only(spec, {"weight", "bias", "activation"}, where)
         activation = spec.get("activation")
-        if activation not in ACTIVATIONS:
-            raise ModelError(f"{where}.activation must be one of 'tanh', 'relu' or null, got {activation!r}")
+        if not (activation is None or isinstance(activation, str)) or activation not in ACTIVATIONS:
+            raise ModelError(f"{where}.activation must be one of 'tanh', 'relu' or null, got {_show(activation)}")
         pair = []
         for key in ("weight", "bias"):
             name = spec.get(key)
             if not isinstance(name, str) or name not in arrays:
-                raise ModelError(f"{where}.{key} names array {name!r}, which {npz} does not hold")
-            arr = arrays[name].astype(np.float32)
-            if not np.isfinite(arr).all():
-                raise ModelError(f"{npz}: array {name!r} holds values that are not finite")
-            pair.append((name, arr))
+                raise ModelError(f"{where}.{key} names array {_show(name)}, which {npz} does not hold")
+            if name not in as_float32:
+                arr = arrays[name].astype(np.float32)
+                if not np.isfinite(arr).all():
+                    raise ModelError(f"{npz}: array {name!r} holds values that are not finite")
+                as_float32[name] = arr
+            pair.append((name, as_float32[name]))
         (wname, weight), (bname, bias) = pair
         if weight.ndim != 2 or weight.shape[1] != width:
             raise ModelError(f"{npz}: array {wname!r} has shape {weight.shape}, layer {k} needs (units, {width})")
@@ -283,16 +427,20 @@ def save_model(stem: str | os.PathLike, layers: list[dict], arrays: dict[str, np
 
 
 def _atomic(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    """Write ``path`` through a temporary file renamed over it; an ``OSError`` names ``path``."""
+    tmp = None
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
         with os.fdopen(fd, "wb") as handle:
             write(handle)
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
+    except BaseException as exc:
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.errno is not None:  # the file meant, not the temporary one
+            raise OSError(exc.errno, exc.strerror, str(path)) from exc
         raise
 
 

@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from mset_env import bench
@@ -236,6 +237,8 @@ def test_a_value_given_twice_is_refused_and_no_run_is_planned_twice(tmp_path, ca
     ({"maps": 1e9}, "maps: 1000000000.0 is not a count"),
     ({"maps": 1_000_000_000}, "maps: a count of 1000000000 maps is outside 1..100000"),
     ({"maps": "5-2"}, "maps: the range '5-2' ends before it starts"),
+    ({"maps": "0-99999999999999999999"}, r"maps: 99999999999999999999 is outside 0\.\.2147483647"),
+    ({"maps": "9" * 5000}, r"maps: a number of 5000 digits is outside 0\.\.2147483647"),
     ({"maps": "all"}, "maps: 'all' is not a count"),
     ({"maps": [0, -3]}, r"maps: -3 is outside 0\.\.2147483647"),
     ({"methods": []}, "methods: the list is empty"),
@@ -252,6 +255,7 @@ def test_a_value_given_twice_is_refused_and_no_run_is_planned_twice(tmp_path, ca
     ({"action_mode": "fly"}, "action_mode: 'fly' is not one of velocity, waypoint"),
     ({"env": {"n_drones": 3}}, "env: 'n_drones' is set by the sweep for each run"),
     ({"env": [1]}, "env: expected an object of env arguments"),
+    ({"env": {"render_mode": "human"}}, "env: 'render_mode' is not for sweeps"),
     ({"maps": 100_000}, r"the sweep has 1600000 runs \(4 methods x 1 missions x 4 drone counts x 100000 maps x 1 seeds\), more "
                          r"than the limit of 100000"),
     ({"speed": 3}, r"unknown sweep setting\(s\) \['speed'\]"),
@@ -269,7 +273,8 @@ def test_the_options_are_checked_as_the_configuration_file_is(tmp_path, capsys):
     cfg = tmp_path / "sweep.json"
     for option, settings in [(["--maps=-1"], {"maps": -1}), (["--max-cycles", "0"], {"max_cycles": 0}),
                              (["--drones", "300"], {"drones": [300]}), (["--seeds=-2"], {"seeds": [-2]}),
-                             (["--maps", "7-3"], {"maps": "7-3"}), (["--env", "mission_seed=4"], {"env": {"mission_seed": 4}})]:
+                             (["--maps", "7-3"], {"maps": "7-3"}), (["--env", "mission_seed=4"], {"env": {"mission_seed": 4}}),
+                             (["--maps", "0-99999999999999999999"], {"maps": "0-99999999999999999999"})]:
         assert main(["bench", *option, "--out", str(tmp_path / "out")]) == 2
         from_option = capsys.readouterr().err.removeprefix("mset bench: ")
         cfg.write_text(json.dumps(settings))
@@ -419,6 +424,123 @@ def test_a_bad_out_is_a_clear_error_that_keeps_what_is_done(tmp_path, capsys):
     assert len(_store_keys(out)) == 2
     (out / "results.csv").rmdir()
     assert main([*args, "--out", str(out)]) == 0 and len(_results_keys(out)) == 2
+
+
+def _waypoint_model(stem, seed=0):
+    """A weights-only perceptron for the testbed's waypoint env (one layer, seeded random weights)."""
+    import mset_env
+    from mset_env.models import save_model
+
+    env = mset_env.parallel_env("testbed", n_drones=1, action_mode="waypoint")
+    obs, act = env.observation_space("drone_0"), env.action_space("drone_0")
+    rng = np.random.default_rng(seed)
+    arrays = {"w": rng.normal(size=(act.n, obs.shape[0])), "b": rng.normal(size=act.n)}
+    return save_model(stem, [{"weight": "w", "bias": "b", "activation": None}], arrays, obs, act,
+                      {"action_repeat": 1}, "test", "none")
+
+
+def test_one_model_or_mission_named_several_ways_is_one_value(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    _waypoint_model(tmp_path / "m" / "model")
+    assert bench.SweepConfig(methods=("./m/",)).methods == ("m/model.npz",)
+    for spellings in [("m", "m/model.npz"), ("./m", "m/model.json"), ("m/", "m/model")]:
+        with pytest.raises(bench.SweepConfigError, match="methods: 'm/model.npz' is given twice"):
+            bench.SweepConfig(methods=spellings)
+    same = f"methods: 'm/model.npz' and '{tmp_path}/m/model.npz' are the same file"
+    with pytest.raises(bench.SweepConfigError, match=same):
+        bench.SweepConfig(methods=("m", str(tmp_path / "m")))
+    assert main(["bench", "--methods", "m", "m/model.npz", "./m", "m/model.json", "--drones", "1", "--maps", "1",
+                 "--out", "x"]) == 2
+    assert capsys.readouterr().err == ("mset bench: methods: 'm/model.npz' is given twice; list each value once "
+                                       "(each run is flown once)\n")
+    assert bench.SweepConfig(missions=("TestBed ",)).missions == ("testbed",)
+    assert main(["bench", "--missions", "testbed", "Testbed", "--drones", "1", "--maps", "1", "--out", "x"]) == 2
+    assert "missions: 'testbed' is given twice" in capsys.readouterr().err and not (tmp_path / "x").exists()
+
+
+def test_a_changed_model_is_flown_again_and_its_old_results_are_not_reported(tmp_path):
+    out = tmp_path / "out"
+    _waypoint_model(tmp_path / "m" / "model")
+    cfg = bench.SweepConfig(methods=(str(tmp_path / "m"),), drones=(1,), maps=(0, 1), max_cycles=5,
+                            action_mode="waypoint")
+    first = bench.sweep(cfg, out, workers=1, progress=False)
+    digest = bench.model_digest(cfg.methods[0])
+    assert {r["model_digest"] for r in first} == {digest} and all(f"|model={digest}" in r["key"] for r in first)
+    bench.sweep(cfg, out, workers=1, progress=False)
+    assert len(_store_keys(out)) == 2  # the same model: nothing flown again
+    _waypoint_model(tmp_path / "m" / "model", seed=1)  # retrained into the same folder
+    second = bench.sweep(cfg, out, workers=1, progress=False)
+    assert bench.model_digest(cfg.methods[0]) != digest
+    assert {r["model_digest"] for r in second} == {bench.model_digest(cfg.methods[0])}
+    assert _results_keys(out) == {r["key"] for r in second} == _keys(cfg)  # the table holds the new model only
+    assert len(_store_keys(out)) == 4  # the old runs stay in runs.jsonl, under their own keys
+    # A model that changes while its sweep runs is not flown under the key of the one planned.
+    run = bench.plan_runs(cfg)[0]
+    _waypoint_model(tmp_path / "m" / "model", seed=2)
+    with pytest.raises(RuntimeError, match="has changed since the sweep was planned"):
+        bench.run_one(run)
+
+
+def test_rows_that_are_no_results_are_dropped_noted_and_flown_again(tmp_path, capsys):
+    out = tmp_path / "out"
+    wider = dataclasses.replace(TINY, maps=(0, 1, 2))
+    bench.sweep(wider, out, workers=1, progress=False)
+    store = out / "runs.jsonl"
+    rows = [json.loads(line) for line in store.read_text().splitlines()]
+    bad = [{"key": rows[0]["key"]}, {**rows[1], "n_drones": str(rows[1]["n_drones"])},
+           {**rows[2], "energy_j": None}, {**rows[3], "completed": 1}, {**rows[4], "map": rows[4]["map"] + 7}]
+    store.write_text("".join(json.dumps(row) + "\n" for row in bad + rows[5:]))
+    again = bench.sweep(wider, out, workers=1, progress=True)
+    err = capsys.readouterr().err
+    for line, why in [(1, "a row whose 'method' is missing or not of type str"),
+                      (2, "a row whose 'n_drones' is missing or not of type int"),
+                      (3, "a row whose 'energy_j' is missing or not a number"),
+                      (4, "a row whose 'completed' is missing or not of type bool"),
+                      (5, "a row whose key does not name its method, mission, drones, map and seed")]:
+        assert f"{store}:{line}: {why}, dropped (that run runs again)" in err
+    assert "Traceback" not in err and len(again) == 6
+    assert _results_keys(out) == _store_keys(out) == _keys(wider)
+    kept = next(r for r in again if r["key"] == rows[5]["key"])
+    assert kept["wall_s"] == rows[5]["wall_s"]  # the good row was kept, not flown again
+    assert bench.summary_text(bench.load_results(out))
+
+
+def test_a_configuration_file_is_read_strictly_and_its_sweep_checked_with_the_options(tmp_path, capsys):
+    cfg, out = tmp_path / "sweep.json", tmp_path / "out"
+
+    def refused(*args):
+        assert main(["bench", *args, "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "Traceback" not in err and not out.exists(), err
+        return err
+
+    cfg.write_text('{"methods": ["epos"], "methods": ["epos-pf"]}')
+    assert refused("--config", str(cfg)) == (f"mset bench: {cfg}: 'methods' is given twice in one object; give "
+                                             f"each setting once\n")
+    cfg.write_text('{"env": {"action_repeat": 1, "action_repeat": 2}}')
+    assert "'action_repeat' is given twice in one object" in refused("--config", str(cfg))
+    cfg.write_text('{"env": ' + "[" * 100_000 + "]" * 100_000 + "}")
+    assert refused("--config", str(cfg)) == f"mset bench: {cfg}: cannot read the sweep settings (nested too deeply)\n"
+    if os.path.exists("/dev/zero"):
+        assert refused("--config", "/dev/zero") == ("mset bench: /dev/zero: not a regular file; the sweep settings "
+                                                    "are a JSON file\n")
+    with pytest.raises(bench.SweepConfigError, match="maps: more values than the limit of 100000"):
+        bench.SweepConfig(maps=range(10**20))
+    # The file's sweep is too large with the preset's methods and drones, not with the options'.
+    cfg.write_text('{"maps": "0-99999", "seeds": [0, 1]}')
+    assert refused("--config", str(cfg)).startswith(f"mset bench: {cfg}: the sweep has 3200000 runs")
+    assert main(["bench", "--config", str(cfg), "--maps", "1", "--methods", "random", "--drones", "1",
+                 "--max-cycles", "5", "--workers", "1", "--out", str(out)]) == 0
+    assert len(bench.load_results(out)) == 2
+
+
+def test_an_empty_out_is_refused_not_read_as_the_working_folder(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["bench", "--methods", "random", "--drones", "1", "--maps", "1", "--out", ""]) == 2
+    assert capsys.readouterr().err == "mset bench: --out is an empty path; name the sweep's folder\n"
+    with pytest.raises(bench.OutputError, match="the output folder is an empty path"):
+        bench.sweep(bench.SweepConfig(methods=("random",), drones=(1,), maps=(0,)), "", workers=1, progress=False)
+    assert not list(tmp_path.iterdir())
 
 
 def _children(pid):

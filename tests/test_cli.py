@@ -46,3 +46,12 @@ def test_bad_arguments_are_named(argv, message, capsys):
 def test_console_script_entry_point():
     out = subprocess.run([sys.executable, "-m", "mset_env.cli", "ids"], capture_output=True, text=True, check=True)
     assert "mset/Grid3x3-v1" in out.stdout
+
+
+def test_empty_output_folders_and_deeply_nested_env_values_are_usage_errors(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["demo", "--out", ""])
+    assert exit_.value.code == 2 and "the output folder must not be empty" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:
+        main(["run", "--env", "a=" + "[" * 5000])
+    assert exit_.value.code == 2 and "the value of a is nested too deeply" in capsys.readouterr().err
