@@ -42,7 +42,6 @@ before any sampling array is built:
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import re
@@ -52,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from ..energy import CRAZYFLIE_2_1, DronePreset
-from ..trace import read_bounded
+from ..jsonfile import load_json
 from .plan import FLIGHT_PERIOD_S, FlightPlan, on_ticks
 
 __all__ = ["SEPARATION_FLOOR_M", "AIRBORNE_M", "DOWNWASH_HEIGHT_M", "LAB_RANGES", "ARENA_LIMIT_M", "MAX_LAB_BYTES",
@@ -221,31 +220,12 @@ class LabError(ValueError):
     """A lab configuration file that cannot be used; the message names the file and the key."""
 
 
-def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
-    keys = [k for k, _ in pairs]
-    twice = sorted({k for k in keys if keys.count(k) > 1})
-    if twice:
-        raise ValueError(f"key(s) {', '.join(map(repr, twice))} given more than once")
-    return dict(pairs)
-
-
 def load_lab(path: str | os.PathLike) -> Lab:
     """Read a lab configuration: a regular file of at most :data:`MAX_LAB_BYTES` holding a JSON
     object with any of :class:`Lab`'s fields, each once (the rest keep the testbed's values);
     unknown keys are refused."""
     path = Path(path)
-    try:
-        data = json.loads(read_bounded(path, MAX_LAB_BYTES).decode("utf-8"), object_pairs_hook=_unique_keys)
-    except OSError as exc:
-        raise LabError(f"{path}: cannot read the lab configuration ({exc.strerror or exc})") from None
-    except UnicodeDecodeError as exc:
-        raise LabError(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
-    except json.JSONDecodeError as exc:
-        raise LabError(f"{path}:{exc.lineno}: not JSON ({exc.msg})") from None
-    except RecursionError:
-        raise LabError(f"{path}: JSON nested too deeply to be a lab configuration") from None
-    except ValueError as exc:  # a repeated key
-        raise LabError(f"{path}: {exc}") from None
+    data = load_json(path, MAX_LAB_BYTES, "the lab configuration", LabError)
     if not isinstance(data, dict):
         raise LabError(f"{path}: a lab configuration is a JSON object of settings, got {type(data).__name__}")
     known = [f.name for f in fields(Lab)]

@@ -54,6 +54,8 @@ from typing import Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 
+from .jsonfile import load_json
+
 try:
     import fcntl
 except ImportError:  # Windows: msvcrt locks instead
@@ -328,43 +330,12 @@ def check_settings(data: Mapping) -> dict:
     return {key: check(data[key]) for key, check in _CHECKS.items() if key in data}
 
 
-class _RepeatedKey(ValueError):
-    """A JSON object names a key twice (the message is the key)."""
-
-
-def _unique_keys(pairs: list[tuple[str, object]]) -> dict:
-    """A JSON object, refused if it names a key twice (``json`` would keep the last one silently)."""
-    obj: dict = {}
-    for key, value in pairs:
-        if key in obj:
-            raise _RepeatedKey(key)
-        obj[key] = value
-    return obj
-
-
 def read_config_file(path: str | os.PathLike) -> dict:
     """The sweep settings of a JSON file (an object of :class:`SweepConfig`'s keys, each once, at most
     :attr:`SweepLimits.max_config_bytes`), checked by :func:`check_settings`. Raises
     :class:`SweepConfigError` naming the file; the settings may be completed (by a preset, by
     options) before :class:`SweepConfig` checks the sweep as a whole."""
-    path = Path(path)
-    if path.exists() and not path.is_file():  # a FIFO or a device would block or never end
-        raise SweepConfigError(f"{path}: not a regular file; the sweep settings are a JSON file")
-    try:
-        with path.open("rb") as handle:
-            data = handle.read(LIMITS.max_config_bytes + 1)
-    except OSError as exc:
-        raise SweepConfigError(f"{path}: cannot read the sweep settings ({exc.strerror or exc})") from None
-    if len(data) > LIMITS.max_config_bytes:
-        raise SweepConfigError(f"{path}: more than {LIMITS.max_config_bytes} bytes, larger than sweep settings can be")
-    try:
-        settings = json.loads(data.decode("utf-8"), object_pairs_hook=_unique_keys)
-    except _RepeatedKey as exc:
-        raise SweepConfigError(f"{path}: {str(exc)!r} is given twice in one object; give each setting once") from None
-    except RecursionError:
-        raise SweepConfigError(f"{path}: cannot read the sweep settings (nested too deeply)") from None
-    except ValueError as exc:  # not UTF-8, not JSON
-        raise SweepConfigError(f"{path}: cannot read the sweep settings ({exc})") from None
+    settings = load_json(path, LIMITS.max_config_bytes, "the sweep settings", SweepConfigError)
     try:
         return check_settings(settings)
     except SweepConfigError as exc:

@@ -48,6 +48,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from .baselines.policy import Policy, check_trained_model
+from .jsonfile import load_json
 
 __all__ = ["FORMAT", "VERSION", "ModelError", "PolicyNetwork", "model_paths", "is_model", "load_model",
            "save_model", "space_to_json", "torch_mlp_layers", "check_same_actions", "WeightsPolicy", "load_weights_policy"]
@@ -229,38 +230,9 @@ def load_model(path: str | os.PathLike) -> PolicyNetwork:
     return PolicyNetwork(layers, obs_space, act_space, meta, npz_path)
 
 
-class _RepeatedKey(ValueError):
-    """A JSON object names a key twice (the message is the key)."""
-
-
-def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
-    """A JSON object, refused if it names a key twice (``json`` would keep the last one silently)."""
-    obj: dict = {}
-    for key, value in pairs:
-        if key in obj:
-            raise _RepeatedKey(key)
-        obj[key] = value
-    return obj
-
-
 def _read_json(path: Path) -> Any:
     """``model.json`` parsed: at most :data:`MAX_JSON_BYTES`, UTF-8, each key of an object once."""
-    try:
-        with path.open("rb") as handle:
-            size = os.fstat(handle.fileno()).st_size
-            data = None if size > MAX_JSON_BYTES else handle.read(size)
-    except OSError as exc:
-        raise ModelError(f"{path}: not a readable JSON model description ({exc})") from None
-    if data is None:
-        raise ModelError(f"{path}: more than {MAX_JSON_BYTES} bytes, larger than a model description can be")
-    try:
-        return json.loads(data.decode("utf-8"), object_pairs_hook=_unique_keys)
-    except _RepeatedKey as exc:
-        raise ModelError(f"{path}: key {_show(str(exc))} is given twice in one object") from None
-    except RecursionError:
-        raise ModelError(f"{path}: nested too deeply to be a model description") from None
-    except ValueError as exc:  # not UTF-8, not JSON, an integer of more than 4300 digits
-        raise ModelError(f"{path}: not a readable JSON model description ({exc})") from None
+    return load_json(path, MAX_JSON_BYTES, "the model description", ModelError)
 
 
 def _read_arrays(path: Path) -> dict[str, np.ndarray]:

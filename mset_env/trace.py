@@ -11,17 +11,17 @@ from __future__ import annotations
 
 import json
 import os
-import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from .jsonfile import load_json
 from .missions import MAX_CELLS
 from .rollout import run_episode
 
 __all__ = ["TRACE_FORMAT", "MIN_DT_S", "MAX_DT_S", "MAX_TRACE_BYTES", "Trace", "TraceError", "TraceRecorder",
-           "record_episode", "load_trace", "read_bounded"]
+           "record_episode", "load_trace"]
 
 TRACE_FORMAT = "mset-trace/1"
 
@@ -141,16 +141,7 @@ def load_trace(path: str | os.PathLike) -> Trace:
     is for the lab's validator (:mod:`mset_env.hardware.validate`) to say.
     """
     path = Path(path)
-    try:
-        data = json.loads(read_bounded(path, MAX_TRACE_BYTES).decode("utf-8"))
-    except OSError as exc:
-        raise TraceError(f"{path}: cannot read the trace ({exc.strerror or exc})") from None
-    except UnicodeDecodeError as exc:
-        raise TraceError(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
-    except json.JSONDecodeError as exc:
-        raise TraceError(f"{path}: not JSON ({exc.msg} at line {exc.lineno})") from None
-    except RecursionError:
-        raise TraceError(f"{path}: JSON nested too deeply to be a trace") from None
+    data = load_json(path, MAX_TRACE_BYTES, "the trace", TraceError)
     if not isinstance(data, dict) or data.get("format") != TRACE_FORMAT:
         raise TraceError(f"{path}: not an {TRACE_FORMAT} trace (write one with `mset run --record`)")
     for key in ("arena", "dt_s", "altitude_m", "max_speed_mps", "agents", "steps"):
@@ -227,22 +218,6 @@ def load_trace(path: str | os.PathLike) -> Trace:
                  sensing_s=arrays["sensing_s"], battery=battery, policy=str(data.get("policy", "")),
                  seed=seeds["seed"], mission_seed=seeds["mission_seed"], report=data.get("report", {}),
                  actions=_actions(path, steps, agents, n_cells))
-
-
-def read_bounded(path: Path, max_bytes: int) -> bytes:
-    """The bytes of the regular file ``path``, refused (``OSError``) if it is a device, a pipe or a
-    folder (``/dev/zero`` would be read forever, a pipe would block) or larger than ``max_bytes``."""
-    if not stat.S_ISREG(path.stat().st_mode):  # follows symbolic links; a missing file raises OSError
-        raise OSError(0, "not a regular file, but a device, a pipe or a folder")
-    with path.open("rb") as handle:
-        data = handle.read(max_bytes + 1)
-    if len(data) > max_bytes:
-        raise OSError(0, f"larger than the {_size(max_bytes)} limit")
-    return data
-
-
-def _size(n_bytes: int) -> str:
-    return f"{n_bytes / 2**20:g} MB" if n_bytes >= 2**20 else f"{n_bytes / 2**10:g} KB"
 
 
 def _show(value, limit: int = 60) -> str:

@@ -285,7 +285,7 @@ def test_the_options_are_checked_as_the_configuration_file_is(tmp_path, capsys):
     assert "must be an object of settings, got list" in capsys.readouterr().err
     cfg.write_text('{"maps": 2,')
     assert main(["bench", "--config", str(cfg), "--out", str(tmp_path / "out")]) == 2
-    assert "cannot read the sweep settings" in capsys.readouterr().err and not (tmp_path / "out").exists()
+    assert "sweep.json:1: not JSON" in capsys.readouterr().err and not (tmp_path / "out").exists()
     # Maps as a range or a list, from the command line or a file.
     assert bench.SweepConfig.from_dict({"maps": "1000-1003"}).maps == (1000, 1001, 1002, 1003)
     assert bench.SweepConfig.from_dict({"maps": "3,7,9"}).maps == bench.SweepConfig(maps=[3, 7, 9]).maps == (3, 7, 9)
@@ -515,15 +515,14 @@ def test_a_configuration_file_is_read_strictly_and_its_sweep_checked_with_the_op
         return err
 
     cfg.write_text('{"methods": ["epos"], "methods": ["epos-pf"]}')
-    assert refused("--config", str(cfg)) == (f"mset bench: {cfg}: 'methods' is given twice in one object; give "
-                                             f"each setting once\n")
+    assert refused("--config", str(cfg)) == f"mset bench: {cfg}: key 'methods' is given twice in one object\n"
     cfg.write_text('{"env": {"action_repeat": 1, "action_repeat": 2}}')
     assert "'action_repeat' is given twice in one object" in refused("--config", str(cfg))
     cfg.write_text('{"env": ' + "[" * 100_000 + "]" * 100_000 + "}")
-    assert refused("--config", str(cfg)) == f"mset bench: {cfg}: cannot read the sweep settings (nested too deeply)\n"
+    assert refused("--config", str(cfg)) == f"mset bench: {cfg}: cannot read the sweep settings (JSON nested too deeply)\n"
     if os.path.exists("/dev/zero"):
-        assert refused("--config", "/dev/zero") == ("mset bench: /dev/zero: not a regular file; the sweep settings "
-                                                    "are a JSON file\n")
+        assert refused("--config", "/dev/zero") == ("mset bench: /dev/zero: cannot read the sweep settings (not a "
+                                                    "regular file, but a device, a pipe or a folder)\n")
     with pytest.raises(bench.SweepConfigError, match="maps: more values than the limit of 100000"):
         bench.SweepConfig(maps=range(10**20))
     # The file's sweep is too large with the preset's methods and drones, not with the options'.

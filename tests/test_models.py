@@ -160,8 +160,8 @@ def test_a_tampered_description_is_refused_naming_file_and_entry(tmp_path, edit,
 @pytest.mark.parametrize("edit, limit, message", [
     (lambda text: text.replace('"version": 1,', '"version": 1, "version": 1,'), None, "key 'version' is given twice"),
     (lambda text: text.replace('"training": {}', '"training": ' + "[" * 100_000 + "]" * 100_000), None,
-     "nested too deeply"),
-    (lambda text: text, 1000, "more than 1000 bytes"),
+     r"cannot read the model description \(JSON nested too deeply\)"),
+    (lambda text: text, 1000, r"cannot read the model description \(larger than the 1000 bytes limit\)"),
 ])
 def test_a_description_that_json_reads_loosely_is_refused(tmp_path, monkeypatch, edit, limit, message):
     path = _tiny_model(tmp_path)
@@ -276,7 +276,7 @@ def test_bad_arrays_and_files_are_refused(tmp_path):
     with pytest.raises(ModelError, match="tiny.npz: not a readable .npz archive"):
         load_model(path)
     path.with_suffix(".json").write_bytes(b"\xff\xfe")
-    with pytest.raises(ModelError, match="tiny.json: not a readable JSON"):
+    with pytest.raises(ModelError, match="tiny.json: not a text file"):
         load_model(path)
     path.with_suffix(".json").unlink()
     with pytest.raises(ValueError, match="not a model file this installation can load"):

@@ -203,7 +203,7 @@ TAMPERED += [
     ("battery-bool", _entry("battery", 0, True), "step 5: 'battery' must be 2 battery fractions"),
     ("sensing-bool", _entry("sensing_s", 0, False, 0), "step 5: 'sensing_s' must be 2 lists"),
     ("deep", lambda d: '{"format": "mset-trace/1", "arena": ' + "[" * 100_000 + "]" * 100_000 + "}",
-     "JSON nested too deeply to be a trace"),
+     r"cannot read the trace \(JSON nested too deeply\)"),
 ]
 
 
@@ -603,8 +603,8 @@ def test_safety_options_outside_their_physical_range_are_refused(capsys, tmp_pat
     ({"max_drones": 1000}, r"lab max_drones must be in \[1, 64\], got 1000"),
     ({"max_drones": 2.5}, r"lab max_drones must be a finite whole number, got 2.5"),
     ({"max_speed_mps": 10**400}, r"lab max_speed_mps must be a finite number, got 10{36}\.\.\.$"),
-    ('{"margin_m": 0.1, "margin_m": 0.5}', r"lab.json: key\(s\) 'margin_m' given more than once"),
-    ('{"arena": ' + "[" * 20_000 + "]" * 20_000 + "}", "lab.json: JSON nested too deeply"),
+    ('{"margin_m": 0.1, "margin_m": 0.5}', r"lab.json: key 'margin_m' is given twice in one object"),
+    ('{"arena": ' + "[" * 20_000 + "]" * 20_000 + "}", r"lab.json: cannot read the lab configuration \(JSON nested too deeply\)"),
     (" " * (64 * 1024) + "{}", "lab.json: cannot read the lab configuration \\(larger than the 64 KB limit\\)"),
 ])
 def test_lab_values_outside_their_physical_range_are_refused(capsys, tmp_path, data, content, pattern):
