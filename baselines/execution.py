@@ -4,6 +4,10 @@ A plan becomes waypoints: the centre of each visited cell in route order with it
 the drone's start pad with no hover (arriving there and stopping lands it). The follower hovers at
 a cell until it has hovered the planned time *inside that cell* (time spent pushed out of the cell
 does not count, so a pushed drone comes back to finish), then moves on.
+
+Waypoints given as points (an M-SET plan file holds only coordinates and waits) get their cells
+back from the mission with :func:`with_cells`: a timed hover inside a cell becomes that cell's
+waypoint, flown exactly as a planned one.
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ import numpy as np
 
 from mset_env.controller import approach_speed  # the env's waypoint controller uses the same profile
 
-__all__ = ["Waypoint", "PlanFollower", "waypoints_for_route", "approach_speed"]
+__all__ = ["Waypoint", "PlanFollower", "waypoints_for_route", "with_cells", "cell_at", "approach_speed"]
 
 
 @dataclass(frozen=True)
@@ -31,6 +35,31 @@ def waypoints_for_route(mission, cells, hover_s, start) -> list[Waypoint]:
     """Cell centres in route order with their hover times, then back to ``start``."""
     out = [Waypoint(tuple(map(float, mission.cell_centres[c])), float(h), int(c)) for c, h in zip(cells, hover_s)]
     out.append(Waypoint(tuple(map(float, start))))
+    return out
+
+
+def cell_at(xy, cell_bounds: np.ndarray) -> int | None:
+    """The cell whose interior holds the point ``xy`` (the sensing rule: strictly inside, so a
+    point on an edge, like the testbed's bases, is in none), or None; ``cell_bounds`` is
+    ``(M, 4)`` xmin, ymin, xmax, ymax."""
+    x, y = xy
+    inside = ((cell_bounds[:, 0] < x) & (x < cell_bounds[:, 2])
+              & (cell_bounds[:, 1] < y) & (y < cell_bounds[:, 3]))
+    hits = np.flatnonzero(inside)
+    return int(hits[0]) if hits.size else None
+
+
+def with_cells(waypoints: list[Waypoint], cell_bounds: np.ndarray) -> list[Waypoint]:
+    """The waypoints with each timed hover (``hover_s > 0``, cell unset) that lies inside a cell
+    made that cell's waypoint, which senses the cell as a planned one does (the hover counts
+    anywhere in the cell). Pass-through points (no hover time) stay points, so detours keep their
+    shape, and so does the last waypoint, the pad where the drone lands."""
+    out = list(waypoints)
+    for k, wp in enumerate(out[:-1]):
+        if wp.cell is None and wp.hover_s > 0:
+            cell = cell_at(wp.xy, cell_bounds)
+            if cell is not None:
+                out[k] = Waypoint(wp.xy, wp.hover_s, cell)
     return out
 
 

@@ -3,7 +3,8 @@
 :class:`PlannedPolicy` flies straight at cruise speed (the EPOS method); the collision-avoidance
 methods override :meth:`PlannedPolicy.velocity` (potential fields) or :meth:`PlannedPolicy.prepare`
 (offline scheduling). Any of them can fly given waypoint plans instead of planning, including
-M-SET's own plan files (:func:`load_mset_plan_file`).
+M-SET's own plan files (:func:`load_mset_plan_file`); :func:`write_mset_plan_file` writes a policy's
+plans as such a file.
 """
 
 from __future__ import annotations
@@ -16,23 +17,27 @@ from typing import Any
 import numpy as np
 
 from .epos import solve
-from .execution import PlanFollower, Waypoint, approach_speed, waypoints_for_route
+from .execution import PlanFollower, Waypoint, approach_speed, waypoints_for_route, with_cells
 from .plans import cached_plans
 from .policy import Policy
 
-__all__ = ["PlannedPolicy", "EposPolicy", "load_mset_plan_file", "MsetPlanError"]
+__all__ = ["PlannedPolicy", "EposPolicy", "load_mset_plan_file", "write_mset_plan_file", "MsetPlanError"]
 
 
 class MsetPlanError(ValueError):
-    """An M-SET waypoint plan file could not be read."""
+    """An M-SET waypoint plan file could not be read, or does not fit the mission."""
 
 
 def load_mset_plan_file(path: str | os.PathLike) -> list[list[Waypoint]]:
     """Read an M-SET plan file: one Python literal holding, per drone, a list of
-    ``[[x, y], wait_s]`` waypoints (start at a base, cells with hover times, back to the base).
+    ``[[x, y], wait_s]`` waypoints (M-SET's start at a base, cells with hover times, back to the
+    base).
 
-    Returns per drone the waypoints after the start; a waypoint with a positive wait becomes a
-    timed hover (``cell`` None: it waits wherever it is told to, sensing whatever lies there).
+    Returns per drone every waypoint of the file, in order (a start is flown as the first
+    waypoint: the drone, already there, waits its wait), as points (``cell`` None): the file does
+    not know the mission. A policy flying the file (``plans=path``) checks the waypoints against
+    its mission at ``reset`` and makes each timed hover inside a cell that cell's waypoint
+    (:func:`.execution.with_cells`).
     """
     path = Path(path)
     try:
@@ -61,6 +66,46 @@ def load_mset_plan_file(path: str | os.PathLike) -> list[list[Waypoint]]:
     return plans
 
 
+def write_mset_plan_file(path: str | os.PathLike, waypoints: list[list[Waypoint]]) -> None:
+    """Write per drone its waypoints as an M-SET plan file, the inverse of
+    :func:`load_mset_plan_file`: loading the file gives the same points and hover times (floats
+    written to round-trip exactly; cells are not written, a policy finds them again from its
+    mission). ``policy.plan_waypoints`` written this way flies as the policy flew it; M-SET's
+    own tools also expect each list to begin at the drone's base (``Waypoint(start, 1.0)``).
+
+    Raises ValueError for what the file cannot hold (no drone, a drone with fewer than two
+    waypoints, a coordinate that is not finite, a negative hover time), naming the drone and the
+    waypoint.
+    """
+    if not waypoints:
+        raise ValueError("write_mset_plan_file: expected a waypoint list per drone, got none")
+    drones = []
+    for i, drone in enumerate(waypoints):
+        if len(drone) < 2:
+            raise ValueError(f"write_mset_plan_file: drone {i}: M-SET's plan files need at least two waypoints, "
+                             f"got {len(drone)}")
+        items = []
+        for k, wp in enumerate(drone):
+            x, y, wait = float(wp.xy[0]), float(wp.xy[1]), float(wp.hover_s)
+            if not all(np.isfinite([x, y, wait])) or wait < 0:
+                raise ValueError(f"write_mset_plan_file: drone {i}, waypoint {k}: ({x}, {y}) with wait {wait}: "
+                                 f"coordinates must be finite and wait >= 0")
+            items.append(f"[[{x!r}, {y!r}], {wait!r}]")
+        drones.append("[" + ", ".join(items) + "]")
+    Path(path).write_text("[" + ", ".join(drones) + "]\n", encoding="utf-8")
+
+
+def _outside(plans: list[list[Waypoint]], arena) -> tuple[int, int, tuple[float, float]] | None:
+    """The first waypoint (drone, index, point) outside the arena ``(xmin, ymin, xmax, ymax)``."""
+    xmin, ymin, xmax, ymax = arena
+    for i, drone in enumerate(plans):
+        for k, wp in enumerate(drone):
+            x, y = wp.xy
+            if not (xmin <= x <= xmax and ymin <= y <= ymax):
+                return i, k, (x, y)
+    return None
+
+
 class PlannedPolicy(Policy):
     """Plans at reset, then flies each drone's waypoints with :meth:`velocity`.
 
@@ -68,8 +113,15 @@ class PlannedPolicy(Policy):
         n_plans: possible plans per drone.
         iterations: I-EPOS iterations.
         plans: fly these instead of planning: a path of an M-SET plan file, or per drone a list of
-            :class:`Waypoint` (without the start; the final one should be the pad).
+            :class:`Waypoint` (without the start; the final one should be the pad). A file's timed
+            hovers inside a cell of the mission become that cell's waypoints, flown as planned
+            ones (a given list is flown as it is, its cells as set). Waypoints outside the arena are refused at
+            :meth:`reset`, naming the file, the drone, the waypoint and its coordinates.
         max_cells: most cells in one generated plan.
+
+    After :meth:`reset`, ``plan_waypoints`` holds per drone the waypoints planned (or given),
+    before the method's own changes (:meth:`prepare`), such as
+    :func:`write_mset_plan_file` writes and ``plans=`` flies again; ``waypoints`` what is flown.
 
     Generated plans come from the process-local plan cache
     (:func:`~mset_env.baselines.plans.cached_plans`): the methods flown on one map with one seed
@@ -100,7 +152,8 @@ class PlannedPolicy(Policy):
         self.config = start["config"]
         self.dt = start["dt_s"]
         self.seed = 0 if seed is None else int(seed)
-        self.waypoints = self._waypoints()
+        self.plan_waypoints = self._waypoints()
+        self.waypoints = [list(w) for w in self.plan_waypoints]
         self.followers = self._followers(self.waypoints)
         self.prepare()
 
@@ -111,10 +164,7 @@ class PlannedPolicy(Policy):
     def _waypoints(self) -> list[list[Waypoint]]:
         n = len(self.agents)
         if self.given is not None:
-            plans = load_mset_plan_file(self.given) if isinstance(self.given, (str, os.PathLike)) else self.given
-            if len(plans) != n:
-                raise ValueError(f"the plans are for {len(plans)} drones, the environment has {n}")
-            return [list(p) for p in plans]
+            return self._given_waypoints(n)
         plan_set = cached_plans(self.mission, n, n_plans=self.n_plans, max_cells=self.max_cells,
                                 preset=self.preset, starts=self.start["start_positions"],
                                 battery_reserve=self.config.battery_reserve, seed=self.seed)
@@ -127,6 +177,23 @@ class PlannedPolicy(Policy):
         self.plan_set, self.chosen = plan_set, chosen
         return [waypoints_for_route(self.mission, r.cells, r.hover_s, self.start["start_positions"][i])
                 for i, r in enumerate(plan_set.routes[k][c] for k, c in enumerate(chosen))]
+
+    def _given_waypoints(self, n: int) -> list[list[Waypoint]]:
+        """The given plans, checked against the mission; a file's timed hovers get their cells."""
+        from_file = isinstance(self.given, (str, os.PathLike))
+        plans = load_mset_plan_file(self.given) if from_file else [list(p) for p in self.given]
+        where, error = (str(self.given), MsetPlanError) if from_file else ("the given plans", ValueError)
+        if len(plans) != n:
+            raise error(f"{where}: the plans are for {len(plans)} drones, the environment has {n}")
+        bad = _outside(plans, self.mission.arena)
+        if bad is not None:
+            (i, k, (x, y)), (x0, y0, x1, y1) = bad, self.mission.arena
+            raise error(f"{where}: drone {i}, waypoint {k}: ({x}, {y}) lies outside the arena of mission "
+                        f"{self.mission.name!r} (x in [{x0}, {x1}], y in [{y0}, {y1}])")
+        if not from_file:
+            return plans
+        bounds = self.mission.cell_bounds()
+        return [with_cells(p, bounds) for p in plans]
 
     def prepare(self) -> None:
         """Hook for methods that post-process the plans (scheduling)."""
