@@ -772,6 +772,9 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
 
 def _execute(todo: list[Run], keep: Callable[[dict], None], workers: int, use_ray: bool,
              ray_address: str | None) -> None:
+    # A map's runs one after another: the plan cache of the process flying them (the planned
+    # methods generate a map's plans once per process) then serves its other methods.
+    todo = sorted(todo, key=lambda r: (r.mission, r.n_drones, r.map, r.seed))
     if use_ray:
         _run_ray(todo, keep, ray_address)
     elif workers <= 1 or len(todo) <= 1:
