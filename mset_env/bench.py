@@ -222,6 +222,22 @@ def _max_cycles(value) -> int | None:
     return cycles
 
 
+def _per_mission(value) -> dict:
+    """Per mission name (normalised as ``missions``), its ``drones`` and ``maps`` settings, each
+    checked as the sweep's own; lists for JSON."""
+    if not isinstance(value, Mapping):
+        raise SweepConfigError(f"per_mission: expected an object of mission names, got {value!r}")
+    out = {}
+    for name, entry in value.items():
+        (mission,) = _missions([name])
+        if not isinstance(entry, Mapping) or set(entry) - {"drones", "maps"}:
+            raise SweepConfigError(f"per_mission: {name!r} needs an object of 'drones' and/or 'maps', got {entry!r}")
+        if mission in out:
+            raise SweepConfigError(f"per_mission: {name!r} is given twice")
+        out[mission] = {key: list(_CHECKS[key](entry[key])) for key in ("drones", "maps") if key in entry}
+    return out
+
+
 def _action_mode(value) -> str:
     if value not in ACTION_MODES:
         raise SweepConfigError(f"action_mode: {value!r} is not one of {', '.join(ACTION_MODES)}")
@@ -271,7 +287,11 @@ def parse_maps(value) -> tuple[int, ...]:
 class SweepConfig:
     """What to run. ``missions`` are mission names (see :func:`mset_env.missions.resolve_mission`),
     ``maps`` map ids (or anything :func:`parse_maps` reads), ``env`` more keyword arguments of
-    :func:`mset_env.parallel_env`.
+    :func:`mset_env.parallel_env`. ``per_mission`` narrows the sweep for some missions: per
+    mission name, ``drones`` and ``maps`` settings (each optional) that this mission is flown
+    with, as far as the sweep's own ``drones`` and ``maps`` hold them (an intersection, so that
+    ``--drones 16`` on a preset flies N = 16 wherever the preset does); a mission without an
+    entry is flown with all of them.
 
     Every setting is checked on construction (:class:`SweepConfigError` names the setting and the
     value): the types; lists non-empty, each value once; drones, maps, seeds, ``max_cycles`` (or
@@ -286,6 +306,7 @@ class SweepConfig:
     max_cycles: int | None = None
     action_mode: str = "velocity"
     env: dict = field(default_factory=dict)
+    per_mission: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         settings = check_settings({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
@@ -293,10 +314,25 @@ class SweepConfig:
             object.__setattr__(self, key, value)  # the checked, normalised form
         sizes = {"methods": len(self.methods), "missions": len(self.missions), "drone counts": len(self.drones),
                  "maps": len(self.maps), "seeds": len(self.seeds)}
-        n_runs = math.prod(sizes.values())
+        n_runs = len(self.methods) * len(self.seeds) * sum(
+            len(self.drones_of(m)) * len(self.maps_of(m)) for m in self.missions)
+        if n_runs == 0:
+            raise SweepConfigError(f"the sweep has no runs: per_mission leaves none of the drone counts "
+                                   f"{list(self.drones)} or maps of its missions")
         if n_runs > LIMITS.max_runs:
-            raise SweepConfigError(f"the sweep has {n_runs} runs ({' x '.join(f'{n} {k}' for k, n in sizes.items())}), "
+            raise SweepConfigError(f"the sweep has {n_runs} runs ({'at most ' if self.per_mission else ''}"
+                                   f"{' x '.join(f'{n} {k}' for k, n in sizes.items())}), "
                                    f"more than the limit of {LIMITS.max_runs}; split it into several sweeps")
+
+    def drones_of(self, mission: str) -> tuple[int, ...]:
+        """The drone counts ``mission`` is flown with (see ``per_mission``)."""
+        only = self.per_mission.get(mission, {}).get("drones")
+        return self.drones if only is None else tuple(n for n in self.drones if n in only)
+
+    def maps_of(self, mission: str) -> tuple[int, ...]:
+        """The maps ``mission`` is flown on (see ``per_mission``)."""
+        only = self.per_mission.get(mission, {}).get("maps")
+        return self.maps if only is None else tuple(k for k in self.maps if k in only)
 
     @classmethod
     def from_dict(cls, data: Mapping) -> "SweepConfig":
@@ -315,6 +351,7 @@ _CHECKS: dict[str, Callable] = {
     "max_cycles": _max_cycles,
     "action_mode": _action_mode,
     "env": _env_settings,
+    "per_mission": _per_mission,
 }
 
 
@@ -347,6 +384,17 @@ PRESETS = {
     "quick": SweepConfig(drones=(2, 4), maps=tuple(range(5))),
     "large": SweepConfig(drones=(16, 64), maps=tuple(range(5)),
                          missions=("grid5x5-traffic", "grid10x10-traffic")),
+    # M-SET's swarm-scale experiment on its random maps: fewer maps as the maps and swarms grow.
+    "scale": SweepConfig(
+        drones=(1, 2, 4, 8, 16, 64), maps=tuple(range(20)),
+        missions=("mset-random2x3", "mset-random3x3", "mset-random4x4", "mset-random5x5", "mset-random8x8",
+                  "mset-random10x10"),
+        per_mission={"mset-random2x3": {"drones": [1, 2, 4, 8, 16]},
+                     "mset-random3x3": {"drones": [1, 2, 4, 8, 16]},
+                     "mset-random4x4": {"drones": [2, 4, 8, 16], "maps": list(range(10))},
+                     "mset-random5x5": {"drones": [2, 4, 8, 16], "maps": list(range(10))},
+                     "mset-random8x8": {"drones": [4, 8, 16], "maps": list(range(5))},
+                     "mset-random10x10": {"drones": [64], "maps": list(range(3))}}),
 }
 
 
@@ -390,8 +438,8 @@ def plan_runs(config: SweepConfig, trust: bool = False) -> list[Run]:
     env = dict(config.env)
     digests = {m: model_digest(m) for m in config.methods}
     return [Run(m, mission, n, k, s, config.max_cycles, config.action_mode, env, trust, digests[m])
-            for mission in config.missions for n in config.drones for m in config.methods for k in config.maps
-            for s in config.seeds]
+            for mission in config.missions for n in config.drones_of(mission) for m in config.methods
+            for k in config.maps_of(mission) for s in config.seeds]
 
 
 def model_digest(method: str) -> str | None:
@@ -474,9 +522,12 @@ def check_config(config: SweepConfig, trust: bool = False) -> None:
     """Raise ``ValueError`` before any run starts if a method is unknown or cannot fly the sweep's
     env (e.g. a trained model whose observation or action space differs)."""
     for mission in config.missions:
-        n = min(config.drones)
+        if not config.drones_of(mission) or not config.maps_of(mission):
+            continue  # not flown in this sweep (per_mission)
+        n = min(config.drones_of(mission))
         try:
-            env = _sweep_env(mission, n, config.maps[0], config.max_cycles, config.action_mode, config.env)
+            env = _sweep_env(mission, n, config.maps_of(mission)[0], config.max_cycles, config.action_mode,
+                             config.env)
         except TypeError as exc:
             raise ValueError(f"sweep env settings {config.env}: {exc}") from None
         for method in config.methods:

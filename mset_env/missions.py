@@ -1,9 +1,9 @@
 """Missions: the arena, the cells with their sensing requirements, the bases and static obstacles.
 
 A :class:`Mission` is plain data (NumPy arrays, SI units). It is built in (:func:`testbed`),
-generated (:func:`grid`), or loaded (:func:`load_mset_csv`, :func:`load_pneuma`). Every loader
-validates its input at the boundary and raises :class:`MissionError` naming the file, the line and
-the problem.
+generated (:func:`grid`; :func:`mset_random`, M-SET's random maps), or loaded
+(:func:`load_mset_csv`, :func:`load_pneuma`). Every loader validates its input at the boundary and
+raises :class:`MissionError` naming the file, the line and the problem.
 
 Coordinates are metres in the horizontal plane; ``x`` to the right, ``y`` up. Cells are
 axis-aligned rectangles given by their centre and size.
@@ -55,6 +55,7 @@ __all__ = [
     "Mission",
     "testbed",
     "grid",
+    "mset_random",
     "load_mset_csv",
     "load_pneuma",
     "pneuma_counts",
@@ -265,6 +266,34 @@ def grid(rows: int, cols: int, field: str = "random", *, seed: int = 0, cell_siz
     req = _requirement_field(field, u, rows, cols, rng, max_requirement)
     return _checked(Mission(name=f"grid{rows}x{cols}-{field}-s{seed}", cell_centres=centres,
                             cell_sizes=np.asarray((cs, cs)), requirements=req, bases=bases, arena=arena))
+
+
+def mset_random(rows: int, cols: int, *, seed: int = 0, wall_margin_m: float = 0.5) -> Mission:
+    """M-SET's random maps (its ``create_new_random_sensing_mission``): ``rows x cols`` cells of
+    1 m centred at the integer points ``(i, j)``, ``i = 1..rows`` along x and ``j = 1..cols``
+    along y (M-SET's ``size_n x size_m``), requirements uniform integers 1..10 drawn with ``seed``,
+    and M-SET's 16 bases on the ring ``[0, rows + 1] x [0, cols + 1]``: its four corners and the
+    points at 1/4, 1/2 and 3/4 of each edge. The walls lie ``wall_margin_m`` beyond the ring.
+
+    The family is M-SET's, not its files: the requirements come from NumPy's generator, not from
+    Python's ``random`` as in M-SET.
+    """
+    if rows < 1 or cols < 1:
+        raise MissionError(f"mset-random: rows and cols must be >= 1, got {rows}x{cols}")
+    if rows * cols > MAX_CELLS:
+        raise MissionError(f"mset-random: {rows}x{cols} is {rows * cols} cells, more than the {MAX_CELLS} "
+                           f"a mission may have")
+    i, j = np.meshgrid(np.arange(1, rows + 1), np.arange(1, cols + 1), indexing="ij")
+    centres = np.column_stack([i.ravel(), j.ravel()]).astype(np.float64)  # M-SET's cell order
+    req = np.random.default_rng(seed).integers(1, 11, size=rows * cols).astype(np.float64)
+    x1, y1 = rows + 1.0, cols + 1.0
+    corners = [(0, 0), (x1, 0), (0, y1), (x1, y1)]
+    edges = [p for t in (0.5, 0.75, 0.25) for p in ((x1 * t, 0), (0, y1 * t), (x1, y1 * t), (x1 * t, y1))]
+    bases = np.asarray(corners + edges, dtype=np.float64)
+    m = wall_margin_m
+    return _checked(Mission(name=f"mset-random{rows}x{cols}-s{seed}", cell_centres=centres,
+                            cell_sizes=np.asarray((1.0, 1.0)), requirements=req, bases=bases,
+                            arena=(-m, -m, x1 + m, y1 + m)))
 
 
 def _lattice(rows: int, cols: int, cs: float, n_bases: int, border: float):
@@ -758,12 +787,18 @@ def _is_number(text: str) -> bool:
 
 
 def _builtin(mission) -> tuple | None:
-    """``("testbed",)`` or ``("grid", rows, cols, kind)`` for a built-in mission name, else None."""
+    """``("testbed",)``, ``("grid", rows, cols, kind)`` or ``("mset-random", rows, cols)`` for a
+    built-in mission name, else None."""
     if not isinstance(mission, (str, os.PathLike)):
         return None
     key = os.fspath(mission).strip().lower()
     if key == "testbed":
         return ("testbed",)
+    if key.startswith("mset-random"):
+        r, _, c = key[len("mset-random"):].partition("x")
+        if r.isascii() and c.isascii() and r.isdigit() and c.isdigit():
+            return ("mset-random", int(r), int(c))
+        return None
     if key.startswith("grid"):
         size, _, kind = key[4:].partition("-")
         r, _, c = size.partition("x")
@@ -780,9 +815,9 @@ def is_generated(mission) -> bool:
 def resolve_mission(mission: "str | os.PathLike | Mission", seed: int | None = None) -> Mission:
     """Turn what a user passes as ``mission=`` into a :class:`Mission`.
 
-    Accepts a Mission, a built-in name (``testbed``, ``grid5x5``, ``grid5x5-gaussian``, ...), or the
-    path of an M-SET CSV file. ``seed`` seeds generated requirements (the testbed's random maps,
-    generated grid fields).
+    Accepts a Mission, a built-in name (``testbed``, ``grid5x5``, ``grid5x5-gaussian``, ...,
+    ``mset-random3x3``), or the path of an M-SET CSV file. ``seed`` seeds generated requirements
+    (the testbed's random maps, generated grid fields, M-SET's random maps).
     """
     if isinstance(mission, Mission):
         return mission
@@ -790,6 +825,8 @@ def resolve_mission(mission: "str | os.PathLike | Mission", seed: int | None = N
         builtin = _builtin(mission)
         if builtin == ("testbed",):
             return testbed(seed=seed)
+        if builtin is not None and builtin[0] == "mset-random":
+            return mset_random(builtin[1], builtin[2], seed=seed or 0)
         if builtin is not None:
             _, r, c, kind = builtin
             return grid(r, c, kind, seed=seed or 0)
@@ -797,5 +834,5 @@ def resolve_mission(mission: "str | os.PathLike | Mission", seed: int | None = N
         if os.path.exists(text):
             return load_mset_csv(text)
         raise MissionError(f"unknown mission {text!r}: not a built-in name (testbed, "
-                           f"grid<R>x<C>[-{'|'.join(GRID_FIELDS)}]) and no such file")
+                           f"grid<R>x<C>[-{'|'.join(GRID_FIELDS)}], mset-random<R>x<C>) and no such file")
     raise MissionError(f"mission must be a name, a path or a Mission, got {type(mission).__name__}")
