@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from ..energy import CRAZYFLIE_2_1, DronePreset
-from ..jsonfile import read_bounded
+from ..files import read_bounded
 
 __all__ = ["LIPO_OCV", "MAX_LOG_BYTES", "ocv", "soc_from_ocv", "loaded_voltage", "capacity_c", "VbatLogError",
            "load_vbat_log", "DroneEnergy",

@@ -51,7 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from ..energy import CRAZYFLIE_2_1, DronePreset
-from ..jsonfile import load_json
+from ..files import load_json, shown
 from .plan import FLIGHT_PERIOD_S, FlightPlan, on_ticks
 
 __all__ = ["SEPARATION_FLOOR_M", "AIRBORNE_M", "DOWNWASH_HEIGHT_M", "LAB_RANGES", "ARENA_LIMIT_M", "MAX_LAB_BYTES",
@@ -99,15 +99,6 @@ def _is_number(value) -> bool:
         return math.isfinite(float(value))
     except OverflowError:
         return False
-
-
-def _shown(value, limit: int = 40) -> str:
-    """``repr(value)``, cut short (a 300-digit integer, a long list)."""
-    try:
-        text = repr(value)
-    except RecursionError:
-        return "a value nested too deeply"
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _num(value: float, decimals: int) -> str:
@@ -177,10 +168,10 @@ class Lab:
         arena = self.arena
         if (isinstance(arena, (str, bytes)) or not hasattr(arena, "__len__") or len(arena) != 4
                 or not all(_is_number(v) for v in arena)):
-            raise ValueError(f"lab arena must be four finite numbers [xmin, ymin, xmax, ymax], got {_shown(arena)}")
+            raise ValueError(f"lab arena must be four finite numbers [xmin, ymin, xmax, ymax], got {shown(arena, 40)}")
         xmin, ymin, xmax, ymax = (float(v) for v in arena)
         if max(abs(xmin), abs(ymin), abs(xmax), abs(ymax)) > ARENA_LIMIT_M:
-            raise ValueError(f"lab arena {_shown(list(arena))} must lie within {ARENA_LIMIT_M:g} m of the origin")
+            raise ValueError(f"lab arena {shown(list(arena), 40)} must lie within {ARENA_LIMIT_M:g} m of the origin")
         if not (xmin < xmax and ymin < ymax):
             raise ValueError(f"lab arena {list(arena)} is empty (needs xmin < xmax and ymin < ymax)")
         object.__setattr__(self, "arena", (xmin, ymin, xmax, ymax))
@@ -192,9 +183,9 @@ class Lab:
             whole = f.name == "max_drones"
             if not _is_number(value) or (whole and not isinstance(value, (int, np.integer))):
                 raise ValueError(f"lab {f.name} must be a finite {'whole ' if whole else ''}number, got "
-                                 f"{_shown(value)}")
+                                 f"{shown(value, 40)}")
             if not (low < value <= high or (low_ok and value == low)):
-                raise ValueError(f"lab {f.name} must be in {_interval(low, high, low_ok, unit)}, got {_shown(value)}")
+                raise ValueError(f"lab {f.name} must be in {_interval(low, high, low_ok, unit)}, got {shown(value, 40)}")
             object.__setattr__(self, f.name, int(value) if whole else float(value))
         if not self.min_altitude_m <= self.max_altitude_m <= self.ceiling_m:
             raise ValueError(f"lab altitudes must satisfy min_altitude_m <= max_altitude_m <= ceiling_m, got "
@@ -231,7 +222,7 @@ def load_lab(path: str | os.PathLike) -> Lab:
     known = [f.name for f in fields(Lab)]
     unknown = sorted(set(data) - set(known))
     if unknown:
-        raise LabError(f"{path}: unknown key(s) {', '.join(map(_shown, unknown))}; a lab configuration takes "
+        raise LabError(f"{path}: unknown key(s) {', '.join(shown(k, 40) for k in unknown)}; a lab configuration takes "
                        f"{', '.join(known)}")
     try:
         return Lab(**data)
@@ -342,7 +333,7 @@ def _check_numbers(plan: FlightPlan, lab: Lab, period_s: float) -> list[Violatio
     room = lab.arena
     arena = plan.arena
     if not (isinstance(arena, (tuple, list)) and len(arena) == 4 and _finite(*arena)):
-        bad(f"the trace's arena {_shown(arena)} is not four finite numbers", check="arena")
+        bad(f"the trace's arena {shown(arena, 40)} is not four finite numbers", check="arena")
     elif not (room[0] - 1e-9 <= arena[0] < arena[2] <= room[2] + 1e-9
               and room[1] - 1e-9 <= arena[1] < arena[3] <= room[3] + 1e-9):
         bad(f"the trace's arena {_box(arena)} does not lie inside the lab's arena {_box(room)} (the "
@@ -358,7 +349,7 @@ def _check_numbers(plan: FlightPlan, lab: Lab, period_s: float) -> list[Violatio
             "tick)")
     for d in plan.drones:
         if not (isinstance(d.start, (tuple, list)) and len(d.start) == 2 and _finite(*d.start)):
-            bad(f"{d.agent}'s start {_shown(d.start)} is not a finite (x, y)", d.agent)
+            bad(f"{d.agent}'s start {shown(d.start, 40)} is not a finite (x, y)", d.agent)
         last = plan.takeoff_s
         if plan.mode == "waypoints":
             for k, leg in enumerate(d.legs):

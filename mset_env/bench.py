@@ -39,11 +39,9 @@ import dataclasses
 import errno
 import hashlib
 import json
-import math
 import os
 import platform
 import re
-import secrets
 import subprocess
 import sys
 import threading
@@ -54,7 +52,7 @@ from typing import Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 
-from .jsonfile import load_json
+from .files import atomic_output, load_json
 
 try:
     import fcntl
@@ -64,7 +62,7 @@ except ImportError:  # Windows: msvcrt locks instead
 __all__ = ["SweepConfig", "SweepLimits", "LIMITS", "PRESETS", "Run", "RunError", "SweepConfigError",
            "OutputError", "SweepBusyError", "parse_maps", "check_settings", "read_config_file", "model_digest",
            "plan_runs", "run_one", "check_config", "sweep",
-           "load_results", "atomic_output", "summary_rows", "summary_text", "summary_markdown", "plot_figure",
+           "load_results", "summary_rows", "summary_text", "summary_markdown", "plot_figure",
            "figure_path", "write_report"]
 
 METHODS = ("epos", "epos-ca", "epos-pf", "greedy-pf")
@@ -544,40 +542,6 @@ def check_config(config: SweepConfig, trust: bool = False) -> None:
 # ----------------------------------------------------------------------------- the output folder
 
 _TEMPORARY = ".*.tmp-*"
-
-
-@contextlib.contextmanager
-def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
-    """A temporary path beside ``path`` to write to; when the block ends without error the file is
-    synced and renamed over ``path`` (a reader sees the old file or the new one, never a part),
-    otherwise it is removed. The temporary name keeps the suffix, for writers that go by it."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp-{secrets.token_hex(4)}{path.suffix}")
-    try:
-        yield tmp
-        fd = os.open(tmp, os.O_RDWR)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    except BaseException as exc:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        if isinstance(exc, OSError) and exc.errno is not None:  # name the file meant, not the temporary one
-            raise OSError(exc.errno, exc.strerror, str(path)) from exc
-        raise
-    _sync_folder(path.parent)
-
-
-def _sync_folder(folder: Path) -> None:
-    """Make a rename in ``folder`` durable (POSIX; Windows cannot open a folder)."""
-    if os.name == "posix":
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
 
 
 def _prepare_folder(out: Path) -> None:

@@ -480,6 +480,7 @@ def _demo(args) -> int:
     import mset_env
     from mset_env import bench
     from mset_env.baselines.policy import make_policy
+    from mset_env.files import atomic_output
     from mset_env.render import save_animation
     from mset_env.rollout import run_episode
 
@@ -493,7 +494,7 @@ def _demo(args) -> int:
     env.close()
     path = args.out / "epos-pf.gif"
     try:
-        with bench.atomic_output(path) as tmp:
+        with atomic_output(path) as tmp:
             save_animation(frames, tmp, fps=20)
     except OSError as exc:
         print(f"mset demo: cannot write {path}: {exc.strerror or exc}", file=sys.stderr)

@@ -39,7 +39,6 @@ import json
 import math
 import os
 import struct
-import tempfile
 import zipfile
 import zlib
 from pathlib import Path
@@ -48,7 +47,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from .baselines.policy import Policy, check_trained_model
-from .jsonfile import load_json
+from .files import atomic_output, load_json, shown
 
 __all__ = ["FORMAT", "VERSION", "ModelError", "PolicyNetwork", "model_paths", "is_model", "load_model",
            "save_model", "space_to_json", "torch_mlp_layers", "check_same_actions", "WeightsPolicy", "load_weights_policy"]
@@ -121,16 +120,16 @@ def _space_from_json(data: Any, label: str):
         _only(data, {"type", "shape", "low", "high", "dtype"}, label)
         shape = data.get("shape")
         if not (isinstance(shape, list) and len(shape) == 1):
-            raise ModelError(f"{label}.shape must be a list of one integer, got {_show(shape)}")
+            raise ModelError(f"{label}.shape must be a list of one integer, got {shown(shape)}")
         size = _integer(shape[0], f"{label}.shape[0]", 1, MAX_SPACE_SIZE)
         if data.get("dtype", "float32") != "float32":
-            raise ModelError(f"{label}.dtype must be 'float32', got {_show(data.get('dtype'))}")
+            raise ModelError(f"{label}.dtype must be 'float32', got {shown(data.get('dtype'))}")
         low = _numbers(data.get("low"), size, f"{label}.low")
         high = _numbers(data.get("high"), size, f"{label}.high")
         if not (low <= high).all():
             raise ModelError(f"{label}: low must not exceed high")
         return spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
-    raise ModelError(f"{label}.type must be 'Box' or 'Discrete', got {_show(kind)}")
+    raise ModelError(f"{label}.type must be 'Box' or 'Discrete', got {shown(kind)}")
 
 
 def _only(data: dict, keys: set, label: str) -> None:
@@ -139,15 +138,9 @@ def _only(data: dict, keys: set, label: str) -> None:
         raise ModelError(f"{label}: unknown key {unknown[0]!r} (known: {', '.join(sorted(keys))})")
 
 
-def _show(value: Any, width: int = 60) -> str:
-    """``repr(value)``, cut to ``width`` characters: a file's value in a one-line message."""
-    text = repr(value)
-    return text if len(text) <= width else text[:width - 3] + "..."
-
-
 def _integer(value: Any, label: str, minimum: int, maximum: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or not minimum <= value <= maximum:
-        raise ModelError(f"{label} must be an integer in {minimum}..{maximum}, got {_show(value)}")
+        raise ModelError(f"{label} must be an integer in {minimum}..{maximum}, got {shown(value)}")
     return value
 
 
@@ -163,7 +156,7 @@ def _numbers(values: Any, size: int, label: str) -> np.ndarray:
     # Compared as Python numbers: an integer of any size, never converted to a float that overflows.
     big = next((v for v in values if abs(v) > _FLOAT32_MAX and not (isinstance(v, float) and math.isinf(v))), None)
     if big is not None:
-        raise ModelError(f"{label}: {_show(big)} is beyond the float32 range (use Infinity for no bound)")
+        raise ModelError(f"{label}: {shown(big)} is beyond the float32 range (use Infinity for no bound)")
     arr = np.asarray(values, np.float64)
     if np.isnan(arr).any():
         raise ModelError(f"{label} must be numbers or infinities, not NaN")
@@ -215,10 +208,10 @@ def load_model(path: str | os.PathLike) -> PolicyNetwork:
     if missing:
         raise ModelError(f"{label}: missing key {missing[0]!r}")
     if meta["format"] != FORMAT:
-        raise ModelError(f"{label}: format is {_show(meta['format'])}, expected {FORMAT!r}")
+        raise ModelError(f"{label}: format is {shown(meta['format'])}, expected {FORMAT!r}")
     version = meta["version"]
     if isinstance(version, bool) or not isinstance(version, int) or version != VERSION:
-        raise ModelError(f"{label}: version {_show(version)} is not one this installation reads (the integer "
+        raise ModelError(f"{label}: version {shown(version)} is not one this installation reads (the integer "
                          f"{VERSION})")
     for key in ("env", "training"):
         if not isinstance(meta.get(key, {}), dict):
@@ -280,12 +273,12 @@ def _read_members(archive: zipfile.ZipFile, path: Path) -> dict[str, np.ndarray]
     room = MAX_BYTES + len(infos) * _MAX_NPY_HEADER  # the data, and a header per array
     for info in infos:
         if not info.filename.endswith(".npy"):
-            raise ModelError(f"{path}: member {_show(info.filename)} is not an .npy array (an .npz holds only those)")
+            raise ModelError(f"{path}: member {shown(info.filename)} is not an .npy array (an .npz holds only those)")
         if info.compress_type not in (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED):
-            raise ModelError(f"{path}: member {_show(info.filename)} is compressed with method {info.compress_type}; "
+            raise ModelError(f"{path}: member {shown(info.filename)} is compressed with method {info.compress_type}; "
                              f"numpy writes stored or deflated members only")
         if info.file_size > room:
-            raise ModelError(f"{path}: member {_show(info.filename)} declares {info.file_size} bytes, more than a "
+            raise ModelError(f"{path}: member {shown(info.filename)} declares {info.file_size} bytes, more than a "
                              f"model's arrays may take ({MAX_BYTES} bytes of data in all)")
     declared = sum(info.file_size for info in infos)
     if declared > room:
@@ -296,21 +289,21 @@ def _read_members(archive: zipfile.ZipFile, path: Path) -> dict[str, np.ndarray]
     for info in infos:
         name = info.filename[:-len(".npy")]
         if name in arrays:
-            raise ModelError(f"{path}: array {_show(name)} is in the archive twice")
+            raise ModelError(f"{path}: array {shown(name)} is in the archive twice")
         with archive.open(info) as member:
             shape, dtype, order = _npy_header(member, path, name)
             count = math.prod(shape)
             nbytes = count * dtype.itemsize
             elements, stored = elements + count, stored + nbytes
             if elements > MAX_ELEMENTS or stored > MAX_BYTES:
-                raise ModelError(f"{path}: array {_show(name)} of shape {_show(shape)} takes the arrays past "
+                raise ModelError(f"{path}: array {shown(name)} of shape {shown(shape)} takes the arrays past "
                                  f"{MAX_ELEMENTS} numbers or {MAX_BYTES} bytes in all, more than a model may hold")
             if info.file_size != member.tell() + nbytes:
-                raise ModelError(f"{path}: array {_show(name)}: its header announces {nbytes} bytes of data, the "
+                raise ModelError(f"{path}: array {shown(name)}: its header announces {nbytes} bytes of data, the "
                                  f"archive holds {info.file_size - member.tell()}")
             data = member.read(nbytes)
         if len(data) != nbytes:
-            raise ModelError(f"{path}: array {_show(name)} is cut short ({len(data)} of {nbytes} bytes)")
+            raise ModelError(f"{path}: array {shown(name)} is cut short ({len(data)} of {nbytes} bytes)")
         arrays[name] = np.frombuffer(data, dtype, count).reshape(shape, order=order)
     return arrays
 
@@ -324,17 +317,17 @@ def _npy_header(member, path: Path, name: str) -> tuple[tuple[int, ...], np.dtyp
         elif version == (2, 0):
             shape, fortran, dtype = np.lib.format.read_array_header_2_0(member)
         else:
-            raise ModelError(f"{path}: array {_show(name)} is in .npy format {version[0]}.{version[1]}; numpy "
+            raise ModelError(f"{path}: array {shown(name)} is in .npy format {version[0]}.{version[1]}; numpy "
                              f"writes arrays of numbers in 1.0 or 2.0")
     except ModelError:
         raise
     except ValueError as exc:  # a wrong magic string, a header too long or not a literal
-        raise ModelError(f"{path}: member {_show(name + '.npy')} is not a readable .npy array ({exc})") from None
+        raise ModelError(f"{path}: member {shown(name + '.npy')} is not a readable .npy array ({exc})") from None
     if dtype.kind not in "fiu":  # object arrays would be unpickled; structured ones are no weights
-        raise ModelError(f"{path}: refused: array {_show(name)} is of dtype {dtype}, not numbers (models are read "
+        raise ModelError(f"{path}: refused: array {shown(name)} is of dtype {dtype}, not numbers (models are read "
                          f"without unpickling)")
     if any(n < 0 for n in shape):
-        raise ModelError(f"{path}: array {_show(name)} has the shape {_show(shape)}")
+        raise ModelError(f"{path}: array {shown(name)} has the shape {shown(shape)}")
     return shape, dtype, "F" if fortran else "C"
 
 
@@ -355,12 +348,12 @@ def _layers(network: Any, arrays: dict, obs_space, act_space, label: str, npz: s
         _only(spec, {"weight", "bias", "activation"}, where)
         activation = spec.get("activation")
         if not (activation is None or isinstance(activation, str)) or activation not in ACTIVATIONS:
-            raise ModelError(f"{where}.activation must be one of 'tanh', 'relu' or null, got {_show(activation)}")
+            raise ModelError(f"{where}.activation must be one of 'tanh', 'relu' or null, got {shown(activation)}")
         pair = []
         for key in ("weight", "bias"):
             name = spec.get(key)
             if not isinstance(name, str) or name not in arrays:
-                raise ModelError(f"{where}.{key} names array {_show(name)}, which {npz} does not hold")
+                raise ModelError(f"{where}.{key} names array {shown(name)}, which {npz} does not hold")
             if name not in as_float32:
                 arr = arrays[name].astype(np.float32)
                 if not np.isfinite(arr).all():
@@ -392,28 +385,12 @@ def save_model(stem: str | os.PathLike, layers: list[dict], arrays: dict[str, np
             "network": {"layers": layers}, "env": _jsonable(env), "training": _jsonable(training or {})}
     npz_path.parent.mkdir(parents=True, exist_ok=True)
     clean = {name: np.ascontiguousarray(arr, dtype=np.float32) for name, arr in arrays.items()}
-    _atomic(npz_path, lambda handle: np.savez(handle, **clean))
-    _atomic(json_path, lambda handle: handle.write(json.dumps(meta, indent=2).encode()))
+    with atomic_output(npz_path) as tmp:
+        np.savez(tmp, **clean)
+    with atomic_output(json_path) as tmp:
+        tmp.write_text(json.dumps(meta, indent=2), encoding="utf-8")
     load_model(npz_path)  # what was written reads back
     return npz_path
-
-
-def _atomic(path: Path, write) -> None:
-    """Write ``path`` through a temporary file renamed over it; an ``OSError`` names ``path``."""
-    tmp = None
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-        with os.fdopen(fd, "wb") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException as exc:
-        if tmp is not None and os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(exc, OSError) and exc.errno is not None:  # the file meant, not the temporary one
-            raise OSError(exc.errno, exc.strerror, str(path)) from exc
-        raise
 
 
 def _jsonable(value: Any) -> Any:

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .jsonfile import load_json
+from .files import load_json, shown
 from .missions import MAX_CELLS
 from .rollout import run_episode
 
@@ -149,7 +149,7 @@ def load_trace(path: str | os.PathLike) -> Trace:
             raise TraceError(f"{path}: missing {key!r}")
     arena = data["arena"]
     if not isinstance(arena, list) or len(arena) != 4:
-        raise TraceError(f"{path}: 'arena' must be [xmin, ymin, xmax, ymax] in metres, got {_show(arena)}")
+        raise TraceError(f"{path}: 'arena' must be [xmin, ymin, xmax, ymax] in metres, got {shown(arena)}")
     xmin, ymin, xmax, ymax = (_number(path, f"'arena'[{k}]", v) for k, v in enumerate(arena))
     if not (xmin < xmax and ymin < ymax):
         raise TraceError(f"{path}: 'arena' {arena} is empty (needs xmin < xmax and ymin < ymax)")
@@ -159,23 +159,23 @@ def load_trace(path: str | os.PathLike) -> Trace:
     agents = data["agents"]
     if (not isinstance(agents, list) or not agents or not all(isinstance(a, str) and a for a in agents)
             or len(set(agents)) != len(agents)):
-        raise TraceError(f"{path}: 'agents' must be a list of distinct drone names, got {_show(agents)}")
+        raise TraceError(f"{path}: 'agents' must be a list of distinct drone names, got {shown(agents)}")
     seeds = {k: data.get(k) for k in ("seed", "mission_seed")}
     for key, value in seeds.items():
         if value is not None and (isinstance(value, bool) or not isinstance(value, int)):
-            raise TraceError(f"{path}: {key!r} must be an integer or null, got {_show(value)}")
+            raise TraceError(f"{path}: {key!r} must be an integer or null, got {shown(value)}")
     for key in ("mission", "policy"):
         if not isinstance(data.get(key, ""), str):
-            raise TraceError(f"{path}: {key!r} must be a string, got {_show(data[key])}")
+            raise TraceError(f"{path}: {key!r} must be a string, got {shown(data[key])}")
     if not isinstance(data.get("report", {}), dict):
-        raise TraceError(f"{path}: 'report' must be an object, got {_show(data['report'])}")
+        raise TraceError(f"{path}: 'report' must be an object, got {shown(data['report'])}")
     steps, n = data["steps"], len(agents)
     if not isinstance(steps, list) or len(steps) < 2:
-        got = f"{len(steps)} step(s)" if isinstance(steps, list) else _show(steps)
+        got = f"{len(steps)} step(s)" if isinstance(steps, list) else shown(steps)
         raise TraceError(f"{path}: 'steps' must be a list of at least 2 steps, got {got}")
     for i, step in enumerate(steps):
         if not isinstance(step, dict):
-            raise TraceError(f"{path}: step {i}: must be an object, got {_show(step)}")
+            raise TraceError(f"{path}: step {i}: must be an object, got {shown(step)}")
     first = steps[0].get("sensing_s")
     n_cells = len(first[0]) if isinstance(first, list) and first and isinstance(first[0], list) else 0
     if n_cells > MAX_CELLS:
@@ -220,22 +220,14 @@ def load_trace(path: str | os.PathLike) -> Trace:
                  actions=_actions(path, steps, agents, n_cells))
 
 
-def _show(value, limit: int = 60) -> str:
-    try:
-        text = repr(value)
-    except RecursionError:
-        return "a value nested too deeply"
-    return text if len(text) <= limit else text[: limit - 3] + "..."
-
-
 def _number(path: Path, where: str, value, low: float = -np.inf, high: float = np.inf,
             positive: bool = False) -> float:
     """``value`` as a float, refused unless it is a finite JSON number in ``[low, high]`` (above
     ``low`` if ``positive``)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise TraceError(f"{path}: {where} must be a number, got {_show(value)}")
+        raise TraceError(f"{path}: {where} must be a number, got {shown(value)}")
     if not _finite(value):
-        raise TraceError(f"{path}: {where} is {_show(value)}, not a finite number")
+        raise TraceError(f"{path}: {where} is {shown(value)}, not a finite number")
     v = float(value)
     if v < low or v > high or (positive and v <= low):
         bound = ("positive" if positive else f">= {low:g}") if high == np.inf else f"in [{low:g}, {high:g}]"
@@ -260,7 +252,7 @@ def _step_array(path: Path, i: int, key: str, value, shape: tuple, what: str, ag
     # NumPy reads [true, 0.5] as [1.0, 0.5]: a boolean among numbers must be looked for.
     if (arr.shape != shape or arr.dtype.kind not in ("b" if boolean else "iuf")
             or (not boolean and _has_bool(value, len(shape)))):
-        raise TraceError(f"{path}: step {i}: {key!r} must be {what}, got {_show(value)}")
+        raise TraceError(f"{path}: step {i}: {key!r} must be {what}, got {shown(value)}")
     if boolean:
         return arr
     arr = arr.astype(np.float64)
@@ -301,7 +293,7 @@ def _actions(path: Path, steps: list[dict], agents: list[str], n_cells: int) -> 
     for k, action in enumerate(actions):
         if not isinstance(action, dict) or set(action) != names:
             raise TraceError(f"{path}: step {k}: 'action' must map each of {', '.join(agents)} to its action, "
-                             f"got {_show(action)}")
+                             f"got {shown(action)}")
         for agent in agents:
             value = action[agent]
             if waypoint:
@@ -312,5 +304,5 @@ def _actions(path: Path, steps: list[dict], agents: list[str], n_cells: int) -> 
                       and all(isinstance(v, (int, float)) and not isinstance(v, bool) and _finite(v) for v in value))
                 what = "two finite numbers (a velocity action)"
             if not ok:
-                raise TraceError(f"{path}: step {k}: 'action' of {agent} is {_show(value)}, must be {what}")
+                raise TraceError(f"{path}: step {k}: 'action' of {agent} is {shown(value)}, must be {what}")
     return actions

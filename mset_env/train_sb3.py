@@ -14,7 +14,6 @@ observation. ``seed`` seeds the worlds, so ``PPO(seed=...)`` reproduces a run.
 from __future__ import annotations
 
 import functools
-import json
 import os
 import time
 from dataclasses import asdict, dataclass, field

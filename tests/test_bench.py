@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from mset_env import bench
+from mset_env import bench, files
 from mset_env.baselines.policy import RandomPolicy
 from mset_env.cli import main
 
@@ -329,7 +329,7 @@ def test_a_second_sweep_on_a_busy_folder_is_refused(tmp_path, capsys, monkeypatc
 
 
 class _DiskFull:
-    """Stands for the ``os`` module inside mset_env.bench: ``fsync`` of a file for which
+    """Stands for the ``os`` module inside mset_env.bench and mset_env.files: ``fsync`` of a file for which
     ``fails(fd)`` is true raises ENOSPC, as a full disk does."""
 
     def __init__(self, fails):
@@ -355,7 +355,11 @@ def test_a_full_disk_is_a_clear_error_that_keeps_every_finished_run(tmp_path, ca
             return len(appends) == 3
         return False
 
-    monkeypatch.setattr(bench, "os", _DiskFull(third_append))
+    def disk(os_module):  # the store's appends (mset_env.bench) and the whole-file writes (mset_env.files)
+        monkeypatch.setattr(bench, "os", os_module)
+        monkeypatch.setattr(files, "os", os_module)
+
+    disk(_DiskFull(third_append))
     args = ["bench", "--methods", "greedy-pf", "--drones", "1", "2", "--maps", "2", "--max-cycles", "20",
             "--workers", "1", "--out", str(out)]
     assert main(args) == 2
@@ -365,20 +369,20 @@ def test_a_full_disk_is_a_clear_error_that_keeps_every_finished_run(tmp_path, ca
     # The disk stays full: the next append fails, so does rewriting the results; the last results.csv
     # stays whole and no temporary file is left.
     before = (out / "results.csv").read_bytes()
-    monkeypatch.setattr(bench, "os", _DiskFull(lambda fd: True))
+    disk(_DiskFull(lambda fd: True))
     with pytest.raises(bench.OutputError, match="cannot append the run .*: No space left on device; the 2 finished"):
         bench.sweep(TINY, out, workers=1, progress=False)
     assert (out / "results.csv").read_bytes() == before and not list(out.glob(".*tmp*"))
     assert len(_store_keys(out)) == 2
     # Everything is flown but the results cannot be written.
-    monkeypatch.setattr(bench, "os", os)
+    disk(os)
     bench.sweep(TINY, out, workers=1, progress=False)
     before = (out / "results.csv").read_bytes()
-    monkeypatch.setattr(bench, "os", _DiskFull(lambda fd: True))
+    disk(_DiskFull(lambda fd: True))
     with pytest.raises(bench.OutputError, match="cannot write the results: No space left on device .*results.csv"):
         bench.sweep(dataclasses.replace(TINY, drones=(2,)), out, workers=1, progress=False)
     assert (out / "results.csv").read_bytes() == before and not list(out.glob(".*tmp*"))
-    monkeypatch.setattr(bench, "os", os)
+    disk(os)
     assert len(bench.sweep(TINY, out, workers=1, progress=False)) == 4
     assert _results_keys(out) == _store_keys(out) == _keys(TINY)
 

@@ -1,4 +1,5 @@
-"""Reading files that come from outside: bounded in size, and JSON strict in form.
+"""Files: reading what comes from outside (bounded in size, JSON strict in form), writing results
+whole (:func:`atomic_output`), and showing a file's value in a one-line message (:func:`shown`).
 
 Every JSON input the package reads from a user (traces, lab configurations, model descriptions,
 sweep settings) goes through :func:`load_json`: a regular file (a device or a pipe would never end or
@@ -9,13 +10,59 @@ caller's own exception class, naming the file.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import secrets
 import stat
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
-__all__ = ["read_bounded", "load_json"]
+__all__ = ["read_bounded", "load_json", "atomic_output", "sync_folder", "shown"]
+
+
+def shown(value: Any, limit: int = 60) -> str:
+    """``repr(value)``, cut to ``limit`` characters (a 300-digit integer, a long list)."""
+    try:
+        text = repr(value)
+    except RecursionError:
+        return "a value nested too deeply"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write to; when the block ends without error the file is
+    synced and renamed over ``path`` (a reader sees the old file or the new one, never a part),
+    otherwise it is removed. The temporary name keeps the suffix, for writers that go by it. An
+    ``OSError`` names ``path``, not the temporary file."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp-{secrets.token_hex(4)}{path.suffix}")
+    try:
+        yield tmp
+        fd = os.open(tmp, os.O_RDWR)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.errno is not None:  # name the file meant, not the temporary one
+            raise OSError(exc.errno, exc.strerror, str(path)) from exc
+        raise
+    sync_folder(path.parent)
+
+
+def sync_folder(folder: str | os.PathLike) -> None:
+    """Make a rename in ``folder`` durable (POSIX; Windows cannot open a folder)."""
+    if os.name == "posix":
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
 
 
 def read_bounded(path: str | os.PathLike, max_bytes: int) -> bytes:
@@ -67,8 +114,8 @@ def load_json(path: str | os.PathLike, max_bytes: int, what: str, error: type[Ex
     except json.JSONDecodeError as exc:
         raise error(f"{path}:{exc.lineno}: not JSON ({exc.msg})") from None
     except _RepeatedKey as exc:
-        shown = str(exc) if len(str(exc)) <= 60 else str(exc)[:57] + "..."
-        raise error(f"{path}: key {shown!r} is given twice in one object") from None
+        key = str(exc) if len(str(exc)) <= 60 else str(exc)[:57] + "..."
+        raise error(f"{path}: key {key!r} is given twice in one object") from None
     except RecursionError:
         raise error(f"{path}: cannot read {what} (JSON nested too deeply)") from None
     except ValueError as exc:  # e.g. an integer of more digits than Python converts
