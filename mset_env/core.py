@@ -20,19 +20,22 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .controller import WaypointController, landing, velocity_commands
+from .controller import GIVE_WAY_M, WaypointController, give_way, landing, velocity_commands
 from .energy import CRAZYFLIE_2_1, DronePreset
 from .metrics import Metrics
 from .missions import Mission, is_generated, resolve_mission
 from .report import MissionReport
-from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, SENSED_CAP, Observer, episode_end, individual_reward,
-                   mismatch, team_reward)
+from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, SENSED_CAP, Observer, episode_end, flight_end_reward,
+                   individual_reward, mismatch, team_reward, unmet_fraction)
 from .world import World, WorldConfig
 
-__all__ = ["ACTION_MODES", "EnvSettings", "make_settings", "SwarmCore", "check_seed", "env_and_drone"]
+__all__ = ["ACTION_MODES", "TASKS", "WAYPOINT_CONTROLS", "EnvSettings", "make_settings", "mission_time_limit_s",
+           "SwarmCore", "check_seed", "env_and_drone"]
 
 ACTION_MODES = ("velocity", "waypoint")
 REWARD_MODES = ("team", "individual")
+TASKS = ("sensing", "mission")
+WAYPOINT_CONTROLS = ("direct", "safe")
 
 
 @dataclass(frozen=True)
@@ -52,6 +55,9 @@ class EnvSettings:
     action_repeat: int
     resample_mission: bool
     world: WorldConfig = field(default_factory=WorldConfig)
+    task: str = "sensing"
+    waypoint_control: str = "direct"
+    mission_seeds: tuple[int, ...] | None = None
 
 
 MAX_DRONES = 100_000  # drones of one world
@@ -89,7 +95,8 @@ def make_settings(owner: str, mission: str | Mission = "testbed", n_drones: int 
                   mission_seed: int | None = None, preset: DronePreset = CRAZYFLIE_2_1,
                   max_speed_mps: float | None = None, n_neighbors: int = 4, reward_mode: str = "team",
                   reward_weights: dict[str, float] | None = None, action_repeat: int = 1,
-                  resample_mission: bool = False, **world_config: Any) -> EnvSettings:
+                  resample_mission: bool = False, task: str = "sensing", waypoint_control: str = "direct",
+                  mission_seeds=None, **world_config: Any) -> EnvSettings:
     """Check every constructor value and build :class:`EnvSettings`.
 
     Unknown keywords raise Python's own ``TypeError: <owner>() got an unexpected keyword argument
@@ -103,6 +110,10 @@ def make_settings(owner: str, mission: str | Mission = "testbed", n_drones: int 
         raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
     if reward_mode not in REWARD_MODES:
         raise ValueError(f"reward_mode must be 'team' or 'individual', got {reward_mode!r}")
+    if task not in TASKS:
+        raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+    if waypoint_control not in WAYPOINT_CONTROLS:
+        raise ValueError(f"waypoint_control must be one of {WAYPOINT_CONTROLS}, got {waypoint_control!r}")
     n_drones = _count("n_drones", n_drones, 1, MAX_DRONES)
     action_repeat = _count("action_repeat", action_repeat, 1, MAX_ACTION_REPEAT)
     n_neighbors = _count("n_neighbors", n_neighbors, 0, MAX_NEIGHBORS)
@@ -125,13 +136,45 @@ def make_settings(owner: str, mission: str | Mission = "testbed", n_drones: int 
     if resample_mission and not is_generated(mission):
         raise ValueError(f"resample_mission needs a generated built-in mission (testbed, grid...), "
                          f"got {mission!r}")
+    pool = _seed_pool(mission_seeds)
+    if pool is not None and not resample_mission:
+        raise ValueError("mission_seeds is the pool resample_mission draws from: pass resample_mission=True too")
     if max_cycles is None:
-        max_cycles = int(math.ceil(resolved.time_limit_s / (config.dt_s * action_repeat)))
+        limit_s = mission_time_limit_s(preset, config) if task == "mission" else resolved.time_limit_s
+        max_cycles = int(math.ceil(limit_s / (config.dt_s * action_repeat) - 1e-9))
     max_cycles = _count("max_cycles", max_cycles, 1)
     return EnvSettings(mission=resolved, mission_spec=mission, n_drones=n_drones, action_mode=action_mode,
                        max_cycles=max_cycles, mission_seed=mission_seed, preset=preset, n_neighbors=n_neighbors,
                        reward_mode=reward_mode, reward_weights=weights, action_repeat=action_repeat,
-                       resample_mission=bool(resample_mission), world=config)
+                       resample_mission=bool(resample_mission), world=config, task=task,
+                       waypoint_control=waypoint_control, mission_seeds=pool)
+
+
+MAX_SEED_POOL = 1_000_000
+
+
+def _seed_pool(seeds) -> tuple[int, ...] | None:
+    """``mission_seeds`` as a tuple of distinct integers >= 0 (a ``range`` or any sequence), or None."""
+    if seeds is None:
+        return None
+    try:
+        values = list(seeds) if len(seeds) <= MAX_SEED_POOL else None
+    except TypeError:
+        values = None
+    if values is None:
+        raise ValueError(f"mission_seeds must be a range or a sequence of at most {MAX_SEED_POOL} seeds, got {seeds!r}")
+    if not values:
+        raise ValueError("mission_seeds is empty")
+    pool = tuple(_count("mission_seeds entry", v, 0) for v in values)
+    if len(set(pool)) != len(pool):
+        raise ValueError("mission_seeds repeats a seed")
+    return pool
+
+
+def mission_time_limit_s(preset: DronePreset, config: WorldConfig) -> float:
+    """The whole-mission task's time limit: the usable battery (capacity minus the reserve) spent
+    hovering, in seconds (420 s for the Crazyflie 2.1, 336 s with a 20 % reserve)."""
+    return preset.battery_j * (1.0 - config.battery_reserve) / preset.power.hover_power_w()
 
 
 def _drone_name(world: int, drone: int) -> str:
@@ -168,8 +211,10 @@ class SwarmCore:
         self.observer = Observer(self.world, s.n_neighbors)
         self.controller = None
         if s.action_mode == "waypoint":
+            bounds = s.mission.cell_bounds() if s.waypoint_control == "safe" else None
             self.controller = WaypointController(s.mission.cell_centres, self.world.pads, b, s.preset.max_speed_mps,
-                                                 s.preset.accel_limit_mps2, s.world.dt_s)
+                                                 s.preset.accel_limit_mps2, s.world.dt_s, cell_bounds=bounds)
+        self._mission_task = s.task == "mission"
         m = s.mission.n_cells
         self.n_actions = m + 2  # waypoint actions: hover, the M cells, home
         self.missions = [s.mission] * b
@@ -222,7 +267,9 @@ class SwarmCore:
                 self.rngs[w] = np.random.default_rng(seed)
             rng = self.rngs[w]
             if s.resample_mission:  # a new requirement map for every episode, from the episode seed
-                self._set_mission(w, resolve_mission(s.mission_spec, seed=int(rng.integers(2**31 - 1))))
+                pool = s.mission_seeds
+                seed_m = int(rng.integers(2**31 - 1)) if pool is None else pool[int(rng.integers(len(pool)))]
+                self._set_mission(w, resolve_mission(s.mission_spec, seed=seed_m))
             world_seeds.append(int(rng.integers(2**63 - 1)))
             self.priorities[w] = rng.permutation(self.n) + 1
             self.final_reports[w] = None
@@ -318,12 +365,15 @@ class SwarmCore:
         else:
             rows = np.flatnonzero(active)
         world = self.world
+        ended_before = world.landed.copy() if self._mission_task else None
         if self.controller is None:
             cmd = velocity_commands(actions, s.preset.max_speed_mps)  # inactive rows are ignored
         else:
+            if self._mission_task:
+                self._stay_home(actions, rows)
             self.controller.set(actions[rows], world.pos[rows], rows)
             cmd = np.zeros((self.b, self.n, 2))
-            cmd[rows] = self.controller.steer(world.pos[rows], rows)
+            cmd[rows] = self._steer(rows)
         team, individual, costs = self._world_step(cmd, active, rows)
         for _ in range(s.action_repeat - 1):  # the same decision for the rest of its world steps
             still = active & ~world.all_landed
@@ -331,12 +381,18 @@ class SwarmCore:
                 break
             more_rows = slice(None) if np.count_nonzero(still) == self.b else np.flatnonzero(still)
             if self.controller is not None:
-                cmd[more_rows] = self.controller.steer(world.pos[more_rows], more_rows)
+                cmd[more_rows] = self._steer(more_rows)
             t, ind, c = self._world_step(cmd, still, more_rows)
             team[more_rows] += t[more_rows]
             costs[more_rows] += c[more_rows]
             if individual is not None:
                 individual[more_rows] += ind[more_rows]
+        if ended_before is not None:
+            terms = self._mission_terms(ended_before, rows)
+            if terms is not None:
+                team[rows] += terms.sum(axis=1)
+                if individual is not None:
+                    individual[rows] += terms
         self.num_cycles[rows] += 1
         self.team_return[rows] += team[rows]
         terminated, truncated = episode_end(world.all_landed, self.num_cycles, s.max_cycles)
@@ -405,6 +461,56 @@ class SwarmCore:
             individual[rows] = individual_reward(s.reward_weights, gain, world.cell_of[rows],
                                                  world.step_energy_j[rows], risk, 0.5 * new_pair + new_wall)
         return team, individual, costs
+
+    def _steer(self, rows) -> np.ndarray:
+        """The waypoint controller's commands for the worlds ``rows`` (with the give-way rule of
+        ``waypoint_control="safe"``)."""
+        world = self.world
+        cmd = self.controller.steer(world.pos[rows], rows)
+        if self.controller.cell_bounds is not None and self.n > 1:
+            cmd = give_way(cmd, world.pos[rows], self.priorities[rows], *self._close_pairs(rows),
+                           s_max=self.settings.preset.max_speed_mps)
+        return cmd
+
+    def _close_pairs(self, rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(world, i, j)`` (world counted within ``rows``) of the flying pairs ``i < j`` closer
+        than :data:`~mset_env.controller.GIVE_WAY_M`."""
+        nb = self.world.neighbours
+        if nb.dense is not None:
+            close = np.triu(nb.dense[rows] < GIVE_WAY_M, k=1)
+            return np.nonzero(close)
+        worlds = np.arange(self.b)[rows]
+        local = np.full(self.b, -1)
+        local[worlds] = np.arange(len(worlds))
+        keep = (local[nb.world] >= 0) & (nb.d < GIVE_WAY_M)
+        return local[nb.world[keep]], nb.i[keep], nb.j[keep]
+
+    def _stay_home(self, actions: np.ndarray, rows) -> None:
+        """Whole-mission task, waypoint mode: "return and land" given to a drone still on its pad
+        (it never left it) lands it there at once: the drone stays home for this mission."""
+        world = self.world
+        home = actions[rows] == self.n_actions - 1
+        if not np.count_nonzero(home):
+            return
+        stay = home & ~world.departed[rows] & world.at_spot[rows] & ~world.landed[rows]
+        if np.count_nonzero(stay):
+            mask = np.zeros((self.b, self.n), bool)
+            mask[rows] = stay
+            world.land(mask)
+
+    def _mission_terms(self, ended_before: np.ndarray, rows) -> np.ndarray | None:
+        """``(b, N)`` the whole-mission task's end-of-flight rewards of the decision (see
+        :func:`~mset_env.task.flight_end_reward`), or None when no drone's flight ended."""
+        world = self.world
+        ended = world.landed[rows] & ~ended_before[rows]
+        if not np.count_nonzero(ended):
+            return None
+        home = ended & world.landed_at_base[rows]
+        sensed = world.sensing_s[rows]
+        if not self._unit_spu:
+            sensed = sensed / self.spu[rows]
+        unmet = unmet_fraction(sensed, self.requirements[rows], self.req_total[rows])
+        return flight_end_reward(self.settings.reward_weights, home, ended & ~home, unmet)
 
     def _cell_gain(self, rows, before_s: np.ndarray, after_s: np.ndarray) -> np.ndarray:
         """``(b, M)`` mismatch improvement of each cell from sensing ``before_s`` to ``after_s``."""

@@ -22,6 +22,10 @@ __all__ = ["MsetParallelEnv", "drone_spaces", "parallel_env", "env", "raw_env", 
            "ObservationLayout", "VERSION_HISTORY"]
 
 VERSION_HISTORY = """\
+- v1, later: options `task="mission"` (the whole mission: the episode runs until every drone has
+  landed, the batteries are out, or the usable battery's hover time; end-of-flight rewards),
+  `waypoint_control="safe"` and `mission_seeds`; the id `mset/TestbedMission-v1`. The defaults,
+  and so every other id, are unchanged.
 - v1: one landing rule for both action modes (a drone lands when it hovers at a base or its pad
   after having left it, so "return and land" before take-off does not land); individual rewards
   credit the drone that sensed and sum to the team reward; deadlock measured from the world's
@@ -130,12 +134,27 @@ class MsetParallelEnv(ParallelEnv):
     ## Arguments
     `parallel_env(mission="testbed", n_drones=4, action_mode="velocity", render_mode=None,
     max_cycles=None, *, mission_seed=None, preset=CRAZYFLIE_2_1, max_speed_mps=None, n_neighbors=4,
-    reward_mode="team", reward_weights=None, action_repeat=1, resample_mission=False, **world_config)`
+    reward_mode="team", reward_weights=None, action_repeat=1, resample_mission=False, task="sensing",
+    waypoint_control="direct", mission_seeds=None, **world_config)`
 
     - `mission`: a built-in name (`testbed`, `grid5x5`, `grid5x5-gaussian`, ...), the path of an
       M-SET CSV file, or a `Mission`. `mission_seed` seeds generated requirements (e.g. the
       testbed's random maps); `resample_mission=True` draws a new requirement map of a built-in
       mission at every `reset` from the episode's seed.
+    - `task`: `"sensing"` (default) or `"mission"`, the whole mission: the episode ends when every
+      drone has landed, when the batteries are out (both terminate) or after the usable battery's
+      hover time (`max_cycles` default: 420 s for the Crazyflie preset, 336 s with a 20 % reserve;
+      truncated); in the decision in which a drone's flight ends it gets `w_land` (1) if it landed
+      at a base with battery left, `-w_stranded` (5) if its battery ran out, and `-w_unmet` (5)
+      times the fraction of the requirement still unsensed (summed into the team reward, or its own
+      with `reward_mode="individual"`); in waypoint mode "return and land" given to a drone that
+      has not left its pad lands it there (it stays home). Weights in `reward_weights` as above.
+    - `waypoint_control`: `"direct"` (default: fly to the cell's centre) or `"safe"`: drone `i`
+      hovers at its own point of a cell, and gives way to higher-priority drones within 0.4 m
+      (it slides past them, backs away inside 0.25 m, where no drone closes in on another); see
+      `mset_env.controller`.
+    - `mission_seeds`: the pool (a range or a list of seeds) `resample_mission` draws each
+      episode's map from, e.g. `range(1000)`, so that maps outside it are never trained on.
     - `preset`: the drone type; `max_speed_mps` overrides its top speed.
     - `world_config`: any `WorldConfig` field (`dt_s`, `substeps`, `risk_radius_m`,
       `hover_speed_mps`, `battery_reserve`, `wind_mps`, `deadlock_window_s`, ...).
@@ -159,14 +178,16 @@ class MsetParallelEnv(ParallelEnv):
                  preset: DronePreset = CRAZYFLIE_2_1, max_speed_mps: float | None = None,
                  n_neighbors: int = 4, reward_mode: str = "team",
                  reward_weights: dict[str, float] | None = None, action_repeat: int = 1,
-                 resample_mission: bool = False, **world_config: Any) -> None:
+                 resample_mission: bool = False, task: str = "sensing", waypoint_control: str = "direct",
+                 mission_seeds=None, **world_config: Any) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
                              f"got {render_mode!r}")
         settings = make_settings(f"{type(self).__name__}.__init__", mission, n_drones, action_mode, max_cycles,
                                  mission_seed=mission_seed, preset=preset, max_speed_mps=max_speed_mps,
                                  n_neighbors=n_neighbors, reward_mode=reward_mode, reward_weights=reward_weights,
-                                 action_repeat=action_repeat, resample_mission=resample_mission, **world_config)
+                                 action_repeat=action_repeat, resample_mission=resample_mission, task=task,
+                                 waypoint_control=waypoint_control, mission_seeds=mission_seeds, **world_config)
         self.core = SwarmCore(settings, 1)
         self.settings = settings
         self.render_mode = render_mode
@@ -191,6 +212,8 @@ class MsetParallelEnv(ParallelEnv):
     reward_mode = property(lambda self: self.settings.reward_mode)
     reward_weights = property(lambda self: dict(self.settings.reward_weights))
     resample_mission = property(lambda self: self.settings.resample_mission)
+    task = property(lambda self: self.settings.task, doc="'sensing' or 'mission' (the whole mission).")
+    waypoint_control = property(lambda self: self.settings.waypoint_control)
     num_cycles = property(lambda self: int(self.core.num_cycles[0]), doc="Decisions taken this episode.")
     team_return = property(lambda self: float(self.core.team_return[0]),
                            doc="The episode's sum of team rewards so far.")

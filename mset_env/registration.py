@@ -22,7 +22,10 @@ _FIELD_SUFFIX = {"random": "", "gaussian": "Gaussian", "traffic": "Traffic", "re
 
 
 def _scenarios() -> dict[str, dict]:
-    table = {"Testbed": {"mission": "testbed"}}
+    table = {"Testbed": {"mission": "testbed"},
+             # The whole mission, as the training recipe flies it (see mset_env.train_sb3.RECIPE).
+             "TestbedMission": {"mission": "testbed", "task": "mission", "action_mode": "waypoint",
+                                "waypoint_control": "safe", "action_repeat": 10}}
     for rows, cols in _GRID_SIZES:
         for field, suffix in _FIELD_SUFFIX.items():
             table[f"Grid{rows}x{cols}{suffix}"] = {"mission": f"grid{rows}x{cols}-{field}"}

@@ -14,6 +14,14 @@ requirement units. The individual reward of a drone is its share: the improvemen
 sensed in the step (a cell's improvement split equally among the drones that sensed it), its own
 energy and risk distance, and its contacts (half of each drone-drone contact, all of a wall
 contact), so the individual rewards of a step sum to the team reward.
+
+The whole-mission task (``task="mission"``) adds, in the decision in which a drone's flight ends
+(it lands, or its battery runs out), ``w_land`` if it landed at a base or its pad with battery
+left, ``- w_stranded`` if its battery ran out (it is stranded where it came down), and, either way,
+``- w_unmet * unmet``, ``unmet = sum_c max(r_c - s_c, 0) / sum r`` the fraction of the swarm's
+requirement still unsensed when it ends (a drone that ends its flight early pays for what is left).
+These terms go to the drone itself (individual rewards) or are summed into the team reward
+(:func:`flight_end_reward`). The weights of both tasks live in :data:`DEFAULT_REWARD_WEIGHTS`.
 """
 
 from __future__ import annotations
@@ -25,9 +33,12 @@ import numpy as np
 from .world import World
 
 __all__ = ["DEFAULT_REWARD_WEIGHTS", "OWN", "NEIGHBOUR", "ObservationLayout", "observation_bounds",
-           "Observer", "mismatch", "team_reward", "individual_reward", "episode_end"]
+           "Observer", "mismatch", "unmet_fraction", "team_reward", "individual_reward", "flight_end_reward",
+           "episode_end"]
 
-DEFAULT_REWARD_WEIGHTS = {"mismatch": 10.0, "energy": 1e-3, "risk": 1.0, "contact": 1.0}
+DEFAULT_REWARD_WEIGHTS = {"mismatch": 10.0, "energy": 1e-3, "risk": 1.0, "contact": 1.0,
+                          # the whole-mission task's end-of-flight terms (unused by the sensing task)
+                          "land": 1.0, "stranded": 5.0, "unmet": 5.0}
 OWN = 11  # own-state entries before the per-cell blocks
 NEIGHBOUR = 6  # entries per neighbour
 SENSED_CAP = 2.0  # sensed-so-far saturates at twice the requirement
@@ -214,6 +225,22 @@ def mismatch(sensed_units: np.ndarray, requirements: np.ndarray, req_total: np.n
     if (req_total > 0).all():
         return diff / req_total
     return np.where(req_total > 0, diff / np.where(req_total > 0, req_total, 1.0), sensed_units.sum(axis=1))
+
+
+def unmet_fraction(sensed_units: np.ndarray, requirements: np.ndarray, req_total: np.ndarray) -> np.ndarray:
+    """``(b,)`` the fraction of the requirement not sensed yet, ``sum max(r - s, 0) / sum r`` (0 when
+    nothing is required)."""
+    short = np.maximum(requirements - sensed_units, 0.0).sum(axis=1)
+    return np.where(req_total > 0, short / np.where(req_total > 0, req_total, 1.0), 0.0)
+
+
+def flight_end_reward(weights: dict, home: np.ndarray, stranded: np.ndarray, unmet: np.ndarray) -> np.ndarray:
+    """``(b, N)`` the whole-mission task's terms for the drones whose flight ended in a decision:
+    ``home`` ``(b, N)`` landed at a base or pad with battery left, ``stranded`` ``(b, N)`` battery
+    out, ``unmet`` ``(b,)`` the swarm's unsensed fraction then."""
+    ended = home | stranded
+    return (weights["land"] * home - weights["stranded"] * stranded
+            - weights["unmet"] * unmet[:, None] * ended)
 
 
 def team_reward(weights: dict, improvement: np.ndarray, energy_j: np.ndarray, risk_m: np.ndarray,
