@@ -30,14 +30,19 @@ import numpy as np
 from ..rollout import run_episode
 
 __all__ = ["Policy", "RandomPolicy", "ScriptedPolicy", "make_policy", "POLICIES", "MODEL_LOADERS",
-           "register_policy", "run_episode", "check_trained_model", "training_settings", "UntrustedModelError",
+           "register_policy", "run_episode", "check_trained_model", "training_settings", "flight_settings", "UntrustedModelError",
            "require_trust"]
 
 
 class Policy:
-    """Base class: override :meth:`reset` and :meth:`act`."""
+    """Base class: override :meth:`reset` and :meth:`act`.
+
+    ``flies_in`` names the env settings the policy must fly in (a trained model's action mode,
+    decision period, task...: see :func:`flight_settings`); ``mset run`` and ``mset bench`` make
+    each policy's env with them. The paper's methods fly the default env (velocity actions)."""
 
     name = "policy"
+    flies_in: dict = {}
 
     def reset(self, env, seed: int | None = None) -> None:
         """Prepare for an episode of ``env`` (just reset), seeded."""
@@ -90,6 +95,8 @@ POLICIES: dict[str, str | Callable[..., Policy]] = {
     "epos-pf": "mset_env.baselines.potential:EposPfPolicy",
     "epos-ca": "mset_env.baselines.scheduling:EposCaPolicy",
     "greedy-pf": "mset_env.baselines.potential:GreedyPfPolicy",
+    # The training recipe's model, shipped with the package (weights-only: no trust needed).
+    "ppo-testbed": "mset_env.models:ppo_testbed",
 }
 
 # Loaders of trained-model files, tried in turn: each returns a policy, or None for a file that is
@@ -176,6 +183,21 @@ def training_settings(config_json) -> dict:
         return {}
 
 
+FLIGHT_KEYWORDS = ("task", "waypoint_control", "n_neighbors")  # env keywords a trained model flies in
+
+
+def flight_settings(settings: dict) -> dict:
+    """The env settings a model trained with ``settings`` (its ``model.json`` ``env``, or its
+    training config) must fly in: ``action_mode``, ``action_repeat``, ``max_cycles`` (when the
+    training fixed it) and, from its env keywords, ``task``, ``waypoint_control`` and
+    ``n_neighbors``. Its mission, drones and physics are the flight's own business."""
+    out = {k: settings[k] for k in ("action_mode", "action_repeat", "max_cycles") if settings.get(k) is not None}
+    env = settings.get("env_kwargs") or {}
+    if isinstance(env, dict):
+        out.update({k: env[k] for k in FLIGHT_KEYWORDS if k in env})
+    return out
+
+
 def check_trained_model(env, observation_space, action_space, settings: dict, label) -> None:
     """Refuse an env a trained model cannot fly: another observation shape, another action space
     (type, size, start, shape or bounds), or another decision period than the one in its training
@@ -198,3 +220,9 @@ def check_trained_model(env, observation_space, action_space, settings: dict, la
     if repeat != env.action_repeat:
         raise ValueError(f"{label}: the model was trained with action_repeat={repeat}, the environment has "
                          f"action_repeat={env.action_repeat} (pass --env action_repeat={repeat})")
+    flight = flight_settings(settings)
+    for key in ("task", "waypoint_control"):
+        want, have = flight.get(key, "sensing" if key == "task" else "direct"), getattr(env, key, None)
+        if have is not None and want != have:
+            raise ValueError(f"{label}: the model was trained with {key}={want!r}, the environment has "
+                             f"{key}={have!r} (pass --env {key}={want})")

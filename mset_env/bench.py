@@ -236,7 +236,9 @@ def _per_mission(value) -> dict:
     return out
 
 
-def _action_mode(value) -> str:
+def _action_mode(value) -> str | None:
+    if value is None:
+        return None
     if value not in ACTION_MODES:
         raise SweepConfigError(f"action_mode: {value!r} is not one of {', '.join(ACTION_MODES)}")
     return value
@@ -302,7 +304,7 @@ class SweepConfig:
     seeds: tuple[int, ...] = (0,)
     missions: tuple[str, ...] = ("testbed",)
     max_cycles: int | None = None
-    action_mode: str = "velocity"
+    action_mode: str | None = None  # None: each method's own (trained models' flies_in; velocity otherwise)
     env: dict = field(default_factory=dict)
     per_mission: dict = field(default_factory=dict)
 
@@ -433,11 +435,25 @@ class Run:
 def plan_runs(config: SweepConfig, trust: bool = False) -> list[Run]:
     """Every run of ``config``, each key once (the configuration lists each value once). Reads the
     trained models' files for their digests; :class:`RunError` if one cannot be read."""
-    env = dict(config.env)
     digests = {m: model_digest(m) for m in config.methods}
-    return [Run(m, mission, n, k, s, config.max_cycles, config.action_mode, env, trust, digests[m])
+    flights = {m: method_settings(config, _policy(m, trust)) for m in config.methods}
+    return [Run(m, mission, n, k, s, *flights[m], trust, digests[m])
             for mission in config.missions for n in config.drones_of(mission) for m in config.methods
             for k in config.maps_of(mission) for s in config.seeds]
+
+
+def method_settings(config: SweepConfig, policy) -> tuple[int | None, str, dict]:
+    """``(max_cycles, action_mode, env)`` a method flies the sweep in: the policy's own
+    (``policy.flies_in``: a trained model's action mode, decision period, task...), with what the
+    sweep sets explicitly taking precedence (``action_mode`` when not None, ``max_cycles`` when not
+    None, every ``env`` key). So one sweep flies the paper's methods in velocity mode and a
+    waypoint model in its own mode, decision period and task."""
+    flight = dict(getattr(policy, "flies_in", None) or {})
+    action_mode = config.action_mode or flight.pop("action_mode", "velocity")
+    flight.pop("action_mode", None)
+    own_cycles = flight.pop("max_cycles", None)
+    max_cycles = config.max_cycles if config.max_cycles is not None else own_cycles
+    return max_cycles, action_mode, {**flight, **config.env}
 
 
 def model_digest(method: str) -> str | None:
@@ -523,20 +539,20 @@ def check_config(config: SweepConfig, trust: bool = False) -> None:
         if not config.drones_of(mission) or not config.maps_of(mission):
             continue  # not flown in this sweep (per_mission)
         n = min(config.drones_of(mission))
-        try:
-            env = _sweep_env(mission, n, config.maps_of(mission)[0], config.max_cycles, config.action_mode,
-                             config.env)
-        except TypeError as exc:
-            raise ValueError(f"sweep env settings {config.env}: {exc}") from None
         for method in config.methods:
             policy = _policy(method, trust)
+            max_cycles, action_mode, env_settings = method_settings(config, policy)
+            try:
+                env = _sweep_env(mission, n, config.maps_of(mission)[0], max_cycles, action_mode, env_settings)
+            except TypeError as exc:
+                raise ValueError(f"sweep env settings {env_settings}: {exc}") from None
             env.reset(seed=0)
             try:
                 policy.reset(env, seed=0)
             except ValueError as exc:
                 raise ValueError(f"method {method!r} cannot fly {mission} with {n} drones in "
-                                 f"{config.action_mode} mode: {exc}") from None
-        env.close()
+                                 f"{action_mode} mode: {exc}") from None
+            env.close()
 
 
 # ----------------------------------------------------------------------------- the output folder

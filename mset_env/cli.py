@@ -92,8 +92,9 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="built-in name (testbed, grid5x5, grid5x5-gaussian, ...) or an M-SET mission CSV")
     run.add_argument("--mission-seed", type=int, default=None, help="seed of generated requirements")
     run.add_argument("--drones", type=_positive_int, default=4)
-    run.add_argument("--action-mode", choices=["velocity", "waypoint"], default="velocity",
-                     help="the env's action mode (the paper's methods fly in velocity mode)")
+    run.add_argument("--action-mode", choices=["velocity", "waypoint"], default=None,
+                     help="the env's action mode (default: the policy's own; the paper's methods fly in velocity "
+                          "mode, a trained model in the mode it was trained in)")
     run.add_argument("--policy", default="epos-pf",
                      help="epos, epos-ca, epos-pf, greedy-pf, random, module:factory or a model path")
     run.add_argument("--trust-model", action="store_true",
@@ -270,11 +271,17 @@ def _run(args) -> int:
     from mset_env.trace import TraceRecorder
 
     try:
-        env = mset_env.parallel_env(args.mission, n_drones=args.drones, mission_seed=args.mission_seed,
-                                    action_mode=args.action_mode, max_cycles=args.max_cycles,
-                                    render_mode="rgb_array" if args.render else None, **dict(args.env or ()))
         kwargs = {"plans": str(args.plans)} if args.plans else {}
         policy = make_policy(args.policy, trust=args.trust_model, **kwargs)
+        flight = dict(policy.flies_in)  # a trained model's own mode, decision period, task
+        action_mode = args.action_mode or flight.pop("action_mode", "velocity")
+        flight.pop("action_mode", None)
+        max_cycles = args.max_cycles if args.max_cycles is not None else flight.pop("max_cycles", None)
+        flight.pop("max_cycles", None)
+        env = mset_env.parallel_env(args.mission, n_drones=args.drones, mission_seed=args.mission_seed,
+                                    action_mode=action_mode, max_cycles=max_cycles,
+                                    render_mode="rgb_array" if args.render else None,
+                                    **{**flight, **dict(args.env or ())})
         recorder = TraceRecorder(env) if args.record else None
     except (ValueError, TypeError) as exc:
         print(f"mset run: {exc}", file=sys.stderr)

@@ -46,11 +46,12 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from .baselines.policy import Policy, check_trained_model
+from .baselines.policy import Policy, check_trained_model, flight_settings
 from .files import atomic_output, load_json, shown
 
 __all__ = ["FORMAT", "VERSION", "ModelError", "PolicyNetwork", "model_paths", "is_model", "load_model",
-           "save_model", "space_to_json", "torch_mlp_layers", "check_same_actions", "WeightsPolicy", "load_weights_policy"]
+           "save_model", "space_to_json", "torch_mlp_layers", "check_same_actions", "WeightsPolicy", "load_weights_policy",
+           "ppo_testbed", "SHIPPED"]
 
 FORMAT = "mset-env-policy"
 VERSION = 1
@@ -468,6 +469,7 @@ class WeightsPolicy(Policy):
     def __init__(self, path: str | os.PathLike) -> None:
         self.network = load_model(path)
         self.path = self.network.path
+        self.flies_in = flight_settings(self.network.env)
 
     def reset(self, env, seed: int | None = None) -> None:
         self.env = env.unwrapped
@@ -490,3 +492,15 @@ def load_weights_policy(path: str, trust: bool = False, **kwargs) -> WeightsPoli
     if kwargs:
         raise ValueError(f"{path}: a model takes no options, got {', '.join(sorted(kwargs))}")
     return WeightsPolicy(path)
+
+
+SHIPPED = Path(__file__).parent / "trained"  # the package's own trained models
+
+
+def ppo_testbed() -> WeightsPolicy:
+    """``ppo-testbed``: the SB3 recipe's model (``mset_env.train_sb3.RECIPE``), trained on testbed
+    maps of mission seeds 0..999 with 1 to 4 drones; it flies the whole mission in waypoint mode
+    (its ``flies_in``). Regenerate it with ``python scripts/train_testbed.py``."""
+    policy = WeightsPolicy(SHIPPED / "ppo-testbed.npz")
+    policy.name = "ppo-testbed"
+    return policy

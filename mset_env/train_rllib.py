@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from .baselines.policy import Policy, check_trained_model, require_trust, training_settings
+from .baselines.policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
 
 __all__ = ["RLlibConfig", "train", "export_rllib", "RLlibPolicy", "load_rllib_policy", "ENV_NAME"]
 
@@ -26,12 +26,19 @@ ENV_NAME = "mset_parallel"
 
 @dataclass
 class RLlibConfig:
+    """One RLlib training run. The defaults train the SB3 recipe's task (see
+    :class:`mset_env.train_sb3.SB3Config`): the whole testbed mission, waypoint actions with the
+    ``safe`` controller held for 10 world steps, individual rewards, a new map every episode from
+    mission seeds 0..999; new API stack, one shared policy, PPO."""
+
     mission: str = "testbed"
     n_drones: int = 2
     action_mode: str = "waypoint"
-    max_cycles: int = 60
+    max_cycles: int | None = None  # None: the task's default (the whole mission: the battery's hover time)
     action_repeat: int = 10
-    env_kwargs: dict = field(default_factory=dict)
+    mission_seeds: tuple[int, int] | None = (0, 1000)  # a new map per episode from range(lo, hi); None: fixed map
+    env_kwargs: dict = field(default_factory=lambda: {"task": "mission", "waypoint_control": "safe",
+                                                      "reward_mode": "individual"})
     iterations: int = 50
     num_env_runners: int = 0
     address: str | None = None
@@ -60,6 +67,9 @@ def _algo_config(config: RLlibConfig):
     register_env(ENV_NAME, _env_creator)
     env_config = dict(mission=config.mission, n_drones=config.n_drones, action_mode=config.action_mode,
                       max_cycles=config.max_cycles, action_repeat=config.action_repeat, **config.env_kwargs)
+    if config.mission_seeds is not None:
+        lo, hi = config.mission_seeds
+        env_config.update(resample_mission=True, mission_seeds=list(range(int(lo), int(hi))))
     return (PPOConfig()
             .environment(ENV_NAME, env_config=env_config)
             .multi_agent(policies={"shared"}, policy_mapping_fn=_shared)
@@ -112,7 +122,7 @@ def train(config: RLlibConfig, out_dir: str | os.PathLike) -> Path:
             ray.shutdown()
 
 
-_ENV_KEYS = ("mission", "n_drones", "action_mode", "max_cycles", "action_repeat", "env_kwargs")
+_ENV_KEYS = ("mission", "n_drones", "action_mode", "max_cycles", "action_repeat", "mission_seeds", "env_kwargs")
 
 
 def _greedy(module, obs: np.ndarray) -> np.ndarray:
@@ -164,6 +174,7 @@ class RLlibPolicy(Policy):
             raise ValueError(f"{self.path}: no 'shared' module in this checkpoint")
         self.module = RLModule.from_checkpoint(module_dir)
         self.trained_with = training_settings(self.path.parent / "config.json")
+        self.flies_in = flight_settings(self.trained_with)
 
     def reset(self, env, seed: int | None = None) -> None:
         self.env = env.unwrapped

@@ -22,7 +22,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .baselines.policy import Policy, check_trained_model, require_trust, training_settings
+from .baselines.policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
 from .core import EnvSettings, SwarmCore, check_seed, make_settings
 from .parallel import drone_spaces
 
@@ -39,35 +39,49 @@ __all__ = ["SB3Config", "RECIPE", "DroneSlotVecEnv", "make_vec_env", "make_super
 class SB3Config:
     """Hyper-parameters and environment of one training run; the defaults are the testbed recipe.
 
-    The recipe: waypoint actions (fly to a cell and hover, or go home and land) held for
-    ``action_repeat = 10`` world steps (one decision per second), 60 decisions per episode, one
-    policy trained on swarms of 2, 3 and 4 drones at once (``worlds_per_size = 16`` worlds of each,
-    144 drone slots), the default team reward (mismatch improvement minus energy, risk and
-    contacts); PPO with rollouts of 128 decisions per slot (18,432 per update), minibatches of 288,
-    10 epochs, learning rate 1e-3, ``gamma = 0.98`` (a horizon of about 50 decisions), a little
-    entropy bonus, 600,000 timesteps (drone decisions).
+    The recipe flies the whole mission (``task="mission"``: take off, sense, come back and land
+    within the battery; episodes of at most 420 decisions, the battery's hover time): waypoint
+    actions with the ``safe`` controller (each drone hovers at its own point of a cell and gives way
+    to higher-priority drones) held for ``action_repeat = 10`` world steps (one decision per second),
+    individual rewards, a new testbed map every episode drawn from the mission seeds
+    ``mission_seeds = (0, 1000)`` (seeds 0..999 only, so maps from 1000 on are never trained on),
+    one policy trained on swarms of 1, 2, 3 and 4 drones at once (``worlds_per_size = 16`` worlds of
+    each, 160 drone slots); PPO with rollouts of 128 decisions per slot (20,480 per update),
+    minibatches of 1,024, 5 epochs, learning rate 3e-4, ``gamma = 0.99``, entropy bonus 0.01,
+    3,000,000 timesteps (drone decisions).
     """
 
     mission: str = "testbed"
-    n_drones: int | tuple[int, ...] = (2, 3, 4)  # several counts: one policy trained on all of them
+    n_drones: int | tuple[int, ...] = (1, 2, 3, 4)  # several counts: one policy trained on all of them
     action_mode: str = "waypoint"
-    max_cycles: int = 60
+    max_cycles: int | None = None  # None: the task's default (the whole mission: the battery's hover time)
     action_repeat: int = 10
     mission_seed: int | None = None
-    env_kwargs: dict = field(default_factory=dict)
-    timesteps: int = 600_000
+    mission_seeds: tuple[int, int] | None = (0, 1000)  # a new map per episode from range(lo, hi); None: fixed map
+    env_kwargs: dict = field(default_factory=lambda: {"task": "mission", "waypoint_control": "safe",
+                                                      "reward_mode": "individual"})
+    timesteps: int = 3_000_000
     worlds_per_size: int = 16  # worlds of each drone count: more train no faster (scripts/bench_train.py)
     n_envs: int = 1  # PettingZoo env copies per drone count, for make_supersuit_vec_env only
     seed: int = 0
-    learning_rate: float = 1e-3
+    learning_rate: float = 3e-4
     n_steps: int = 128
-    batch_size: int = 288
-    n_epochs: int = 10
-    gamma: float = 0.98
-    ent_coef: float = 0.005
+    batch_size: int = 1024
+    n_epochs: int = 5
+    gamma: float = 0.99
+    ent_coef: float = 0.01
     checkpoint_every: int = 0
     log: str = "csv"  # "csv" or "tensorboard"
     torch_threads: int = 1  # a small MLP gains nothing from more; one leaves the other cores free
+
+    def env_kwargs_all(self) -> dict:
+        """Every env keyword of the run beyond mission, drones, action mode and decision period
+        (``env_kwargs`` plus the seed pool)."""
+        kwargs = dict(self.env_kwargs)
+        if self.mission_seeds is not None:
+            lo, hi = self.mission_seeds
+            kwargs.update(resample_mission=True, mission_seeds=range(int(lo), int(hi)))
+        return kwargs
 
 
 RECIPE = SB3Config()
@@ -111,6 +125,10 @@ class DroneSlotVecEnv(VecEnv):
     | Actions      | velocity: float ``(num_envs, 2)`` in [-1, 1]; waypoint: int ``(num_envs,)``, 0..M+1 |
     | Rewards      | float32 ``(num_envs,)``: each drone's reward (the team reward, or its own)         |
     | Dones        | bool ``(num_envs,)``: the slot's world ended its episode in this step              |
+
+    When a world's episode ends, the info of its first drone's slot also holds ``"mission"``:
+    ``{"mismatch_pct": ..., "completed": ...}`` (its mismatch, and whether every drone landed at a
+    base), which :func:`train` logs as ``rollout/mismatch_pct`` and ``rollout/completed``.
 
     A world's episode ends when every drone has landed (terminated) or after ``max_cycles``
     decisions (truncated). Then, in the same step (SB3's convention), each of its slots is done, its
@@ -197,6 +215,7 @@ class DroneSlotVecEnv(VecEnv):
         dones = np.zeros(self.num_envs, bool)
         costs = np.empty(self.num_envs)
         ended_slots = []
+        mission_ends = []
         for core, slots, every in zip(self.cores, self.slots, self._all_worlds):
             actions = self._actions[slots].reshape(core.b, core.n, *self.action_space.shape)
             r, _, c, terminated, truncated = core.step(core.check_actions(actions, every))
@@ -210,6 +229,9 @@ class DroneSlotVecEnv(VecEnv):
                 ks = (slots.start + worlds[:, None] * core.n + np.arange(core.n)).ravel()
                 ended_slots.append((ks, o[worlds].reshape(-1, dim),
                                     np.repeat(truncated[worlds] & ~terminated[worlds], core.n)))
+                firsts = slots.start + worlds * core.n
+                home = core.world.landed_at_base[worlds].all(axis=1)
+                mission_ends.extend(zip(firsts.tolist(), (100 * core.mismatch_now[worlds]).tolist(), home.tolist()))
                 core.reset(worlds, [None] * len(worlds))
                 obs[ks] = core.observe(worlds).reshape(-1, dim)
         self._actions = None
@@ -219,6 +241,8 @@ class DroneSlotVecEnv(VecEnv):
             for k, o_k, t in zip(ks.tolist(), last, time_limit.tolist()):
                 infos[k]["terminal_observation"] = o_k
                 infos[k]["TimeLimit.truncated"] = t
+        for k, pct, home in mission_ends:  # once per world, in its first drone's slot
+            infos[k]["mission"] = {"mismatch_pct": pct, "completed": home}
         return obs, rewards, dones, infos
 
     def close(self) -> None:
@@ -249,7 +273,8 @@ class DroneSlotVecEnv(VecEnv):
 
 def _settings(config: SB3Config) -> list[EnvSettings]:
     return [make_settings("SB3Config.env_kwargs", config.mission, n, config.action_mode, config.max_cycles,
-                          mission_seed=config.mission_seed, action_repeat=config.action_repeat, **config.env_kwargs)
+                          mission_seed=config.mission_seed, action_repeat=config.action_repeat,
+                          **config.env_kwargs_all())
             for n in _drone_counts(config)]
 
 
@@ -276,7 +301,7 @@ def make_supersuit_vec_env(config: SB3Config) -> VecMonitor:
         def make():
             par = mset_env.parallel_env(config.mission, n_drones=n, action_mode=config.action_mode,
                                         max_cycles=config.max_cycles, mission_seed=config.mission_seed,
-                                        action_repeat=config.action_repeat, **config.env_kwargs)
+                                        action_repeat=config.action_repeat, **config.env_kwargs_all())
             return ss.pettingzoo_env_to_vec_env_v1(par)
 
         return make
@@ -353,23 +378,45 @@ def _train(config: SB3Config, out: Path) -> Path:
     model = make_ppo(config, env)
     formats = ["csv"] if config.log == "csv" else ["csv", "tensorboard"]
     model.set_logger(configure(str(out / "logs"), formats))
-    callbacks = []
+    callbacks = [_mission_logger()]
     if config.checkpoint_every:
         callbacks.append(CheckpointCallback(max(1, config.checkpoint_every // env.num_envs),
                                             str(out / "checkpoints"), name_prefix="ppo"))
     start = time.perf_counter()
-    model.learn(total_timesteps=config.timesteps, callback=callbacks or None, progress_bar=False)
+    model.learn(total_timesteps=config.timesteps, callback=callbacks, progress_bar=False)
     training = {**asdict(config), "train_seconds": round(time.perf_counter() - start, 2)}
     path = export_sb3(model, out / "model", env_settings(config), training)
     env.close()
     return path
 
 
+def _mission_logger():
+    """A callback that logs the mean mismatch and completion of the missions that ended in each
+    rollout (``rollout/mismatch_pct``, ``rollout/completed``; from the infos' ``"mission"``)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class MissionLogger(BaseCallback):
+        def _on_rollout_start(self) -> None:
+            self.ends: list[dict] = []
+
+        def _on_step(self) -> bool:
+            self.ends.extend(info["mission"] for info in self.locals["infos"] if "mission" in info)
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if self.ends:
+                self.logger.record("rollout/mismatch_pct", float(np.mean([e["mismatch_pct"] for e in self.ends])))
+                self.logger.record("rollout/completed", float(np.mean([e["completed"] for e in self.ends])))
+
+    return MissionLogger()
+
+
 def env_settings(config: SB3Config) -> dict:
     """The env settings a model trained with ``config`` flies in (``model.json``'s ``env``)."""
     return {"mission": config.mission, "n_drones": config.n_drones, "action_mode": config.action_mode,
             "max_cycles": config.max_cycles, "action_repeat": config.action_repeat,
-            "mission_seed": config.mission_seed, "env_kwargs": config.env_kwargs}
+            "mission_seed": config.mission_seed, "mission_seeds": config.mission_seeds,
+            "env_kwargs": config.env_kwargs}
 
 
 def export_sb3(model, stem: str | os.PathLike, env: dict, training: dict | None = None) -> Path:
@@ -408,6 +455,7 @@ class SB3Policy(Policy):
         self.model = PPO.load(self.path, device="cpu")
         self.deterministic = deterministic
         self.trained_with = training_settings(self.path.with_name("config.json"))
+        self.flies_in = flight_settings(self.trained_with)
 
     def reset(self, env, seed: int | None = None) -> None:
         self.env = env.unwrapped

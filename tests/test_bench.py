@@ -174,7 +174,7 @@ class _Gated(RandomPolicy):
 
 
 def _keys(config):
-    return {run.key for run in bench.plan_runs(config)}
+    return {run.key for run in bench.plan_runs(config, trust=True)}
 
 
 def _results_keys(out):

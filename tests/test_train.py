@@ -39,11 +39,17 @@ def test_sb3_trains_and_the_saved_model_flies_in_mset_run(tmp_path, capsys):
     assert main(["run", "--policy", str(model), "--drones", "2", "--action-mode", "waypoint", "--max-cycles", "20",
                  "--env", "action_repeat=10", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["duration_s"] == pytest.approx(20.0)
-    assert main(["run", "--policy", str(model), "--drones", "2"]) == 2  # a velocity-mode env: refused
-    assert "the model acts in Discrete" in capsys.readouterr().err
-    assert main(["run", "--policy", str(model), "--drones", "2", "--action-mode", "waypoint"]) == 2
+    # By default a model flies in its own settings (waypoint mode, 10 world steps a decision, its task).
+    assert main(["run", "--policy", str(model), "--drones", "2", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["duration_s"] == pytest.approx(20.0)
+    assert main(["run", "--policy", str(model), "--drones", "2", "--action-mode", "velocity"]) == 2
+    assert "the model acts in Discrete" in capsys.readouterr().err  # a velocity-mode env: refused
+    assert main(["run", "--policy", str(model), "--drones", "2", "--env", "action_repeat=1"]) == 2
     assert "trained with action_repeat=10" in capsys.readouterr().err  # another decision period: refused
-    env = mset_env.parallel_env("testbed", n_drones=2, action_mode="waypoint", max_cycles=20, action_repeat=10)
+    assert main(["run", "--policy", str(model), "--drones", "2", "--env", "task=sensing"]) == 2
+    assert "trained with task='mission'" in capsys.readouterr().err  # another task: refused
+    env = mset_env.parallel_env("testbed", n_drones=2, action_mode="waypoint", max_cycles=20, action_repeat=10,
+                                task="mission", waypoint_control="safe")
     report = run_episode(env, make_policy(str(model)), seed=1)
     assert report.n_drones == 2 and report.duration_s > 0
 
@@ -63,7 +69,7 @@ def test_seeded_training_is_reproducible(tmp_path):
 @pytest.mark.parametrize("make", [make_vec_env, make_supersuit_vec_env])
 def test_the_vector_env_can_be_seeded(make):
     venv = make(SB3Config(worlds_per_size=2, n_envs=2, max_cycles=50))
-    assert len(venv.seed(5)) == venv.num_envs == 18
+    assert len(venv.seed(5)) == venv.num_envs == 20  # 2 x (1 + 2 + 3 + 4) drone slots
     first = venv.reset()
     venv.seed(5)
     assert np.array_equal(first, venv.reset())
@@ -170,7 +176,13 @@ def test_rllib_trains_one_iteration_and_its_checkpoint_flies(tmp_path, capsys):
     assert from_checkpoint["n_drones"] == 2
     assert main(["run", "--policy", str(tmp_path / "rl" / "model.npz"), *run]) == 0  # weights-only: no flag
     assert json.loads(capsys.readouterr().out) == from_checkpoint  # the same greedy actions, the same flight
-    env = mset_env.parallel_env("testbed", n_drones=2, action_mode="waypoint", max_cycles=50)
+    # The checkpoint of a whole-mission training flies in mset bench, in its own mode and task.
+    assert main(["bench", "--methods", str(checkpoint), "epos", "--trust-model", "--drones", "2", "--maps", "1000-1000",
+                 "--out", str(tmp_path / "bench"), "--workers", "1"]) == 0
+    rows = [json.loads(line) for line in (tmp_path / "bench" / "runs.jsonl").read_text().splitlines()]
+    assert {(r["method"], r["action_mode"]) for r in rows} == {(str(checkpoint), "waypoint"), ("epos", "velocity")}
+    env = mset_env.parallel_env("testbed", n_drones=2, action_mode="waypoint", max_cycles=50, task="mission",
+                                waypoint_control="safe")
     env.reset(seed=0)
     for model in (str(checkpoint), str(tmp_path / "rl")):
         with pytest.raises(ValueError, match="trained with action_repeat=10"):
