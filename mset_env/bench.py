@@ -710,8 +710,9 @@ def _kept(store: _RunStore) -> str:
 
 
 class _Progress:
-    def __init__(self, total: int, already: int, stream=sys.stderr) -> None:
-        self.total, self.done, self.stream = total, already, stream
+    def __init__(self, total: int, already: int, stream=None) -> None:
+        # sys.stderr now, not when the module was imported (it may have been replaced since)
+        self.total, self.done, self.stream = total, already, stream or sys.stderr
         self.start = time.perf_counter()
         self.show()
 

@@ -48,7 +48,7 @@ class SB3Config:
     one policy trained on swarms of 1, 2, 3 and 4 drones at once (``worlds_per_size = 16`` worlds of
     each, 160 drone slots); PPO with rollouts of 128 decisions per slot (20,480 per update),
     minibatches of 1,024, 5 epochs, learning rate 3e-4, ``gamma = 0.99``, entropy bonus 0.01,
-    3,000,000 timesteps (drone decisions).
+    2,000,000 timesteps (drone decisions).
     """
 
     mission: str = "testbed"
@@ -60,7 +60,7 @@ class SB3Config:
     mission_seeds: tuple[int, int] | None = (0, 1000)  # a new map per episode from range(lo, hi); None: fixed map
     env_kwargs: dict = field(default_factory=lambda: {"task": "mission", "waypoint_control": "safe",
                                                       "reward_mode": "individual"})
-    timesteps: int = 3_000_000
+    timesteps: int = 2_000_000
     worlds_per_size: int = 16  # worlds of each drone count: more train no faster (scripts/bench_train.py)
     n_envs: int = 1  # PettingZoo env copies per drone count, for make_supersuit_vec_env only
     seed: int = 0

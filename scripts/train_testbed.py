@@ -117,7 +117,7 @@ def main() -> None:
                               missions=(config.mission,))
     bench.check_config(sweep)
     start = time.perf_counter()
-    rows = bench.sweep(sweep, args.out / "bench", workers=args.workers)
+    rows = bench.sweep(sweep, args.out / "bench", workers=args.workers, report=True)
     print(f"judged {len(rows)} runs in {(time.perf_counter() - start) / 60:.1f} min -> {args.out / 'bench'}")
     table = judgement_table(rows, methods, counts)
     (args.out / "judgement.md").write_text(table + "\n")

@@ -189,3 +189,29 @@ def test_the_safe_controller_keeps_four_drones_sent_to_one_cell_apart():
     report = env.unwrapped.report()
     assert report.contacts == 0 and report.min_separation_m > 0.15
     assert report.sensing[2] > 0  # they sense the cell
+
+
+# ----------------------------------------------------------------------------- the shipped model
+
+def test_the_shipped_model_loads_without_trust_and_flies_a_testbed_mission_in_mset_run(capsys):
+    from mset_env.baselines.policy import make_policy
+    from mset_env.cli import main
+
+    policy = make_policy("ppo-testbed")  # weights-only: no trust flag
+    assert policy.flies_in == {"action_mode": "waypoint", "action_repeat": 10, "task": "mission",
+                               "waypoint_control": "safe"}
+    assert main(["run", "--policy", "ppo-testbed", "--drones", "2", "--mission-seed", "1000", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["completed"] and report["contacts"] == 0 and report["mismatch_pct"] < 60
+
+
+def test_one_sweep_flies_the_planners_and_the_shipped_model_each_in_its_own_mode(tmp_path):
+    from mset_env import bench
+
+    config = bench.SweepConfig(methods=("epos-pf", "ppo-testbed"), drones=(2,), maps=bench.parse_maps("1000-1001"))
+    rows = bench.sweep(config, tmp_path / "out", workers=1, report=True)
+    modes = {r["method"]: (r["action_mode"], r["duration_s"] > 0) for r in rows}
+    assert modes == {"epos-pf": ("velocity", True), "ppo-testbed": ("waypoint", True)}
+    assert all(r["completed"] for r in rows if r["method"] == "ppo-testbed")
+    assert (tmp_path / "out" / "figure-testbed.png").exists()
+    assert "ppo-testbed" in (tmp_path / "out" / "summary.md").read_text()
