@@ -507,7 +507,10 @@ def run_one(run: Run) -> dict:
     """Fly one run and return its result row (the run's fields plus the flattened report)."""
     from mset_env.rollout import run_episode
 
+    from mset_env.baselines.plans import plan_cache_info
+
     start = time.perf_counter()
+    generated = plan_cache_info()["misses"]
     if run.model is not None and model_digest(run.method) != run.model:
         raise RuntimeError(f"the model {run.method} has changed since the sweep was planned; run the sweep "
                            f"again to fly the new one")
@@ -518,7 +521,8 @@ def run_one(run: Run) -> dict:
            "map": run.map, "seed": run.seed, "action_mode": run.action_mode,
            **({"model_digest": run.model} if run.model is not None else {}),
            "team_return": round(env.unwrapped.team_return, 6),
-           "wall_s": round(time.perf_counter() - start, 3)}
+           "wall_s": round(time.perf_counter() - start, 3),
+           "plans_generated": plan_cache_info()["misses"] - generated}
     flat = report.to_dict()
     flat.pop("n_drones", None)
     row.update({f"report_{k}" if k in row else k: v for k, v in flat.items()})
@@ -802,18 +806,46 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
     return rows
 
 
+def _groups(todo: list[Run]) -> list[list[Run]]:
+    """The runs of one mission, drone count, map and seed, together (in sweep order): one task
+    flies them one after another, so the planned methods' plans of that map are generated once
+    (by the first of them, in the task's process) and served to the others from the plan cache."""
+    groups: dict[tuple, list[Run]] = {}
+    for run in todo:
+        groups.setdefault((run.mission, run.n_drones, run.map, run.seed), []).append(run)
+    return [groups[k] for k in sorted(groups)]
+
+
+def _run_group(runs: list[Run]) -> tuple[list[dict], RunError | None]:
+    """Fly ``runs`` in turn: the rows of those that finished, and the error that stopped the rest
+    (None if all finished), so that a failing run loses none of the group's finished rows."""
+    rows = []
+    for run in runs:
+        try:
+            rows.append(_run_named(run))
+        except RunError as exc:
+            return rows, exc
+    return rows, None
+
+
+def _keep_group(result: tuple[list[dict], RunError | None], keep: Callable[[dict], None]) -> None:
+    rows, error = result
+    for row in rows:
+        keep(row)
+    if error is not None:
+        raise error
+
+
 def _execute(todo: list[Run], keep: Callable[[dict], None], workers: int, use_ray: bool,
              ray_address: str | None) -> None:
-    # A map's runs one after another: the plan cache of the process flying them (the planned
-    # methods generate a map's plans once per process) then serves its other methods.
-    todo = sorted(todo, key=lambda r: (r.mission, r.n_drones, r.map, r.seed))
+    groups = _groups(todo)
     if use_ray:
-        _run_ray(todo, keep, ray_address)
-    elif workers <= 1 or len(todo) <= 1:
-        for run in todo:
-            keep(_run_named(run))
+        _run_ray(groups, keep, ray_address)
+    elif workers <= 1 or len(groups) <= 1:
+        for group in groups:
+            _keep_group(_run_group(group), keep)
     else:
-        _run_processes(todo, keep, workers)
+        _run_processes(groups, keep, workers)
 
 
 def _end_with_parent() -> None:
@@ -834,21 +866,21 @@ def _end_with_parent() -> None:
     threading.Thread(target=watch, name="mset-bench-parent-watch", daemon=True).start()
 
 
-def _run_processes(todo: list[Run], keep: Callable[[dict], None], workers: int) -> None:
+def _run_processes(groups: list[list[Run]], keep: Callable[[dict], None], workers: int) -> None:
     import concurrent.futures as cf
     import multiprocessing
 
-    pool = cf.ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=multiprocessing.get_context("spawn"),
-                                  initializer=_end_with_parent)
+    pool = cf.ProcessPoolExecutor(max_workers=min(workers, len(groups)),
+                                  mp_context=multiprocessing.get_context("spawn"), initializer=_end_with_parent)
     try:
-        futures = [pool.submit(_run_named, run) for run in todo]
+        futures = [pool.submit(_run_group, group) for group in groups]
         for future in cf.as_completed(futures):
-            keep(future.result())
+            _keep_group(future.result(), keep)
     finally:  # on an error, the runs not started are dropped, not flown for nothing
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _run_ray(todo: list[Run], keep: Callable[[dict], None], address: str | None) -> None:
+def _run_ray(groups: list[list[Run]], keep: Callable[[dict], None], address: str | None) -> None:
     try:
         import ray
     except ImportError as exc:
@@ -858,12 +890,12 @@ def _run_ray(todo: list[Run], keep: Callable[[dict], None], address: str | None)
         ray.init(address=address, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
         started = True
     try:
-        task = ray.remote(_run_named)
-        pending = [task.remote(run) for run in todo]
+        task = ray.remote(_run_group)
+        pending = [task.remote(group) for group in groups]
         while pending:
             ready, pending = ray.wait(pending, num_returns=1)
             for ref in ready:
-                keep(ray.get(ref))
+                _keep_group(ray.get(ref), keep)
     finally:
         if started:
             ray.shutdown()

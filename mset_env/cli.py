@@ -77,7 +77,8 @@ def _build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--seeds", type=int, nargs="+", default=None, help="episode seeds (>= 0)")
     bench.add_argument("--missions", nargs="+", default=None)
     bench.add_argument("--action-mode", choices=["velocity", "waypoint"], default=None,
-                       help="the env's action mode (default velocity; trained waypoint models need waypoint)")
+                       help="one action mode for every method (default: each method's own: velocity for the "
+                            "paper's methods, a trained model's own mode, decision period and task)")
     bench.add_argument("--max-cycles", type=int, default=None,
                        help="episode length in steps (default: the mission's time limit)")
     bench.add_argument("--env", type=_key_value, nargs="+", default=None, metavar="KEY=VALUE",
