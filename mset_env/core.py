@@ -20,13 +20,13 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .controller import GIVE_WAY_M, WaypointController, give_way, landing, velocity_commands
+from .controller import GIVE_WAY_M, SMALL_BATCH, WaypointController, give_way, landing, velocity_commands
 from .energy import CRAZYFLIE_2_1, DronePreset
 from .metrics import Metrics
 from .missions import Mission, is_generated, resolve_mission
 from .report import MissionReport
 from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, SENSED_CAP, Observer, episode_end, flight_end_reward,
-                   individual_reward, mismatch, team_reward, unmet_fraction)
+                   individual_reward, mismatch, team_reward, team_reward_of_sums, unmet_fraction)
 from .world import World, WorldConfig
 
 __all__ = ["ACTION_MODES", "TASKS", "WAYPOINT_CONTROLS", "EnvSettings", "make_settings", "mission_time_limit_s",
@@ -181,6 +181,11 @@ def _drone_name(world: int, drone: int) -> str:
     return f"drone_{drone}"
 
 
+def _item(value):
+    """A one-world ``(1,)`` array as a Python number (numbers as they are)."""
+    return value.item() if isinstance(value, np.ndarray) else value
+
+
 def env_and_drone(world: int, drone: int) -> str:
     """How vector envs name a drone in errors."""
     return f"env {world}, drone_{drone}"
@@ -315,6 +320,8 @@ class SwarmCore:
     def observe(self, rows=slice(None)) -> np.ndarray:
         """``(b, N, D)`` float32 observations of the worlds ``rows``."""
         time = self.num_cycles[rows] / max(self.settings.max_cycles, 1)
+        if isinstance(rows, slice) and rows == slice(None):  # every world: the arrays themselves
+            return self.observer.observe(rows, time, self.priority_norm, self.req_norm, self.inv_req_s)
         return self.observer.observe(rows, time, self.priority_norm[rows], self.req_norm[rows], self.inv_req_s[rows])
 
     # ------------------------------------------------------------------ actions
@@ -332,12 +339,20 @@ class SwarmCore:
             raise ValueError(f"actions have shape {arr.shape}, expected {shape}")
         rows = active if np.count_nonzero(active) < self.b else slice(None)
         if s.action_mode == "velocity":
-            if not (np.abs(arr[rows]) <= 1.0).all():
+            if arr.size <= 2 * SMALL_BATCH:  # a few values: Python floats are cheaper than NumPy calls
+                in_range = all(-1.0 <= v <= 1.0 for v in arr[rows].ravel().tolist())
+            else:
+                in_range = bool((np.abs(arr[rows]) <= 1.0).all())
+            if not in_range:
                 bad = ~np.isfinite(arr).all(axis=2) & active[:, None]
                 if bad.any():
                     w, i = np.argwhere(bad)[0]
                     raise ValueError(f"action for {self.label(w, i)!r} is not finite: {arr[w, i].tolist()!r}")
             return arr
+        if arr.size <= SMALL_BATCH:  # a few values: Python floats are cheaper than NumPy calls
+            values = arr.ravel().tolist()
+            if all(v.is_integer() and 0 <= v < self.n_actions for v in values):
+                return np.array(values, dtype=np.int64).reshape(arr.shape)
         ok = np.isfinite(arr) & (arr == np.round(arr))
         inside = ok & (arr >= 0) & (arr < self.n_actions)
         bad = ~inside & active[:, None]
@@ -393,9 +408,16 @@ class SwarmCore:
                 team[rows] += terms.sum(axis=1)
                 if individual is not None:
                     individual[rows] += terms
-        self.num_cycles[rows] += 1
-        self.team_return[rows] += team[rows]
-        terminated, truncated = episode_end(world.all_landed, self.num_cycles, s.max_cycles)
+        if self.b == 1 and isinstance(rows, slice):  # one world: scalars instead of one-element array operations
+            self.num_cycles[0] += 1
+            self.team_return[0] += team[0]
+            all_landed = world.any_landed and bool(world.landed.all())
+            terminated = np.array([all_landed])
+            truncated = np.array([not all_landed and int(self.num_cycles[0]) >= s.max_cycles])
+        else:
+            self.num_cycles[rows] += 1
+            self.team_return[rows] += team[rows]
+            terminated, truncated = episode_end(world.all_landed, self.num_cycles, s.max_cycles)
         if not isinstance(rows, slice):
             terminated &= active
             truncated &= active
@@ -422,8 +444,10 @@ class SwarmCore:
         sensed_before = world.sensing_s[rows].copy() if s.reward_mode == "individual" else None
         world.step(cmd, active)
         self.metrics.update(rows)
-        lands = landing(world.departed[rows], world.hovering[rows], world.at_spot[rows])  # hovering: flying
-        if np.count_nonzero(lands):
+        # Only hovering drones land (hovering implies flying).
+        lands = landing(world.departed[rows], world.hovering[rows], world.at_spot[rows]) if world.any_hovering \
+            else None
+        if lands is not None and np.count_nonzero(lands):
             mask = np.zeros((self.b, self.n), bool)
             mask[rows] = lands
             world.land(mask)
@@ -447,8 +471,13 @@ class SwarmCore:
             improvement = before - after
         else:  # nothing sensed: the mismatch is unchanged
             improvement = 0.0
-        team_rows = team_reward(s.reward_weights, improvement, world.step_energy_j[rows],
-                                risk if self.metrics.any_risk else None, contacts)
+        if self.b == 1 and isinstance(rows, slice):  # one world: Python numbers after the sums
+            team_rows = np.array([team_reward_of_sums(
+                s.reward_weights, _item(improvement), world.step_energy_j.sum(axis=1).item(),
+                risk.sum(axis=1).item() if self.metrics.any_risk else None, _item(contacts))])
+        else:
+            team_rows = team_reward(s.reward_weights, improvement, world.step_energy_j[rows],
+                                    risk if self.metrics.any_risk else None, contacts)
         if isinstance(rows, slice):
             team, costs = team_rows, np.array(cost)
         else:

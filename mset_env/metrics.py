@@ -28,6 +28,7 @@ from .geometry import distance_to_edges
 from .missions import Mission
 from .report import RISK_TYPES, MissionReport, mismatch_pct, mismatch_rss, under_over_pct
 from .spatial import DENSE_LIMIT, expand_ranges
+from .world import SMALL_WORLD as SMALL_SWARM
 from .world import World
 
 __all__ = ["RISK_TYPES", "HEAD_ON_COS", "classify_encounter", "Metrics"]
@@ -84,6 +85,8 @@ class Metrics:
         cfg = world.config
         self._dense = world.n <= DENSE_LIMIT
         self._wall_free = world.arena_half - cfg.wall_risk_m
+        self._wall_free_list, self._centre_list = self._wall_free.tolist(), world.arena_centre.tolist()
+        self._deadlock_d2 = cfg.deadlock_distance_m ** 2
         self.risk_distance_m = np.zeros((b, n))
         self.step_risk_m = np.zeros((b, n))
         self.any_risk = False  # whether any drone of the last stepped worlds accrued risk
@@ -95,6 +98,12 @@ class Metrics:
         self._still_steps = np.zeros((b, n), np.int64)
         # A drone idle this many steps in a row is deadlocked (window / control period, rounded).
         self._window_steps = max(1, int(round(cfg.deadlock_window_s / cfg.dt_s)))
+        # Whether the pair masks and step_risk_m may hold something else than False / 0 (else
+        # clearing them again is skipped).
+        self._risk_pairs_set = self._near_pairs_set = self._step_risk_set = True
+        # An upper bound of every drone's idle-step count (while at most the window, no drone is
+        # deadlocked and the comparison is skipped).
+        self._still_bound = 0
         if self._dense:
             self._upper = np.triu(np.ones((n, n), bool), k=1)  # each pair once
             self._risk_pairs = np.zeros((b, n, n), bool)
@@ -128,28 +137,41 @@ class Metrics:
         w = self.world
         cfg = w.config
         risky = self._near_wall(w.pos[rows])
+        every = isinstance(rows, slice) and rows == slice(None)  # the update covers every world
         if self._dense:
             dense = w.neighbours.dense[rows]
-            closest = dense.reshape(dense.shape[0], w.n * w.n).min(axis=1, initial=np.inf)
-            nearest = float(closest.min(initial=np.inf))
+            if w.b == 1 and every:  # one world: its closest pair is the smallest entry
+                closest = None
+                nearest = float(dense.min())
+            else:
+                closest = dense.reshape(dense.shape[0], w.n * w.n).min(axis=1, initial=np.inf)
+                nearest = float(closest.min(initial=np.inf))
             if nearest < cfg.risk_radius_m:
                 within = dense < cfg.risk_radius_m
                 risky |= within.any(axis=2)
                 new = within & ~self._risk_pairs[rows] & self._upper
                 self._risk_pairs[rows] = within
+                self._risk_pairs_set = True
                 if np.count_nonzero(new):
                     self._new_events(rows, new, within)
-            else:  # nobody within the risk radius: no event, nothing to remember
+            elif self._risk_pairs_set:  # nobody within the risk radius: no event, nothing to remember
                 self._risk_pairs[rows] = False
+                self._risk_pairs_set = not every
             if nearest < cfg.near_miss_m:
                 near = dense < cfg.near_miss_m
                 self.near_misses[rows] += (near & ~self._near_pairs[rows] & self._upper).sum(axis=(1, 2))
                 self._near_pairs[rows] = near
-            else:
+                self._near_pairs_set = True
+            elif self._near_pairs_set:
                 self._near_pairs[rows] = False
+                self._near_pairs_set = not every
         else:
             closest = self._sparse_update(rows, risky)
-        self.min_separation_m[rows] = np.minimum(self.min_separation_m[rows], closest)
+        if closest is None:
+            if nearest < self.min_separation_m[0]:
+                self.min_separation_m[0] = nearest
+        else:
+            self.min_separation_m[rows] = np.minimum(self.min_separation_m[rows], closest)
         if w.any_landed:
             risky &= w.was_flying[rows]
         self.any_risk = bool(np.count_nonzero(risky))
@@ -157,14 +179,21 @@ class Metrics:
             step_risk = w.step_distance_m[rows] * risky
             self.risk_distance_m[rows] += step_risk
             self.step_risk_m[rows] = step_risk
-        else:
+            self._step_risk_set = True
+        elif self._step_risk_set:
             self.step_risk_m[rows] = 0.0
+            self._step_risk_set = not every
         self._track_deadlock(rows)
 
     def _near_wall(self, pos: np.ndarray) -> np.ndarray:
         """``(b, N)``: drones within ``wall_risk_m`` of a wall or obstacle."""
         w = self.world
-        near = (np.abs(pos - w.arena_centre) > self._wall_free).any(axis=-1)
+        if pos.size <= 2 * SMALL_SWARM:  # a few drones: Python floats, the same operations
+            (cx, cy), (fx, fy) = self._centre_list, self._wall_free_list
+            near = np.array([abs(x - cx) > fx or abs(y - cy) > fy for x, y in pos.reshape(-1, 2).tolist()],
+                            dtype=bool).reshape(pos.shape[:-1])
+        else:
+            near = (np.abs(pos - w.arena_centre) > self._wall_free).any(axis=-1)
         if w.obstacle_edges is not None:
             flat = pos.reshape(-1, 2)
             near |= (distance_to_edges(flat, w.obstacle_edges) < w.config.wall_risk_m).reshape(near.shape)
@@ -219,21 +248,50 @@ class Metrics:
 
     def _track_deadlock(self, rows) -> None:
         w = self.world
-        cfg = w.config
+        if isinstance(rows, slice) and rows == slice(None) and self._still_steps.size <= SMALL_SWARM:
+            self._few_deadlocks()
+            return
         pos = w.pos[rows]
         anchor = self._anchor[rows]  # a view for all worlds, a copy for some
         away = pos - anchor
         away *= away
         # Restart the clock of drones that moved on, sense, are at a base or have landed.
-        restart = away[..., 0] + away[..., 1] > cfg.deadlock_distance_m ** 2
+        restart = away[..., 0] + away[..., 1] > self._deadlock_d2
         restart |= w.busy[rows]
         np.copyto(anchor, pos, where=restart[..., None])
         still = self._still_steps[rows]
         still += 1
-        still *= ~restart
-        self._deadlock_steps[rows] += still > self._window_steps  # the time beyond the window
+        np.copyto(still, 0, where=restart)
+        self._still_bound += 1
+        if self._still_bound > self._window_steps:
+            self._deadlock_steps[rows] += still > self._window_steps  # the time beyond the window
+            if isinstance(rows, slice) and rows == slice(None):
+                self._still_bound = int(still.max(initial=0))
         if not isinstance(rows, slice):
             self._anchor[rows], self._still_steps[rows] = anchor, still
+
+    def _few_deadlocks(self) -> None:
+        """:meth:`_track_deadlock` of every world for a few drones, in Python numbers (NumPy's
+        per-call cost would dominate): the same comparisons, so the same counts."""
+        w = self.world
+        pos = w.pos
+        still = self._still_steps.ravel().tolist()
+        restart = []
+        d2 = self._deadlock_d2
+        for k, ((x, y), (ax, ay), busy) in enumerate(zip(pos.reshape(-1, 2).tolist(),
+                                                        self._anchor.reshape(-1, 2).tolist(), w.busy.ravel().tolist())):
+            dx, dy = x - ax, y - ay
+            moved_on = dx * dx + dy * dy > d2 or busy
+            restart.append(moved_on)
+            still[k] = 0 if moved_on else still[k] + 1
+        if any(restart):
+            np.copyto(self._anchor, pos, where=np.array(restart).reshape(pos.shape[:-1] + (1,)))
+        self._still_steps[...] = np.array(still, dtype=np.int64).reshape(self._still_steps.shape)
+        self._still_bound += 1
+        if self._still_bound > self._window_steps:
+            self._still_bound = max(still)
+            if self._still_bound > self._window_steps:
+                self._deadlock_steps += self._still_steps > self._window_steps  # the time beyond the window
 
     @property
     def deadlock_s(self) -> np.ndarray:

@@ -304,17 +304,20 @@ class MsetParallelEnv(ParallelEnv):
             if arr is None or arr.shape != (self.n_drones, 2):
                 self._explain_bad_velocity(actions)
             return arr
-        out = np.empty(self.n_drones, np.float64)
-        for i, a in enumerate(agents):
+        out = []
+        for a in agents:
             value = actions[a]
-            try:
-                ok = np.ndim(value) == 0 and float(value) == int(value)
-            except (TypeError, ValueError, OverflowError):
-                ok = False
+            if type(value) is int:  # the common case, checked without NumPy
+                ok = float(value) == value
+            else:
+                try:
+                    ok = np.ndim(value) == 0 and float(value) == int(value)
+                except (TypeError, ValueError, OverflowError):
+                    ok = False
             if not ok:
                 raise ValueError(f"action for {a!r} must be an integer waypoint, got {value!r}")
-            out[i] = float(value)
-        return out
+            out.append(float(value))
+        return np.array(out, dtype=np.float64)
 
     def _explain_bad_velocity(self, actions: dict[str, Any]) -> None:
         for a in self.agents:

@@ -33,7 +33,8 @@ import numpy as np
 from .world import World
 
 __all__ = ["DEFAULT_REWARD_WEIGHTS", "OWN", "NEIGHBOUR", "ObservationLayout", "observation_bounds",
-           "Observer", "mismatch", "unmet_fraction", "team_reward", "individual_reward", "flight_end_reward",
+           "Observer", "mismatch", "unmet_fraction", "team_reward", "team_reward_of_sums", "individual_reward",
+           "flight_end_reward",
            "episode_end"]
 
 DEFAULT_REWARD_WEIGHTS = {"mismatch": 10.0, "energy": 1e-3, "risk": 1.0, "contact": 1.0,
@@ -154,7 +155,8 @@ class Observer:
         obs[..., 7] = time_fraction[:, None]
         obs[..., 8] = priority_norm
         obs[..., 9] = w.at_spot[rows]
-        obs[..., 10] = w.landed[rows]
+        if w.any_landed:  # else every entry stays 0
+            obs[..., 10] = w.landed[rows]
         obs[..., OWN:OWN + m] = req_norm[:, None, :]
         obs[..., OWN + m:OWN + 2 * m] = np.minimum(w.sensing_s[rows] * inv_req_s, SENSED_CAP)[:, None, :]
         if self.k and n > 1:
@@ -162,10 +164,14 @@ class Observer:
         return obs
 
     def _index_grids(self, nb: int) -> tuple[np.ndarray, np.ndarray]:
-        """``(nb, 1, 1)`` world and ``(1, N, 1)`` drone indices for fancy indexing (cached)."""
+        """Flat indices for fancy indexing (cached): ``(nb, 1, 1)`` ``world * N``, the first drone of
+        each world in ``(nb * N, ...)`` arrays, and ``(nb, N, 1)`` ``(world * N + drone) * N``, the
+        first entry of each drone's row in ``(nb * N * N)`` arrays."""
         grids = self._grids.get(nb)
         if grids is None:
-            grids = self._grids[nb] = (np.arange(nb)[:, None, None], np.arange(self.world.n)[None, :, None])
+            n = self.world.n
+            first = np.arange(nb)[:, None, None] * n
+            grids = self._grids[nb] = (first, (first + np.arange(n)[None, :, None]) * n)
         return grids
 
     def _neighbours(self, rows, state: np.ndarray, priority_norm: np.ndarray, out: np.ndarray) -> None:
@@ -180,16 +186,20 @@ class Observer:
             dense = neighbours.dense[rows]
             take = min(k, n - 1)
             order = np.argsort(dense, axis=2, kind="stable")[..., :take]
-            world, drone = self._index_grids(nb)
-            other = world * n + order  # flat (world, drone) index of each neighbour
-            valid = dense.reshape(-1)[(world * n + drone) * n + order] < self._radius
+            world_first, row_first = self._index_grids(nb)
+            other = world_first + order  # flat (world, drone) index of each neighbour
+            valid = dense.reshape(-1)[row_first + order] < self._radius
             rel = (state.reshape(-1, 4)[other] - state[:, :, None, :]) * self._neighbour_scale
             # Saturates the relative velocity; positions of neighbours in range are inside +-1
-            # already, those out of range are zeroed below.
+            # already, those out of range are zeroed below (multiplying by True changes nothing,
+            # so that is skipped when every neighbour is in range).
             np.minimum(np.maximum(rel, -1.0, out=rel), 1.0, out=rel)
-            rel *= valid[..., None]
+            priority = priority_norm.reshape(-1)[other]
+            if np.count_nonzero(valid) < valid.size:
+                rel *= valid[..., None]
+                priority *= valid
             block[..., :take, 0:4] = rel
-            block[..., :take, 4] = priority_norm.reshape(-1)[other] * valid
+            block[..., :take, 4] = priority
             block[..., :take, 5] = valid
             return
         worlds = np.arange(w.b)[rows]
@@ -247,9 +257,15 @@ def team_reward(weights: dict, improvement: np.ndarray, energy_j: np.ndarray, ri
                 contacts: np.ndarray) -> np.ndarray:
     """``(b,)`` team reward of a step from the mismatch improvement ``(b,)``, the drones' energy
     and risk distance ``(b, N)`` (None: no risk in the step) and the contacts that started ``(b,)``."""
-    risk = 0.0 if risk_m is None else weights["risk"] * risk_m.sum(axis=1)
-    return weights["mismatch"] * improvement - weights["energy"] * energy_j.sum(axis=1) - risk \
-        - weights["contact"] * contacts
+    return team_reward_of_sums(weights, improvement, energy_j.sum(axis=1),
+                               None if risk_m is None else risk_m.sum(axis=1), contacts)
+
+
+def team_reward_of_sums(weights: dict, improvement, energy_j, risk_m, contacts):
+    """:func:`team_reward` from the swarm's sums: energy ``(b,)``, risk distance ``(b,)`` (None: no
+    risk); ``(b,)`` arrays or, for one world, Python numbers (the same operations, bit for bit)."""
+    risk = 0.0 if risk_m is None else weights["risk"] * risk_m
+    return weights["mismatch"] * improvement - weights["energy"] * energy_j - risk - weights["contact"] * contacts
 
 
 def individual_reward(weights: dict, cell_gain: np.ndarray, cell_of: np.ndarray, energy_j: np.ndarray,

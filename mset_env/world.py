@@ -47,6 +47,12 @@ _DRONE = 1
 _WALL = 2
 _POS_VEL = pmb.BodyFields.POSITION | pmb.BodyFields.VELOCITY
 _NOISE_BLOCK = 64  # actuation-noise steps drawn at once per world
+_EVERY = slice(None)  # the rows of every world
+# Up to this many drones in the stepped worlds, per-drone arithmetic runs in Python floats, cheaper
+# than NumPy's per-call cost at that size (the same IEEE operations, so the same results).
+SMALL_WORLD = 8
+# The same for the distances to every landing spot (bases + 1 per drone), for this many drones.
+_SMALL_SPOTS = 4
 
 
 @dataclass(frozen=True)
@@ -201,6 +207,11 @@ class World:
         self._inv_battery_j = 1.0 / preset.battery_j
         self.usable_j = preset.battery_j * (1.0 - cfg.battery_reserve)
         self._sense_step = cfg.dt_s * cfg.quality
+        self._landing_r2 = cfg.landing_radius_m ** 2
+        # Control steps after which some battery may be empty: each step costs at most the table's
+        # largest energy (airspeeds beyond the table cost its last entry); one step of margin.
+        self._battery_safe_steps = int(self.usable_j / max(float(self._power_w_dt.max()), 1e-300)) - 1
+        self._steps_since_full_reset = 0  # world steps since every world was last reset
         cells = mission.cell_bounds()
         self._cell_lo, self._cell_hi = cells[:, :2], cells[:, 2:]
         # Few cells: one comparison against all of them is cheapest; many: a bucket index.
@@ -214,6 +225,7 @@ class World:
         # Where drone i may land: any base, or its own pad (the last entry), ``(N, bases + 1, 2)``.
         self._spots = np.concatenate([np.broadcast_to(mission.bases, (self.n, mission.n_bases, 2)),
                                       self.pads[:, None, :]], axis=1)
+        self._spot_lists = self._spots.tolist()
         b, n, m = self.b, self.n, mission.n_cells
         self.spaces: list[pymunk.Space | None] = [None] * b
         self._shapes: list[list[pymunk.Circle]] = [[] for _ in range(b)]
@@ -255,6 +267,7 @@ class World:
         self.cell_of = np.full((b, n), -1)
         self.busy = np.ones((b, n), bool)  # sensing, over a base or pad, or landed (last step)
         self.sensed_any = False  # whether any drone of the last stepped worlds sensed
+        self.any_hovering = True  # whether any drone of the last stepped worlds hovered
         self.gust = np.zeros((b, 2))
         # Added to the dense distance matrix: inf on the diagonal and for landed drones.
         self._mask_inf = np.broadcast_to(np.diag(np.full(n, np.inf)), (b, n, n)).copy() \
@@ -283,6 +296,8 @@ class World:
                            (self.sensing_by_drone_s, 0.0), (self.cell_of, -1), (self.busy, True), (self.gust, 0.0)):
             arr[worlds] = value
         self._vel_out[worlds] = 0.0  # allocated by the first _build_space above
+        if len(np.unique(worlds)) == self.b:
+            self._steps_since_full_reset = 0
         self.any_landed = bool(np.count_nonzero(self.landed))
         self._noise_left = int(_NOISE_BLOCK - self._noise_at.max())
         if self._mask_inf is not None:
@@ -421,21 +436,21 @@ class World:
         """
         cfg = self.config
         if active is None or np.count_nonzero(active) == self.b:
-            rows = slice(None)
+            rows = _EVERY
             worlds = range(self.b)
         else:
             rows = np.flatnonzero(active)
             worlds = rows.tolist()
             if not worlds:
                 return
-        cmd = velocity_cmd[rows]
+        cmd = _at(velocity_cmd, rows)
         self.last_command[rows] = cmd
         if cfg.actuation_noise_mps > 0:
             # No drone holds a commanded velocity exactly; the seeded jitter also keeps perfectly
             # symmetric stand-offs (two discs pushing head-on) from lasting forever.
             idx = self._all[rows]
-            cmd = cmd + self._noise[idx, self._noise_at[idx]]
-            self._noise_at[idx] += 1
+            cmd = cmd + self._noise[idx, self._noise_at[rows]]
+            _add_at(self._noise_at, rows, 1)
         if self.any_landed:
             cmd = cmd * self.flying[rows][..., None]  # landed drones' control bodies stay still
         out = self._vel_out
@@ -458,11 +473,11 @@ class World:
             raw = [io.advance(h, substeps) for io in ios]
         if self.any_landed:
             self.was_flying[rows] = self.flying[rows]
-        prev = self.pos[rows].copy()
+        prev = _at(self.pos, rows).copy()
         state = (raw[0][None] if len(raw) == 1 else np.stack(raw))[:, self._drone_rows]
-        flying = self.flying[rows]
+        flying = _at(self.flying, rows)
         self.state[rows] = state  # landed drones sit still: zero velocity and no contacts
-        self.time_s[rows] += cfg.dt_s
+        _add_at(self.time_s, rows, cfg.dt_s)
         self._noise_left -= 1
         if self._noise_left <= 0:  # some world has used up its block of actuation noise
             for w in np.flatnonzero(self._noise_at >= _NOISE_BLOCK).tolist():
@@ -470,47 +485,74 @@ class World:
             self._noise_left = int(_NOISE_BLOCK - self._noise_at.max())
 
         pos = state[..., :2]
-        # Displacement and velocity side by side: one pass gives distance and speed.
-        motion = np.concatenate((pos - prev, state[..., 2:]), axis=-1)
-        disp = motion[..., :2].copy() if self._wind_on else None
-        motion *= motion
-        norms = np.sqrt(motion[..., 0::2] + motion[..., 1::2])
-        dist, speed = norms[..., 0], norms[..., 1]
-        hovering = speed <= cfg.hover_speed_mps
-        if self.any_landed:
-            hovering &= flying
+        if not self._wind_on and flying.size <= SMALL_WORLD:
+            dist, airspeed, hovering = self._few_motions(prev, state, flying)
+        else:
+            # Displacement and velocity side by side: one pass gives distance and speed.
+            motion = np.concatenate((pos - prev, state[..., 2:]), axis=-1)
+            disp = motion[..., :2].copy() if self._wind_on else None
+            motion *= motion
+            norms = np.sqrt(motion[..., 0::2] + motion[..., 1::2])
+            dist, speed = norms[..., 0], norms[..., 1]
+            hovering = speed <= cfg.hover_speed_mps
+            if self.any_landed:
+                hovering &= flying
+            airspeed = None
         self.hovering[rows] = hovering
 
         # Energy from the mean air velocity over the step.
         if self._wind_on:
             air = disp / cfg.dt_s - self.wind_mps()[rows][:, None, :]
             airspeed = np.sqrt(air[..., 0] * air[..., 0] + air[..., 1] * air[..., 1])
-        else:
+        elif airspeed is None:  # not found above
             airspeed = dist / cfg.dt_s
-        energy = np.interp(airspeed, self._power_v, self._power_w_dt)
+        energy = _interp(airspeed, self._power_v, self._power_w_dt)
         if self.any_landed:
             energy *= flying
-        self.energy_j[rows] += energy
+        _add_at(self.energy_j, rows, energy)
         self.step_energy_j[rows] = energy
-        self.distance_m[rows] += dist
+        _add_at(self.distance_m, rows, dist)
         self.step_distance_m[rows] = dist
 
         self._sense(rows, pos, hovering)
         self._find_neighbours(rows)
-        out_of_battery = self.energy_j[rows] >= self.usable_j
-        if self.any_landed:
-            out_of_battery &= flying
-        if np.count_nonzero(out_of_battery):
+        self._steps_since_full_reset += 1
+        if self._steps_since_full_reset < self._battery_safe_steps:  # no battery can be empty yet
+            out_of_battery = None
+        else:
+            out_of_battery = self.energy_j[rows] >= self.usable_j
+            if self.any_landed:
+                out_of_battery &= flying
+        if out_of_battery is not None and np.count_nonzero(out_of_battery):
             depleted = np.zeros_like(self.landed)
             depleted[rows] = out_of_battery
             self.depleted |= depleted
             self.land(depleted)
         self._update_spots(rows)
         # Neither deadlocked nor idle: sensing, over a base or pad, or landed.
-        busy = (self.cell_of[rows] >= 0) | self.at_spot[rows]
+        at_spot = self.at_spot[rows]
+        busy = (self.cell_of[rows] >= 0) | at_spot if self.any_hovering else at_spot
         if self.any_landed:
-            busy |= self.landed[rows]
+            busy = busy | self.landed[rows]
         self.busy[rows] = busy
+
+    def _few_motions(self, prev: np.ndarray, state: np.ndarray, flying: np.ndarray):
+        """``(dist, airspeed, hovering)`` ``(b, N)`` of a step without wind for a few drones, in
+        Python floats (NumPy's per-call cost would dominate): the array code's operations in its
+        order, so the same values bit for bit."""
+        cfg = self.config
+        hover, dt = cfg.hover_speed_mps, cfg.dt_s
+        dist, air, hovering = [], [], []
+        for (x, y, vx, vy), (px, py), up in zip(state.reshape(-1, 4).tolist(), prev.reshape(-1, 2).tolist(),
+                                                flying.ravel().tolist()):
+            dx, dy = x - px, y - py
+            d = math.sqrt(dx * dx + dy * dy)
+            dist.append(d)
+            air.append(d / dt)
+            hovering.append(up and math.sqrt(vx * vx + vy * vy) <= hover)
+        shape = flying.shape
+        return (np.array(dist).reshape(shape), np.array(air).reshape(shape),
+                np.array(hovering, dtype=bool).reshape(shape))
 
     def _apply_wind(self, worlds, h: float) -> None:
         cfg, p = self.config, self.preset
@@ -540,13 +582,18 @@ class World:
     def _sense(self, rows, pos: np.ndarray, hovering: np.ndarray) -> None:
         """Accrue sensing for hovering drones inside a cell and record each drone's cell."""
         nb, n = pos.shape[0], self.n
+        self.any_hovering = bool(np.count_nonzero(hovering))
+        if not self.any_hovering:  # nobody hovers: nobody senses
+            self.cell_of[rows] = -1
+            self.sensed_any = False
+            return
         if self._cell_index is None:
             # Few cells: a one-hot (b, N, M) of the cell each hovering drone senses (cells do not
             # overlap, so at most one per drone) does the whole accounting in a few array calls.
             p = pos[..., None, :]
             inside = (p > self._cell_lo) & (p < self._cell_hi)
             onehot = inside[..., 0] & inside[..., 1] & hovering[..., None]
-            self.cell_of[rows] = (onehot * self._cell_ids).max(axis=2) - 1
+            self.cell_of[rows] = onehot @ self._cell_ids - 1  # the one cell id, or 0
             self.sensed_any = bool(np.count_nonzero(onehot))
             if self.sensed_any:
                 self.sensing_s[rows] += onehot.sum(axis=1) * self._sense_step
@@ -570,12 +617,18 @@ class World:
 
     def _find_neighbours(self, rows) -> None:
         if self._mask_inf is not None:
-            x, y = self.pos[rows, :, 0], self.pos[rows, :, 1]
-            dense = np.hypot(x[:, :, None] - x[:, None, :], y[:, :, None] - y[:, None, :])
-            dense += self._mask_inf[rows]
             if self.neighbours.dense is None:
                 self.neighbours = Neighbours(dense=np.full((self.b, self.n, self.n), np.inf))
-            self.neighbours.dense[rows] = dense
+            pos = self.pos[rows]
+            diff = pos[:, :, None, :] - pos[:, None, :, :]
+            if isinstance(rows, slice):  # written in place, into a view of the matrix
+                dense = self.neighbours.dense[rows]
+                np.hypot(diff[..., 0], diff[..., 1], out=dense)
+                dense += self._mask_inf[rows]
+            else:
+                dense = np.hypot(diff[..., 0], diff[..., 1])
+                dense += self._mask_inf[rows]
+                self.neighbours.dense[rows] = dense
             return
         # Large swarms: a bucketed pair search over the flying drones of every world at once.
         nb = self.neighbours
@@ -595,16 +648,21 @@ class World:
             parts = tuple(p[order] for p in parts)
         self.neighbours = Neighbours(None, *parts)
 
-    def _spot_distance2(self, rows=slice(None)) -> np.ndarray:
+    def _spot_distance2(self, rows=_EVERY) -> np.ndarray:
         """``(b, N)`` squared distance from each drone of the worlds ``rows`` to the nearest base
         or its own start pad."""
-        d = self.pos[rows][..., None, :] - self._spots  # (b, N, bases + 1, 2)
+        pos = _at(self.pos, rows)
+        if pos.size <= 2 * _SMALL_SPOTS:  # a few drones: Python floats, the same operations
+            d2 = [min((x - sx) * (x - sx) + (y - sy) * (y - sy) for sx, sy in spots)
+                  for (x, y), spots in zip(pos.reshape(-1, 2).tolist(), self._spot_lists * (pos.size // (2 * self.n)))]
+            return np.array(d2).reshape(pos.shape[:-1])
+        d = pos[..., None, :] - self._spots  # (b, N, bases + 1, 2)
         d *= d
         return (d[..., 0] + d[..., 1]).min(axis=2)
 
     def _update_spots(self, rows) -> None:
         d2 = self._spot_distance2(rows)
-        r2 = self.config.landing_radius_m ** 2
+        r2 = self._landing_r2
         self.at_spot[rows] = d2 <= r2
         departed = self.departed[rows]
         if np.count_nonzero(departed) < departed.size:
@@ -622,6 +680,19 @@ class World:
     def __setstate__(self, state) -> None:
         self.__dict__.update(state)
         self.pos, self.vel = self.state[..., :2], self.state[..., 2:]
+
+
+def _at(arr: np.ndarray, rows) -> np.ndarray:
+    """``arr[rows]``; ``arr`` itself for :data:`_EVERY` (the same memory, without making a view)."""
+    return arr if rows is _EVERY else arr[rows]
+
+
+def _add_at(arr: np.ndarray, rows, value) -> None:
+    """``arr[rows] += value``, in place (``rows``: :data:`_EVERY` or an index array of distinct worlds)."""
+    if rows is _EVERY:
+        arr += value
+    else:
+        arr[rows] += value
 
 
 def _as_slice(rows: np.ndarray):
@@ -723,6 +794,11 @@ class _SpaceIO:
 def _wrapper_step(space: pymunk.Space, h: float) -> None:
     space.step(h)
 
+
+try:  # NumPy's compiled interpolation, without np.interp's argument checks (the same function)
+    from numpy._core.multiarray import interp as _interp
+except ImportError:  # pragma: no cover - depends on the NumPy version
+    _interp = np.interp
 
 try:  # the batch library behind pymunk.batch (pymunk 7), for _SpaceIO's direct calls
     _FAST_IO = all(hasattr(pmb.lib, name) for name in ("cpSpaceEachBody", "pmSpaceBodySetIteratorFuncBatched",

@@ -26,7 +26,7 @@ SMALL = bench.SweepConfig(methods=("epos", "greedy-pf"), drones=(1, 2), maps=(0,
 
 
 def _comparable(rows):
-    drop = {"wall_s"}
+    drop = {"wall_s", "plans_generated"}  # how the run was flown (time, plan cache), not what it gave
     return sorted(({k: v for k, v in r.items() if k not in drop} for r in rows), key=lambda r: r["key"])
 
 

@@ -309,8 +309,8 @@ def test_setpoints_are_validated_from_the_commands_not_the_recorded_positions(ca
     for k, step in enumerate(shifted["steps"]):
         step["position"][1][1] += 0.3 * k / len(shifted["steps"])  # a drift the commands do not produce
     _refused(capsys, tmp_path, shifted, "setpoints",
-             r"plan refused: deviation: t = \d.\d+ s: drone_1 would fly 0.10\d m from its recorded position \(the "
-             r"lab allows 0.100 m\): its setpoints do not produce the recorded path")
+             r"plan refused: deviation: t = \d.\d+ s: drone_1 would fly 0.10\d+ m from its recorded position \(the "
+             r"lab allows 0.100\d* m\): its setpoints do not produce the recorded path")
     code, err = _fly(capsys, tmp_path, shifted, "waypoints")  # the legs fly the recorded positions
     assert code == 0, err
     assert main(["fly", str(tmp_path / "trace.json"), "--mode", "setpoints", "--max-deviation", "0.35",
