@@ -11,13 +11,32 @@ ones out of their way.
 What this implementation adds, so that drones keep their distance in a lab-sized arena:
 
 - ``V_a`` shrinks near the goal (``min(1, d / slow_radius_m)``), so a drone settles on a cell;
-- a drone reacts to a neighbour only while they are closing in, or when closer than
-  ``keep_m`` (a hovering drone does not push its neighbours out of their cells);
+- a drone reacts to a neighbour only while they are on course to come within ``course_m`` of
+  each other in the next ``horizon_s`` (not merely closing in: a drone passing half a metre away does
+  not chase a low-priority one off its way), or when closer than ``keep_m`` (a hovering drone
+  does not push its neighbours out of their cells);
 - the lower-priority drone of a pair also sidesteps (the repulsion turned by 90 degrees, always to
   the same side), so head-on pairs slide past instead of stopping face to face;
 - deadlocks (no progress towards the goal for ``deadlock_s`` while away from it) are resolved by
-  letting the stuck drone wait in place while higher-priority neighbours are near, then
-  sidestepping;
+  sidestepping for ``sidestep_s``, then heading for the goal afresh;
+- prioritised give-way on top of the field (:meth:`PotentialFieldMixin._yield`): a drone about to
+  come within ``keep_m`` of a moving higher-priority neighbour takes, of its intended motion
+  slowed or turned (and other directions at cruise speed), the one that makes the most progress
+  and keeps clear over the next ``horizon_s``; it waits only when none does, and steps out of the
+  way when it stands in that neighbour's path;
+- sensing only where the plan senses (:meth:`PotentialFieldMixin._no_idle_sensing`): the world
+  senses a cell under any drone that hovers in it, so a drone that would hover inside a cell
+  other than the one it is there to sense (waiting, yielding, pushed out of its own cell)
+  circles slowly instead, above the hover speed, and turns instead of reversing through zero
+  speed there. Waiting thus costs time and energy, not sensing mismatch;
+- a cell is sensed where the drone's way through it enters its interior
+  (:func:`via_point`), not at its centre: drones bound for one cell do not fight over its centre,
+  and routes cut their corners, which leaves time for avoidance within the battery;
+- that point keeps ``pad_clearance_m`` from the other drones' pads, where landed drones sit, and
+  drones keep off those pads as off the walls (:meth:`PotentialFieldMixin._keep_off_pads`);
+- a last guard (:meth:`PotentialFieldMixin._guard`): within ``guard_m`` of any neighbour a drone
+  never closes in and drifts apart;
+- plan points inside the band the drones keep off the walls move to the band's edge;
 - :func:`field_grid` samples the field on a grid around a drone for rendering.
 """
 
@@ -30,7 +49,7 @@ import numpy as np
 
 from mset_env.geometry import distance_to_edges, polygon_edges
 
-from .execution import approach_speed
+from .execution import Waypoint, approach_speed
 from .planned import PlannedPolicy
 
 __all__ = ["PotentialField", "EposPfPolicy", "GreedyPfPolicy", "field_grid"]
@@ -48,6 +67,8 @@ class PotentialField:
     keep_m: float = 0.32
     sidestep: float = 0.6
     deadlock_s: float = 4.0
+    horizon_s: float = 2.0
+    course_m: float = 0.32
 
     def radius(self, priority: np.ndarray) -> np.ndarray:
         return self.d_min_m * (1.0 + np.log(np.maximum(priority, 1.0)))
@@ -78,7 +99,12 @@ class PotentialField:
         d = np.linalg.norm(away, axis=2)
         d_safe = np.maximum(d, 1e-3)
         unit = away / d_safe[..., None]
-        closing = np.einsum("bkc,bkc->bk", nb_vel_rel, unit) < 0  # the gap is shrinking
+        # On course to come within keep_m in the next horizon_s (the gap shrinking that far).
+        dv2 = np.einsum("bkc,bkc->bk", nb_vel_rel, nb_vel_rel)
+        t_near = np.clip(-np.einsum("bkc,bkc->bk", nb_rel, nb_vel_rel) / np.maximum(dv2, 1e-12), 0.0,
+                         self.horizon_s)
+        miss = np.linalg.norm(nb_rel + nb_vel_rel * t_near[..., None], axis=2)
+        closing = (t_near > 0) & (miss < self.course_m)
         ln_p = np.log(np.maximum(nb_priority, 1.0))
         strength = self.delta * va_mag[:, None] + ln_p
         inside = nb_present & (d <= self.radius(nb_priority)) & (closing | (d < self.keep_m))
@@ -129,13 +155,65 @@ def field_grid(pf: PotentialField, centre, goal, own_priority, others, other_pri
     return pts, np.divide(v, norm, out=np.zeros_like(v), where=norm > 0)
 
 
+def via_point(rect, p, q) -> np.ndarray:
+    """The point of the rectangle ``rect`` (xmin, ymin, xmax, ymax) on the shortest way from ``p``
+    through it to ``q`` (to it alone when ``q`` is None): ``p`` itself inside it, else where the
+    segment ``p``-``q`` enters it, else the best of its boundary points (sampled every tenth of a
+    side) and the points nearest to ``p`` and ``q``."""
+    x0, y0, x1, y1 = rect
+    p = np.asarray(p, dtype=np.float64)
+    if x0 <= p[0] <= x1 and y0 <= p[1] <= y1:
+        return p.copy()
+    nearest = np.array([min(max(p[0], x0), x1), min(max(p[1], y0), y1)])
+    if q is None:
+        return nearest
+    d = q - p
+    t0, t1 = 0.0, 1.0  # clip the segment to the rectangle (Liang-Barsky)
+    for dp, lo, hi, v in ((d[0], x0, x1, p[0]), (d[1], y0, y1, p[1])):
+        if abs(dp) < 1e-12:
+            if not lo <= v <= hi:
+                t0, t1 = 1.0, 0.0
+                break
+            continue
+        a, b = (lo - v) / dp, (hi - v) / dp
+        t0, t1 = max(t0, min(a, b)), min(t1, max(a, b))
+    if t0 <= t1:
+        return p + t0 * d
+    s = np.linspace(0.0, 1.0, 11)
+    xs, ys = x0 + (x1 - x0) * s, y0 + (y1 - y0) * s
+    pts = np.concatenate([np.column_stack([xs, np.full(11, y0)]), np.column_stack([xs, np.full(11, y1)]),
+                          np.column_stack([np.full(11, x0), ys]), np.column_stack([np.full(11, x1), ys]),
+                          nearest[None], [[min(max(q[0], x0), x1), min(max(q[1], y0), y1)]]])
+    cost = np.linalg.norm(pts - p, axis=1) + np.linalg.norm(pts - q, axis=1)
+    return pts[int(np.argmin(cost))]
+
+
+def _too_close(p, vj, cand, horizon, keep):
+    """``(C,)``: whether a neighbour at ``p`` (relative) moving at ``vj`` comes within ``keep`` of
+    a drone flying each candidate velocity ``cand`` ``(C, 2)`` within ``horizon`` seconds, while
+    closing in."""
+    dv = vj[None] - cand
+    t = np.clip(-(dv @ p) / np.maximum(np.einsum("cd,cd->c", dv, dv), 1e-12), 0.0, horizon)
+    miss = np.linalg.norm(p[None] + dv * t[:, None], axis=1)
+    return (miss < keep) & (t > 0)
+
+
 class PotentialFieldMixin:
     """Flies the plans with the potential field, from each drone's own observation."""
 
     field: PotentialField
-    cell_margin_m = 0.1
-    horizon_s = 3.0
+    cell_margin_m = 0.06
+    horizon_s = 2.0
     final_approach_m = 0.3
+    idle_speed = 2.0  # a waiting drone's least speed inside cells, in hover speeds
+    idle_radius_m = 0.02
+    idle_margin_m = 0.03
+    turn_rad = 0.4
+    sidestep_s = 2.0
+    guard_m = 0.18
+    landing_guard_m = 0.115
+    pad_clearance_m = 0.3  # a cell is sensed this far from the other drones' pads at least
+    pass_m = 0.2  # a turned give-way motion keeps this from the other neighbours
     _directions = np.stack([np.cos(np.arange(16) * np.pi / 8), np.sin(np.arange(16) * np.pi / 8)], axis=1)
 
     def prepare(self) -> None:
@@ -145,11 +223,39 @@ class PotentialFieldMixin:
         self._stuck = np.zeros(n)
         self._last_goal = np.full((n, 2), np.nan)
         self._edges = polygon_edges(self.mission.obstacles)
-        bounds = self.mission.cell_bounds()
+        self._phase = np.full(n, np.nan)
+        self._next_cache = {}
+        self._pads = np.asarray(self.start["start_positions"], dtype=np.float64)
+        own = np.linalg.norm(self._pads[:, None] - self._pads[None], axis=2)
+        self._avoid_pads = [self._pads[own[i] > self.pad_clearance_m] for i in range(n)]
+        self._last_index = np.full(n, -1)
+        bounds = self._bounds = self.mission.cell_bounds()
         half = (bounds[:, 2:] - bounds[:, :2]) / 2
         margin = np.minimum(self.cell_margin_m, half * 0.9)
         centre = (bounds[:, :2] + bounds[:, 2:]) / 2
         self._inner = np.hstack([centre - half + margin, centre + half - margin])
+        self._points_off_walls()
+
+    def _points_off_walls(self) -> None:
+        """Points of the plans (not cells, not the pad) inside the band along the walls that
+        :meth:`_keep_off_walls` keeps drones out of move to the band's edge: a drone could never
+        reach them (M-SET's own files have pass-through points 11 cm from a wall)."""
+        xmin, ymin, xmax, ymax = self.mission.arena
+        band = self.config.wall_risk_m + 0.05 + 0.01
+        changed = False
+        for k, plan in enumerate(self.waypoints):
+            new = list(plan)
+            for j, wp in enumerate(plan[:-1]):
+                if wp.cell is not None:
+                    continue
+                x = min(max(wp.xy[0], xmin + band), xmax - band)
+                y = min(max(wp.xy[1], ymin + band), ymax - band)
+                if (x, y) != tuple(wp.xy):
+                    new[j] = Waypoint((float(x), float(y)), wp.hover_s, None)
+                    changed = True
+            self.waypoints[k] = new
+        if changed:
+            self.followers = self._followers(self.waypoints)
 
     def velocity(self, idx, state, goals):
         pos = state["position"]
@@ -165,21 +271,130 @@ class PotentialFieldMixin:
         repelled = np.abs(norm - np.linalg.norm(va, axis=1)) > 1e-9
         speed = np.where(repelled, cruise, approach_speed(dist, cruise, self.preset.accel_limit_mps2, self.dt))
         vel = np.divide(v, norm[:, None], out=np.zeros_like(v), where=norm[:, None] > 1e-9) * speed[:, None]
-        vel = self._yield(pos, state, vel)
         # On the final approach to its own pad a drone just lands: pads of drones sharing a base
         # are 2.5 radii apart, collision-free but closer than any keep-out distance.
         final = np.array([self.followers[i].index >= len(self.followers[i].waypoints) - 1 for i in idx])
         final &= dist < self.final_approach_m
-        if final.any():
-            straight = PlannedPolicy.velocity(self, idx, state, goals)
-            vel = np.where(final[:, None], straight, vel)
         self._track_deadlock(idx, pos, goals)
         stuck = (self._stuck[idx] >= f.deadlock_s) & ~final
         if stuck.any():
-            # A drone stuck away from its goal sidesteps off its line to break the stand-off.
+            # A drone stuck away from its goal sidesteps off its line to break the stand-off
+            # (giving way below still applies to the sidestep).
             perp = np.stack([-va[:, 1], va[:, 0]], axis=1) * cruise
             vel = np.where(stuck[:, None], 0.5 * vel + perp, vel)
-        return self._keep_off_walls(pos, vel)
+        vel = self._yield(pos, state, vel)
+        if final.any():
+            straight = PlannedPolicy.velocity(self, idx, state, goals)
+            vel = np.where(final[:, None], straight, vel)
+        vel = self._keep_off_pads(idx, pos, self._keep_off_walls(pos, vel), final)
+        vel = self._no_idle_sensing(idx, pos, state["velocity"], vel, goals, final)
+        vel = self._guard(state, vel, final)
+        # A command the drone can follow: at most the acceleration limit from its velocity, so the
+        # commands, integrated, are the path flown (a setpoint replay on hardware flies it too).
+        change = vel - state["velocity"]
+        size = np.linalg.norm(change, axis=1, keepdims=True)
+        limit = self.preset.accel_limit_mps2 * self.dt
+        return state["velocity"] + np.where(size > limit, change * (limit / np.maximum(size, 1e-12)), change)
+
+    def _guard(self, state, vel, final):
+        """The last word, whatever the priorities: within ``guard_m`` of a neighbour a drone does
+        not close in on it and drifts away from it at the least sensing-free speed (contacts are
+        at two radii, 0.1 m; at the acceleration limit a drone at cruise speed stops in 1 cm)."""
+        rel, present = state["neighbor_position"], state["neighbor_present"]
+        d = np.linalg.norm(rel, axis=2)
+        # Landing beside a drone on the next pad (2.5 radii away) keeps only the contact margin.
+        reach = np.where(final, self.landing_guard_m, self.guard_m)
+        near = present & (d < reach[:, None])
+        if not near.any():
+            return vel
+        out = vel.copy()
+        floor = self.idle_speed * self.config.hover_speed_mps
+        for b, k in zip(*np.nonzero(near)):
+            u = rel[b, k] / max(d[b, k], 1e-9)  # towards the neighbour
+            toward = float(out[b] @ u)
+            if toward > -floor:
+                out[b] = out[b] - (toward + floor) * u
+        return out
+
+    def _keep_off_pads(self, idx, pos, vel, final):
+        """Within ``pad_clearance_m`` of another drone's pad (not one beside its own), drop the
+        velocity towards it: a landed drone sits there, and a flying one keeps off it as off a
+        wall. Landing at its own pad is not affected."""
+        out = vel
+        for row, i in enumerate(idx):
+            if final[row]:
+                continue
+            gap = self._avoid_pads[i] - pos[row]
+            d = np.linalg.norm(gap, axis=1)
+            for k in np.flatnonzero(d < self.pad_clearance_m):
+                u = gap[k] / max(d[k], 1e-9)
+                toward = float(out[row] @ u)
+                if toward > 0:
+                    if out is vel:
+                        out = vel.copy()
+                    out[row] = out[row] - toward * u
+        return out
+
+    def _no_idle_sensing(self, idx, pos, current, vel, goals, final):
+        """A drone that would hover inside a cell it is not there to sense (waiting for a
+        higher-priority neighbour, pushed out of its own cell, boxed in) circles slowly instead, at
+        ``idle_speed`` times the hover speed on a circle of ``idle_radius_m``: the testbed senses a
+        cell only while a drone hovers in it, so waiting does not over-sense cells as a hover would.
+        Hovering in its own cell while its plan senses it, outside the cells, at a timed point of
+        the plan and landing stay hovers.
+
+        There a drone also turns instead of reversing: a command against its motion would take its
+        speed through zero (a hover); the velocity swings round at the same speed instead, at most
+        ``turn_rad`` per step (a U-turn of about 2 cm at cruise speed)."""
+        speed = np.linalg.norm(vel, axis=1)
+        now = np.linalg.norm(current, axis=1)
+        floor = self.idle_speed * self.config.hover_speed_mps
+        cos_turn = math.cos(self.turn_rad)
+        dot = np.einsum("bc,bc->b", vel, current)
+        sharp = (now >= floor) & (dot < cos_turn * speed * now)
+        slow = ((speed < floor) | sharp) & ~final
+        if not slow.any():
+            return vel
+        out = vel.copy()
+        omega = floor / self.idle_radius_m  # rad/s
+        for row in np.flatnonzero(slow):
+            i = int(idx[row])
+            near = self._cells_near(pos[row])
+            follower = self.followers[i]
+            wp = follower.current
+            if follower.hovering_target:
+                near = near[near != wp.cell]
+            elif wp.cell is None and wp.hover_s > 0 and np.hypot(*(goals[row] - pos[row])) < 2 * follower.reach_m:
+                near = near[:0]  # a timed wait at a point of the plan (M-SET's files have them)
+            if not near.size:
+                self._phase[i] = np.nan
+                continue
+            if sharp[row]:  # swing the current velocity towards the command
+                u = vel[row] if speed[row] >= floor else current[row]
+                a0 = math.atan2(current[row, 1], current[row, 0])
+                turn = math.atan2(u[1], u[0]) - a0
+                turn = (turn + math.pi) % (2 * math.pi) - math.pi
+                if speed[row] < floor:  # a wait: keep circling the way it turns
+                    turn = self.turn_rad * 0.5
+                a = a0 + math.copysign(min(abs(turn), self.turn_rad), turn)
+                self._phase[i] = a
+                out[row] = max(floor, min(speed[row], now[row])) * np.array([math.cos(a), math.sin(a)])
+                continue
+            if speed[row] > 1e-4:  # a slow motion is sped up to the floor
+                self._phase[i] = math.atan2(vel[row, 1], vel[row, 0])
+            elif np.isnan(self._phase[i]):
+                self._phase[i] = 2 * math.pi * i / len(self.agents)
+            else:  # a wait becomes a small circle
+                self._phase[i] += omega * self.dt
+            a = self._phase[i]
+            out[row] = floor * np.array([math.cos(a), math.sin(a)])
+        return out
+
+    def _cells_near(self, xy) -> np.ndarray:
+        """Cells whose interior, grown by ``idle_margin_m``, holds ``xy``."""
+        b, m = self._bounds, self.idle_margin_m
+        inside = ((b[:, 0] - m < xy[0]) & (xy[0] < b[:, 2] + m) & (b[:, 1] - m < xy[1]) & (xy[1] < b[:, 3] + m))
+        return np.flatnonzero(inside)
 
     def _escape(self, pos, other, path):
         """The unit direction (of 16) that best clears a higher-priority drone's way: the one whose
@@ -213,50 +428,130 @@ class PotentialFieldMixin:
         return out
 
     def _yield(self, pos, state, vel):
-        """Prioritised yielding on top of the field: a drone whose intended motion would bring it
-        within ``keep_m`` of a moving higher-priority neighbour within ``horizon_s`` waits (a
-        hovering drone accrues no risk distance); one that stands in such a neighbour's way steps
-        out of its path."""
+        """Prioritised yielding on top of the field: a drone that stands in a moving
+        higher-priority neighbour's way (it would pass within ``keep_m`` in the next
+        ``horizon_s``) steps out of its path; one whose intended motion would bring it that close
+        to such a neighbour takes, of a few slower or turned versions of that motion, the one that
+        makes the most progress while keeping ``keep_m`` from every such neighbour (and
+        ``pass_m`` from the others), and waits only if none does (:meth:`_give_way`)."""
         f = self.field
         rel = state["neighbor_position"]  # neighbour minus me
         their_v = state["neighbor_velocity"] + state["velocity"][:, None, :]  # absolute velocity
         higher = state["neighbor_present"] & (state["neighbor_priority"] > state["priority"][:, None])
-        moving = np.linalg.norm(their_v, axis=2) > 0.02
+        moving = np.linalg.norm(their_v, axis=2) > 1.5 * self.idle_speed * self.config.hover_speed_mps  # not waiting
         active = higher & moving
         if not active.any():
             return vel
         out = vel.copy()
         cruise = self.preset.cruise_speed_mps
-        for b, k in zip(*np.nonzero(active)):
-            p, vj = rel[b, k], their_v[b, k]
-            # Am I in its way (if I stood still)?
-            t_way = np.clip(-(p @ vj) / max(vj @ vj, 1e-12), 0.0, self.horizon_s)
-            miss = p + vj * t_way  # where it passes, relative to me
-            if np.linalg.norm(miss) < f.keep_m and t_way > 0:
-                out[b] = self._escape(pos[b], p, vj) * cruise
-                continue
-            # Would my intended motion bring us too close?
-            dv = vj - vel[b]
-            t_hit = np.clip(-(p @ dv) / max(dv @ dv, 1e-12), 0.0, self.horizon_s)
-            if np.linalg.norm(p + dv * t_hit) < f.keep_m and t_hit > 0:
-                out[b] = 0.0
+        for b in np.flatnonzero(active.any(axis=1)):
+            in_way = conflict = False
+            for k in np.flatnonzero(active[b]):
+                p, vj = rel[b, k], their_v[b, k]
+                # Am I in its way (if I stood still)?
+                in_way |= bool(_too_close(p, vj, np.zeros((1, 2)), self.horizon_s, f.keep_m)[0])
+                conflict |= bool(_too_close(p, vj, vel[b][None], self.horizon_s, f.keep_m)[0])
+            if conflict or in_way:
+                best = self._give_way(vel[b], rel[b], their_v[b], active[b], state["neighbor_present"][b], cruise,
+                                      far=in_way)
+                if best is None and in_way:  # nothing gets on: clear its way
+                    k = np.flatnonzero(active[b])[0]
+                    best = self._escape(pos[b], rel[b, k], their_v[b, k]) * cruise
+                out[b] = np.zeros(2) if best is None else best
         return out
 
+    def _give_way(self, v, rel, their_v, active, present, cruise, far=False):
+        """Of the candidate velocities (``v`` slowed to 1, 0.6 or 0.3 of its speed and turned by up
+        to 60 degrees; with ``far``, for a drone in the way, also cruise speed in other
+        directions), the one with the most progress along ``v`` that keeps ``keep_m`` from the
+        ``active`` neighbours over the horizon (flying on as they do, or stopping) and, when turned, ``pass_m`` from the other present
+        ones; None if none does (a drone not in the way then waits rather than turning back)."""
+        speed = float(np.linalg.norm(v))
+        unit = v / speed if speed > 1e-6 else np.zeros(2)
+        cand, turned = self._candidates(unit, speed, cruise, far)  # (C, 2)
+        ok = np.ones(len(cand), bool)
+        for k in np.flatnonzero(active):  # whether it flies on or stops where it is
+            ok &= ~_too_close(rel[k], their_v[k], cand, self.horizon_s, self.field.keep_m)
+            ok &= ~_too_close(rel[k], np.zeros(2), cand, self.horizon_s, self.field.keep_m)
+        for k in np.flatnonzero(present & ~active):
+            ok &= ~(turned & _too_close(rel[k], their_v[k], cand, self.horizon_s, self.pass_m))
+        if not ok.any():
+            return None
+        progress = cand @ unit
+        return cand[int(np.argmax(np.where(ok, progress, -np.inf)))]
+
+    def _candidates(self, unit, speed, cruise, far):
+        """Candidate velocities around the direction ``unit`` and whether each is turned."""
+        if speed < 1e-6:
+            if not far:
+                return np.zeros((0, 2)), np.zeros(0, bool)
+            return self._directions * cruise, np.ones(len(self._directions), bool)
+        near = np.array([0.0, 0.35, -0.35, 0.7, -0.7, 1.05, -1.05])
+        scales = np.array([1.0, 0.6, 0.3])
+        far = np.array([1.4, -1.4, 1.75, -1.75, 2.1, -2.1, 2.45, -2.45, 2.8, -2.8, math.pi] if far else [])
+        a = np.concatenate([np.repeat(near, len(scales)), far])
+        mag = np.concatenate([np.tile(scales, len(near)) * speed, np.full(len(far), cruise)])
+        c, s_ = np.cos(a), np.sin(a)
+        d = np.stack([unit[0] * c - unit[1] * s_, unit[0] * s_ + unit[1] * c], axis=1)
+        return d * mag[:, None], a != 0
+
     def _region_goals(self, idx, pos, goals):
-        """Sensing counts anywhere in a cell: while a drone's waypoint is a cell to hover in, its
-        goal is the nearest point of the cell's interior (shrunk by ``cell_margin_m``), so two
-        drones can sense one cell apart instead of fighting over its centre."""
+        """Sensing counts anywhere in a cell: while a drone's waypoint is a cell, its goal is a
+        point of the cell's interior (shrunk by ``cell_margin_m``), the one on the shortest way
+        from the drone through the cell to its next waypoint (:func:`via_point`); inside that
+        interior, where it is. Drones so sense a cell where they enter it instead of fighting
+        over its centre, and cut the corners of their routes (a turn round four cells sharing a
+        corner is flown round the corner)."""
         out = goals.copy()
         for row, i in enumerate(idx):
             f = self.followers[i]
-            if f.hovering_target:
-                x0, y0, x1, y1 = self._inner[f.current.cell]
-                out[row] = (min(max(pos[row, 0], x0), x1), min(max(pos[row, 1], y0), y1))
+            if f.done or f.current.cell is None:
+                continue
+            out[row] = self._off_pads(int(i), via_point(self._inner[f.current.cell], pos[row], self._next_point(int(i))),
+                                      self._inner[f.current.cell])
         return out
+
+    def _off_pads(self, i: int, point, rect):
+        """``point`` moved out to ``pad_clearance_m`` from the other drones' pads (a landed
+        drone sits there, below the flying ones) and to three landing radii from its own, staying
+        in ``rect``."""
+        others = np.arange(len(self._pads)) != i
+        # Its own pad too, by three landing radii: the env lands a drone only once it has left.
+        clear = np.where(others, self.pad_clearance_m, 3 * self.config.landing_radius_m)
+        for _ in range(3):
+            gap = point - self._pads
+            d = np.linalg.norm(gap, axis=1)
+            k = int(np.argmin(d - clear))
+            if d[k] >= clear[k] - 1e-9:
+                break
+            away = gap[k] / d[k] if d[k] > 1e-9 else np.array([1.0, 0.0])
+            point = self._pads[k] + away * clear[k]
+            point = np.array([min(max(point[0], rect[0]), rect[2]), min(max(point[1], rect[1]), rect[3])])
+        return point
+
+    def _next_point(self, i: int):
+        """Where drone ``i`` heads after its current waypoint (a cell): the next waypoint's point,
+        or for a cell the point of its interior nearest to this cell's; None after the last."""
+        f = self.followers[i]
+        key = (i, f.index)
+        if key not in self._next_cache:
+            nxt = None
+            if f.index + 1 < len(f.waypoints):
+                wp = f.waypoints[f.index + 1]
+                if wp.cell is None:
+                    nxt = np.asarray(wp.xy, dtype=np.float64)
+                else:
+                    here = self._inner[f.current.cell]
+                    centre = np.array([(here[0] + here[2]) / 2, (here[1] + here[3]) / 2])
+                    nxt = via_point(self._inner[wp.cell], centre, None)
+            self._next_cache[key] = nxt
+        return self._next_cache[key]
 
     def _track_deadlock(self, idx, pos, goals):
         dist = np.linalg.norm(goals - pos, axis=1)
-        changed = np.any(goals != self._last_goal[idx], axis=1)
+        index = np.array([self.followers[i].index for i in idx])
+        changed = index != self._last_index[idx]  # a new waypoint (its goal point may move)
+        self._last_index[idx] = index
         self._best[idx] = np.where(changed, dist, self._best[idx])
         self._stuck[idx] = np.where(changed, 0.0, self._stuck[idx])
         self._last_goal[idx] = goals
@@ -264,6 +559,10 @@ class PotentialFieldMixin:
         at_goal = dist < 0.02
         self._best[idx] = np.where(improved, dist, self._best[idx])
         self._stuck[idx] = np.where(improved | at_goal, 0.0, self._stuck[idx] + self.dt)
+        # A sidestep lasts ``sidestep_s``; then the drone heads for its goal afresh.
+        over = self._stuck[idx] >= self.field.deadlock_s + self.sidestep_s
+        self._stuck[idx] = np.where(over, 0.0, self._stuck[idx])
+        self._best[idx] = np.where(over, dist, self._best[idx])
 
 
 class EposPfPolicy(PotentialFieldMixin, PlannedPolicy):

@@ -285,7 +285,9 @@ def test_plans_that_break_the_rules_are_refused_naming_the_first_violation(trace
     with pytest.raises(hw.PlanRejected, match=r"separation: t = 0\.\d+ s: drone_0 and drone_1 are 0\.100 m apart"):
         hw.check_plan(hw.plan_waypoints(clash), URIS)
     out = replace(trace, positions=trace.positions.copy())
-    out.positions[:, 1, 1] += np.clip(np.arange(len(trace.times)) - 100, 0, None) * 0.003  # drifts away
+    # Drone 1 drifts down, out of the lab past the wall beside it, away from the other drones (so
+    # that no other rule breaks first).
+    out.positions[:, 1, 1] -= np.clip(np.arange(len(trace.times)) - 100, 0, None) * 0.003
     with pytest.raises(hw.PlanRejected, match=r"geofence: t = .* drone_1 at .* leaves the lab's geofence"):
         hw.check_plan(hw.plan_waypoints(out), URIS)
     def faster(factor, ticks):

@@ -189,6 +189,83 @@ def _priorities(seed):
     return env.priorities
 
 
+def _pf_on(mission, n, seed=0):
+    env = mset_env.parallel_env(mission, n_drones=n)
+    env.reset(seed=seed)
+    policy = make_policy("epos-pf")
+    policy.reset(env, seed=seed)
+    return env, policy
+
+
+def test_a_drone_waiting_in_a_cell_it_is_not_sensing_circles_above_the_hover_speed():
+    """The world senses a cell under any hovering drone: a wait inside another cell would
+    over-sense it, so the wait is flown as a slow circle; in its own cell, or outside the cells,
+    a drone hovers."""
+    m = open_mission([(-0.9, 0.0)], cells=[(0.0, 0.0), (0.6, 0.0)], size=0.5, arena=(-1.2, -0.8, 1.2, 0.8))
+    env, policy = _pf_on(m, 1)
+    hover = policy.config.hover_speed_mps
+    target = policy.followers[0].current.cell
+    other = 1 - target
+    still, ids = np.zeros((1, 2)), np.array([0])
+    final = np.zeros(1, bool)
+
+    def command(xy, current=still):
+        pos = np.array([xy], float)
+        return policy._no_idle_sensing(ids, pos, current, still.copy(), pos, final)[0]
+
+    inside_other = policy.mission.cell_centres[other]
+    assert np.linalg.norm(command(inside_other)) > hover  # not a hover in the other cell
+    assert np.linalg.norm(command(policy.mission.cell_centres[target])) == 0.0  # its own cell: hover
+    assert np.linalg.norm(command((-0.9, 0.5))) == 0.0  # outside every cell: hover
+    # A reversal there swings round at speed instead of passing through zero.
+    moving = np.array([[0.1, 0.0]])
+    pos = np.array([inside_other], float)
+    turned = policy._no_idle_sensing(ids, pos, moving, -moving, pos, final)[0]
+    assert np.linalg.norm(turned) > hover and turned @ moving[0] > 0
+
+
+def test_via_point_enters_a_cell_on_the_way_to_the_next():
+    from mset_env.baselines.potential import via_point
+
+    rect = (0.0, 0.0, 1.0, 1.0)
+    assert via_point(rect, (0.5, 0.5), (3.0, 3.0)).tolist() == [0.5, 0.5]  # inside: where it is
+    assert via_point(rect, (-1.0, 0.5), None).tolist() == [0.0, 0.5]  # the nearest point
+    assert np.allclose(via_point(rect, (-1.0, 0.5), (2.0, 0.5)), (0.0, 0.5))  # where the way enters
+    assert np.allclose(via_point(rect, (1.5, -0.5), (-0.5, 1.5)), (1.0, 0.0))  # the way crosses at its corner
+    # A way that misses the cell touches it at its nearest corner (a turn round that corner).
+    assert np.allclose(via_point(rect, (1.2, -1.0), (2.0, 0.5)), (1.0, 0.0))
+
+
+def test_epos_pf_senses_a_cell_away_from_the_pads():
+    """A testbed cell touches the bases: EPOS-PF senses it at least three landing radii from the
+    drone's own pad (the env lands a drone only after it has left) and 0.3 m from the others'."""
+    env, policy = _pf_on("testbed", 4)
+    pads = np.asarray(policy.start["start_positions"])
+    for i, plan in enumerate(policy.waypoints):
+        for k, wp in enumerate(plan[:-1]):
+            policy.followers[i].index = k
+            goal = policy._region_goals(np.array([i]), pads[i][None], np.zeros((1, 2)))[0]
+            d = np.linalg.norm(pads - goal, axis=1)
+            assert d[i] >= 3 * policy.config.landing_radius_m - 1e-9
+            assert np.all(np.delete(d, i) >= policy.pad_clearance_m - 1e-9)
+    report = run_episode(mset_env.parallel_env("testbed", n_drones=4, mission_seed=1), make_policy("epos-pf"), seed=1)
+    assert report.completed and report.contacts == 0
+
+
+@pytest.mark.slow
+def test_epos_pf_in_a_crowd_of_16_on_1m_cells_senses_as_planned_without_contacts():
+    """M-SET's 3x3 random map with 16 drones at 0.1 m/s: waiting and yielding drones do not
+    over-sense the cells they wait in, so EPOS-PF's mismatch stays near that of the EPOS plan it
+    flies (before, 302-437 % against EPOS's 65-87 %)."""
+    env = mset_env.parallel_env("mset-random3x3", n_drones=16, mission_seed=0)
+    pf = run_episode(env, make_policy("epos-pf"), seed=0)
+    straight = run_episode(mset_env.parallel_env("mset-random3x3", n_drones=16, mission_seed=0), make_policy("epos"),
+                           seed=0)
+    assert pf.completed and pf.contacts == 0
+    assert pf.mismatch_pct <= 1.25 * straight.mismatch_pct
+    assert pf.over_pct <= straight.over_pct + 10.0
+
+
 # ----------------------------------------------------------------------------- M-SET's plans
 
 def test_msets_plan_file_format(tmp_path):
@@ -214,6 +291,23 @@ def test_msets_four_drone_plan_flown_straight_and_with_potential_fields():
     assert pf.risk_events_total == 0 and pf.contacts == 0 and pf.completed
     nominal = sum(route_length(np.asarray(p[0].xy), np.asarray([w.xy for w in p[1:]])) for p in plans)
     assert pf.distance_m <= 1.5 * nominal
+
+
+@pytest.mark.skipif(not (MSET_REF / "plans").is_dir(), reason="../shared/reference/mset is absent")
+def test_msets_two_drone_potential_field_plan_completes_with_epos_pf():
+    """M-SET's 2drones_potentialFieldsCA.txt has pass-through points 11 cm from a wall, inside the
+    band the drones keep off the walls: they are flown at the band's edge, and the plan completes."""
+    path = MSET_REF / "plans" / "2drones_potentialFieldsCA.txt"
+    plans = load_mset_plan_file(path)
+    from mset_env.missions import testbed
+
+    xmin, ymin, xmax, ymax = testbed().arena
+    assert min(min(w.xy[1] for w in p) for p in plans) - ymin < 0.125  # in the walls' risk band
+    policy = make_policy("epos-pf", plans=str(path))
+    report = run_episode(mset_env.parallel_env("testbed", n_drones=2), policy, seed=0)
+    assert report.completed and report.contacts == 0 and report.wall_contacts == 0
+    band = policy.config.wall_risk_m + 0.05
+    assert all(ymin + band < w.xy[1] < ymax - band for p in policy.waypoints for w in p[:-1] if w.cell is None)
 
 
 # ----------------------------------------------------------------------------- the paper's table
