@@ -45,7 +45,8 @@ def learning_curve(progress_csv: Path, png: Path, title: str = "PPO on the testb
     for ax, key, label in ((axes[0], "rollout/ep_rew_mean", "mean episode return (per drone)"),
                            (axes[1], "rollout/mismatch_pct", "mismatch % of the missions ended")):
         values = np.array([float(r[key]) if r.get(key) else np.nan for r in rows])
-        ax.plot(steps, values, color="tab:blue")
+        have = ~np.isnan(values)  # rollouts in which no mission ended log no mismatch
+        ax.plot(steps[have], values[have], color="tab:blue", marker=".", markersize=3)
         ax.set_xlabel("timesteps (drone decisions)")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
