@@ -30,7 +30,8 @@ import numpy as np
 from ..rollout import run_episode
 
 __all__ = ["Policy", "RandomPolicy", "ScriptedPolicy", "make_policy", "POLICIES", "MODEL_LOADERS",
-           "register_policy", "run_episode", "check_trained_model", "training_settings", "flight_settings", "UntrustedModelError",
+           "register_policy", "run_episode", "check_trained_model", "training_settings", "flight_settings", "flight_env",
+           "UntrustedModelError",
            "require_trust"]
 
 
@@ -196,6 +197,19 @@ def flight_settings(settings: dict) -> dict:
     if isinstance(env, dict):
         out.update({k: env[k] for k in FLIGHT_KEYWORDS if k in env})
     return out
+
+
+def flight_env(policy, action_mode: str | None = None, max_cycles: int | None = None,
+               env: dict | None = None) -> tuple[int | None, str, dict]:
+    """``(max_cycles, action_mode, env keywords)`` ``policy`` flies in: its ``flies_in`` (a trained
+    model's action mode, decision period, task...; velocity mode otherwise), with what is given
+    explicitly taking precedence (``action_mode`` and ``max_cycles`` when not None, every ``env``
+    key). ``mset run`` and ``mset bench`` make each policy's env with it."""
+    flight = dict(getattr(policy, "flies_in", None) or {})
+    own_mode = flight.pop("action_mode", "velocity")
+    own_cycles = flight.pop("max_cycles", None)
+    return (max_cycles if max_cycles is not None else own_cycles, action_mode or own_mode,
+            {**flight, **(env or {})})
 
 
 def check_trained_model(env, observation_space, action_space, settings: dict, label) -> None:

@@ -221,7 +221,6 @@ class PotentialFieldMixin:
         n = len(self.agents)
         self._best = np.full(n, np.inf)
         self._stuck = np.zeros(n)
-        self._last_goal = np.full((n, 2), np.nan)
         self._edges = polygon_edges(self.mission.obstacles)
         self._phase = np.full(n, np.nan)
         self._next_cache = {}
@@ -488,9 +487,9 @@ class PotentialFieldMixin:
             return self._directions * cruise, np.ones(len(self._directions), bool)
         near = np.array([0.0, 0.35, -0.35, 0.7, -0.7, 1.05, -1.05])
         scales = np.array([1.0, 0.6, 0.3])
-        far = np.array([1.4, -1.4, 1.75, -1.75, 2.1, -2.1, 2.45, -2.45, 2.8, -2.8, math.pi] if far else [])
-        a = np.concatenate([np.repeat(near, len(scales)), far])
-        mag = np.concatenate([np.tile(scales, len(near)) * speed, np.full(len(far), cruise)])
+        wide = np.array([1.4, -1.4, 1.75, -1.75, 2.1, -2.1, 2.45, -2.45, 2.8, -2.8, math.pi] if far else [])
+        a = np.concatenate([np.repeat(near, len(scales)), wide])
+        mag = np.concatenate([np.tile(scales, len(near)) * speed, np.full(len(wide), cruise)])
         c, s_ = np.cos(a), np.sin(a)
         d = np.stack([unit[0] * c - unit[1] * s_, unit[0] * s_ + unit[1] * c], axis=1)
         return d * mag[:, None], a != 0
@@ -554,7 +553,6 @@ class PotentialFieldMixin:
         self._last_index[idx] = index
         self._best[idx] = np.where(changed, dist, self._best[idx])
         self._stuck[idx] = np.where(changed, 0.0, self._stuck[idx])
-        self._last_goal[idx] = goals
         improved = dist < self._best[idx] - 0.01
         at_goal = dist < 0.02
         self._best[idx] = np.where(improved, dist, self._best[idx])

@@ -444,16 +444,12 @@ def plan_runs(config: SweepConfig, trust: bool = False) -> list[Run]:
 
 def method_settings(config: SweepConfig, policy) -> tuple[int | None, str, dict]:
     """``(max_cycles, action_mode, env)`` a method flies the sweep in: the policy's own
-    (``policy.flies_in``: a trained model's action mode, decision period, task...), with what the
-    sweep sets explicitly taking precedence (``action_mode`` when not None, ``max_cycles`` when not
-    None, every ``env`` key). So one sweep flies the paper's methods in velocity mode and a
-    waypoint model in its own mode, decision period and task."""
-    flight = dict(getattr(policy, "flies_in", None) or {})
-    action_mode = config.action_mode or flight.pop("action_mode", "velocity")
-    flight.pop("action_mode", None)
-    own_cycles = flight.pop("max_cycles", None)
-    max_cycles = config.max_cycles if config.max_cycles is not None else own_cycles
-    return max_cycles, action_mode, {**flight, **config.env}
+    (``policy.flies_in``), with what the sweep sets explicitly taking precedence (see
+    :func:`mset_env.baselines.policy.flight_env`). So one sweep flies the paper's methods in velocity
+    mode and a waypoint model in its own mode, decision period and task."""
+    from mset_env.baselines.policy import flight_env
+
+    return flight_env(policy, config.action_mode, config.max_cycles, config.env)
 
 
 def model_digest(method: str) -> str | None:
@@ -505,9 +501,8 @@ def _sweep_env(mission: str, n_drones: int, mission_seed: int | None, max_cycles
 
 def run_one(run: Run) -> dict:
     """Fly one run and return its result row (the run's fields plus the flattened report)."""
-    from mset_env.rollout import run_episode
-
     from mset_env.baselines.plans import plan_cache_info
+    from mset_env.rollout import run_episode
 
     start = time.perf_counter()
     generated = plan_cache_info()["misses"]

@@ -266,7 +266,7 @@ def _export_model(args) -> int:
 
 def _run(args) -> int:
     import mset_env
-    from mset_env.baselines.policy import make_policy
+    from mset_env.baselines.policy import flight_env, make_policy
     from mset_env.render import save_animation
     from mset_env.rollout import run_episode
     from mset_env.trace import TraceRecorder
@@ -274,15 +274,12 @@ def _run(args) -> int:
     try:
         kwargs = {"plans": str(args.plans)} if args.plans else {}
         policy = make_policy(args.policy, trust=args.trust_model, **kwargs)
-        flight = dict(policy.flies_in)  # a trained model's own mode, decision period, task
-        action_mode = args.action_mode or flight.pop("action_mode", "velocity")
-        flight.pop("action_mode", None)
-        max_cycles = args.max_cycles if args.max_cycles is not None else flight.pop("max_cycles", None)
-        flight.pop("max_cycles", None)
+        # A trained model flies in its own mode, decision period and task unless told otherwise.
+        max_cycles, action_mode, env_kwargs = flight_env(policy, args.action_mode, args.max_cycles,
+                                                         dict(args.env or ()))
         env = mset_env.parallel_env(args.mission, n_drones=args.drones, mission_seed=args.mission_seed,
                                     action_mode=action_mode, max_cycles=max_cycles,
-                                    render_mode="rgb_array" if args.render else None,
-                                    **{**flight, **dict(args.env or ())})
+                                    render_mode="rgb_array" if args.render else None, **env_kwargs)
         recorder = TraceRecorder(env) if args.record else None
     except (ValueError, TypeError) as exc:
         print(f"mset run: {exc}", file=sys.stderr)

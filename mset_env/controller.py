@@ -109,10 +109,10 @@ def give_way(cmd: np.ndarray, pos: np.ndarray, priority: np.ndarray, world: np.n
         w2 = np.concatenate([world[near], world[near]])
         who = np.concatenate([low[near], high[near]])
         to_other = np.concatenate([u[near], -u[near]])
+        count = np.maximum(_count_pairs(w2, who, out.shape[:2]), 1.0)[:, None]  # the same in both passes
         for _ in range(2):
             closing = np.maximum(np.einsum("kc,kc->k", out[w2, who], to_other), 0.0)
-            np.add.at(out, (w2, who), -to_other * closing[:, None] / np.maximum(
-                _count_pairs(w2, who, out.shape[:2]), 1.0)[:, None])
+            np.add.at(out, (w2, who), -to_other * closing[:, None] / count)
     speed = np.hypot(out[..., 0], out[..., 1])
     over = speed > s_max
     if over.any():
@@ -144,7 +144,6 @@ class WaypointController:
                  accel_mps2: float, dt_s: float, cell_bounds: np.ndarray | None = None) -> None:
         self.cell_centres = np.asarray(cell_centres, dtype=np.float64)
         self.pads = np.asarray(pads, dtype=np.float64)
-        self.cell_bounds = cell_bounds
         self._points = None if cell_bounds is None else hover_points(cell_bounds, len(self.pads))
         self.max_speed_mps, self.accel_mps2, self.dt_s = max_speed_mps, accel_mps2, dt_s
         n = len(self.pads)

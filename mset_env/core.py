@@ -29,7 +29,7 @@ from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, SENSED_CAP, Observer,
                    individual_reward, mismatch, team_reward, team_reward_of_sums, unmet_fraction)
 from .world import World, WorldConfig
 
-__all__ = ["ACTION_MODES", "TASKS", "WAYPOINT_CONTROLS", "EnvSettings", "make_settings", "mission_time_limit_s",
+__all__ = ["ACTION_MODES", "TASKS", "WAYPOINT_CONTROLS", "EnvSettings", "make_settings", "mission_time_limit_s", "resample_from",
            "SwarmCore", "check_seed", "env_and_drone"]
 
 ACTION_MODES = ("velocity", "waypoint")
@@ -171,6 +171,20 @@ def _seed_pool(seeds) -> tuple[int, ...] | None:
     return pool
 
 
+# The env keywords of the training recipes' task (mset_env.train_sb3.RECIPE, RLlibConfig): the whole
+# mission, waypoints with the safe controller, each drone rewarded for its own part.
+WHOLE_MISSION = {"task": "mission", "waypoint_control": "safe", "reward_mode": "individual"}
+
+
+def resample_from(seeds: tuple[int, int] | None) -> dict:
+    """The env keywords that draw each episode's map from ``range(lo, hi)`` (``seeds = (lo, hi)``,
+    the training configs' ``mission_seeds``); none for None (one fixed map)."""
+    if seeds is None:
+        return {}
+    lo, hi = seeds
+    return {"resample_mission": True, "mission_seeds": range(int(lo), int(hi))}
+
+
 def mission_time_limit_s(preset: DronePreset, config: WorldConfig) -> float:
     """The whole-mission task's time limit: the usable battery (capacity minus the reserve) spent
     hovering, in seconds (420 s for the Crazyflie 2.1, 336 s with a 20 % reserve)."""
@@ -220,6 +234,7 @@ class SwarmCore:
             self.controller = WaypointController(s.mission.cell_centres, self.world.pads, b, s.preset.max_speed_mps,
                                                  s.preset.accel_limit_mps2, s.world.dt_s, cell_bounds=bounds)
         self._mission_task = s.task == "mission"
+        self._give_way = s.action_mode == "waypoint" and s.waypoint_control == "safe" and n > 1
         m = s.mission.n_cells
         self.n_actions = m + 2  # waypoint actions: hover, the M cells, home
         self.missions = [s.mission] * b
@@ -311,11 +326,21 @@ class SwarmCore:
         self.reset(worlds, [seeds[w] for w in worlds])
         return mask
 
-    def _mismatch(self, rows) -> np.ndarray:
+    def _sensed_units(self, rows) -> np.ndarray:
+        """``(b, M)`` sensing of the worlds ``rows`` in requirement units."""
         sensed = self.world.sensing_s[rows]
         if not self._unit_spu:  # requirement units of other than one second
             sensed = sensed / self.spu[rows]
-        return mismatch(sensed, self.requirements[rows], self.req_total[rows])
+        return sensed
+
+    def _mismatch(self, rows) -> np.ndarray:
+        return mismatch(self._sensed_units(rows), self.requirements[rows], self.req_total[rows])
+
+    def _land(self, rows, which: np.ndarray) -> None:
+        """Land the drones ``which`` (``(b, N)``) of the worlds ``rows``."""
+        mask = np.zeros((self.b, self.n), bool)
+        mask[rows] = which
+        self.world.land(mask)
 
     def observe(self, rows=slice(None)) -> np.ndarray:
         """``(b, N, D)`` float32 observations of the worlds ``rows``."""
@@ -448,9 +473,7 @@ class SwarmCore:
         lands = landing(world.departed[rows], world.hovering[rows], world.at_spot[rows]) if world.any_hovering \
             else None
         if lands is not None and np.count_nonzero(lands):
-            mask = np.zeros((self.b, self.n), bool)
-            mask[rows] = lands
-            world.land(mask)
+            self._land(rows, lands)
         c = world.contacts
         risk = self.metrics.step_risk_m[rows]
         if c.any_new:  # contacts started in this step
@@ -496,7 +519,7 @@ class SwarmCore:
         ``waypoint_control="safe"``)."""
         world = self.world
         cmd = self.controller.steer(world.pos[rows], rows)
-        if self.controller.cell_bounds is not None and self.n > 1:
+        if self._give_way:
             cmd = give_way(cmd, world.pos[rows], self.priorities[rows], *self._close_pairs(rows),
                            s_max=self.settings.preset.max_speed_mps)
         return cmd
@@ -523,9 +546,7 @@ class SwarmCore:
             return
         stay = home & ~world.departed[rows] & world.at_spot[rows] & ~world.landed[rows]
         if np.count_nonzero(stay):
-            mask = np.zeros((self.b, self.n), bool)
-            mask[rows] = stay
-            world.land(mask)
+            self._land(rows, stay)
 
     def _mission_terms(self, ended_before: np.ndarray, rows) -> np.ndarray | None:
         """``(b, N)`` the whole-mission task's end-of-flight rewards of the decision (see
@@ -535,10 +556,7 @@ class SwarmCore:
         if not np.count_nonzero(ended):
             return None
         home = ended & world.landed_at_base[rows]
-        sensed = world.sensing_s[rows]
-        if not self._unit_spu:
-            sensed = sensed / self.spu[rows]
-        unmet = unmet_fraction(sensed, self.requirements[rows], self.req_total[rows])
+        unmet = unmet_fraction(self._sensed_units(rows), self.requirements[rows], self.req_total[rows])
         return flight_end_reward(self.settings.reward_weights, home, ended & ~home, unmet)
 
     def _cell_gain(self, rows, before_s: np.ndarray, after_s: np.ndarray) -> np.ndarray:

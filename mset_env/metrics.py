@@ -28,8 +28,7 @@ from .geometry import distance_to_edges
 from .missions import Mission
 from .report import RISK_TYPES, MissionReport, mismatch_pct, mismatch_rss, under_over_pct
 from .spatial import DENSE_LIMIT, expand_ranges
-from .world import SMALL_WORLD as SMALL_SWARM
-from .world import World
+from .world import SMALL_WORLD as SMALL_SWARM, World
 
 __all__ = ["RISK_TYPES", "HEAD_ON_COS", "classify_encounter", "Metrics"]
 

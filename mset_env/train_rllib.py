@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from .baselines.policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
+from .core import WHOLE_MISSION, resample_from
 
 __all__ = ["RLlibConfig", "train", "export_rllib", "RLlibPolicy", "load_rllib_policy", "ENV_NAME"]
 
@@ -37,8 +38,7 @@ class RLlibConfig:
     max_cycles: int | None = None  # None: the task's default (the whole mission: the battery's hover time)
     action_repeat: int = 10
     mission_seeds: tuple[int, int] | None = (0, 1000)  # a new map per episode from range(lo, hi); None: fixed map
-    env_kwargs: dict = field(default_factory=lambda: {"task": "mission", "waypoint_control": "safe",
-                                                      "reward_mode": "individual"})
+    env_kwargs: dict = field(default_factory=lambda: dict(WHOLE_MISSION))
     iterations: int = 50
     num_env_runners: int = 0
     address: str | None = None
@@ -67,9 +67,8 @@ def _algo_config(config: RLlibConfig):
     register_env(ENV_NAME, _env_creator)
     env_config = dict(mission=config.mission, n_drones=config.n_drones, action_mode=config.action_mode,
                       max_cycles=config.max_cycles, action_repeat=config.action_repeat, **config.env_kwargs)
-    if config.mission_seeds is not None:
-        lo, hi = config.mission_seeds
-        env_config.update(resample_mission=True, mission_seeds=list(range(int(lo), int(hi))))
+    # Ray ships env_config to its workers: the pool as a plain list.
+    env_config.update({k: list(v) if isinstance(v, range) else v for k, v in resample_from(config.mission_seeds).items()})
     return (PPOConfig()
             .environment(ENV_NAME, env_config=env_config)
             .multi_agent(policies={"shared"}, policy_mapping_fn=_shared)

@@ -23,7 +23,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from .baselines.policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
-from .core import EnvSettings, SwarmCore, check_seed, make_settings
+from .core import WHOLE_MISSION, EnvSettings, SwarmCore, check_seed, make_settings, resample_from
 from .parallel import drone_spaces
 
 try:
@@ -58,8 +58,7 @@ class SB3Config:
     action_repeat: int = 10
     mission_seed: int | None = None
     mission_seeds: tuple[int, int] | None = (0, 1000)  # a new map per episode from range(lo, hi); None: fixed map
-    env_kwargs: dict = field(default_factory=lambda: {"task": "mission", "waypoint_control": "safe",
-                                                      "reward_mode": "individual"})
+    env_kwargs: dict = field(default_factory=lambda: dict(WHOLE_MISSION))
     timesteps: int = 2_000_000
     worlds_per_size: int = 16  # worlds of each drone count: more train no faster (scripts/bench_train.py)
     n_envs: int = 1  # PettingZoo env copies per drone count, for make_supersuit_vec_env only
@@ -77,11 +76,7 @@ class SB3Config:
     def env_kwargs_all(self) -> dict:
         """Every env keyword of the run beyond mission, drones, action mode and decision period
         (``env_kwargs`` plus the seed pool)."""
-        kwargs = dict(self.env_kwargs)
-        if self.mission_seeds is not None:
-            lo, hi = self.mission_seeds
-            kwargs.update(resample_mission=True, mission_seeds=range(int(lo), int(hi)))
-        return kwargs
+        return {**self.env_kwargs, **resample_from(self.mission_seeds)}
 
 
 RECIPE = SB3Config()
