@@ -214,6 +214,8 @@ class PotentialFieldMixin:
     landing_guard_m = 0.115
     pad_clearance_m = 0.3  # a cell is sensed this far from the other drones' pads at least
     pass_m = 0.2  # a turned give-way motion keeps this from the other neighbours
+    home_margin = 1.5  # the way home is budgeted at this many times the straight flight's time ...
+    home_slack_s = 10.0  # ... plus this, at the cruise power
     _directions = np.stack([np.cos(np.arange(16) * np.pi / 8), np.sin(np.arange(16) * np.pi / 8)], axis=1)
 
     def prepare(self) -> None:
@@ -228,6 +230,8 @@ class PotentialFieldMixin:
         own = np.linalg.norm(self._pads[:, None] - self._pads[None], axis=2)
         self._avoid_pads = [self._pads[own[i] > self.pad_clearance_m] for i in range(n)]
         self._last_index = np.full(n, -1)
+        self._cruise_w = float(self.preset.power.power_w(self.preset.cruise_speed_mps))
+        self.went_home = np.zeros(n, bool)
         bounds = self._bounds = self.mission.cell_bounds()
         half = (bounds[:, 2:] - bounds[:, :2]) / 2
         margin = np.minimum(self.cell_margin_m, half * 0.9)
@@ -258,7 +262,7 @@ class PotentialFieldMixin:
 
     def velocity(self, idx, state, goals):
         pos = state["position"]
-        goals = self._region_goals(idx, pos, goals)
+        goals = self._region_goals(idx, pos, self._home_when_low(idx, state, goals))
         f = self.field
         cruise = self.preset.cruise_speed_mps
         v, va = f.vectors(pos, goals, state["priority"], state["neighbor_position"],
@@ -294,6 +298,29 @@ class PotentialFieldMixin:
         size = np.linalg.norm(change, axis=1, keepdims=True)
         limit = self.preset.accel_limit_mps2 * self.dt
         return state["velocity"] + np.where(size > limit, change * (limit / np.maximum(size, 1e-12)), change)
+
+    def _home_when_low(self, idx, state, goals):
+        """A drone whose usable battery left no longer covers the way home with margin (the
+        straight flight to its pad at cruise speed, ``home_margin`` times as long, plus
+        ``home_slack_s``, at the cruise power) gives up the rest of its plan and flies to its pad:
+        on crowded maps giving way can hold a drone up for minutes, and an empty battery strands
+        it away from its base. ``went_home`` marks the drones that did."""
+        cruise = self.preset.cruise_speed_mps
+        left_j = (state["battery"] - self.config.battery_reserve) * self.preset.battery_j
+        need_j = (self.home_margin * np.linalg.norm(state["to_pad"], axis=1) / cruise + self.home_slack_s) * self._cruise_w
+        low = np.flatnonzero(left_j <= need_j)
+        if not low.size:
+            return goals
+        goals = goals.copy()
+        for row in low:
+            i = int(idx[row])
+            f = self.followers[i]
+            last = len(f.waypoints) - 1
+            if f.index < last:
+                f.index, f.hovered_s = last, 0.0
+                self.went_home[i] = True
+            goals[row] = f.goal
+        return goals
 
     def _guard(self, state, vel, final):
         """The last word, whatever the priorities: within ``guard_m`` of a neighbour a drone does

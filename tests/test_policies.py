@@ -252,6 +252,35 @@ def test_epos_pf_senses_a_cell_away_from_the_pads():
     assert report.completed and report.contacts == 0
 
 
+def test_epos_pf_flies_home_when_its_battery_would_no_longer_take_it_there():
+    """A plan longer than the usable battery (20 crossings of the testbed, 0.9 m each, at
+    0.1 m/s, against about 63 s of flight): flown straight, the drone is stranded; EPOS-PF gives
+    up the rest of the plan in time and lands at its base with battery left."""
+    def fly(name):
+        env = mset_env.parallel_env("testbed", n_drones=1, battery_reserve=0.85)
+        env.reset(seed=0)
+        pad = tuple(env.unwrapped.mission_start()["start_positions"][0])
+        crossings = [Waypoint((0.6 if k % 2 == 0 else -0.3, 0.3), 0.0, None) for k in range(20)]
+        policy = make_policy(name, plans=[crossings + [Waypoint(pad, 0.0, None)]])
+        return run_episode(env, policy, seed=0), policy
+
+    straight, _ = fly("epos")
+    assert not straight.completed and straight.battery_depleted == ["drone_0"]
+    home, policy = fly("epos-pf")
+    assert home.completed and home.battery_depleted == [] and home.landed_at_base == [True]
+    assert policy.went_home.tolist() == [True]
+    assert policy.followers[0].index == 20  # at the last waypoint: its pad
+
+
+def test_epos_pf_never_cuts_a_testbed_plan_short():
+    """On the testbed the plans fit the battery with room to spare: the rule above never acts."""
+    for seed in range(3):
+        env = mset_env.parallel_env("testbed", n_drones=4, mission_seed=seed)
+        policy = make_policy("epos-pf")
+        report = run_episode(env, policy, seed=seed)
+        assert report.completed and not policy.went_home.any()
+
+
 @pytest.mark.slow
 def test_epos_pf_in_a_crowd_of_16_on_1m_cells_senses_as_planned_without_contacts():
     """M-SET's 3x3 random map with 16 drones at 0.1 m/s: waiting and yielding drones do not
