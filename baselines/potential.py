@@ -37,6 +37,8 @@ What this implementation adds, so that drones keep their distance in a lab-sized
 - a last guard (:meth:`PotentialFieldMixin._guard`): within ``guard_m`` of any neighbour a drone
   never closes in and drifts apart;
 - plan points inside the band the drones keep off the walls move to the band's edge;
+- a drone whose battery left would no longer take it home with margin gives up the rest of its
+  plan and flies to its pad (:meth:`PotentialFieldMixin._home_when_low`);
 - :func:`field_grid` samples the field on a grid around a drone for rendering.
 """
 
