@@ -53,6 +53,7 @@ _EVERY = slice(None)  # the rows of every world
 SMALL_WORLD = 8
 # The same for the distances to every landing spot (bases + 1 per drone), for this many drones.
 _SMALL_SPOTS = 4
+_SLACK_MARGIN_M = 1e-9  # covers the rounding of distances computed in different ways
 
 
 @dataclass(frozen=True)
@@ -258,6 +259,10 @@ class World:
         self.departed = np.zeros((b, n), bool)
         self.hovering = np.ones((b, n), bool)
         self.at_spot = np.ones((b, n), bool)
+        # Metres each drone may still move before its distance to the nearest base or pad could
+        # cross the landing radius (or, before it has departed, twice that): until then at_spot and
+        # departed cannot change and are not recomputed. 0 forces the next step to compute them.
+        self._spot_slack = np.zeros((b, n))
         self.energy_j = np.zeros((b, n))
         self.distance_m = np.zeros((b, n))
         self.step_distance_m = np.zeros((b, n))
@@ -293,7 +298,8 @@ class World:
                            (self.depleted, False), (self.departed, False), (self.hovering, True),
                            (self.at_spot, True), (self.energy_j, 0.0), (self.distance_m, 0.0),
                            (self.step_distance_m, 0.0), (self.step_energy_j, 0.0), (self.sensing_s, 0.0),
-                           (self.sensing_by_drone_s, 0.0), (self.cell_of, -1), (self.busy, True), (self.gust, 0.0)):
+                           (self.sensing_by_drone_s, 0.0), (self.cell_of, -1), (self.busy, True), (self.gust, 0.0),
+                           (self._spot_slack, 0.0)):
             arr[worlds] = value
         self._vel_out[worlds] = 0.0  # allocated by the first _build_space above
         if len(np.unique(worlds)) == self.b:
@@ -528,7 +534,7 @@ class World:
             depleted[rows] = out_of_battery
             self.depleted |= depleted
             self.land(depleted)
-        self._update_spots(rows)
+        self._update_spots(rows, dist)
         # Neither deadlocked nor idle: sensing, over a base or pad, or landed.
         at_spot = self.at_spot[rows]
         busy = (self.cell_of[rows] >= 0) | at_spot if self.any_hovering else at_spot
@@ -660,13 +666,38 @@ class World:
         d *= d
         return (d[..., 0] + d[..., 1]).min(axis=2)
 
-    def _update_spots(self, rows) -> None:
+    def _update_spots(self, rows, moved: np.ndarray) -> None:
+        """``at_spot`` and ``departed`` after the drones of ``rows`` moved by ``moved`` ``(b, N)``
+        metres. A distance changes by at most the displacement (triangle inequality), so while
+        every drone's slack covers what it moved, neither flag can change (a landed drone does
+        not move, and ``departed``, once set, stays) and the distances are not computed."""
+        if rows is _EVERY:
+            slack = self._spot_slack
+            slack -= moved
+        else:
+            slack = self._spot_slack[rows] - moved
+            self._spot_slack[rows] = slack
+        if float(slack.min()) > 0.0:
+            return
         d2 = self._spot_distance2(rows)
         r2 = self._landing_r2
         self.at_spot[rows] = d2 <= r2
         departed = self.departed[rows]
         if np.count_nonzero(departed) < departed.size:
             self.departed[rows] |= (d2 > 4 * r2) & self.flying[rows]
+            departed = self.departed[rows]
+        # The new slack: the distance to the landing radius and, for drones yet to depart, to
+        # twice it, less a margin for rounding.
+        r = self.config.landing_radius_m
+        d = np.sqrt(d2)
+        new = np.abs(d - r)
+        if np.count_nonzero(departed) < departed.size:
+            new = np.where(departed, new, np.minimum(new, np.abs(d - 2 * r)))
+        new -= _SLACK_MARGIN_M
+        if rows is _EVERY:
+            self._spot_slack[...] = new
+        else:
+            self._spot_slack[rows] = new
 
     # ------------------------------------------------------------------ pickling
 

@@ -254,3 +254,39 @@ def test_wall_contacts_are_charged_to_the_drone_that_hit_the_wall():
     assert counts.wall_by_drone[0, 0] >= 1 and counts.wall_by_drone[0, 1] == 0
     assert env.report().wall_contacts == counts.wall_by_drone[0, 0]
     assert costs[0] >= 1 and costs[1] == 0
+
+
+@pytest.mark.parametrize("n_drones", [4, 24])
+def test_at_spot_and_departed_equal_their_definition_at_every_step(n_drones):
+    """The world recomputes ``at_spot`` and ``departed`` only when some drone may have crossed the
+    landing radius (or twice it) since it last did; at every step they equal the definition:
+    within ``landing_radius_m`` of a base or the drone's own pad, and once more than twice that
+    away while flying. Drones fly out, wander and come back over their pads, and some land."""
+    env = mset_env.parallel_env("testbed", n_drones=n_drones, max_cycles=300)
+    env.reset(seed=5)
+    w = env.unwrapped.core.world
+    r = w.config.landing_radius_m
+    spots = [np.vstack([w.mission.bases, w.pads[i]]) for i in range(n_drones)]
+    rng = np.random.default_rng(5)
+    departed = np.zeros(n_drones, bool)
+    recomputed = skipped = 0
+    for t in range(300):
+        if not env.agents:
+            break
+        pos = w.pos[0].copy()
+        home = w.pads - pos
+        out = rng.uniform(-1, 1, (n_drones, 2))
+        act = np.clip(-0.8 * np.sign(w.pads) + 0.4 * out, -1, 1) if t < 25 else np.clip(home * 20 + (0.3 * out if t < 150 else 0.0), -1, 1)
+        slack_before = w._spot_slack[0].copy()
+        env.step({a: act[i].astype(np.float32) for i, a in enumerate(env.agents)})
+        d2 = np.array([((spots[i] - w.pos[0, i]) ** 2).sum(axis=1).min() for i in range(n_drones)])
+        departed |= (d2 > 4 * r * r) & ~w.landed[0]
+        np.testing.assert_array_equal(w.at_spot[0], d2 <= r * r)
+        np.testing.assert_array_equal(w.departed[0], departed)
+        moved = w.step_distance_m[0]
+        if (slack_before - moved).min() > 0:
+            skipped += 1
+        else:
+            recomputed += 1
+    assert skipped > 0 and recomputed > 0
+    assert w.landed[0].any()
