@@ -103,6 +103,10 @@ class Metrics:
         # An upper bound of every drone's idle-step count (while at most the window, no drone is
         # deadlocked and the comparison is skipped).
         self._still_bound = 0
+        # While only :meth:`_few_deadlocks` steps every world, it keeps the anchors and idle counts
+        # as Python lists (``(anchors, counts)``), written back to the arrays when anything else
+        # needs them (:meth:`_arrays`); None: the arrays hold them.
+        self._few_state: tuple[list, list] | None = None
         if self._dense:
             self._upper = np.triu(np.ones((n, n), bool), k=1)  # each pair once
             self._risk_pairs = np.zeros((b, n, n), bool)
@@ -113,6 +117,7 @@ class Metrics:
 
     def reset(self, worlds) -> None:
         worlds = np.atleast_1d(np.asarray(worlds, dtype=np.int64))
+        self._arrays()
         for arr in (self.risk_distance_m, self.step_risk_m, self.risk_events, self.near_misses,
                     self._deadlock_steps, self._still_steps):
             arr[worlds] = 0
@@ -250,6 +255,7 @@ class Metrics:
         if isinstance(rows, slice) and rows == slice(None) and self._still_steps.size <= SMALL_SWARM:
             self._few_deadlocks()
             return
+        self._arrays()
         pos = w.pos[rows]
         anchor = self._anchor[rows]  # a view for all worlds, a copy for some
         away = pos - anchor
@@ -271,26 +277,34 @@ class Metrics:
 
     def _few_deadlocks(self) -> None:
         """:meth:`_track_deadlock` of every world for a few drones, in Python numbers (NumPy's
-        per-call cost would dominate): the same comparisons, so the same counts."""
+        per-call cost would dominate): the same comparisons, so the same counts. The anchors and
+        idle counts stay Python lists from step to step (see :meth:`_arrays`)."""
         w = self.world
-        pos = w.pos
-        still = self._still_steps.ravel().tolist()
-        restart = []
+        if self._few_state is None:
+            self._few_state = (self._anchor.reshape(-1, 2).tolist(), self._still_steps.ravel().tolist())
+        anchor, still = self._few_state
         d2 = self._deadlock_d2
-        for k, ((x, y), (ax, ay), busy) in enumerate(zip(pos.reshape(-1, 2).tolist(),
-                                                        self._anchor.reshape(-1, 2).tolist(), w.busy.ravel().tolist())):
-            dx, dy = x - ax, y - ay
-            moved_on = dx * dx + dy * dy > d2 or busy
-            restart.append(moved_on)
-            still[k] = 0 if moved_on else still[k] + 1
-        if any(restart):
-            np.copyto(self._anchor, pos, where=np.array(restart).reshape(pos.shape[:-1] + (1,)))
-        self._still_steps[...] = np.array(still, dtype=np.int64).reshape(self._still_steps.shape)
+        for k, (xy, busy) in enumerate(zip(w.pos.reshape(-1, 2).tolist(), w.busy.ravel().tolist())):
+            ax, ay = anchor[k]
+            dx, dy = xy[0] - ax, xy[1] - ay
+            if dx * dx + dy * dy > d2 or busy:  # moved on, sensing, at a base or landed
+                anchor[k] = xy
+                still[k] = 0
+            else:
+                still[k] += 1
         self._still_bound += 1
         if self._still_bound > self._window_steps:
             self._still_bound = max(still)
-            if self._still_bound > self._window_steps:
-                self._deadlock_steps += self._still_steps > self._window_steps  # the time beyond the window
+            if self._still_bound > self._window_steps:  # the time beyond the window
+                self._deadlock_steps += np.array(still).reshape(self._still_steps.shape) > self._window_steps
+
+    def _arrays(self) -> None:
+        """Write :meth:`_few_deadlocks`' lists back to the anchor and idle-count arrays."""
+        if self._few_state is not None:
+            anchor, still = self._few_state
+            self._anchor[...] = np.array(anchor).reshape(self._anchor.shape)
+            self._still_steps[...] = np.array(still, dtype=np.int64).reshape(self._still_steps.shape)
+            self._few_state = None
 
     @property
     def deadlock_s(self) -> np.ndarray:

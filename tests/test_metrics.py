@@ -55,3 +55,38 @@ def test_encounter_classifier(hover, expected):
     scheduler = classify_encounter([0, 0], [0.2, 0], [0.1, 0], [-0.1, 0], *hover, parallel_needs_motion=True)
     assert scheduler.tolist() == ["cross" if all(hover) else expected]
     assert classify_encounter([0, 0], [0.2, 0], [0.1, 0], [0, 0.1], False, False).tolist() == ["cross"]
+
+
+def _idle_plan(steps_out=30, idle=150, again=20, idle_again=80):
+    """Drone 0 flies away from its base, idles (zero command), moves on, idles again; drone 1
+    hovers over its own pad (at a base: never deadlocked)."""
+    out = [((-1.0, 0.0), (0.0, 0.0))] * steps_out + [((0.0, 0.0), (0.0, 0.0))] * idle
+    return out + [((0.0, -1.0), (0.0, 0.0))] * again + [((0.0, 0.0), (0.0, 0.0))] * idle_again
+
+
+DEADLOCK_MISSION = dict(bases=[(0.0, 0.0), (0.0, 0.6)], cells=((1.2, 0.0),), size=0.4, arena=(-2.0, -2.0, 2.0, 2.0))
+
+
+def test_an_idle_drone_away_from_cells_and_bases_is_deadlocked_beyond_the_window():
+    """Idle 15 s, then 8 s, with a 5 s window: about 10 + 3 s deadlocked; the drone on its pad none.
+    The few-drone path (one world of two drones) and the array path (a vector env of five such
+    worlds) count the same steps."""
+    from conftest import open_mission
+
+    plan = _idle_plan()
+    env = mset_env.parallel_env(open_mission(**DEADLOCK_MISSION), n_drones=2, max_cycles=len(plan))
+    env.reset(seed=4)
+    for step in plan:
+        env.step({a: np.asarray(step[i], np.float32) for i, a in enumerate(env.agents)})
+    per_drone = env.unwrapped.core.metrics.deadlock_s[0]
+    # Each idle spell counts from the drone's last move beyond deadlock_distance_m (0.05 m, at most
+    # 0.5 s of flight at 0.1 m/s before it stops).
+    assert 13.0 <= per_drone[0] <= 14.0 and per_drone[1] == 0.0
+    assert env.unwrapped.report().deadlock_s == per_drone.sum()
+
+    venv = mset_env.vector_env(open_mission(**DEADLOCK_MISSION), n_drones=2, num_envs=5, max_cycles=len(plan) + 5)
+    assert venv.core.b * venv.core.n > metrics.SMALL_SWARM  # the array path
+    venv.reset(seed=4)
+    for step in plan:
+        venv.step(np.broadcast_to(np.asarray(step, np.float32), (5, 2, 2)).copy())
+    np.testing.assert_array_equal(venv.core.metrics.deadlock_s[0], per_drone)
