@@ -92,7 +92,7 @@ class MsetCentralEnv(gymnasium.Env):
                                else "the episode is over; call reset() to start another")
         core = self.core
         arr = _joint_actions(core, np.asarray(action)[None], 1, np.ones(1, bool))
-        _, team, costs, terminated, truncated = core.step(arr)
+        _, team, costs, terminated, truncated = core.step(arr, per_drone=False)
         info: dict[str, Any] = {"cost": float(costs[0].sum())}
         if terminated[0] or truncated[0]:
             core.finish([0])

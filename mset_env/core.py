@@ -391,13 +391,14 @@ class SwarmCore:
 
     # ------------------------------------------------------------------ stepping
 
-    def step(self, actions: np.ndarray, active: np.ndarray | None = None):
+    def step(self, actions: np.ndarray, active: np.ndarray | None = None, per_drone: bool = True):
         """One decision of the ``active`` worlds (``(B,)`` mask, default all) with checked actions
         (see :meth:`check_actions`): ``action_repeat`` world steps, or fewer when every drone of a
         world has landed.
 
         Returns ``(rewards (B, N), team rewards (B,), costs (B, N), terminated (B,), truncated
-        (B,))``; inactive worlds get zeros and False.
+        (B,))``; inactive worlds get zeros and False. With ``per_drone=False`` and team rewards,
+        ``rewards`` is None (an adapter that reads only the team reward skips copying it per drone).
         """
         s = self.settings
         if active is None or np.count_nonzero(active) == self.b:
@@ -446,7 +447,10 @@ class SwarmCore:
         if not isinstance(rows, slice):
             terminated &= active
             truncated &= active
-        rewards = individual if individual is not None else np.repeat(team[:, None], self.n, axis=1)
+        if individual is not None:
+            rewards = individual
+        else:
+            rewards = np.repeat(team[:, None], self.n, axis=1) if per_drone else None
         return rewards, team, costs, terminated, truncated
 
     def step_next_autoreset(self, actions: np.ndarray, resetting: np.ndarray):

@@ -260,7 +260,7 @@ class MsetParallelEnv(ParallelEnv):
             raise RuntimeError("the episode is over; call reset() to start another")
         core = self.core
         arr = core.check_actions(self._action_array(actions)[None], core._all_active)
-        rewards, team, costs, terminated, truncated = core.step(arr)
+        rewards, team, costs, terminated, truncated = core.step(arr, per_drone=self.reward_mode != "team")
         agents = self.agents
         done, truncate = bool(terminated[0]), bool(truncated[0])
         obs = dict(zip(agents, core.observe()[0]))

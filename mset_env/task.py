@@ -124,6 +124,12 @@ class Observer:
         # Relative (x, y, vx, vy) of a neighbour -> observation entries.
         self._neighbour_scale = np.array([1 / self._radius, 1 / self._radius,
                                           0.5 * self._inv_speed, 0.5 * self._inv_speed])
+        # A neighbour's six entries in one pass (small swarms): from (x, y, vx, vy, priority, 1) of
+        # the neighbour minus (x, y, vx, vy, 0, 0) of the drone, scaled, saturated and times its
+        # validity: the relative state, the neighbour's priority and 1, exactly as entry by entry.
+        self._own_mask = np.array([1.0, 1.0, 1.0, 1.0, 0.0, 0.0])
+        self._scale6 = np.concatenate([self._neighbour_scale, [1.0, 1.0]])
+        self._aug: np.ndarray | None = None
 
     def layout(self) -> ObservationLayout:
         w = self.world
@@ -189,18 +195,19 @@ class Observer:
             world_first, row_first = self._index_grids(nb)
             other = world_first + order  # flat (world, drone) index of each neighbour
             valid = dense.reshape(-1)[row_first + order] < self._radius
-            rel = (state.reshape(-1, 4)[other] - state[:, :, None, :]) * self._neighbour_scale
+            aug = self._aug
+            if aug is None or aug.shape[0] != nb:
+                aug = self._aug = np.ones((nb, n, NEIGHBOUR))
+            aug[..., 0:4] = state
+            aug[..., 4] = priority_norm
+            rel = aug.reshape(-1, NEIGHBOUR)[other] - (aug * self._own_mask)[:, :, None, :]
+            rel *= self._scale6
             # Saturates the relative velocity; positions of neighbours in range are inside +-1
-            # already, those out of range are zeroed below (multiplying by True changes nothing,
-            # so that is skipped when every neighbour is in range).
+            # already, priorities and the flag in [0, 1]; those out of range are zeroed (the
+            # others multiplied by 1, which changes nothing).
             np.minimum(np.maximum(rel, -1.0, out=rel), 1.0, out=rel)
-            priority = priority_norm.reshape(-1)[other]
-            if np.count_nonzero(valid) < valid.size:
-                rel *= valid[..., None]
-                priority *= valid
-            block[..., :take, 0:4] = rel
-            block[..., :take, 4] = priority
-            block[..., :take, 5] = valid
+            rel *= valid[..., None]
+            block[..., :take, :] = rel
             return
         worlds = np.arange(w.b)[rows]
         local = np.full(w.b, -1)
