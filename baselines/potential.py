@@ -102,10 +102,7 @@ class PotentialField:
         d_safe = np.maximum(d, 1e-3)
         unit = away / d_safe[..., None]
         # On course to come within keep_m in the next horizon_s (the gap shrinking that far).
-        dv2 = np.einsum("bkc,bkc->bk", nb_vel_rel, nb_vel_rel)
-        t_near = np.clip(-np.einsum("bkc,bkc->bk", nb_rel, nb_vel_rel) / np.maximum(dv2, 1e-12), 0.0,
-                         self.horizon_s)
-        miss = np.linalg.norm(nb_rel + nb_vel_rel * t_near[..., None], axis=2)
+        t_near, miss = closest_approach(nb_rel, nb_vel_rel, self.horizon_s)
         closing = (t_near > 0) & (miss < self.course_m)
         ln_p = np.log(np.maximum(nb_priority, 1.0))
         strength = self.delta * va_mag[:, None] + ln_p
@@ -190,13 +187,20 @@ def via_point(rect, p, q) -> np.ndarray:
     return pts[int(np.argmin(cost))]
 
 
+def closest_approach(rel, dv, horizon):
+    """``(t, miss)`` for a neighbour at ``rel`` (its position minus the drone's, ``(..., 2)``)
+    moving at ``dv`` relative to the drone: the time in ``[0, horizon]`` at which they are
+    closest, and their distance then (``(...)`` each)."""
+    t = np.clip(-np.einsum("...c,...c->...", rel, dv) / np.maximum(np.einsum("...c,...c->...", dv, dv), 1e-12),
+                0.0, horizon)
+    return t, np.linalg.norm(rel + dv * t[..., None], axis=-1)
+
+
 def _too_close(p, vj, cand, horizon, keep):
     """``(C,)``: whether a neighbour at ``p`` (relative) moving at ``vj`` comes within ``keep`` of
     a drone flying each candidate velocity ``cand`` ``(C, 2)`` within ``horizon`` seconds, while
     closing in."""
-    dv = vj[None] - cand
-    t = np.clip(-(dv @ p) / np.maximum(np.einsum("cd,cd->c", dv, dv), 1e-12), 0.0, horizon)
-    miss = np.linalg.norm(p[None] + dv * t[:, None], axis=1)
+    t, miss = closest_approach(p, vj[None] - cand, horizon)
     return (miss < keep) & (t > 0)
 
 

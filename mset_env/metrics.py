@@ -187,7 +187,7 @@ class Metrics:
         elif self._step_risk_set:
             self.step_risk_m[rows] = 0.0
             self._step_risk_set = not every
-        self._track_deadlock(rows)
+        self._track_deadlock(rows, every)
 
     def _near_wall(self, pos: np.ndarray) -> np.ndarray:
         """``(b, N)``: drones within ``wall_risk_m`` of a wall or obstacle."""
@@ -250,9 +250,10 @@ class Metrics:
         self._near_keys = np.union1d(self._near_keys[~stale], near_keys)
         return closest
 
-    def _track_deadlock(self, rows) -> None:
+    def _track_deadlock(self, rows, every: bool) -> None:
+        """Advance the idle clocks of the worlds ``rows`` (``every``: all of them)."""
         w = self.world
-        if isinstance(rows, slice) and rows == slice(None) and self._still_steps.size <= SMALL_SWARM:
+        if every and self._still_steps.size <= SMALL_SWARM:
             self._few_deadlocks()
             return
         self._arrays()
@@ -270,7 +271,7 @@ class Metrics:
         self._still_bound += 1
         if self._still_bound > self._window_steps:
             self._deadlock_steps[rows] += still > self._window_steps  # the time beyond the window
-            if isinstance(rows, slice) and rows == slice(None):
+            if every:
                 self._still_bound = int(still.max(initial=0))
         if not isinstance(rows, slice):
             self._anchor[rows], self._still_steps[rows] = anchor, still

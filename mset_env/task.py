@@ -129,7 +129,7 @@ class Observer:
         # validity: the relative state, the neighbour's priority and 1, exactly as entry by entry.
         self._own_mask = np.array([1.0, 1.0, 1.0, 1.0, 0.0, 0.0])
         self._scale6 = np.concatenate([self._neighbour_scale, [1.0, 1.0]])
-        self._aug: np.ndarray | None = None
+        self._augs: dict[int, np.ndarray] = {}  # per number of worlds, the (x, y, vx, vy, priority, 1) rows
 
     def layout(self) -> ObservationLayout:
         w = self.world
@@ -195,9 +195,9 @@ class Observer:
             world_first, row_first = self._index_grids(nb)
             other = world_first + order  # flat (world, drone) index of each neighbour
             valid = dense.reshape(-1)[row_first + order] < self._radius
-            aug = self._aug
-            if aug is None or aug.shape[0] != nb:
-                aug = self._aug = np.ones((nb, n, NEIGHBOUR))
+            aug = self._augs.get(nb)
+            if aug is None:
+                aug = self._augs[nb] = np.ones((nb, n, NEIGHBOUR))
             aug[..., 0:4] = state
             aug[..., 4] = priority_norm
             rel = aug.reshape(-1, NEIGHBOUR)[other] - (aug * self._own_mask)[:, :, None, :]

@@ -682,22 +682,13 @@ class World:
         d2 = self._spot_distance2(rows)
         r2 = self._landing_r2
         self.at_spot[rows] = d2 <= r2
-        departed = self.departed[rows]
-        if np.count_nonzero(departed) < departed.size:
-            self.departed[rows] |= (d2 > 4 * r2) & self.flying[rows]
-            departed = self.departed[rows]
+        self.departed[rows] |= (d2 > 4 * r2) & self.flying[rows]
         # The new slack: the distance to the landing radius and, for drones yet to depart, to
         # twice it, less a margin for rounding.
         r = self.config.landing_radius_m
         d = np.sqrt(d2)
-        new = np.abs(d - r)
-        if np.count_nonzero(departed) < departed.size:
-            new = np.where(departed, new, np.minimum(new, np.abs(d - 2 * r)))
-        new -= _SLACK_MARGIN_M
-        if rows is _EVERY:
-            self._spot_slack[...] = new
-        else:
-            self._spot_slack[rows] = new
+        new = np.where(self.departed[rows], np.abs(d - r), np.minimum(np.abs(d - r), np.abs(d - 2 * r)))
+        self._spot_slack[rows] = new - _SLACK_MARGIN_M
 
     # ------------------------------------------------------------------ pickling
 
