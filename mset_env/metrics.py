@@ -107,6 +107,9 @@ class Metrics:
         # as Python lists (``(anchors, counts)``), written back to the arrays when anything else
         # needs them (:meth:`_arrays`); None: the arrays hold them.
         self._few_state: tuple[list, list] | None = None
+        # The same for :meth:`_few_update`'s pairs (i < j) within the risk and near-miss radii:
+        # ``(risk pairs, near pairs)``, sets of ``(world, i, j)``; None: the pair masks hold them.
+        self._few_pairs: tuple[set, set] | None = None
         if self._dense:
             self._upper = np.triu(np.ones((n, n), bool), k=1)  # each pair once
             self._risk_pairs = np.zeros((b, n, n), bool)
@@ -140,8 +143,13 @@ class Metrics:
         """Account the last step of the worlds ``rows`` (a slice or an index array)."""
         w = self.world
         cfg = w.config
-        risky = self._near_wall(w.pos[rows])
         every = isinstance(rows, slice) and rows == slice(None)  # the update covers every world
+        if every and self._dense and self._anchor.shape[0] * w.n <= SMALL_SWARM:
+            self._few_update()
+            self._track_deadlock(rows, every)
+            return
+        self._arrays()
+        risky = self._near_wall(w.pos[rows])
         if self._dense:
             dense = w.neighbours.dense[rows]
             if w.b == 1 and every:  # one world: its closest pair is the smallest entry
@@ -189,15 +197,84 @@ class Metrics:
             self._step_risk_set = not every
         self._track_deadlock(rows, every)
 
+    def _few_update(self) -> None:
+        """:meth:`update` of every world for a few drones with dense distances, in Python numbers
+        (NumPy's per-call cost would dominate): the same comparisons over each pair ``i < j`` (the
+        distance matrix is symmetric), the same sums. The pairs within the risk and near-miss radii
+        stay Python sets from step to step (see :meth:`_arrays`)."""
+        w = self.world
+        cfg, n = w.config, w.n
+        r, near_r = cfg.risk_radius_m, cfg.near_miss_m
+        reach = max(r, near_r)
+        risky = self._near_wall_few(w.pos)
+        if self._few_pairs is None:
+            self._few_pairs = tuple({(b, i, j) for b, i, j in zip(*np.nonzero(arr & self._upper))}
+                                    for arr in (self._risk_pairs, self._near_pairs))
+        risk_before, near_before = self._few_pairs
+        risk_now, near_now, new = set(), set(), []
+        separation = self.min_separation_m
+        for b, rows in enumerate(w.neighbours.dense.tolist()):
+            closest = min(min(row) for row in rows)
+            if closest < separation[b]:
+                separation[b] = closest
+            if closest >= reach:
+                continue
+            for i, row in enumerate(rows):
+                for j in range(i + 1, n):
+                    d = row[j]
+                    if d < r:
+                        risky[b * n + i] = risky[b * n + j] = True
+                        risk_now.add((b, i, j))
+                        if (b, i, j) not in risk_before:
+                            new.append((b, i, j))
+                    if d < near_r:
+                        near_now.add((b, i, j))
+                        if (b, i, j) not in near_before:
+                            self.near_misses[b] += 1
+        self._few_pairs = (risk_now, near_now)
+        if new:
+            self._few_events(new, risk_now)
+        if w.any_landed:
+            risky = [k and f for k, f in zip(risky, w.was_flying.ravel().tolist())]
+        self.any_risk = True in risky
+        if self.any_risk:
+            step_risk = w.step_distance_m * np.array(risky).reshape(self.step_risk_m.shape)
+            self.risk_distance_m += step_risk
+            self.step_risk_m[...] = step_risk
+            self._step_risk_set = True
+        elif self._step_risk_set:
+            self.step_risk_m[...] = 0.0
+            self._step_risk_set = False
+
+    def _few_events(self, new: list[tuple[int, int, int]], within: set[tuple[int, int, int]]) -> None:
+        """Classify the pairs ``(world, i, j)`` of :meth:`_few_update` that entered the risk radius
+        (``within``: every pair inside it now): ``multi`` when a third drone is within it of both."""
+        n = self.world.n
+
+        def close(b, i, j):
+            return (b, min(i, j), max(i, j)) in within
+
+        multi = [any(close(b, i, c) and close(b, j, c) for c in range(n) if c != i and c != j) for b, i, j in new]
+        world_of, a, other = (np.array(v) for v in zip(*new))
+        self._record(world_of, a, other, np.array(multi, bool))
+
+    def _near_wall_few(self, pos: np.ndarray) -> list[bool]:
+        """:meth:`_near_wall` of a few drones as a flat list, in Python floats (the same operations)."""
+        w = self.world
+        (cx, cy), (fx, fy) = self._centre_list, self._wall_free_list
+        near = [abs(x - cx) > fx or abs(y - cy) > fy for x, y in pos.reshape(-1, 2).tolist()]
+        if w.obstacle_edges is not None:
+            flat = pos.reshape(-1, 2)
+            obstacle = (distance_to_edges(flat, w.obstacle_edges) < w.config.wall_risk_m).tolist()
+            near = [a or b for a, b in zip(near, obstacle)]
+        return near
+
     def _near_wall(self, pos: np.ndarray) -> np.ndarray:
         """``(b, N)``: drones within ``wall_risk_m`` of a wall or obstacle."""
         w = self.world
         if pos.size <= 2 * SMALL_SWARM:  # a few drones: Python floats, the same operations
-            (cx, cy), (fx, fy) = self._centre_list, self._wall_free_list
-            near = np.array([abs(x - cx) > fx or abs(y - cy) > fy for x, y in pos.reshape(-1, 2).tolist()],
-                            dtype=bool).reshape(pos.shape[:-1])
-        else:
-            near = (np.abs(pos - w.arena_centre) > self._wall_free).any(axis=-1)
+            return np.array(self._near_wall_few(pos), dtype=bool).reshape(pos.shape[:-1])
+        near = (np.abs(pos - w.arena_centre) > self._wall_free).any(axis=-1)
         if w.obstacle_edges is not None:
             flat = pos.reshape(-1, 2)
             near |= (distance_to_edges(flat, w.obstacle_edges) < w.config.wall_risk_m).reshape(near.shape)
@@ -300,7 +377,15 @@ class Metrics:
                 self._deadlock_steps += np.array(still).reshape(self._still_steps.shape) > self._window_steps
 
     def _arrays(self) -> None:
-        """Write :meth:`_few_deadlocks`' lists back to the anchor and idle-count arrays."""
+        """Write :meth:`_few_update`'s pair sets back to the pair masks and :meth:`_few_deadlocks`'
+        lists back to the anchor and idle-count arrays."""
+        if self._few_pairs is not None:
+            for pairs, arr in zip(self._few_pairs, (self._risk_pairs, self._near_pairs)):
+                arr[...] = False
+                for b, i, j in pairs:
+                    arr[b, i, j] = arr[b, j, i] = True
+            self._risk_pairs_set = self._near_pairs_set = True
+            self._few_pairs = None
         if self._few_state is not None:
             anchor, still = self._few_state
             self._anchor[...] = np.array(anchor).reshape(self._anchor.shape)

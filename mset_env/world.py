@@ -218,6 +218,8 @@ class World:
         # Few cells: one comparison against all of them is cheapest; many: a bucket index.
         self._cell_index = CellIndex(self._cell_lo, self._cell_hi) if mission.n_cells > 16 else None
         self._cell_ids = np.arange(1, mission.n_cells + 1)
+        self._cell_list = cells.tolist()  # (x_lo, y_lo, x_hi, y_hi) of each cell, for a few drones
+        self._few_cells: list[int] | None = None  # the drones' cells, when the few-drone path ran
         self.obstacle_edges = polygon_edges(mission.obstacles)
         xmin, ymin, xmax, ymax = mission.arena
         self.arena_centre = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
@@ -454,9 +456,13 @@ class World:
         if cfg.actuation_noise_mps > 0:
             # No drone holds a commanded velocity exactly; the seeded jitter also keeps perfectly
             # symmetric stand-offs (two discs pushing head-on) from lasting forever.
-            idx = self._all[rows]
-            cmd = cmd + self._noise[idx, self._noise_at[rows]]
-            _add_at(self._noise_at, rows, 1)
+            if self.b == 1 and rows is _EVERY:  # one world: basic indexing, a scalar count
+                k = int(self._noise_at[0])
+                cmd = cmd + self._noise[0, k]
+                self._noise_at[0] = k + 1
+            else:
+                cmd = cmd + self._noise[self._all[rows], self._noise_at[rows]]
+                _add_at(self._noise_at, rows, 1)
         if self.any_landed:
             cmd = cmd * self.flying[rows][..., None]  # landed drones' control bodies stay still
         out = self._vel_out
@@ -483,7 +489,10 @@ class World:
         state = (raw[0][None] if len(raw) == 1 else np.stack(raw))[:, self._drone_rows]
         flying = _at(self.flying, rows)
         self.state[rows] = state  # landed drones sit still: zero velocity and no contacts
-        _add_at(self.time_s, rows, cfg.dt_s)
+        if self.b == 1 and rows is _EVERY:
+            self.time_s[0] += cfg.dt_s  # a scalar's addition, the same as the array's
+        else:
+            _add_at(self.time_s, rows, cfg.dt_s)
         self._noise_left -= 1
         if self._noise_left <= 0:  # some world has used up its block of actuation noise
             for w in np.flatnonzero(self._noise_at >= _NOISE_BLOCK).tolist():
@@ -536,6 +545,10 @@ class World:
             self.land(depleted)
         self._update_spots(rows, dist)
         # Neither deadlocked nor idle: sensing, over a base or pad, or landed.
+        if rows is _EVERY and self._few_cells is not None:  # the few-drone path of _sense ran
+            self.busy[:] = np.array([c >= 0 or a or g for c, a, g in zip(
+                self._few_cells, self.at_spot.ravel().tolist(), self.landed.ravel().tolist())]).reshape(self.busy.shape)
+            return
         at_spot = self.at_spot[rows]
         busy = (self.cell_of[rows] >= 0) | at_spot if self.any_hovering else at_spot
         if self.any_landed:
@@ -588,6 +601,10 @@ class World:
     def _sense(self, rows, pos: np.ndarray, hovering: np.ndarray) -> None:
         """Accrue sensing for hovering drones inside a cell and record each drone's cell."""
         nb, n = pos.shape[0], self.n
+        self._few_cells = None
+        if rows is _EVERY and self._cell_index is None and hovering.size <= SMALL_WORLD:
+            self._sense_few(pos, hovering)
+            return
         self.any_hovering = bool(np.count_nonzero(hovering))
         if not self.any_hovering:  # nobody hovers: nobody senses
             self.cell_of[rows] = -1
@@ -620,6 +637,33 @@ class World:
         by_drone = self.sensing_by_drone_s[rows]
         by_drone[world, drone, c] += self._sense_step
         self.sensing_by_drone_s[rows] = by_drone
+
+    def _sense_few(self, pos: np.ndarray, hovering: np.ndarray) -> None:
+        """:meth:`_sense` of every world for a few drones and few cells, in Python numbers (NumPy's
+        per-call cost would dominate): the same comparisons, and each cell's sensing grows by
+        (drones sensing it) times the step, once, as the array code adds it; the drones' cells
+        are kept as a list for the step's busy flags (``_few_cells``)."""
+        cells, n, step = self._cell_list, self.n, self._sense_step
+        found = []
+        counts: dict[tuple[int, int], int] = {}
+        hovers = hovering.ravel().tolist()
+        for k, ((x, y), h) in enumerate(zip(pos.reshape(-1, 2).tolist(), hovers)):
+            c = -1
+            if h:
+                for j, (lx, ly, hx, hy) in enumerate(cells):
+                    if lx < x < hx and ly < y < hy:  # cells do not overlap: the one cell
+                        c = j
+                        w = k // n
+                        counts[w, j] = counts.get((w, j), 0) + 1
+                        self.sensing_by_drone_s[w, k - w * n, j] += step
+                        break
+            found.append(c)
+        self.cell_of[:] = np.array(found).reshape(self.cell_of.shape)
+        self.any_hovering = True in hovers
+        self.sensed_any = bool(counts)
+        for (w, j), count in counts.items():
+            self.sensing_s[w, j] += count * step
+        self._few_cells = found
 
     def _find_neighbours(self, rows) -> None:
         if self._mask_inf is not None:

@@ -113,3 +113,53 @@ def test_vector_actions_are_checked_naming_the_env_and_drone():
         wp.step(np.array([[0, 1], [8, 0]]))
     with pytest.raises(ValueError, match="env 0, drone_1.*integer waypoint"):
         wp.step(np.array([[0, 1.5], [0, 0]]))
+
+
+def test_the_few_drone_paths_equal_the_array_paths():
+    """One world of four drones runs the world's, the metrics' and the observer's Python-float
+    paths; a vector env of three such worlds (12 drones) their array paths. In a cramped arena
+    with an obstacle (risk events, near misses, wall risk, sensing, landings) both agree bit for bit."""
+    from mset_env import Mission, metrics, world
+
+    mission = Mission(name="cramped", cell_centres=np.array([[0.0, -0.5], [-0.5, 0.5]]),
+                      cell_sizes=np.array([0.6, 0.6]), requirements=np.array([3.0, 3.0]),
+                      bases=np.array([[-0.2, -0.5], [-0.07, -0.5], [0.07, -0.5], [0.2, -0.5]]),
+                      arena=(-0.8, -0.8, 0.8, 0.8),
+                      obstacles=(np.array([[0.4, -0.1], [0.6, -0.1], [0.6, 0.1], [0.4, 0.1]]),))
+    b, n, seed, steps = 3, 4, 11, 400
+    kwargs = dict(n_drones=n, max_cycles=steps, hover_speed_mps=0.2)
+    venv = mset_env.vector_env(mission, num_envs=b, **kwargs)
+    assert b * n > world.SMALL_WORLD and b * n > metrics.SMALL_SWARM
+    singles = [mset_env.parallel_env(mission, **kwargs) for _ in range(b)]
+    obs, _ = venv.reset(seed=seed)
+    for i, env in enumerate(singles):
+        o, _ = env.reset(seed=seed + i)
+        np.testing.assert_array_equal(obs[i], np.stack([o[a] for a in env.possible_agents]))
+    rng = np.random.default_rng(5)
+    reports = [None] * b
+    for t in range(steps):
+        if t % 40 == 0:  # a new heading every 4 s, for half the drones a crawl (they hover and sense)
+            heading = rng.uniform(-1, 1, (b, n, 2)) * rng.choice([1.0, 0.1], (b, n, 1))
+        actions = (heading + rng.uniform(-0.05, 0.05, (b, n, 2))).astype(np.float32)
+        obs, rewards, terms, truncs, _ = venv.step(actions)
+        for i, env in enumerate(singles):
+            if reports[i] is not None:  # its episode is over (the vector env's world i goes on)
+                continue
+            o, r, *_ = env.step({a: actions[i, k] for k, a in enumerate(env.agents)})
+            single = np.stack([o[a] for a in env.possible_agents])
+            assert obs[i].tobytes() == single.tobytes(), f"step {t}"  # bit for bit: signs of zeros too
+            np.testing.assert_array_equal(rewards[i], [r[a] for a in env.possible_agents])
+            assert (not env.agents) == bool(terms[i] or truncs[i])
+            if not env.agents:
+                reports[i] = env.report()
+                assert venv.report(i) == reports[i]
+        if t == 0:  # the few-drone paths ran
+            assert singles[0].unwrapped.core.metrics._few_pairs is not None
+            assert singles[0].unwrapped.core.world._few_cells is not None
+    assert all(r is not None for r in reports)
+    assert sum(sum(r.risk_events.values()) for r in reports) > 0
+    assert sum(r.near_misses for r in reports) > 0
+    assert sum(sum(r.sensing) for r in reports) > 0
+    assert sum(r.wall_contacts for r in reports) > 0
+    assert sum(r.risk_events["multi"] for r in reports) > 0
+    assert sum(sum(r.landed_at_base) for r in reports) > 0
