@@ -214,7 +214,7 @@ class Metrics:
         risk_now, near_now, new = set(), set(), []
         separation = self.min_separation_m
         for b, rows in enumerate(w.neighbours.dense.tolist()):
-            closest = min(min(row) for row in rows)
+            closest = min(map(min, rows))
             if closest < separation[b]:
                 separation[b] = closest
             if closest >= reach:
