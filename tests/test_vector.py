@@ -163,3 +163,45 @@ def test_the_few_drone_paths_equal_the_array_paths():
     assert sum(r.wall_contacts for r in reports) > 0
     assert sum(r.risk_events["multi"] for r in reports) > 0
     assert sum(sum(r.landed_at_base) for r in reports) > 0
+
+
+@pytest.mark.parametrize("mode", ["velocity", "waypoint"])
+def test_a_vector_env_of_few_drones_equals_single_envs_across_autoresets(mode):
+    """Two worlds of four drones: the vector env takes the few-drone paths when both worlds step
+    and the array paths when one of them is resetting (NEXT_STEP; in waypoint mode world 1's
+    drones fly home early, so its episodes end out of step with world 0's), handing the metrics'
+    state between the two; it stays equal to two single envs, byte for byte."""
+    b, n, seed = 2, 4, 40
+    kwargs = dict(mission="testbed", n_drones=n, action_mode=mode, max_cycles=30)
+    if mode == "waypoint":
+        kwargs["action_repeat"] = 5
+    venv = mset_env.vector_env(num_envs=b, **kwargs)
+    singles = [mset_env.parallel_env(**kwargs) for _ in range(b)]
+    venv.reset(seed=seed)
+    for i, env in enumerate(singles):
+        env.reset(seed=seed + i)
+    rng = np.random.default_rng(0)
+    ends = subset_steps = 0
+    for t in range(300):
+        if mode == "velocity":  # some drones crawl: they hover, sense and land
+            actions = (rng.uniform(-1, 1, (b, n, 2)) * rng.choice([1.0, 0.05], (b, n, 1))).astype(np.float32)
+        else:  # world 1's drones mostly fly home: its episodes end early, out of step with world 0's
+            m = mset_env.missions.testbed().n_cells
+            actions = rng.integers(0, m + 2, (b, n))
+            actions[1] = rng.integers(1, m + 1, n) if venv.core.num_cycles[1] < 6 else m + 1
+        resetting = venv._autoreset.copy()
+        subset_steps += bool(resetting.any() and not resetting.all())
+        obs, rewards, *_ = venv.step(actions)
+        for i, env in enumerate(singles):
+            if resetting[i]:
+                o, _ = env.reset()
+                r = dict.fromkeys(env.possible_agents, 0.0)
+            else:
+                o, r, te, tr, _ = env.step({a: actions[i, k] for k, a in enumerate(env.agents)})
+                if te["drone_0"] or tr["drone_0"]:
+                    ends += 1
+                    assert venv.report(i) == env.report()
+            assert obs[i].tobytes() == np.stack([o[a] for a in env.possible_agents]).tobytes(), f"step {t}"
+            assert rewards[i].tolist() == [r[a] for a in env.possible_agents]
+    assert ends >= 10
+    assert mode == "velocity" or subset_steps >= 20  # steps of one world while the other resets
