@@ -199,12 +199,14 @@ class Observer:
                                                        priority_norm.tolist(), req_norm.tolist())):
             cells = req + [s if s < SENSED_CAP else SENSED_CAP for s in sensed[b]]
             for i, (x, y, vx, vy) in enumerate(drones):
-                ux, uy = vx * iv, vy * iv
+                # + 0.0: the matrix product's sum turns a zero product into +0.0, as here.
+                ux, uy = vx * iv + 0.0, vy * iv + 0.0
                 ux = 1.0 if ux > 1.0 else (-1.0 if ux < -1.0 else ux)
                 uy = 1.0 if uy > 1.0 else (-1.0 if uy < -1.0 else uy)
                 e = 1.0 - energy[b][i] * ib
                 px, py = pads[i]
-                flat += (x * ihx + ocx, y * ihy + ocy, ux, uy, x * isx + px, y * isy + py,
+                flat += ((x * ihx + 0.0) + ocx, (y * ihy + 0.0) + ocy, ux, uy,
+                         (x * isx + 0.0) + px, (y * isy + 0.0) + py,
                          e if e > 0.0 else 0.0, t, prio[i], 1.0 if at_spot[b][i] else 0.0,
                          1.0 if landed is not None and landed[b][i] else 0.0)
                 flat += cells

@@ -219,6 +219,11 @@ class World:
         self._cell_index = CellIndex(self._cell_lo, self._cell_hi) if mission.n_cells > 16 else None
         self._cell_ids = np.arange(1, mission.n_cells + 1)
         self._cell_list = cells.tolist()  # (x_lo, y_lo, x_hi, y_hi) of each cell, for a few drones
+        # Missions may have cells overlapping by up to the loader's tolerance (1e-9 m): a drone in
+        # two cells then senses the lowest-numbered one, as the bucket index finds it.
+        self._cells_touch = self._cell_index is None and bool(np.any(
+            np.triu((self._cell_lo[:, None] < self._cell_hi[None]).all(-1)
+                    & (self._cell_lo[None] < self._cell_hi[:, None]).all(-1), k=1)))
         self._few_cells: list[int] | None = None  # the drones' cells, when the few-drone path ran
         self.obstacle_edges = polygon_edges(mission.obstacles)
         xmin, ymin, xmax, ymax = mission.arena
@@ -611,11 +616,13 @@ class World:
             self.sensed_any = False
             return
         if self._cell_index is None:
-            # Few cells: a one-hot (b, N, M) of the cell each hovering drone senses (cells do not
-            # overlap, so at most one per drone) does the whole accounting in a few array calls.
+            # Few cells: a one-hot (b, N, M) of the cell each hovering drone senses (at most one
+            # per drone) does the whole accounting in a few array calls.
             p = pos[..., None, :]
             inside = (p > self._cell_lo) & (p < self._cell_hi)
             onehot = inside[..., 0] & inside[..., 1] & hovering[..., None]
+            if self._cells_touch:  # a drone in two cells senses the lower-numbered one
+                onehot &= np.cumsum(onehot, axis=-1) == 1
             self.cell_of[rows] = onehot @ self._cell_ids - 1  # the one cell id, or 0
             self.sensed_any = bool(np.count_nonzero(onehot))
             if self.sensed_any:
@@ -651,7 +658,7 @@ class World:
             c = -1
             if h:
                 for j, (lx, ly, hx, hy) in enumerate(cells):
-                    if lx < x < hx and ly < y < hy:  # cells do not overlap: the one cell
+                    if lx < x < hx and ly < y < hy:  # the lowest-numbered cell that holds it
                         c = j
                         w = k // n
                         counts[w, j] = counts.get((w, j), 0) + 1

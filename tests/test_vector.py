@@ -205,3 +205,48 @@ def test_a_vector_env_of_few_drones_equals_single_envs_across_autoresets(mode):
             assert rewards[i].tolist() == [r[a] for a in env.possible_agents]
     assert ends >= 10
     assert mode == "velocity" or subset_steps >= 20  # steps of one world while the other resets
+
+
+@pytest.mark.parametrize("n_cells", [2, 18])  # few cells: a one-hot per drone; many: the bucket index
+def test_a_drone_in_two_touching_cells_senses_the_lower_numbered_one(n_cells):
+    """Cells may overlap by up to the loader's tolerance (1e-9 m). A drone hovering in the sliver
+    senses one cell, the lower-numbered, on the few-drone path, the array path and the bucket
+    index alike."""
+    from mset_env import Mission
+
+    sliver = 0.5e-9
+    centres = [[0.0, 0.0], [1.0 - sliver, 0.0]] + [[k - 16.0, 3.0] for k in range(n_cells - 2)]
+    x = 0.5 - sliver / 2  # inside both cell 0 and cell 1
+    mission = Mission(name="touching", cell_centres=np.array(centres), cell_sizes=np.array([1.0, 1.0]),
+                      requirements=np.full(n_cells, 5.0), bases=np.array([[x, 0.0], [-0.3, -2.0], [0.3, -2.0]]),
+                      arena=(-17.0, -3.0, 3.0, 4.0))
+    kwargs = dict(n_drones=3, max_cycles=20, actuation_noise_mps=0.0)
+    single = mset_env.parallel_env(mission, **kwargs)
+    venv = mset_env.vector_env(mission, num_envs=3, **kwargs)  # 9 drones: the array paths
+    single.reset(seed=0)
+    obs, _ = venv.reset(seed=0)
+    for _ in range(10):
+        o, *_ = single.step({a: np.zeros(2, np.float32) for a in single.agents})
+        obs, *_ = venv.step(np.zeros((3, 3, 2), np.float32))
+        assert obs[0].tobytes() == np.stack([o[a] for a in single.possible_agents]).tobytes()
+    sensing = single.report().sensing
+    assert sensing[0] == pytest.approx(1.0) and sensing[1] == 0.0  # 10 steps of 0.1 s, in cell 0 only
+    assert venv.report(0).sensing == sensing
+    assert single.unwrapped.core.world.cell_of[0].tolist() == [0, -1, -1]
+
+
+def test_the_few_drone_observation_keeps_the_array_codes_signed_zeros(monkeypatch):
+    """Zero products (a drone at x = -0.0 in an arena centred on 0, a velocity of -0.0) come out of
+    the array code's matrix product as +0.0; the few-drone encoder gives the same bytes."""
+    from mset_env import task
+
+    env = mset_env.parallel_env("testbed", n_drones=4)
+    env.reset(seed=0)
+    core = env.unwrapped.core
+    world = core.world
+    world.state[0, 0] = [-0.0, 0.3, -0.0, -0.0]
+    world.state[0, 1, 2:] = [-0.0, 1e-300]
+    few = core.observe()
+    monkeypatch.setattr(task, "SMALL_WORLD", 0)  # the array path, on the same world
+    array = core.observe()
+    assert few.tobytes() == array.tobytes()
