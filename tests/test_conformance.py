@@ -63,12 +63,17 @@ def _ids(fast: str, others: list[str]):
 def test_every_id_makes_resets_and_steps(env_id, action_mode):
     env = pettingzoo.make("parallel", env_id, n_drones=2, action_mode=action_mode)
     obs, _ = env.reset(seed=0)
+    for k, a in enumerate(env.possible_agents):
+        env.action_space(a).seed(k)
     for _ in range(3):
+        if not env.agents:  # e.g. the mission task: "return and land" on the pad ends a drone's mission
+            obs, _ = env.reset()
         obs, *_ = env.step({a: env.action_space(a).sample() for a in env.agents})
-    assert all(env.observation_space(a).contains(o) for a, o in obs.items())
+    assert obs and all(env.observation_space(a).contains(o) for a, o in obs.items())
     central_id = env_id.replace("-v1", "Central-v1")
     central = gymnasium.make(central_id, n_drones=2, action_mode=action_mode)
     central.reset(seed=0)
+    central.action_space.seed(0)
     central.step(central.action_space.sample())
 
 
