@@ -144,7 +144,7 @@ class Metrics:
         w = self.world
         cfg = w.config
         every = isinstance(rows, slice) and rows == slice(None)  # the update covers every world
-        if every and self._dense and self._anchor.shape[0] * w.n <= SMALL_SWARM:
+        if every and self._dense and w.b * w.n <= SMALL_SWARM:
             self._few_update()
             self._track_deadlock(rows, every)
             return
@@ -232,8 +232,8 @@ class Metrics:
                         if (b, i, j) not in near_before:
                             self.near_misses[b] += 1
         self._few_pairs = (risk_now, near_now)
-        if new:
-            self._few_events(new, risk_now)
+        if new:  # classified as the array path classifies them
+            self._new_events(slice(None), self._pair_mask(new, symmetric=False), self._pair_mask(risk_now))
         if w.any_landed:
             risky = [k and f for k, f in zip(risky, w.was_flying.ravel().tolist())]
         self.any_risk = True in risky
@@ -246,17 +246,14 @@ class Metrics:
             self.step_risk_m[...] = 0.0
             self._step_risk_set = False
 
-    def _few_events(self, new: list[tuple[int, int, int]], within: set[tuple[int, int, int]]) -> None:
-        """Classify the pairs ``(world, i, j)`` of :meth:`_few_update` that entered the risk radius
-        (``within``: every pair inside it now): ``multi`` when a third drone is within it of both."""
-        n = self.world.n
-
-        def close(b, i, j):
-            return (b, min(i, j), max(i, j)) in within
-
-        multi = [any(close(b, i, c) and close(b, j, c) for c in range(n) if c != i and c != j) for b, i, j in new]
-        world_of, a, other = (np.array(v) for v in zip(*new))
-        self._record(world_of, a, other, np.array(multi, bool))
+    def _pair_mask(self, pairs, symmetric: bool = True) -> np.ndarray:
+        """``(B, N, N)`` mask of the pairs ``(world, i, j)``, ``i < j`` (and ``(j, i)`` if ``symmetric``)."""
+        mask = np.zeros((self.world.b, self.world.n, self.world.n), bool)
+        for b, i, j in pairs:
+            mask[b, i, j] = True
+            if symmetric:
+                mask[b, j, i] = True
+        return mask
 
     def _near_wall_few(self, pos: np.ndarray) -> list[bool]:
         """:meth:`_near_wall` of a few drones as a flat list, in Python floats (the same operations)."""
@@ -264,10 +261,13 @@ class Metrics:
         (cx, cy), (fx, fy) = self._centre_list, self._wall_free_list
         near = [abs(x - cx) > fx or abs(y - cy) > fy for x, y in pos.reshape(-1, 2).tolist()]
         if w.obstacle_edges is not None:
-            flat = pos.reshape(-1, 2)
-            obstacle = (distance_to_edges(flat, w.obstacle_edges) < w.config.wall_risk_m).tolist()
-            near = [a or b for a, b in zip(near, obstacle)]
+            near = [a or b for a, b in zip(near, self._near_obstacle(pos).tolist())]
         return near
+
+    def _near_obstacle(self, pos: np.ndarray) -> np.ndarray:
+        """``(b * N,)``: drones within ``wall_risk_m`` of an obstacle's edge."""
+        w = self.world
+        return distance_to_edges(pos.reshape(-1, 2), w.obstacle_edges) < w.config.wall_risk_m
 
     def _near_wall(self, pos: np.ndarray) -> np.ndarray:
         """``(b, N)``: drones within ``wall_risk_m`` of a wall or obstacle."""
@@ -276,8 +276,7 @@ class Metrics:
             return np.array(self._near_wall_few(pos), dtype=bool).reshape(pos.shape[:-1])
         near = (np.abs(pos - w.arena_centre) > self._wall_free).any(axis=-1)
         if w.obstacle_edges is not None:
-            flat = pos.reshape(-1, 2)
-            near |= (distance_to_edges(flat, w.obstacle_edges) < w.config.wall_risk_m).reshape(near.shape)
+            near |= self._near_obstacle(pos).reshape(near.shape)
         return near
 
     def _new_events(self, rows, new: np.ndarray, within: np.ndarray) -> None:
@@ -380,10 +379,7 @@ class Metrics:
         """Write :meth:`_few_update`'s pair sets back to the pair masks and :meth:`_few_deadlocks`'
         lists back to the anchor and idle-count arrays."""
         if self._few_pairs is not None:
-            for pairs, arr in zip(self._few_pairs, (self._risk_pairs, self._near_pairs)):
-                arr[...] = False
-                for b, i, j in pairs:
-                    arr[b, i, j] = arr[b, j, i] = True
+            self._risk_pairs[...], self._near_pairs[...] = map(self._pair_mask, self._few_pairs)
             self._risk_pairs_set = self._near_pairs_set = True
             self._few_pairs = None
         if self._few_state is not None:

@@ -44,7 +44,6 @@ DEFAULT_REWARD_WEIGHTS = {"mismatch": 10.0, "energy": 1e-3, "risk": 1.0, "contac
 OWN = 11  # own-state entries before the per-cell blocks
 NEIGHBOUR = 6  # entries per neighbour
 SENSED_CAP = 2.0  # sensed-so-far saturates at twice the requirement
-_PACKERS: dict[int, struct.Struct] = {}  # float32 packers of the few-drone encoder, per number of values
 
 
 def observation_bounds(n_cells: int, n_neighbors: int) -> tuple[np.ndarray, np.ndarray]:
@@ -225,8 +224,8 @@ class Observer:
                         flat += ((ox - x) * 0.0, (oy - y) * 0.0, (ovx - vx) * 0.0, (ovy - vy) * 0.0, 0.0, 0.0)
                 flat += pad_zeros
         out = np.empty((nb, n, self.dim), np.float32)
-        pack = _PACKERS.get(len(flat)) or _PACKERS.setdefault(len(flat), struct.Struct(f"{len(flat)}f"))
-        pack.pack_into(out, 0, *flat)  # float32 rounding, as NumPy's (and no value beyond float32's range)
+        # float32 rounding, as NumPy's (no value is beyond float32's range); struct caches the format
+        struct.pack_into(f"{len(flat)}f", out, 0, *flat)
         return out
 
     def _index_grids(self, nb: int) -> tuple[np.ndarray, np.ndarray]:

@@ -224,7 +224,6 @@ class World:
         self._cells_touch = self._cell_index is None and bool(np.any(
             np.triu((self._cell_lo[:, None] < self._cell_hi[None]).all(-1)
                     & (self._cell_lo[None] < self._cell_hi[:, None]).all(-1), k=1)))
-        self._few_cells: list[int] | None = None  # the drones' cells, when the few-drone path ran
         self.obstacle_edges = polygon_edges(mission.obstacles)
         xmin, ymin, xmax, ymax = mission.arena
         self.arena_centre = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
@@ -461,13 +460,11 @@ class World:
         if cfg.actuation_noise_mps > 0:
             # No drone holds a commanded velocity exactly; the seeded jitter also keeps perfectly
             # symmetric stand-offs (two discs pushing head-on) from lasting forever.
-            if self.b == 1 and rows is _EVERY:  # one world: basic indexing, a scalar count
-                k = int(self._noise_at[0])
-                cmd = cmd + self._noise[0, k]
-                self._noise_at[0] = k + 1
+            if self.b == 1 and rows is _EVERY:  # one world: basic indexing
+                cmd = cmd + self._noise[0, int(self._noise_at[0])]
             else:
                 cmd = cmd + self._noise[self._all[rows], self._noise_at[rows]]
-                _add_at(self._noise_at, rows, 1)
+            _add_at(self._noise_at, rows, 1)
         if self.any_landed:
             cmd = cmd * self.flying[rows][..., None]  # landed drones' control bodies stay still
         out = self._vel_out
@@ -494,10 +491,7 @@ class World:
         state = (raw[0][None] if len(raw) == 1 else np.stack(raw))[:, self._drone_rows]
         flying = _at(self.flying, rows)
         self.state[rows] = state  # landed drones sit still: zero velocity and no contacts
-        if self.b == 1 and rows is _EVERY:
-            self.time_s[0] += cfg.dt_s  # a scalar's addition, the same as the array's
-        else:
-            _add_at(self.time_s, rows, cfg.dt_s)
+        _add_at(self.time_s, rows, cfg.dt_s)
         self._noise_left -= 1
         if self._noise_left <= 0:  # some world has used up its block of actuation noise
             for w in np.flatnonzero(self._noise_at >= _NOISE_BLOCK).tolist():
@@ -550,9 +544,10 @@ class World:
             self.land(depleted)
         self._update_spots(rows, dist)
         # Neither deadlocked nor idle: sensing, over a base or pad, or landed.
-        if rows is _EVERY and self._few_cells is not None:  # the few-drone path of _sense ran
+        if rows is _EVERY and self.busy.size <= SMALL_WORLD:  # a few drones: Python numbers
             self.busy[:] = np.array([c >= 0 or a or g for c, a, g in zip(
-                self._few_cells, self.at_spot.ravel().tolist(), self.landed.ravel().tolist())]).reshape(self.busy.shape)
+                self.cell_of.ravel().tolist(), self.at_spot.ravel().tolist(), self.landed.ravel().tolist())
+            ]).reshape(self.busy.shape)
             return
         at_spot = self.at_spot[rows]
         busy = (self.cell_of[rows] >= 0) | at_spot if self.any_hovering else at_spot
@@ -606,7 +601,6 @@ class World:
     def _sense(self, rows, pos: np.ndarray, hovering: np.ndarray) -> None:
         """Accrue sensing for hovering drones inside a cell and record each drone's cell."""
         nb, n = pos.shape[0], self.n
-        self._few_cells = None
         if rows is _EVERY and self._cell_index is None and hovering.size <= SMALL_WORLD:
             self._sense_few(pos, hovering)
             return
@@ -648,8 +642,7 @@ class World:
     def _sense_few(self, pos: np.ndarray, hovering: np.ndarray) -> None:
         """:meth:`_sense` of every world for a few drones and few cells, in Python numbers (NumPy's
         per-call cost would dominate): the same comparisons, and each cell's sensing grows by
-        (drones sensing it) times the step, once, as the array code adds it; the drones' cells
-        are kept as a list for the step's busy flags (``_few_cells``)."""
+        (drones sensing it) times the step, once, as the array code adds it."""
         cells, n, step = self._cell_list, self.n, self._sense_step
         found = []
         counts: dict[tuple[int, int], int] = {}
@@ -670,7 +663,6 @@ class World:
         self.sensed_any = bool(counts)
         for (w, j), count in counts.items():
             self.sensing_s[w, j] += count * step
-        self._few_cells = found
 
     def _find_neighbours(self, rows) -> None:
         if self._mask_inf is not None:
@@ -761,9 +753,14 @@ def _at(arr: np.ndarray, rows) -> np.ndarray:
 
 
 def _add_at(arr: np.ndarray, rows, value) -> None:
-    """``arr[rows] += value``, in place (``rows``: :data:`_EVERY` or an index array of distinct worlds)."""
+    """``arr[rows] += value``, in place (``rows``: :data:`_EVERY` or an index array of distinct worlds).
+    A one-element array and a number: a scalar's addition (the same sum, without an array
+    operation's cost)."""
     if rows is _EVERY:
-        arr += value
+        if arr.shape == (1,) and isinstance(value, (int, float)):
+            arr[0] += value
+        else:
+            arr += value
     else:
         arr[rows] += value
 

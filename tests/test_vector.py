@@ -115,7 +115,7 @@ def test_vector_actions_are_checked_naming_the_env_and_drone():
         wp.step(np.array([[0, 1.5], [0, 0]]))
 
 
-def test_the_few_drone_paths_equal_the_array_paths():
+def test_the_few_drone_paths_equal_the_array_paths(monkeypatch):
     """One world of four drones runs the world's, the metrics' and the observer's Python-float
     paths; a vector env of three such worlds (12 drones) their array paths. In a cramped arena
     with an obstacle (risk events, near misses, wall risk, sensing, landings) both agree bit for bit."""
@@ -128,6 +128,9 @@ def test_the_few_drone_paths_equal_the_array_paths():
                       obstacles=(np.array([[0.4, -0.1], [0.6, -0.1], [0.6, 0.1], [0.4, 0.1]]),))
     b, n, seed, steps = 3, 4, 11, 400
     kwargs = dict(n_drones=n, max_cycles=steps, hover_speed_mps=0.2)
+    few_sensing = []  # the worlds whose sensing took the few-drone path
+    sense_few = world.World._sense_few
+    monkeypatch.setattr(world.World, "_sense_few", lambda self, *a: (few_sensing.append(self), sense_few(self, *a)))
     venv = mset_env.vector_env(mission, num_envs=b, **kwargs)
     assert b * n > world.SMALL_WORLD and b * n > metrics.SMALL_SWARM
     singles = [mset_env.parallel_env(mission, **kwargs) for _ in range(b)]
@@ -155,7 +158,8 @@ def test_the_few_drone_paths_equal_the_array_paths():
                 assert venv.report(i) == reports[i]
         if t == 0:  # the few-drone paths ran
             assert singles[0].unwrapped.core.metrics._few_pairs is not None
-            assert singles[0].unwrapped.core.world._few_cells is not None
+            assert singles[0].unwrapped.core.world in few_sensing
+            assert venv.core.world not in few_sensing
     assert all(r is not None for r in reports)
     assert sum(sum(r.risk_events.values()) for r in reports) > 0
     assert sum(r.near_misses for r in reports) > 0
