@@ -1,24 +1,44 @@
-"""Files: reading what comes from outside (bounded in size, JSON strict in form), writing results
-whole (:func:`atomic_output`), and showing a file's value in a one-line message (:func:`shown`).
+"""Files: reading what comes from outside (regular files only, bounded in size, JSON strict in
+form), writing in a user's folders without ever following a planted link (:func:`open_output`,
+:func:`atomic_output`), and showing a file's value in a one-line message (:func:`shown`).
 
-Every JSON input the package reads from a user (traces, lab configurations, model descriptions,
-sweep settings) goes through :func:`load_json`: a regular file (a device or a pipe would never end or
-block) of at most a given size, UTF-8, each key of an object once (``json`` would keep the last of
-a repeated key silently), nested no deeper than Python's recursion allows. Errors are raised as the
-caller's own exception class, naming the file.
+Reading. Every file the package reads from a user (mission CSVs, plan files, EPOS inputs, traces,
+lab configurations, model descriptions, sweep settings, ``runs.jsonl``, flight logs) goes through
+:func:`read_bounded` (or :func:`read_text` and :func:`load_json` on top of it): the file is opened
+without blocking and refused unless it is a regular file (a device such as ``/dev/zero`` would be
+read forever, a pipe would block, a folder has no content), and refused if it is larger than the
+reader's bound. A link to a regular file is read (inputs are the user's own); JSON objects may name
+each key once (``json`` would keep the last of a repeated key silently).
+
+Writing. A file the package writes in a user's folder is either written whole beside its name and
+renamed over it (:func:`atomic_output`: a planted link or special file at the name is replaced, its
+target untouched), or opened in place by :func:`open_output` (logs written line by line, a lock),
+which refuses a link, a special file and a file with several names (a hard link) instead of writing
+through it. Temporary files carry a name no user file has by accident
+(``.<stem>.mset-tmp-<16 hex digits><suffix>``), and :func:`remove_temporaries` deletes only those of
+the names a caller writes, regular files of this user, one name each.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
+import re
 import secrets
 import stat
 from pathlib import Path
-from typing import Any, Iterator
+from typing import IO, Any, Iterable, Iterator
 
-__all__ = ["read_bounded", "load_json", "atomic_output", "sync_folder", "shown"]
+__all__ = ["read_bounded", "read_text", "load_json", "open_output", "atomic_output", "temporary_name",
+           "remove_temporaries", "sync_folder", "shown"]
+
+_NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
+_NONBLOCK = getattr(os, "O_NONBLOCK", 0)
+_CLOEXEC = getattr(os, "O_CLOEXEC", 0)
+_NOCTTY = getattr(os, "O_NOCTTY", 0)
+_TEMPORARY = re.compile(r"\.(?P<stem>.+)\.mset-tmp-[0-9a-f]{16}(?P<suffix>\.[^.]*)?")
 
 
 def shown(value: Any, limit: int = 60) -> str:
@@ -27,64 +47,64 @@ def shown(value: Any, limit: int = 60) -> str:
         text = repr(value)
     except RecursionError:
         return "a value nested too deeply"
+    except ValueError:  # an integer of more digits than Python converts to text
+        return "a number too long to show"
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-@contextlib.contextmanager
-def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
-    """A temporary path beside ``path`` to write to; when the block ends without error the file is
-    synced and renamed over ``path`` (a reader sees the old file or the new one, never a part),
-    otherwise it is removed. The temporary name keeps the suffix, for writers that go by it. An
-    ``OSError`` names ``path``, not the temporary file."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp-{secrets.token_hex(4)}{path.suffix}")
-    try:
-        yield tmp
-        fd = os.open(tmp, os.O_RDWR)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    except BaseException as exc:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        if isinstance(exc, OSError) and exc.errno is not None:  # name the file meant, not the temporary one
-            raise OSError(exc.errno, exc.strerror, str(path)) from exc
-        raise
-    sync_folder(path.parent)
-
-
-def sync_folder(folder: str | os.PathLike) -> None:
-    """Make a rename in ``folder`` durable (POSIX; Windows cannot open a folder)."""
-    if os.name == "posix":
-        fd = os.open(folder, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def read_bounded(path: str | os.PathLike, max_bytes: int) -> bytes:
-    """The bytes of the regular file ``path``, refused (``OSError``) if it is a device, a pipe or a
-    folder (``/dev/zero`` would be read forever, a pipe would block) or larger than ``max_bytes``."""
-    path = Path(path)
-    if not stat.S_ISREG(path.stat().st_mode):  # before opening: opening a pipe blocks; a missing file raises
-        raise OSError(0, "not a regular file, but a device, a pipe or a folder")
-    with path.open("rb") as handle:
-        info = os.fstat(handle.fileno())
-        if info.st_size > max_bytes:
-            raise OSError(0, f"larger than the {_size(max_bytes)} limit")
-        data = handle.read(info.st_size + 1)  # not max_bytes: read() sizes its buffer by what it is asked
-    if len(data) > max_bytes:  # grew while being read
-        raise OSError(0, f"larger than the {_size(max_bytes)} limit")
-    return data
+def _kind(mode: int) -> str | None:
+    """What a file that is not a regular one is (None for a regular file)."""
+    for test, name in ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a pipe"), (stat.S_ISCHR, "a device"),
+                       (stat.S_ISBLK, "a device"), (stat.S_ISSOCK, "a socket"), (stat.S_ISLNK, "a symbolic link")):
+        if test(mode):
+            return name
+    return None if stat.S_ISREG(mode) else "not a regular file"
 
 
 def _size(n_bytes: int) -> str:
     if n_bytes >= 2**20:
         return f"{n_bytes / 2**20:g} MB"
     return f"{n_bytes / 2**10:g} KB" if n_bytes >= 2**10 else f"{n_bytes} bytes"
+
+
+def read_bounded(path: str | os.PathLike, max_bytes: int) -> bytes:
+    """The bytes of the regular file ``path`` (or of the regular file a link names); ``OSError``
+    (its ``strerror`` says why) for a folder, a pipe, a device or a socket, or a file larger than
+    ``max_bytes``. The file is opened without blocking, so a pipe is refused, never waited on."""
+    fd = os.open(path, os.O_RDONLY | _NONBLOCK | _CLOEXEC | _NOCTTY)
+    try:
+        info = os.fstat(fd)
+        kind = _kind(info.st_mode)
+        if kind:
+            raise OSError(errno.EINVAL, f"not a regular file, but {kind}", os.fspath(path))
+        if info.st_size > max_bytes:
+            raise OSError(errno.EFBIG, f"larger than the {_size(max_bytes)} limit", os.fspath(path))
+        handle = open(fd, "rb", buffering=0, closefd=True)
+    except BaseException:
+        os.close(fd)
+        raise
+    with handle:
+        chunks, total = [], 0
+        while chunk := handle.read(min(max_bytes - total, 1 << 20) + 1):  # read() is bounded by what it is asked
+            chunks.append(chunk)
+            total += len(chunk)
+            if total > max_bytes:  # grew while being read
+                raise OSError(errno.EFBIG, f"larger than the {_size(max_bytes)} limit", os.fspath(path))
+    return b"".join(chunks)
+
+
+def read_text(path: str | os.PathLike, max_bytes: int, what: str, error: type[Exception],
+              encoding: str = "utf-8") -> str:
+    """The text of the regular file ``path`` (:func:`read_bounded`), decoded; anything wrong raises
+    ``error("<path>: ...")``, ``what`` (e.g. ``"the mission"``) naming the content."""
+    try:
+        data = read_bounded(path, max_bytes)
+    except OSError as exc:
+        raise error(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
+    try:
+        return data.decode(encoding)
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not a text file (byte {exc.start} is not {exc.encoding.upper()})") from None
 
 
 class _RepeatedKey(ValueError):
@@ -103,20 +123,125 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
 def load_json(path: str | os.PathLike, max_bytes: int, what: str, error: type[Exception]) -> Any:
     """The JSON value of the file ``path`` (see the module docstring); anything wrong raises
     ``error("<path>: ...")``, ``what`` (e.g. ``"the trace"``) naming the content in messages."""
-    path = Path(path)
+    text = read_text(path, max_bytes, what, error)
     try:
-        text = read_bounded(path, max_bytes).decode("utf-8")
         return json.loads(text, object_pairs_hook=_unique_keys)
-    except OSError as exc:
-        raise error(f"{path}: cannot read {what} ({exc.strerror or exc})") from None
-    except UnicodeDecodeError as exc:
-        raise error(f"{path}: not a text file (byte {exc.start} is not UTF-8)") from None
     except json.JSONDecodeError as exc:
         raise error(f"{path}:{exc.lineno}: not JSON ({exc.msg})") from None
     except _RepeatedKey as exc:
-        key = str(exc) if len(str(exc)) <= 60 else str(exc)[:57] + "..."
-        raise error(f"{path}: key {key!r} is given twice in one object") from None
+        raise error(f"{path}: key {shown(str(exc))} is given twice in one object") from None
     except RecursionError:
         raise error(f"{path}: cannot read {what} (JSON nested too deeply)") from None
     except ValueError as exc:  # e.g. an integer of more digits than Python converts
         raise error(f"{path}: cannot read {what} ({exc})") from None
+
+
+def open_output(path: str | os.PathLike, mode: str = "w", **options: Any) -> IO:
+    """``path`` opened for writing in place (``mode`` ``"w"`` or ``"wb"`` starts it empty, ``"a"``
+    or ``"ab"`` appends; ``options`` go to :func:`open`), created if absent. Refused with an
+    ``OSError`` naming ``path``, before anything is written, if the name is a symbolic link (never
+    followed), a folder, a pipe, a device or a socket, or a file of several names (a hard link,
+    which would write into another file)."""
+    if mode not in ("w", "wb", "a", "ab"):
+        raise ValueError(f"open_output: mode {mode!r} is not 'w', 'wb', 'a' or 'ab'")
+    append = mode.startswith("a")
+    flags = os.O_WRONLY | os.O_CREAT | _NOFOLLOW | _NONBLOCK | _CLOEXEC | _NOCTTY | (os.O_APPEND if append else 0)
+    name = os.fspath(path)
+    try:
+        fd = os.open(name, flags, 0o666)
+    except OSError as exc:
+        if exc.errno in (errno.ELOOP, errno.EMLINK) and os.path.islink(name):  # EMLINK: the BSDs
+            raise OSError(errno.ELOOP, "a symbolic link, which is never written through", name) from None
+        if exc.errno == errno.ENXIO:  # a pipe without a reader, a device without a driver
+            raise OSError(errno.ENXIO, "not a regular file, but a pipe or a device", name) from None
+        if exc.errno == errno.EISDIR:
+            raise OSError(errno.EISDIR, "not a regular file, but a folder", name) from None
+        raise
+    try:
+        info = os.fstat(fd)
+        kind = _kind(info.st_mode)
+        if kind:
+            raise OSError(errno.EINVAL, f"not a regular file, but {kind}", name)
+        if info.st_nlink > 1:
+            raise OSError(errno.EMLINK, f"a file with {info.st_nlink} names (hard links), which is never written "
+                          "through", name)
+        if _NONBLOCK:
+            os.set_blocking(fd, True)
+        if not append:
+            os.ftruncate(fd, 0)
+        return open(fd, mode, closefd=True, **options)
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def temporary_name(path: str | os.PathLike) -> Path:
+    """A new temporary name beside ``path``: ``.<stem>.mset-tmp-<16 hex digits><suffix>`` (the
+    suffix kept, for writers that go by it)."""
+    path = Path(path)
+    return path.with_name(f".{path.stem}.mset-tmp-{secrets.token_hex(8)}{path.suffix}")
+
+
+@contextlib.contextmanager
+def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write to (created empty, exclusively, so no planted file
+    or link is written through); when the block ends without error the file is synced and renamed
+    over ``path`` (a reader sees the old file or the new one, never a part; a link or special file
+    at ``path`` is replaced, its target untouched), otherwise it is removed. An ``OSError`` names
+    ``path``, not the temporary file."""
+    path = Path(path)
+    tmp = temporary_name(path)
+    try:
+        os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW | _CLOEXEC, 0o666))
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror, str(path)) from None
+    try:
+        yield tmp
+        fd = os.open(tmp, os.O_RDWR | _NOFOLLOW | _CLOEXEC)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        if isinstance(exc, OSError) and exc.errno is not None:  # name the file meant, not the temporary one
+            raise OSError(exc.errno, exc.strerror, str(path)) from exc
+        raise
+    sync_folder(path.parent)
+
+
+def remove_temporaries(folder: str | os.PathLike, names: Iterable[str]) -> list[Path]:
+    """Delete the temporary files :func:`atomic_output` left in ``folder`` for the file ``names``
+    (a process killed while writing): only regular files of this user with one name whose name
+    :func:`temporary_name` could have given one of ``names``. Returns those deleted."""
+    wanted = set(names)
+    removed = []
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return removed
+    for entry in entries:
+        match = _TEMPORARY.fullmatch(entry.name)
+        if not match or f"{match['stem']}{match['suffix'] or ''}" not in wanted:
+            continue
+        try:
+            info = entry.stat(follow_symlinks=False)
+            mine = not hasattr(os, "getuid") or info.st_uid == os.getuid()
+            if stat.S_ISREG(info.st_mode) and info.st_nlink == 1 and mine:
+                os.unlink(entry.path)
+                removed.append(Path(entry.path))
+        except OSError:
+            continue
+    return removed
+
+
+def sync_folder(folder: str | os.PathLike) -> None:
+    """Make a rename in ``folder`` durable (POSIX; Windows cannot open a folder)."""
+    if os.name == "posix":
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)

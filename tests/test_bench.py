@@ -526,7 +526,7 @@ def test_a_configuration_file_is_read_strictly_and_its_sweep_checked_with_the_op
     assert refused("--config", str(cfg)) == f"mset bench: {cfg}: cannot read the sweep settings (JSON nested too deeply)\n"
     if os.path.exists("/dev/zero"):
         assert refused("--config", "/dev/zero") == ("mset bench: /dev/zero: cannot read the sweep settings (not a "
-                                                    "regular file, but a device, a pipe or a folder)\n")
+                                                    "regular file, but a device)\n")
     with pytest.raises(bench.SweepConfigError, match="maps: more values than the limit of 100000"):
         bench.SweepConfig(maps=range(10**20))
     # The file's sweep is too large with the preset's methods and drones, not with the options'.

@@ -540,7 +540,8 @@ def test_files_that_are_not_bounded_regular_files_are_refused(tmp_path, capsys, 
     else:
         with path.open("wb") as handle:
             handle.truncate(64 * 2**20 + 1)  # sparse: one byte over the limit
-    reason = "larger than the 64 MB limit" if kind == "huge" else "not a regular file, but a device, a pipe or a folder"
+    reason = ("larger than the 64 MB limit" if kind == "huge"
+              else f"not a regular file, but a {dict(device='device', pipe='pipe', folder='folder')[kind]}")
     assert main(["fly", str(path), "--log", str(tmp_path / "log")]) == 2
     assert f"{path}: cannot read the trace ({reason})" in capsys.readouterr().err
     if kind != "huge":
