@@ -12,7 +12,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .core import SwarmCore, check_seed, env_and_drone, make_settings
+from .core import SwarmCore, action_array, check_seed, env_and_drone, make_settings
 from .parallel import VERSION_HISTORY, drone_spaces
 from .render import EnvRenderer
 
@@ -29,19 +29,17 @@ def _spaces(core: SwarmCore) -> tuple[spaces.Box, spaces.Space]:
     return joint_obs, spaces.MultiDiscrete([act.n] * n)
 
 
-def _joint_actions(core: SwarmCore, actions, b: int, active: np.ndarray) -> np.ndarray:
-    """``(b, 2N)`` or ``(b, N)`` joint actions -> the core's checked ``(b, N, ...)`` array."""
+def _joint_actions(core: SwarmCore, actions, b: int | None, active: np.ndarray) -> np.ndarray:
+    """``(2N,)`` or ``(N,)`` joint actions of one env (``b`` = None), or ``(b, 2N)`` or ``(b, N)``
+    of ``b`` envs -> the core's checked ``(b, N, ...)`` array."""
     per_drone = 2 if core.settings.action_mode == "velocity" else 1
-    try:
-        flat = np.asarray(actions, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"actions must be numbers, got {actions!r}") from None
-    if flat.shape != (b, per_drone * core.n):
-        expected = (per_drone * core.n,) if b == 1 else (b, per_drone * core.n)
-        got = flat.shape[1:] if b == 1 and flat.ndim == 2 else flat.shape
-        raise ValueError(f"action has shape {got}, expected {expected}")
-    shape = (b, core.n, 2) if per_drone == 2 else (b, core.n)
-    return core.check_actions(flat.reshape(shape), active)
+    expected = (per_drone * core.n,) if b is None else (b, per_drone * core.n)
+    flat = action_array(actions)
+    if flat is None or flat.shape != expected:
+        got = "values that do not form an array" if flat is None else f"shape {flat.shape}"
+        raise ValueError(f"action has {got}, expected {expected}")
+    rows = 1 if b is None else b
+    return core.check_actions(flat.reshape((rows, core.n, 2) if per_drone == 2 else (rows, core.n)), active)
 
 
 class MsetCentralEnv(gymnasium.Env):
@@ -91,7 +89,7 @@ class MsetCentralEnv(gymnasium.Env):
             raise RuntimeError("call reset() before step()" if not self.core.started[0]
                                else "the episode is over; call reset() to start another")
         core = self.core
-        arr = _joint_actions(core, np.asarray(action)[None], 1, np.ones(1, bool))
+        arr = _joint_actions(core, action, None, core._all_active)
         _, team, costs, terminated, truncated = core.step(arr, per_drone=False)
         info: dict[str, Any] = {"cost": float(costs[0].sum())}
         if terminated[0] or truncated[0]:

@@ -15,6 +15,8 @@ single env reset with seed ``s + b``. NumPy only (no PettingZoo, no Gymnasium).
 from __future__ import annotations
 
 import math
+import sys
+from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
@@ -27,10 +29,10 @@ from .missions import Mission, is_generated, resolve_mission
 from .report import MissionReport
 from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, SENSED_CAP, Observer, episode_end, flight_end_reward,
                    individual_reward, mismatch, team_reward, team_reward_of_sums, unmet_fraction)
-from .world import World, WorldConfig
+from .world import MAX_SPEED_MPS, World, WorldConfig, check_count, check_physics, check_real, is_real, show
 
 __all__ = ["ACTION_MODES", "TASKS", "WAYPOINT_CONTROLS", "EnvSettings", "make_settings", "mission_time_limit_s", "resample_from",
-           "SwarmCore", "check_seed", "env_and_drone"]
+           "SwarmCore", "action_array", "check_seed", "env_and_drone"]
 
 ACTION_MODES = ("velocity", "waypoint")
 REWARD_MODES = ("team", "individual")
@@ -63,22 +65,9 @@ class EnvSettings:
 MAX_DRONES = 100_000  # drones of one world
 MAX_NEIGHBORS = 64  # neighbours in an observation
 MAX_ACTION_REPEAT = 100_000
+MAX_CYCLES = 10**9  # decisions of an episode
+MAX_REWARD_WEIGHT = 1e6  # magnitude of a reward weight: rewards and returns stay far from overflow
 MAX_OBSERVATION_VALUES = 500_000_000  # B x N x observation size: 2 GB of float32 observations
-
-
-def _count(name: str, value, minimum: int, maximum: int | None = None) -> int:
-    if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= minimum):
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    if maximum is not None and value > maximum:
-        raise ValueError(f"{name} must be at most {maximum}, got {value!r}")
-    return int(value)
-
-
-def _positive(name: str, value) -> float:
-    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-    if not ok or not math.isfinite(value) or value <= 0:
-        raise ValueError(f"{name} must be a positive finite number, got {value!r}")
-    return float(value)
 
 
 def check_seed(seed) -> int | None:
@@ -100,7 +89,19 @@ def make_settings(owner: str, mission: str | Mission = "testbed", n_drones: int 
     """Check every constructor value and build :class:`EnvSettings`.
 
     Unknown keywords raise Python's own ``TypeError: <owner>() got an unexpected keyword argument
-    '...'``; bad values a ``ValueError`` naming the argument.
+    '...'``; bad values a ``ValueError`` naming the argument and what it may be. Numbers are Python
+    or NumPy integers and floats (not bools or strings). The bounds:
+
+    | Argument         | Allowed                                                           |
+    |------------------|-------------------------------------------------------------------|
+    | `n_drones`       | integer 1..100000                                                 |
+    | `max_cycles`     | integer 1..10^9 decisions (default: the time limit / (`dt_s` x `action_repeat`)) |
+    | `max_speed_mps`  | (0, 10] m/s (default: the preset's top speed, itself at most 10 m/s) |
+    | `n_neighbors`    | integer 0..64                                                     |
+    | `action_repeat`  | integer 1..100000                                                 |
+    | `reward_weights` | a mapping of names in `DEFAULT_REWARD_WEIGHTS` to numbers in [-10^6, 10^6] |
+    | `mission_seed`, `mission_seeds` entries | integers >= 0                              |
+    | `**world_config` | the fields of :class:`~mset_env.world.WorldConfig`, within its bounds and its substep rule |
     """
     known = set(WorldConfig.field_names())
     for name in world_config:
@@ -114,24 +115,19 @@ def make_settings(owner: str, mission: str | Mission = "testbed", n_drones: int 
         raise ValueError(f"task must be one of {TASKS}, got {task!r}")
     if waypoint_control not in WAYPOINT_CONTROLS:
         raise ValueError(f"waypoint_control must be one of {WAYPOINT_CONTROLS}, got {waypoint_control!r}")
-    n_drones = _count("n_drones", n_drones, 1, MAX_DRONES)
-    action_repeat = _count("action_repeat", action_repeat, 1, MAX_ACTION_REPEAT)
-    n_neighbors = _count("n_neighbors", n_neighbors, 0, MAX_NEIGHBORS)
+    n_drones = check_count("n_drones", n_drones, 1, MAX_DRONES)
+    action_repeat = check_count("action_repeat", action_repeat, 1, MAX_ACTION_REPEAT)
+    n_neighbors = check_count("n_neighbors", n_neighbors, 0, MAX_NEIGHBORS)
     if mission_seed is not None:
-        mission_seed = _count("mission_seed", mission_seed, 0)
+        mission_seed = check_count("mission_seed", mission_seed, 0)
     if not isinstance(preset, DronePreset):
         raise ValueError(f"preset must be a DronePreset, got {type(preset).__name__}")
     if max_speed_mps is not None:
-        preset = preset.with_speed(_positive("max_speed_mps", max_speed_mps))
-    weights = dict(DEFAULT_REWARD_WEIGHTS)
-    for name, value in (reward_weights or {}).items():
-        if name not in DEFAULT_REWARD_WEIGHTS:
-            raise ValueError(f"unknown reward weight {name!r}; known: {sorted(DEFAULT_REWARD_WEIGHTS)}")
-        ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-        if not ok or not math.isfinite(value):
-            raise ValueError(f"reward_weights[{name!r}] must be a finite number, got {value!r}")
-        weights[name] = float(value)
+        preset = preset.with_speed(check_real("max_speed_mps", max_speed_mps, 0.0, MAX_SPEED_MPS, "m/s", low_open=True,
+                                              kind="a positive finite number"))
+    weights = _reward_weights(reward_weights)
     config = WorldConfig(**world_config)
+    check_physics(preset, config)
     resolved = resolve_mission(mission, seed=mission_seed)
     if resample_mission and not is_generated(mission):
         raise ValueError(f"resample_mission needs a generated built-in mission (testbed, grid...), "
@@ -142,12 +138,35 @@ def make_settings(owner: str, mission: str | Mission = "testbed", n_drones: int 
     if max_cycles is None:
         limit_s = mission_time_limit_s(preset, config) if task == "mission" else resolved.time_limit_s
         max_cycles = int(math.ceil(limit_s / (config.dt_s * action_repeat) - 1e-9))
-    max_cycles = _count("max_cycles", max_cycles, 1)
+        if max_cycles > MAX_CYCLES:
+            raise ValueError(f"max_cycles must be at most {MAX_CYCLES}, and its default, the time limit of "
+                             f"{show(limit_s)} s / (dt_s {show(config.dt_s)} s x action_repeat {action_repeat}), is "
+                             f"{show(max_cycles)}: pass a smaller max_cycles")
+    max_cycles = check_count("max_cycles", max_cycles, 1, MAX_CYCLES)
     return EnvSettings(mission=resolved, mission_spec=mission, n_drones=n_drones, action_mode=action_mode,
                        max_cycles=max_cycles, mission_seed=mission_seed, preset=preset, n_neighbors=n_neighbors,
                        reward_mode=reward_mode, reward_weights=weights, action_repeat=action_repeat,
                        resample_mission=bool(resample_mission), world=config, task=task,
                        waypoint_control=waypoint_control, mission_seeds=pool)
+
+
+def _reward_weights(given) -> dict[str, float]:
+    """The default reward weights updated by ``given`` (None, or a mapping of known names to real
+    numbers within :data:`MAX_REWARD_WEIGHT`)."""
+    weights = dict(DEFAULT_REWARD_WEIGHTS)
+    if given is None:
+        return weights
+    if not isinstance(given, Mapping):
+        raise ValueError(f"reward_weights must be a mapping of weight names to numbers (known: "
+                         f"{', '.join(sorted(DEFAULT_REWARD_WEIGHTS))}), got {show(given)}")
+    for name, value in given.items():
+        if name not in DEFAULT_REWARD_WEIGHTS:
+            raise ValueError(f"unknown reward weight {show(name)}; known: {sorted(DEFAULT_REWARD_WEIGHTS)}")
+        if not (is_real(value) and abs(value) <= MAX_REWARD_WEIGHT):  # also refuses NaN
+            raise ValueError(f"reward_weights[{name!r}] must be a finite number in [{show(-MAX_REWARD_WEIGHT)}, "
+                             f"{show(MAX_REWARD_WEIGHT)}], got {show(value)}")
+        weights[name] = float(value)
+    return weights
 
 
 MAX_SEED_POOL = 1_000_000
@@ -165,7 +184,7 @@ def _seed_pool(seeds) -> tuple[int, ...] | None:
         raise ValueError(f"mission_seeds must be a range or a sequence of at most {MAX_SEED_POOL} seeds, got {seeds!r}")
     if not values:
         raise ValueError("mission_seeds is empty")
-    pool = tuple(_count("mission_seeds entry", v, 0) for v in values)
+    pool = tuple(check_count("mission_seeds entry", v, 0) for v in values)
     if len(set(pool)) != len(pool):
         raise ValueError("mission_seeds repeats a seed")
     return pool
@@ -200,6 +219,49 @@ def _item(value):
     return value.item() if isinstance(value, np.ndarray) else value
 
 
+# NumPy's kinds of real numbers: bool, signed and unsigned integer, floating.
+_REAL_KINDS = "biuf"
+
+
+def action_array(actions) -> np.ndarray | None:
+    """``actions`` as a NumPy array: of NumPy's own dtype when that holds real numbers, else an
+    object array of the values as given (NumPy turns every number listed with a string into a
+    string, so only the values as given tell which one was not a number); None when the values
+    do not nest into an array."""
+    try:
+        arr = np.asarray(actions)
+        return arr if arr.dtype.kind in _REAL_KINDS else np.asarray(actions, dtype=object)
+    except (ValueError, TypeError):
+        return None
+
+
+def _holds_number(value) -> bool:
+    """Whether an action may hold ``value``: a bool, or a real number within float64's range."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        return abs(value) <= sys.float_info.max
+    return is_real(value) or isinstance(value, (bool, np.bool_))
+
+
+def _misshaped(actions, shape: tuple):
+    """``(world, drone, action)`` of the first action of nested ``actions`` that does not have
+    shape ``shape[2:]``; None when they do not nest as ``shape[:2]``."""
+    try:
+        if len(actions) != shape[0]:
+            return None
+        for w, row in enumerate(actions):
+            if len(row) != shape[1]:
+                return None
+            for i, entry in enumerate(row):
+                try:
+                    if np.shape(entry) != shape[2:]:
+                        return w, i, entry
+                except ValueError:  # its own values do not nest
+                    return w, i, entry
+    except TypeError:  # not sequences
+        return None
+    return None
+
+
 def env_and_drone(world: int, drone: int) -> str:
     """How vector envs name a drone in errors."""
     return f"env {world}, drone_{drone}"
@@ -217,7 +279,7 @@ class SwarmCore:
     def __init__(self, settings: EnvSettings, num_worlds: int = 1,
                  label: Callable[[int, int], str] | None = None) -> None:
         self.settings = s = settings
-        self.b = b = _count("num_envs", num_worlds, 1)
+        self.b = b = check_count("num_envs", num_worlds, 1)
         self.n = n = s.n_drones
         values = b * n * (OWN + 2 * s.mission.n_cells + NEIGHBOUR * s.n_neighbors)
         if values > MAX_OBSERVATION_VALUES:
@@ -251,6 +313,9 @@ class SwarmCore:
         self.mismatch_now = np.zeros(b)
         self.started = np.zeros(b, bool)
         self._all_active = np.ones(b, bool)
+        # Called with no argument after every world step (a trace recorder's hook: a decision held
+        # for several world steps is recorded step by step).
+        self.on_world_step: Callable[[], None] | None = None
         self._all_active.setflags(write=False)
         self.final_reports: list[MissionReport | None] = [None] * b
         self._pair_seen = np.zeros((b, n), np.int64)
@@ -260,7 +325,7 @@ class SwarmCore:
 
     def set_max_cycles(self, value: int) -> EnvSettings:
         """Change the episode length (decisions); returns the new settings."""
-        self.settings = replace(self.settings, max_cycles=_count("max_cycles", value, 1))
+        self.settings = replace(self.settings, max_cycles=check_count("max_cycles", value, 1, MAX_CYCLES))
         return self.settings
 
     # ------------------------------------------------------------------ episodes
@@ -353,17 +418,27 @@ class SwarmCore:
 
     def check_actions(self, actions, active: np.ndarray) -> np.ndarray:
         """Validate ``(B, N, 2)`` velocity or ``(B, N)`` waypoint actions of the active worlds;
-        raise ValueError naming the first bad drone. Returns a float64 or int64 array."""
+        raise ValueError naming the first bad drone. Returns a float64 or int64 array.
+
+        Every adapter's actions come here (nested sequences or arrays of that shape). Actions are
+        real numbers of a numeric type: Python or NumPy integers and floats, and bools as the
+        numbers 0 and 1 (Gymnasium's ``Box`` and ``MultiDiscrete`` contain bool arrays, and NumPy
+        turns a bool listed with numbers into a number before any check could see it). Strings,
+        bytes, complex numbers, None and other objects are refused, as are NaN and infinities in
+        the active worlds; finite velocities outside [-1, 1] are clipped when they are applied. A
+        waypoint is an integer in ``0..M+1`` or a float with such a value (``3.0``: the number 3,
+        as float arrays of waypoints hold it).
+        """
         s = self.settings
-        shape = (self.b, self.n, 2) if s.action_mode == "velocity" else (self.b, self.n)
-        try:
-            arr = np.asarray(actions, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"actions could not be read as numbers of shape {shape}") from None
-        if arr.shape != shape:
-            raise ValueError(f"actions have shape {arr.shape}, expected {shape}")
+        velocity = s.action_mode == "velocity"
+        shape = (self.b, self.n, 2) if velocity else (self.b, self.n)
+        arr = action_array(actions)
+        if arr is None or arr.shape != shape or arr.dtype.kind == "O":
+            arr = self._explain_actions(actions, arr, shape)
         rows = active if np.count_nonzero(active) < self.b else slice(None)
-        if s.action_mode == "velocity":
+        if velocity:
+            if arr.dtype != np.float64:
+                arr = arr.astype(np.float64)
             if arr.size <= 2 * SMALL_BATCH:  # a few values: Python floats are cheaper than NumPy calls
                 in_range = all(-1.0 <= v <= 1.0 for v in arr[rows].ravel().tolist())
             else:
@@ -372,9 +447,16 @@ class SwarmCore:
                 bad = ~np.isfinite(arr).all(axis=2) & active[:, None]
                 if bad.any():
                     w, i = np.argwhere(bad)[0]
-                    raise ValueError(f"action for {self.label(w, i)!r} is not finite: {arr[w, i].tolist()!r}")
+                    raise ValueError(f"action for {self.label(w, i)!r} is not finite: {show(arr[w, i])}")
             return arr
-        if arr.size <= SMALL_BATCH:  # a few values: Python floats are cheaper than NumPy calls
+        if arr.dtype.kind != "f":  # integers (or bools): only the range to check
+            if arr.size <= SMALL_BATCH:  # a few values: Python numbers are cheaper than NumPy calls
+                if all(0 <= v < self.n_actions for v in arr.ravel().tolist()):
+                    return arr.astype(np.int64)
+            elif bool(((arr >= 0) & (arr < self.n_actions)).all()):
+                return arr.astype(np.int64)
+            arr = arr.astype(np.float64)  # the general check below names the drone
+        elif arr.size <= SMALL_BATCH:
             values = arr.ravel().tolist()
             if all(v.is_integer() and 0 <= v < self.n_actions for v in values):
                 return np.array(values, dtype=np.int64).reshape(arr.shape)
@@ -385,9 +467,34 @@ class SwarmCore:
             w, i = np.argwhere(bad)[0]
             value = arr[w, i]
             if not ok[w, i]:
-                raise ValueError(f"action for {self.label(w, i)!r} must be an integer waypoint, got {value!r}")
-            raise ValueError(f"action for {self.label(w, i)!r} is {int(value)}, outside 0..{self.n_actions - 1}")
+                raise ValueError(f"action for {self.label(w, i)!r} must be an integer waypoint, got {show(value)}")
+            raise ValueError(f"action for {self.label(w, i)!r} is {show(value)}, outside 0..{self.n_actions - 1}")
         return np.where(inside, arr, 0).astype(np.int64)  # inactive worlds' values are not used
+
+    def _explain_actions(self, actions, arr: np.ndarray | None, shape: tuple) -> np.ndarray:
+        """Raise ValueError for ``actions`` (read as ``arr``, see :func:`action_array`) that are
+        not real numbers of ``shape``, naming the first drone to blame where there is one. Values
+        that are real numbers NumPy keeps as objects (integers beyond int64) come back as float64."""
+        velocity = len(shape) == 3
+        if arr is None or arr.shape != shape:
+            found = _misshaped(actions, shape) if not isinstance(actions, np.ndarray) else None
+            if found is None:
+                got = f"shape {arr.shape}" if arr is not None else "values that do not form an array"
+                raise ValueError(f"actions have {got}, expected {shape}")
+            w, i, entry = found
+            numbers = action_array(entry)
+            if velocity and numbers is not None and numbers.dtype.kind != "O":
+                raise ValueError(f"action for {self.label(w, i)!r} has shape {numbers.shape}, expected {shape[2:]}")
+            self._refuse(w, i, entry, velocity)
+        for w, i in np.ndindex(*shape[:2]):  # an object array of the values as given
+            entry = arr[w, i]
+            if not all(_holds_number(v) for v in (entry.tolist() if velocity else [entry])):
+                self._refuse(w, i, entry.tolist() if velocity else entry, velocity)
+        return arr.astype(np.float64)
+
+    def _refuse(self, w: int, i: int, entry, velocity: bool) -> None:
+        what = "real numbers (int or float)" if velocity else "an integer waypoint"
+        raise ValueError(f"action for {self.label(w, i)!r} must be {what}, got {show(entry)}")
 
     # ------------------------------------------------------------------ stepping
 
@@ -516,6 +623,8 @@ class SwarmCore:
             gain = self._cell_gain(rows, sensed_before, world.sensing_s[rows])
             individual[rows] = individual_reward(s.reward_weights, gain, world.cell_of[rows],
                                                  world.step_energy_j[rows], risk, 0.5 * new_pair + new_wall)
+        if self.on_world_step is not None:
+            self.on_world_step()
         return team, individual, costs
 
     def _steer(self, rows) -> np.ndarray:

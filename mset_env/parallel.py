@@ -22,6 +22,10 @@ __all__ = ["MsetParallelEnv", "drone_spaces", "parallel_env", "env", "raw_env", 
            "ObservationLayout", "VERSION_HISTORY"]
 
 VERSION_HISTORY = """\
+- v1, later: constructor values are bounded (see `WorldConfig` and `make_settings`; too few
+  `substeps` for the settings' speeds are refused), actions must be real numbers, and a drone
+  that leaves the arena stops the env with an error; the trajectories of the settings still
+  accepted are unchanged.
 - v1, later: options `task="mission"` (the whole mission: the episode runs until every drone has
   landed, the batteries are out, or the usable battery's hover time; end-of-flight rewards),
   `waypoint_control="safe"` and `mission_seeds`; the id `mset/TestbedMission-v1`. The defaults,
@@ -82,9 +86,12 @@ class MsetParallelEnv(ParallelEnv):
       and `cost` are summed over them, the waypoint controller keeps steering, and the episode can
       end inside the decision. `max_cycles` then counts decisions.
 
-    Finite out-of-range values are clipped. NaN or infinite values, a wrong shape, a non-integer
-    waypoint, a missing or an unknown agent raise `ValueError` naming the agent. Landed drones stay
-    in `agents` until the episode ends; their actions are validated and ignored.
+    Actions are real numbers: Python or NumPy integers and floats (bools count as 0 and 1, as in
+    Gymnasium's spaces); a waypoint is an integer, or a float with an integer value (`3.0`).
+    Finite out-of-range values are clipped. Strings, bytes, complex numbers, None, NaN or infinite
+    values, a wrong shape, a non-integer waypoint, a missing or an unknown agent raise `ValueError`
+    naming the agent. Landed drones stay in `agents` until the episode ends; their actions are
+    validated and ignored.
 
     ## Observation Space
     Per drone, float32. Saturations are part of the encoding; nothing else is clipped.
@@ -155,14 +162,20 @@ class MsetParallelEnv(ParallelEnv):
       `mset_env.controller`.
     - `mission_seeds`: the pool (a range or a list of seeds) `resample_mission` draws each
       episode's map from, e.g. `range(1000)`, so that maps outside it are never trained on.
-    - `preset`: the drone type; `max_speed_mps` overrides its top speed.
+    - `preset`: the drone type; `max_speed_mps` (at most 10 m/s) overrides its top speed.
     - `world_config`: any `WorldConfig` field (`dt_s`, `substeps`, `risk_radius_m`,
       `hover_speed_mps`, `battery_reserve`, `wind_mps`, `deadlock_window_s`, ...).
     - `render_mode`: `"rgb_array"` (uint8 H x W x 3 frames) or `"human"` (a pygame-ce window).
 
     Unknown keywords raise `TypeError: ... got an unexpected keyword argument '...'`; values that
-    are not finite, not positive where physical or not integer counts raise `ValueError` naming the
-    argument. Seeds may be Python or NumPy integers.
+    are not numbers, not finite, not positive where physical, not integer counts or outside their
+    bounds raise `ValueError` naming the argument and its range (the bounds: `make_settings` and
+    `WorldConfig`). The bounds keep every run finite and the drones inside the walls: `dt_s` is at
+    most 1 s, and a physics substep (`dt_s / substeps`) at most 0.1 s and half a drone's radius of
+    flight at the fastest the drones can fly (their top speed, or the wind beyond what they hold
+    against), so fast drones and strong wind need more `substeps`; the error says how many. Should
+    a drone still pass through a wall (a crowd of very agile drones), `step` raises
+    `RuntimeError` naming it rather than flying on outside. Seeds may be Python or NumPy integers.
 
     ## Version History
     """
@@ -259,7 +272,7 @@ class MsetParallelEnv(ParallelEnv):
         if not self.agents:
             raise RuntimeError("the episode is over; call reset() to start another")
         core = self.core
-        arr = core.check_actions(self._action_array(actions)[None], core._all_active)
+        arr = core.check_actions(self._action_rows(actions), core._all_active)
         rewards, team, costs, terminated, truncated = core.step(arr, per_drone=self.reward_mode != "team")
         agents = self.agents
         done, truncate = bool(terminated[0]), bool(truncated[0])
@@ -282,8 +295,9 @@ class MsetParallelEnv(ParallelEnv):
         return {a: {"cost": c, **scalars, **report.drone_numbers(i)}
                 for i, (a, c) in enumerate(zip(self.possible_agents, costs.tolist()))}
 
-    def _action_array(self, actions: dict[str, Any]) -> np.ndarray:
-        """The dict of actions as an ``(N, 2)`` or ``(N,)`` array, with errors naming the agent."""
+    def _action_rows(self, actions: dict[str, Any]) -> list[list[Any]]:
+        """The dict of actions as one world's row of drone actions, in agent order, for the
+        core's check (which names the agent of a bad value); errors for missing or unknown agents."""
         agents = self.agents
         if not isinstance(actions, dict):
             raise ValueError(f"actions must be a dict {{agent: action}}, got {type(actions).__name__}")
@@ -296,40 +310,7 @@ class MsetParallelEnv(ParallelEnv):
             raise ValueError(f"action for unknown agent {unknown[0]!r}; agents are {agents}"
                              if unknown else f"actions given for agents not in env.agents: "
                              f"{[a for a in actions if a not in agents]}")
-        if self.action_mode == "velocity":
-            try:
-                arr = np.array([actions[a] for a in agents], dtype=np.float64)
-            except (ValueError, TypeError):
-                arr = None
-            if arr is None or arr.shape != (self.n_drones, 2):
-                self._explain_bad_velocity(actions)
-            return arr
-        out = []
-        for a in agents:
-            value = actions[a]
-            if type(value) is int:  # the common case, checked without NumPy
-                ok = float(value) == value
-            else:
-                try:
-                    ok = np.ndim(value) == 0 and float(value) == int(value)
-                except (TypeError, ValueError, OverflowError):
-                    ok = False
-            if not ok:
-                raise ValueError(f"action for {a!r} must be an integer waypoint, got {value!r}")
-            out.append(float(value))
-        return np.array(out, dtype=np.float64)
-
-    def _explain_bad_velocity(self, actions: dict[str, Any]) -> None:
-        for a in self.agents:
-            try:
-                if actions[a] is None:
-                    raise TypeError
-                one = np.asarray(actions[a], dtype=np.float64)
-            except (ValueError, TypeError):
-                raise ValueError(f"action for {a!r} is not numeric: {actions[a]!r}") from None
-            if one.shape != (2,):
-                raise ValueError(f"action for {a!r} has shape {one.shape}, expected (2,)")
-        raise ValueError(f"actions could not be read as an (N, 2) array: {actions!r}")
+        return [[actions[a] for a in agents]]
 
     def report(self) -> MissionReport:
         """The mission report so far (the final one once the episode has ended)."""

@@ -37,7 +37,8 @@ class MsetVectorEnv:
     | Autoreset     | Gymnasium's NEXT_STEP: the step after env `i` ended resets it instead            |
 
     Every argument of `mset_env.parallel_env` (see `MsetParallelEnv`) is accepted; the dynamics,
-    observations, rewards and episode ends are the parallel env's, world by world.
+    observations, rewards and episode ends are the parallel env's, world by world, and so are the
+    rules for actions (real numbers; errors name the env and drone, e.g. `env 2, drone_1`).
 
     ## Seeding and autoreset
     `reset(seed=s)` seeds env `i` with `s + i` (a list gives one seed per env; None draws fresh

@@ -15,6 +15,12 @@ with a bounded acceleration, and contacts push it like any physical body (Chipmu
 idiom). Walls and obstacles are static shapes. Contacts are counted in collision handlers. Commands
 are written and states read with ``pymunk.batch``, one call per world.
 
+Walls. pymunk finds contacts only between overlapping shapes, so a drone that moves too far in one
+physics substep passes through a wall, and long substeps let a crowd push one through. The
+settings are bounded so that neither happens (:class:`WorldConfig`, :func:`min_substeps`); should a
+drone leave the arena all the same (a crowd of very agile drones), :meth:`World.step` raises
+``RuntimeError`` instead of carrying on with drones outside the walls.
+
 Energy. Each control step a flying drone spends ``P(|v_air|) * dt`` joules, ``P`` from the preset's
 power model and ``v_air`` the mean ground velocity over the step minus the wind. A drone whose usable
 battery (capacity minus a reserve) runs out lands where it is.
@@ -41,7 +47,7 @@ from .geometry import polygon_edges, start_positions
 from .missions import Mission
 from .spatial import DENSE_LIMIT, CellIndex, pairs_within
 
-__all__ = ["WorldConfig", "World", "WorldView", "Neighbours"]
+__all__ = ["WorldConfig", "World", "WorldView", "Neighbours", "min_substeps", "top_speed_mps"]
 
 _DRONE = 1
 _WALL = 2
@@ -56,9 +62,122 @@ _SMALL_SPOTS = 4
 _SLACK_MARGIN_M = 1e-9  # covers the rounding of distances computed in different ways
 
 
+def is_real(value) -> bool:
+    """Whether ``value`` is a real number of a numeric type: a Python or NumPy integer or float, not
+    a bool (a flag given for a number is a mistake), a string, a complex number or anything else."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+
+
+def show(value) -> str:
+    """``value`` as an error message quotes it: numbers to six significant digits (``1e+300``, not
+    its 301 digits), a few values as a list of such numbers, anything else as its ``repr``, cut
+    short."""
+    if is_real(value):
+        if isinstance(value, (int, np.integer)):
+            value = int(value)
+            if value.bit_length() <= 40:
+                return str(value)
+            if value.bit_length() > 1000:
+                return f"an integer of {int(value.bit_length() * math.log10(2)) + 1} digits"
+        return f"{float(value):.6g}"
+    if isinstance(value, np.ndarray) and value.size <= 8:
+        value = value.tolist()
+    if isinstance(value, (list, tuple)) and len(value) <= 8:
+        text = "[" + ", ".join(show(v) for v in value) + "]"
+    else:
+        text = " ".join(repr(value).split())  # one line
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def check_count(name: str, value, minimum: int, maximum: int | None = None) -> int:
+    """``value`` as a Python int if it is an integer (Python or NumPy, not a bool) in
+    ``minimum..maximum``; ``ValueError`` naming ``name`` otherwise."""
+    if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= minimum):
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {show(value)}")
+    if maximum is not None and value > maximum:
+        raise ValueError(f"{name} must be at most {maximum}, got {show(value)}")
+    return int(value)
+
+
+def check_real(name: str, value, low: float, high: float, unit: str = "", low_open: bool = False,
+               kind: str | None = None) -> float:
+    """``value`` as a Python float if it is a real number in ``[low, high]`` (``(low, high]`` with
+    ``low_open``); ``ValueError`` naming ``name``, ``kind`` (what it must be, by default said from
+    the range) and the range otherwise."""
+    if is_real(value) and (low < value if low_open else low <= value) and value <= high:
+        return float(value)
+    if kind is None:
+        kind = "a positive number" if low > 0 or low_open else "a finite number >= 0" if low == 0 else "a finite number"
+    interval = f"{'(' if low_open else '['}{show(low)}, {show(high)}]{' ' + unit if unit else ''}"
+    raise ValueError(f"{name} must be {kind} in {interval}, got {show(value)}")
+
+
+MAX_SUBSTEPS = 1000  # physics substeps per control step (cost grows with them)
+MAX_SUBSTEP_S = 0.1  # longest physics substep
+# Longest move of a drone in one physics substep, in drone radii.
+SUBSTEP_RADII = 0.5
+MAX_SPEED_MPS = 10.0  # top speed of a drone (the preset's or ``max_speed_mps``)
+MAX_WIND_MPS = 20.0  # magnitude of the mean wind
+MAX_GUST_STD_MPS = 5.0
+MAX_DISTANCE_M = 100.0  # the radii and distances of the metrics and of landing
+
+# The bounds of WorldConfig's real-valued fields: (lowest, highest, unit, lowest excluded).
+_BOUNDS = {
+    "dt_s": (1e-3, 1.0, "s", False),
+    "risk_radius_m": (0.0, MAX_DISTANCE_M, "m", True),
+    "wall_risk_m": (0.0, MAX_DISTANCE_M, "m", False),
+    "near_miss_m": (0.0, MAX_DISTANCE_M, "m", False),
+    "neighbor_radius_m": (0.0, MAX_DISTANCE_M, "m", True),
+    "hover_speed_mps": (0.0, MAX_SPEED_MPS, "m/s", False),
+    "landing_radius_m": (0.0, MAX_DISTANCE_M, "m", True),
+    "quality": (0.0, 10.0, "", False),
+    "gust_std_mps": (0.0, MAX_GUST_STD_MPS, "m/s", False),
+    "gust_tau_s": (0.0, 3600.0, "s", True),
+    "deadlock_window_s": (0.0, 3600.0, "s", True),
+    "deadlock_distance_m": (0.0, MAX_DISTANCE_M, "m", True),
+    "actuation_noise_mps": (0.0, 1.0, "m/s", False),
+    "collision_slop_m": (0.0, 0.1, "m", True),
+    "wall_thickness_m": (0.0, MAX_DISTANCE_M, "m", True),
+}
+
+
 @dataclass(frozen=True)
 class WorldConfig:
-    """Simulation settings (SI units). Every field can be passed to the environments as a keyword."""
+    """Simulation settings (SI units). Every field can be passed to the environments as a keyword.
+
+    Every value is checked when the config is made, against these bounds (a ``ValueError`` names
+    the field and its range); together with the substep rule below they keep every run finite
+    and every drone inside the walls:
+
+    | Field                 | Default    | Allowed                 | Meaning                                      |
+    |-----------------------|------------|-------------------------|----------------------------------------------|
+    | `dt_s`                | 0.1        | [0.001, 1] s            | control period: one decision, one step       |
+    | `substeps`            | 4          | integer 1..1000, and the substep rule | pymunk steps per control step  |
+    | `risk_radius_m`       | 0.25       | (0, 100] m              | D_min of the risk distance, centre to centre |
+    | `wall_risk_m`         | 0.125      | [0, 100] m              | the same for walls and obstacles             |
+    | `near_miss_m`         | 0.15       | [0, 100] m              | pairs closer than this are near misses       |
+    | `neighbor_radius_m`   | 1.0        | (0, 100] m              | drones a drone observes                      |
+    | `hover_speed_mps`     | 0.02       | [0, 10] m/s             | at or below it a drone hovers (senses, lands)|
+    | `landing_radius_m`    | 0.05       | (0, 100] m              | how close to a base or pad a drone lands     |
+    | `battery_reserve`     | 0.0        | [0, 1)                  | fraction of the battery not usable           |
+    | `quality`             | 1.0        | [0, 10]                 | sensing seconds per second of hover          |
+    | `wind_mps`            | (0, 0)     | two numbers, magnitude <= 20 m/s | mean wind                           |
+    | `gust_std_mps`        | 0.0        | [0, 5] m/s              | gust standard deviation per axis             |
+    | `gust_tau_s`          | 2.0        | (0, 3600] s             | gust correlation time (Ornstein-Uhlenbeck)   |
+    | `deadlock_window_s`   | 5.0        | (0, 3600] s             | idle this long: deadlocked                   |
+    | `deadlock_distance_m` | 0.05       | (0, 100] m              | ... within this distance of one point        |
+    | `actuation_noise_mps` | 0.002      | [0, 1] m/s              | standard deviation of the command's jitter   |
+    | `collision_slop_m`    | 0.001      | (0, 0.1] m              | overlap pymunk leaves uncorrected            |
+    | `wall_thickness_m`    | 0.01       | (0, 100] m              | half the thickness of the walls              |
+
+    Numbers are Python or NumPy integers and floats (not bools or strings). The substep rule
+    (checked by :class:`World`, which knows the drone): a physics substep, ``dt_s / substeps``,
+    lasts at most 0.1 s and moves a drone at most half its radius at the top speed it can
+    reach, the larger of ``max_speed_mps + 3 actuation_noise_mps`` and ``|wind_mps| + 3
+    gust_std_mps`` less the wind it can hold against (:func:`top_speed_mps`;
+    :func:`min_substeps` gives the fewest substeps that satisfy it). At the defaults a substep is
+    0.025 s and moves a Crazyflie at most 0.0027 m.
+    """
 
     dt_s: float = 0.1
     substeps: int = 4
@@ -80,34 +199,64 @@ class WorldConfig:
     wall_thickness_m: float = 0.01
 
     def __post_init__(self) -> None:
-        positive = ("dt_s", "risk_radius_m", "neighbor_radius_m", "landing_radius_m", "gust_tau_s",
-                    "deadlock_window_s", "deadlock_distance_m", "collision_slop_m", "wall_thickness_m")
-        non_negative = ("wall_risk_m", "near_miss_m", "hover_speed_mps", "gust_std_mps", "quality",
-                        "actuation_noise_mps")
-        for name in positive + non_negative:
-            value = getattr(self, name)
-            ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) \
-                and math.isfinite(value)
-            if not ok or (value <= 0 if name in positive else value < 0):
-                need = "a positive number" if name in positive else "a finite number >= 0"
-                raise ValueError(f"{name} must be {need}, got {value!r}")
-        if not (isinstance(self.substeps, (int, np.integer)) and not isinstance(self.substeps, bool)
-                and self.substeps >= 1):
-            raise ValueError(f"substeps must be an integer >= 1, got {self.substeps!r}")
-        if not (isinstance(self.battery_reserve, (int, float, np.floating))
-                and 0.0 <= self.battery_reserve < 1.0):
-            raise ValueError(f"battery_reserve must be in [0, 1), got {self.battery_reserve!r}")
+        for name, (low, high, unit, low_open) in _BOUNDS.items():
+            check_real(name, getattr(self, name), low, high, unit, low_open)
+        check_count("substeps", self.substeps, 1, MAX_SUBSTEPS)
+        if not (is_real(self.battery_reserve) and 0.0 <= self.battery_reserve < 1.0):
+            raise ValueError(f"battery_reserve must be in [0, 1), got {show(self.battery_reserve)}")
         try:
-            wind = tuple(float(v) for v in self.wind_mps)
-        except (TypeError, ValueError):
+            wind = tuple(self.wind_mps)
+        except TypeError:
             wind = ()
-        if len(wind) != 2 or not all(math.isfinite(v) for v in wind):
-            raise ValueError(f"wind_mps must be two finite numbers (m/s), got {self.wind_mps!r}")
-        object.__setattr__(self, "wind_mps", wind)
+        if not (len(wind) == 2 and all(is_real(v) and -MAX_WIND_MPS <= v <= MAX_WIND_MPS for v in wind)
+                and math.hypot(*map(float, wind)) <= MAX_WIND_MPS):  # comparisons first: NaN fails them
+            raise ValueError(f"wind_mps must be two finite numbers (x, y) in m/s of magnitude at most "
+                             f"{show(MAX_WIND_MPS)}, got {show(self.wind_mps)}")
+        object.__setattr__(self, "wind_mps", tuple(float(v) for v in wind))
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in fields(cls))
+
+
+def drag_coefficient(preset: DronePreset) -> float:
+    """``0.5 rho C_D A_f`` in kg/m: the wind's force on a drone is this times ``|v_air| v_air``."""
+    p = preset.power
+    return 0.5 * p.air_density_kgm3 * p.drag_coefficient * p.frontal_area_m2
+
+
+def top_speed_mps(preset: DronePreset, config: WorldConfig) -> float:
+    """The fastest a drone of ``preset`` flies over ground under ``config``, in m/s: its top speed
+    plus three standard deviations of the actuation noise, or, in a stronger wind, the mean wind
+    plus three gust deviations less the airspeed the drone holds against (where its acceleration
+    limit balances the drag: 3.23 m/s for the Crazyflie 2.1)."""
+    drag = drag_coefficient(preset)
+    hold = math.sqrt(preset.mass_kg * preset.accel_limit_mps2 / drag) if drag > 0 else math.inf
+    blown = math.hypot(*config.wind_mps) + 3 * config.gust_std_mps - hold
+    return max(preset.max_speed_mps + 3 * config.actuation_noise_mps, blown)
+
+
+def min_substeps(preset: DronePreset, config: WorldConfig) -> int:
+    """The fewest physics substeps per control step that keep a drone of ``preset`` inside the
+    walls under ``config``: a substep lasts at most :data:`MAX_SUBSTEP_S` and moves the drone at
+    most :data:`SUBSTEP_RADII` radii at :func:`top_speed_mps`. Longer substeps let a drone pass
+    through a wall in one substep, or a crowd push one through."""
+    longest_s = min(MAX_SUBSTEP_S, SUBSTEP_RADII * preset.radius_m / top_speed_mps(preset, config))
+    return max(1, math.ceil(config.dt_s / longest_s * (1 - 1e-12)))
+
+
+def check_physics(preset: DronePreset, config: WorldConfig) -> None:
+    """Raise ``ValueError`` unless drones of ``preset`` fly within the bounds under ``config``: a
+    top speed of at most :data:`MAX_SPEED_MPS`, and at least :func:`min_substeps` substeps."""
+    check_real("the preset's max_speed_mps", preset.max_speed_mps, 0.0, MAX_SPEED_MPS, "m/s", low_open=True)
+    need = min_substeps(preset, config)
+    if config.substeps < need:
+        fix = "raise substeps or lower dt_s" if need <= MAX_SUBSTEPS else \
+            f"that is more than {MAX_SUBSTEPS}: lower dt_s, max_speed_mps, wind_mps or gust_std_mps"
+        raise ValueError(f"substeps must be at least {show(need)} with dt_s = {show(config.dt_s)} s and drones "
+                         f"reaching {top_speed_mps(preset, config):.3g} m/s, got {show(config.substeps)}: a physics "
+                         f"substep may last at most {show(MAX_SUBSTEP_S)} s and move a drone at most "
+                         f"{show(SUBSTEP_RADII)} of its radius (see WorldConfig); {fix}")
 
 
 class _Contacts:
@@ -189,14 +338,12 @@ class World:
 
     def __init__(self, mission: Mission, n_drones: int, num_worlds: int = 1,
                  preset: DronePreset = CRAZYFLIE_2_1, config: WorldConfig | None = None) -> None:
-        for name, value in (("n_drones", n_drones), ("num_worlds", num_worlds)):
-            if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= 1):
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        self.n = check_count("n_drones", n_drones, 1)
+        self.b = check_count("num_worlds", num_worlds, 1)
         self.mission = mission
-        self.n = int(n_drones)
-        self.b = int(num_worlds)
         self.preset = preset
         self.config = cfg = config or WorldConfig()
+        check_physics(preset, cfg)
         self.home_base = np.arange(self.n) % mission.n_bases
         self.pads = start_positions(mission, self.n, preset.radius_m)
         self.pads.setflags(write=False)
@@ -266,8 +413,9 @@ class World:
         self.hovering = np.ones((b, n), bool)
         self.at_spot = np.ones((b, n), bool)
         # Metres each drone may still move before its distance to the nearest base or pad could
-        # cross the landing radius (or, before it has departed, twice that): until then at_spot and
-        # departed cannot change and are not recomputed. 0 forces the next step to compute them.
+        # cross the landing radius (or, before it has departed, twice that), or before it could
+        # reach the arena's edge: until then at_spot and departed cannot change and are not
+        # recomputed, and no drone can have left the arena. 0 forces the next step to compute them.
         self._spot_slack = np.zeros((b, n))
         self.energy_j = np.zeros((b, n))
         self.distance_m = np.zeros((b, n))
@@ -574,8 +722,8 @@ class World:
                 np.array(hovering, dtype=bool).reshape(shape))
 
     def _apply_wind(self, worlds, h: float) -> None:
-        cfg, p = self.config, self.preset
-        coef = 0.5 * p.power.air_density_kgm3 * p.power.drag_coefficient * p.power.frontal_area_m2
+        cfg = self.config
+        coef = drag_coefficient(self.preset)
         mean = np.asarray(cfg.wind_mps, dtype=np.float64)
         a = math.exp(-h / cfg.gust_tau_s)
         for w in worlds:
@@ -711,9 +859,10 @@ class World:
 
     def _update_spots(self, rows, moved: np.ndarray) -> None:
         """``at_spot`` and ``departed`` after the drones of ``rows`` moved by ``moved`` ``(b, N)``
-        metres. A distance changes by at most the displacement (triangle inequality), so while
-        every drone's slack covers what it moved, neither flag can change (a landed drone does
-        not move, and ``departed``, once set, stays) and the distances are not computed."""
+        metres, and a check that every drone is still inside the arena. A distance changes by at
+        most the displacement (triangle inequality), so while every drone's slack covers what it
+        moved, neither flag can change (a landed drone does not move, and ``departed``, once set,
+        stays), no drone can have reached the edge, and the distances are not computed."""
         if rows is _EVERY:
             slack = self._spot_slack
             slack -= moved
@@ -727,11 +876,30 @@ class World:
         self.at_spot[rows] = d2 <= r2
         self.departed[rows] |= (d2 > 4 * r2) & self.flying[rows]
         # The new slack: the distance to the landing radius and, for drones yet to depart, to
-        # twice it, less a margin for rounding.
+        # twice it, and to the arena's edge, less a margin for rounding.
         r = self.config.landing_radius_m
         d = np.sqrt(d2)
         new = np.where(self.departed[rows], np.abs(d - r), np.minimum(np.abs(d - r), np.abs(d - 2 * r)))
-        self._spot_slack[rows] = new - _SLACK_MARGIN_M
+        edge = (self.arena_half - np.abs(_at(self.pos, rows) - self.arena_centre)).min(axis=-1)
+        if float(edge.min()) < 0.0:
+            self._left_arena(rows, edge)
+        self._spot_slack[rows] = np.minimum(new, edge) - _SLACK_MARGIN_M
+
+    def _left_arena(self, rows, edge: np.ndarray) -> None:
+        """Raise ``RuntimeError`` for the first drone of the worlds ``rows`` outside the arena
+        (``edge``: each drone's distance inside it, negative outside). The walls hold every
+        setting the bounds admit in the tests; a drone outside means the physics was too coarse
+        for what pushed it (a crowd, or an agile preset), and its metrics would be garbage."""
+        k, i = np.argwhere(edge < 0.0)[0]
+        w = int(np.arange(self.b)[rows][k])
+        x, y = self.pos[w, i].tolist()
+        xmin, ymin, xmax, ymax = self.mission.arena
+        cfg = self.config
+        raise RuntimeError(f"drone_{i} of world {w} left the arena through a wall at t = {show(self.time_s[w])} s: "
+                           f"it is at ({show(x)}, {show(y)}) m, outside x in [{show(xmin)}, {show(xmax)}], "
+                           f"y in [{show(ymin)}, {show(ymax)}]; a physics substep of "
+                           f"{show(cfg.dt_s / cfg.substeps)} s (dt_s / substeps) is too long for how hard "
+                           f"these drones push: raise substeps")
 
     # ------------------------------------------------------------------ pickling
 

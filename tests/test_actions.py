@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gymnasium
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -27,8 +28,8 @@ def env():
     (np.zeros(3), r"'drone_1' has shape \(3,\), expected \(2,\)"),
     (np.zeros((2, 1)), r"'drone_1' has shape \(2, 1\), expected \(2,\)"),
     (0.5, r"'drone_1' has shape \(\), expected \(2,\)"),
-    ("fast", r"'drone_1' is not numeric"),
-    (None, r"'drone_1' is not numeric"),
+    ("fast", r"'drone_1' must be real numbers \(int or float\), got 'fast'$"),
+    (None, r"'drone_1' must be real numbers \(int or float\), got None$"),
 ])
 def test_bad_velocity_actions_name_the_agent(env, bad, pattern):
     acts = zeros(env)
@@ -82,6 +83,68 @@ def test_bad_waypoint_actions(bad, pattern):
     with pytest.raises(ValueError, match=pattern):
         env.step({"drone_0": bad, "drone_1": 0})
     env.step({"drone_0": np.int64(3), "drone_1": 2.0})  # integral values of any type are fine
+
+
+def _three_adapters(action_mode: str):
+    """The PettingZoo env, the central Gymnasium env and a vector env of two worlds, reset, with
+    three drones each."""
+    env = mset_env.parallel_env(n_drones=3, action_mode=action_mode)
+    central = gymnasium.make("mset/TestbedCentral-v1", n_drones=3, action_mode=action_mode)
+    venv = mset_env.vector_env(n_drones=3, num_envs=2, action_mode=action_mode)
+    for e in (env, central, venv):
+        e.reset(seed=0)
+    return env, central, venv
+
+
+@pytest.mark.parametrize("bad", [np.array([1 + 2j, 0.0]), [0.5, 1j], ["1", "0"], [b"1", b"0"], np.array(["1", "0"]),
+                                 [0.5, None], [0.5, object()]])
+def test_velocities_that_are_not_real_numbers_are_refused_by_every_adapter(bad):
+    """Complex numbers would lose their imaginary part and strings would be parsed: neither is a
+    velocity. Each adapter names the drone."""
+    env, central, venv = _three_adapters("velocity")
+    message = r"must be real numbers \(int or float\), got "
+    with pytest.raises(ValueError, match=r"^action for 'drone_1' " + message):
+        env.step({"drone_0": np.zeros(2), "drone_1": bad, "drone_2": np.zeros(2)})
+    with pytest.raises(ValueError, match=r"^action for 'drone_1' " + message):
+        central.step([0.0, 0.0, *list(bad), 0.0, 0.0])
+    with pytest.raises(ValueError, match=r"^action for 'env 1, drone_1' " + message):
+        venv.step([[[0.0, 0.0]] * 3, [[0.0, 0.0], list(bad), [0.0, 0.0]]])
+    odd = next(v for v in bad if type(v) is not float)
+    with pytest.raises(ValueError, match=r"^action for 'env 0, drone_0' " + message):  # an array of them: all bad
+        venv.step(np.full((2, 3, 2), odd))
+
+
+@pytest.mark.parametrize("bad", ["3", b"3", 3 + 0j, None, [3]])
+def test_waypoints_that_are_not_integers_are_refused_by_every_adapter(bad):
+    env, central, venv = _three_adapters("waypoint")
+    message = r"must be an integer waypoint, got "
+    with pytest.raises(ValueError, match=r"^action for 'drone_1' " + message):
+        env.step({"drone_0": 0, "drone_1": bad, "drone_2": 0})
+    if not isinstance(bad, list):  # a joint action is flat: a list in it is a shape error
+        with pytest.raises(ValueError, match=r"^action for 'drone_1' " + message):
+            central.step([0, bad, 0])
+    with pytest.raises(ValueError, match=r"^action for 'env 1, drone_1' " + message):
+        venv.step([[0, 0, 0], [0, bad, 0]])
+
+
+@pytest.mark.parametrize("action_mode, plain, same", [
+    ("velocity", [[1, 0], [0, -1], [0, 0]], [[np.int8(1), 0.0], [False, np.float32(-1.0)], np.zeros(2, bool)]),
+    ("waypoint", [3, 1, 0], [3.0, True, np.uint8(0)]),
+])
+def test_integral_floats_bools_and_numpy_numbers_are_the_numbers_they_equal(action_mode, plain, same):
+    """Every adapter reads them alike: a waypoint of 3.0 is waypoint 3, True is 1 (as Gymnasium's
+    spaces count bools), a NumPy integer is its value."""
+    first, second = _three_adapters(action_mode), _three_adapters(action_mode)
+    for adapters, actions in ((first, plain), (second, same)):
+        env, central, venv = adapters
+        for _ in range(5):
+            env.step(dict(zip(env.agents, actions)))
+            central.step(np.concatenate([np.ravel(np.asarray(a, dtype=object)) for a in actions]).tolist())
+            venv.step([actions, actions])
+    for a, b in zip(first, second):
+        core_a, core_b = getattr(a, "unwrapped", a).core, getattr(b, "unwrapped", b).core
+        np.testing.assert_array_equal(core_a.world.state, core_b.world.state)
+        assert core_a.world.state[..., :2].std() > 0
 
 
 def test_step_before_reset_and_after_the_end():

@@ -290,3 +290,23 @@ def test_at_spot_and_departed_equal_their_definition_at_every_step(n_drones):
             recomputed += 1
     assert skipped > 0 and recomputed > 0
     assert w.landed[0].any()
+
+
+def test_wind_blows_a_drone_at_the_wind_speed_less_what_it_holds_against():
+    """The fastest a drone flies in wind, which the substep rule is built on: a drone flying
+    against a 10 m/s wind is blown back until its acceleration limit balances the drag, at 10 m/s
+    less the 3.23 m/s it holds against, and no faster."""
+    from mset_env.world import min_substeps, top_speed_mps
+
+    config = WorldConfig(wind_mps=(10.0, 0.0), substeps=1000)
+    top = top_speed_mps(mset_env.CRAZYFLIE_2_1, config)
+    assert top == pytest.approx(10.0 - 3.2325, abs=1e-4)
+    env = mset_env.parallel_env(open_mission([(-140.0, 0.0)], arena=(-150.0, -10.0, 150.0, 10.0)), n_drones=1,
+                                wind_mps=(10.0, 0.0), substeps=min_substeps(mset_env.CRAZYFLIE_2_1, config))
+    env.reset(seed=0)
+    speeds = []
+    for _ in range(250):
+        env.step({"drone_0": np.array([-1.0, 0.0], np.float32)})
+        speeds.append(float(env.world.vel[0, 0]))
+    assert max(speeds) <= top * (1 + 1e-6)
+    assert speeds[-1] == pytest.approx(top, rel=1e-3)
