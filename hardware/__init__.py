@@ -16,12 +16,12 @@ Only :class:`CflibBackend` needs cflib (the ``hardware`` extra). Traces are reco
 from ..trace import Trace, TraceError, load_trace
 from .backends import CflibBackend, DryRunBackend, SimulatedClock, WallClock
 from .battery import compare_with_model, estimate_log, load_vbat_log
-from .flight import FlightRefused, FlightResult, Safety, fly, schedule
+from .flight import FlightRefused, FlightResult, Safety, TelemetryError, fly, schedule
 from .plan import FlightPlan, plan_setpoints, plan_waypoints
 from .validate import (SEPARATION_FLOOR_M, TESTBED_LAB, Lab, LabError, PlanRejected, Violation, check_plan, load_lab,
                        validate)
 
 __all__ = ["CflibBackend", "DryRunBackend", "SimulatedClock", "WallClock", "compare_with_model", "estimate_log",
-           "load_vbat_log", "FlightRefused", "FlightResult", "Safety", "fly", "schedule", "FlightPlan",
+           "load_vbat_log", "FlightRefused", "FlightResult", "Safety", "TelemetryError", "fly", "schedule", "FlightPlan",
            "plan_setpoints", "plan_waypoints", "Trace", "TraceError", "load_trace", "Lab", "TESTBED_LAB", "LabError",
            "load_lab", "SEPARATION_FLOOR_M", "PlanRejected", "Violation", "check_plan", "validate"]

@@ -15,7 +15,8 @@ period is not a whole number of ticks is resampled to the tick first (its record
 
 Every drone arms and takes off at t = 0 (to the preset's sensing altitude over its pad, taking
 ``takeoff_s``); trace time ``tau`` is flight time ``takeoff_s + tau``; a drone lands (``land_s``)
-when the trace has it land, or at the end. :meth:`FlightPlan.sample` gives the expected positions
+when the trace has it land, or at the end. A trace with a drone landed from its first step (one
+that never flew) is refused, naming the drone. :meth:`FlightPlan.sample` gives the expected positions
 of every drone at any times, as the dry-run backend flies them (in ``setpoints`` mode: the
 setpoints integrated, not the recorded positions); the validator checks those. Each drone's plan
 keeps the recorded path it replays (``reference``), so the validator can also measure how far the
@@ -116,8 +117,8 @@ class FlightPlan:
             xy = np.array([x0, y0]) + np.cumsum(sp * self.dt_s, axis=0)
             points.append(np.column_stack([xy, np.full(len(sp), self.altitude_m)]))
             smooth.append(np.zeros(len(sp), bool))
-        last = points[-1][-1]
-        if d.land_at_s > times[-1][-1]:  # hover until the land command
+        end_s, last = np.concatenate(times)[-1], np.concatenate(points)[-1]  # over its pad if it has no command
+        if d.land_at_s > end_s:  # hover until the land command
             times.append(np.array([d.land_at_s]))
             points.append(last[None])
             smooth.append(np.array([False]))
@@ -179,7 +180,12 @@ def _tick_times(end_s: float, period_s: float) -> np.ndarray:
 
 
 def _landing_index(trace: Trace, i: int) -> int:
+    """The step at which drone ``i`` lands (the last step if it never does). A drone landed from
+    the first step never flew, and a flight takes off every drone of its plan: it is refused."""
     landed = trace.landed[:, i]
+    if landed[0]:
+        raise ValueError(f"{trace.agents[i]} is landed from the trace's first step: it never takes off in the "
+                         "trace, and a flight plan takes off every drone of its trace")
     return int(np.argmax(landed)) if landed.any() else len(trace.times) - 1
 
 

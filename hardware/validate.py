@@ -20,21 +20,38 @@ before any sampling array is built:
    :data:`SEPARATION_FLOOR_M` unless explicitly allowed;
 3. flight length: no drone's flight (take-off to landed) may last longer than its battery (the
    lab's capacity at the assumed start charge, less the reserve) keeps it in the air at the power
-   model's least power. This bounds the samples below to ``sample_hz`` times a few hundred seconds
-   per drone, whatever the trace claims;
-4. on the timed trajectories of :meth:`FlightPlan.sample` at ``sample_hz`` (what the dry run
-   flies; in setpoints mode the setpoints integrated, not the recorded positions): the geofence
-   (the lab's arena plus its margin, below its ceiling); the minimum separation between every pair
-   of drones of which at least one is airborne (above :data:`AIRBORNE_M`); downwash (for the same
-   pairs, the minimum separation horizontally while one is less than :data:`DOWNWASH_HEIGHT_M`
-   above the other: the separation is a vertical cylinder, not a sphere); speed; acceleration
-   (the total variation of the velocity within any ``accel_window_s``, divided by the window, so
-   back-and-forth commands cannot cancel out); the commanded speeds exactly (each ``go_to``
-   leg's, 15/8 of its mean for smooth legs, and each setpoint's, so fast commands between samples
-   cannot hide); the battery (the power model over
-   each drone's whole flight); and how far each drone strays from the recorded positions it
-   replays (``max_deviation_m``). Pairs are checked a block of samples at a time, so memory stays
-   bounded whatever the number of drones the lab allows.
+   model's least power. This bounds the work below to a few hundred seconds of flight per drone,
+   whatever the trace claims;
+4. on the timed trajectories of :meth:`FlightPlan.trajectory` (what the dry run flies; in
+   setpoints mode the setpoints integrated, not the recorded positions), drone by drone: the
+   geofence (the lab's arena plus its margin, below its ceiling) at every ``sample_hz`` sample and
+   every knot, so exactly (between two knots a drone stays on the straight line joining them);
+   speed at the samples, and the commanded speeds exactly (each ``go_to`` leg's, 15/8 of its mean
+   for smooth legs, and each setpoint's, so fast commands between samples cannot hide); the
+   acceleration on the commanded velocity at the command tick: the velocity's total variation
+   within every ``accel_window_s`` starting on a tick, over the window, counting every jump
+   between commands and, exactly, the rise of a minimum-jerk motion's velocity to 15/8 of its
+   mean and its fall back to rest (so back-and-forth commands cannot cancel out, and short smooth
+   legs cannot hide between samples); the battery (the power model over each drone's whole
+   flight, at the samples); and how far each drone strays from the recorded positions it replays
+   (``max_deviation_m``). The samples are ``sample_hz`` apart, or a tick apart if the flight
+   loop's tick is finer;
+5. between every pair of drones, continuously in time, not at samples: the minimum separation
+   while at least one of the two is airborne (above :data:`AIRBORNE_M`); and downwash (for the
+   same pairs, outside that sphere, the minimum separation horizontally while one is less than
+   :data:`DOWNWASH_HEIGHT_M` above the other: the separation is a vertical cylinder, not only a
+   sphere). On every interval between the drones' knots where both fly straight at constant
+   speed (or hover), the closest approach is exact, in closed form. Where either follows a
+   minimum-jerk motion (take-off, landing, smooth legs) the interval is bisected under a proven
+   bound (the distance can fall no faster than the pair's relative speed, itself bounded by its
+   value at the middle plus the motions' peak accelerations) until the bound clears the
+   separation or the pair is found closer than it: every pass found closer than the separation
+   is real, and a pass is accepted only if it keeps the separation to within 1 micrometre. The
+   first encounter of each rule is named with its pair and the time and distance of its closest
+   approach (the earliest such moment, when the distance stays the same). The intervals are
+   checked a block at a time, so memory stays bounded whatever the number of drones the lab
+   allows. A plan with a command faster than the lab's speed limit is refused for it without the
+   pair checks (the limit is what bounds their work).
 
 :func:`validate` returns every violation in time order; :func:`check_plan` raises
 :class:`PlanRejected` naming the first one.
@@ -52,7 +69,7 @@ import numpy as np
 
 from ..energy import CRAZYFLIE_2_1, DronePreset
 from ..files import load_json, shown
-from .plan import FLIGHT_PERIOD_S, FlightPlan, on_ticks
+from .plan import FLIGHT_PERIOD_S, FlightPlan, Trajectory, on_ticks, smoothstep
 
 __all__ = ["SEPARATION_FLOOR_M", "AIRBORNE_M", "DOWNWASH_HEIGHT_M", "LAB_RANGES", "ARENA_LIMIT_M", "MAX_LAB_BYTES",
            "Lab", "TESTBED_LAB", "LabError", "load_lab", "Violation", "PlanRejected", "validate", "check_plan"]
@@ -71,7 +88,15 @@ AIRBORNE_M = 0.1  # above this height a drone is airborne (below it: on or leavi
 DOWNWASH_HEIGHT_M = 1.0
 ARENA_LIMIT_M = 50.0  # every coordinate of a lab's arena lies within this of the origin
 MAX_LAB_BYTES = 64 * 2**10  # a lab configuration is a few lines of JSON
-_MAX_PAIR_SAMPLES = 1 << 18  # pairwise distances are computed in blocks of this many values
+_PAIR_VALUES = 1 << 16  # the pairs' closest approaches are computed in blocks of this many (interval, pair) values
+# Where a minimum-jerk motion is involved, a closest approach is found to within this (m), and
+# moments this close to a closest approach count as reaching it (the earliest one is named).
+_SEPARATION_TOLERANCE_M = 1e-6
+_TIE_M = 1e-6
+# A minimum-jerk motion (smoothstep) peaks at 15/8 of its mean speed, and its acceleration at
+# 10 / sqrt(3) times its length over its duration squared.
+_PEAK_SPEED = 15 / 8
+_PEAK_ACCEL = 10 / math.sqrt(3)
 
 # The physical range of every numeric lab setting: (low, high, whether low itself is allowed, unit).
 LAB_RANGES: dict[str, tuple[float, float, bool, str]] = {
@@ -87,7 +112,7 @@ LAB_RANGES: dict[str, tuple[float, float, bool, str]] = {
     "battery_reserve": (0.0, 0.9, True, ""),
     "start_charge": (0.0, 1.0, False, ""),
     "max_deviation_m": (0.0, 1.0, False, "m"),
-    "sample_hz": (10.0, 100.0, True, "Hz"),
+    "sample_hz": (1.0 / FLIGHT_PERIOD_S, 100.0, True, "Hz"),  # never coarser than the command tick
     "max_drones": (1, 64, True, ""),
 }
 
@@ -144,7 +169,9 @@ class Lab:
         start_charge: the charge the drones are assumed to take off with (fraction of full, (0, 1]).
         max_deviation_m: how far the flown path may stray from the recorded positions it replays
             ((0, 1] m); a dry run or flight that strays further is stopped.
-        sample_hz: the rate at which the trajectories are checked ([10, 100] Hz).
+        sample_hz: the rate at which the trajectories are sampled for speed and battery
+            ([20, 100] Hz: never coarser than the flight loop's 20 Hz command tick); the geofence,
+            the separation and the acceleration are checked exactly, not at the samples.
         max_drones: the most drones the lab flies at once (1 to 64).
     """
 
@@ -263,7 +290,11 @@ def validate(plan: FlightPlan, uris: list[str], lab: Lab = TESTBED_LAB, preset: 
     if not out:
         out += _check_flight_length(plan, lab, preset)
     if not out:
-        out += _check_trajectories(plan, lab, preset) + _check_commanded_speeds(plan, lab) + _check_deviation(plan, lab)
+        paths = [plan.trajectory(i) for i in range(plan.n_drones)]
+        speeds = _check_commanded_speeds(plan, lab)
+        out += _check_drones(plan, paths, lab, preset, period_s) + speeds + _check_deviation(plan, lab)
+        if not speeds:  # within the speed limit, the intervals the pairs are checked on are bounded in number
+            out += _check_pairs(paths, [d.agent for d in plan.drones], lab)
     return sorted(out, key=lambda v: (-1.0 if v.t_s is None else v.t_s))
 
 
@@ -412,17 +443,19 @@ def _check_flight_length(plan: FlightPlan, lab: Lab, preset: DronePreset) -> lis
     return out
 
 
-def _check_trajectories(plan: FlightPlan, lab: Lab, preset: DronePreset) -> list[Violation]:
-    """Geofence, speed, acceleration and battery per drone, then separation and downwash."""
+def _check_drones(plan: FlightPlan, paths: list[Trajectory], lab: Lab, preset: DronePreset,
+                  period_s: float) -> list[Violation]:
+    """Geofence, speed, acceleration and battery, drone by drone."""
     out = []
-    names = [d.agent for d in plan.drones]
-    dt = 1.0 / lab.sample_hz
+    dt = min(1.0 / lab.sample_hz, period_s)  # never coarser than the command tick
     times = np.arange(0.0, plan.duration_s + dt / 2, dt)
-    paths = [plan.trajectory(i) for i in range(plan.n_drones)]
     xmin, ymin, xmax, ymax = lab.geofence
-    w = max(1, int(round(lab.accel_window_s / dt)))
-    for i, (path, name) in enumerate(zip(paths, names)):
-        pos = path.at(times)
+    for d, path in zip(plan.drones, paths):
+        name = d.agent
+        # Between two knots a drone stays on the straight line joining them, so the samples and the
+        # knots together find every exit from the (convex) geofence.
+        at = np.union1d(times, path.times)
+        pos = path.at(at)
         outside = ((pos[:, 0] < xmin) | (pos[:, 0] > xmax) | (pos[:, 1] < ymin) | (pos[:, 1] > ymax)
                    | (pos[:, 2] > lab.ceiling_m))
         if outside.any():
@@ -430,7 +463,8 @@ def _check_trajectories(plan: FlightPlan, lab: Lab, preset: DronePreset) -> list
             x, y, z = pos[k]
             out.append(Violation("geofence", f"{name} at ({x:.2f}, {y:.2f}, {z:.2f}) m leaves the lab's geofence "
                                  f"[{xmin:.2f}, {xmax:.2f}] x [{ymin:.2f}, {ymax:.2f}] x [0, {lab.ceiling_m:.2f}] m",
-                                 float(times[k]), name))
+                                 float(at[k]), name))
+        pos = path.at(times)
         vel = np.diff(pos, axis=0) / dt
         speed = np.linalg.norm(vel, axis=-1)
         fast = speed > lab.max_speed_mps + 1e-9
@@ -438,65 +472,383 @@ def _check_trajectories(plan: FlightPlan, lab: Lab, preset: DronePreset) -> list
             k = int(np.argmax(fast))
             value, limit = _pair(speed[k], lab.max_speed_mps, 2)
             out.append(Violation("speed", f"{name} flies at {value} m/s (limit {limit} m/s)", float(times[k]), name))
-        # The velocity's total variation over every window of w samples: changes of direction add up.
-        change = np.linalg.norm(np.diff(vel, axis=0), axis=-1)
-        if change.size:
-            span = min(w, change.size)
-            total = np.concatenate([[0.0], np.cumsum(change)])
-            acc = (total[span:] - total[:-span]) / (w * dt)
-            hard = acc > lab.max_accel_mps2 + 1e-9
-            if hard.any():
-                k = int(np.argmax(hard))
-                value, limit = _pair(acc[k], lab.max_accel_mps2, 2)
-                out.append(Violation("acceleration", f"{name} accelerates at {value} m/s^2 over {w * dt:g} s, counting "
-                                     f"every change of velocity (limit {limit} m/s^2)", float(times[k + span]), name))
+        out += _check_acceleration(path, name, plan.duration_s, lab, period_s)
         # The motors run from take-off until the landing ends, whatever height the plan says.
-        flying = times[1:] <= plan.drones[i].land_at_s + plan.land_s
+        flying = times[1:] <= d.land_at_s + plan.land_s
         power = np.asarray(preset.power.power_w(np.minimum(np.linalg.norm(vel[:, :2], axis=-1), 5.0)))
         energy = float((power * flying).sum() * dt)
         if energy > lab.usable_j:
             need, usable = _pair(energy, lab.usable_j, 0)
             out.append(Violation("battery", f"{name} needs {need} J, {usable} J are usable ({_battery_words(lab)})",
                                  float(times[-1]), name))
-    return out + _check_pairs(paths, names, times, lab)
+    return out
 
 
-def _check_pairs(paths, names: list[str], times: np.ndarray, lab: Lab) -> list[Violation]:
-    """The first separation and the first downwash violation, a block of samples at a time."""
+def _smooth_rate(s: np.ndarray) -> np.ndarray:
+    """The derivative of :func:`smoothstep`: a minimum-jerk motion's speed over its mean, at ``s``."""
+    return 30 * s * s * (1 - s) ** 2
+
+
+def _smooth_variation(s: np.ndarray) -> np.ndarray:
+    """The total variation of :func:`_smooth_rate` from 0 to ``s``: it rises to 15/8 at s = 1/2 and
+    falls back to 0, 15/4 in all."""
+    s = np.clip(s, 0.0, 1.0)
+    return np.where(s <= 0.5, _smooth_rate(s), 2 * _PEAK_SPEED - _smooth_rate(s))
+
+
+def _check_acceleration(path: Trajectory, name: str, duration_s: float, lab: Lab, period_s: float) -> list[Violation]:
+    """The total variation of the commanded velocity within every window of ``accel_window_s``
+    starting on a command tick, over the window: every jump between two commands counts, and so
+    does the rise and fall of the velocity inside a minimum-jerk motion."""
+    t, p = path.times, path.points
+    span = np.maximum(np.diff(t), 1e-12)
+    rate = np.diff(p, axis=0) / span[:, None]  # the mean velocity of each motion (m/s)
+    smooth = path.smooth[1:]
+    # A minimum-jerk motion starts and ends at rest; the drone is at rest before and after its flight.
+    ends = np.where(smooth[:, None], 0.0, rate)
+    rest = np.zeros((1, 3))
+    jump = np.linalg.norm(np.vstack([ends, rest]) - np.vstack([rest, ends]), axis=1)  # (K,) at each knot
+    speed = np.linalg.norm(rate, axis=1)
+    inside = np.concatenate([[0.0], np.cumsum(np.where(smooth, 2 * _PEAK_SPEED * speed, 0.0))])  # up to each knot
+    cells = max(1, int(np.ceil(duration_s / period_s - 1e-6)))
+    ticks = period_s * np.arange(cells + 1)
+    k = np.clip(np.searchsorted(t, ticks, side="right"), 1, len(t) - 1)  # the motion at each tick
+    within = inside[k - 1] + np.where(smooth[k - 1], speed[k - 1] * _smooth_variation((ticks - t[k - 1]) / span[k - 1]),
+                                      0.0)
+    # Tick cell c spans (c, c + 1] ticks: a jump on a tick ends the cell before it (knots lie on
+    # ticks up to rounding, hence the tolerance).
+    cell = np.clip(np.ceil(t / period_s - 1e-6).astype(np.int64) - 1, 0, cells - 1)
+    change = np.diff(within) + np.bincount(cell, weights=jump, minlength=cells)
+    w = max(1, int(round(lab.accel_window_s / period_s)))
+    total = np.concatenate([[0.0], np.cumsum(change)])
+    width = min(w, cells)
+    acc = (total[width:] - total[:-width]) / (w * period_s)
+    hard = acc > lab.max_accel_mps2 + 1e-9
+    if not hard.any():
+        return []
+    first = int(np.argmax(hard))
+    last = first + int(np.argmin(hard[first:])) if not hard[first:].all() else len(hard)
+    # The hardest window of the first stretch over the limit (the first of equals, to rounding).
+    worst = first + int(np.argmax(acc[first:last] >= acc[first:last].max() - 1e-9))
+    value, limit = _pair(acc[worst], lab.max_accel_mps2, 2)
+    return [Violation("acceleration", f"{name} accelerates at {value} m/s^2 over {w * period_s:g} s, counting every "
+                      f"change of velocity (limit {limit} m/s^2)", float(ticks[worst + width]), name)]
+
+
+class _Fleet:
+    """Every drone's :class:`Trajectory` at once: positions and motions for many (drone, time)
+    pairs in a few array operations."""
+
+    def __init__(self, paths: list[Trajectory]) -> None:
+        self.n = len(paths)
+        sizes = np.array([len(p.times) for p in paths])
+        self.first = np.concatenate([[0], np.cumsum(sizes)[:-1]])  # each drone's first knot (flat index)
+        self.last = self.first + sizes - 1
+        self.times = np.concatenate([p.times for p in paths])
+        self.points = np.concatenate([p.points for p in paths])
+        self.smooth = np.concatenate([p.smooth for p in paths])
+        # One sorted key for all knots: drone d's times shifted by d * offset.
+        self.offset = float(self.times.max()) + 1.0
+        self.key = self.times + np.repeat(np.arange(self.n), sizes) * self.offset
+
+    def motion(self, drones: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For ``drones[m]`` at ``t[m]``: the knot it moves into (flat index; the motion runs from
+        the knot before), the fraction of that motion done, and whether it is moving at all (not
+        before its first knot or after its last)."""
+        k = np.searchsorted(self.key, t + drones * self.offset, side="right")
+        moving = (k > self.first[drones]) & (k <= self.last[drones])
+        k = np.clip(k, self.first[drones] + 1, self.last[drones])
+        s = np.clip((t - self.times[k - 1]) / self._span(k), 0.0, 1.0)
+        return k, s, moving
+
+    def _span(self, k: np.ndarray) -> np.ndarray:
+        return np.maximum(self.times[k] - self.times[k - 1], 1e-12)
+
+    def at(self, drones: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Positions ``(len(t), 3)`` of ``drones[m]`` at ``t[m]``."""
+        k, s, _ = self.motion(drones, t)
+        s = np.where(self.smooth[k], smoothstep(s), s)
+        return self.points[k - 1] + (self.points[k] - self.points[k - 1]) * s[:, None]
+
+    def all_at(self, t: np.ndarray) -> np.ndarray:
+        """Positions ``(len(t), N, 3)`` of every drone."""
+        drones = np.repeat(np.arange(self.n), len(t))
+        return self.at(drones, np.tile(t, self.n)).reshape(self.n, len(t), 3).transpose(1, 0, 2)
+
+    def curved(self, t: np.ndarray) -> np.ndarray:
+        """``(len(t), N)``: whether each drone follows a minimum-jerk motion at each of ``t``."""
+        k, _, moving = self.motion(np.repeat(np.arange(self.n), len(t)), np.tile(t, self.n))
+        return (self.smooth[k] & moving).reshape(self.n, len(t)).T
+
+    def velocity_bound(self, i: np.ndarray, j: np.ndarray, ta: np.ndarray, tb: np.ndarray) -> np.ndarray:
+        """A bound (m/s) on the speed of ``i`` relative to ``j`` over ``[ta, tb]``, an interval in which
+        each moves in one motion: the relative velocity at the middle, plus the most each
+        velocity can change in half the interval."""
+        mid = (ta + tb) / 2
+        vel, change = [], 0.0
+        for d in (i, j):
+            k, s, moving = self.motion(d, mid)
+            span = self._span(k)
+            rate = (self.points[k] - self.points[k - 1]) / span[:, None]
+            smooth = self.smooth[k] & moving
+            vel.append(rate * (np.where(smooth, _smooth_rate(s), 1.0) * moving)[:, None])
+            change = change + np.where(smooth, _PEAK_ACCEL / span, 0.0) * np.linalg.norm(rate, axis=1)
+        return np.linalg.norm(vel[0] - vel[1], axis=1) + change * (tb - ta) / 2
+
+    def grid(self, spacing_m: float) -> np.ndarray:
+        """Every drone's knots, and between them, where some drone follows a minimum-jerk motion,
+        times close enough that no drone moves more than ``spacing_m / 2`` from one to the next."""
+        knots = np.unique(self.times)
+        mid = (knots[:-1] + knots[1:]) / 2
+        fastest = np.zeros(len(mid))
+        curved = np.zeros(len(mid), bool)
+        for d in range(self.n):  # a drone at a time: memory grows with the knots, not knots x drones
+            k, _, moving = self.motion(np.full(len(mid), d), mid)
+            smooth = self.smooth[k] & moving
+            speed = np.linalg.norm(self.points[k] - self.points[k - 1], axis=1) / self._span(k) * moving
+            fastest = np.maximum(fastest, np.where(smooth, _PEAK_SPEED, 1.0) * speed)
+            curved |= smooth
+        parts = np.where(curved, np.ceil(2 * fastest * np.diff(knots) / spacing_m), 1).astype(np.int64)
+        parts = np.maximum(parts, 1)
+        start = np.repeat(knots[:-1], parts)
+        step = np.repeat(np.diff(knots) / parts, parts)
+        index = np.arange(len(start)) - np.repeat(np.cumsum(parts) - parts, parts)
+        return np.concatenate([start + index * step, knots[-1:]])
+
+
+_RULES = ("separation", "downwash")
+
+
+def _closest(fleet: _Fleet, t: np.ndarray, iu: np.ndarray, ju: np.ndarray, sep: float, locate: bool,
+             rules: tuple[str, ...] = _RULES) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """For each interval ``[t[b], t[b + 1]]`` (inside one motion of every drone) and pair ``q``:
+    per rule, the least distance (separation) or distance across (downwash) over the moments the
+    rule applies to, ``(B, P)``, and the earliest moment within :data:`_TIE_M` of it (nan unless
+    ``locate``); inf where the rule never applies or the pair stays clear of ``sep``.
+
+    Exact, in closed form, where both drones fly straight at constant speed (or hover) and neither
+    takes off or lands. Elsewhere by :func:`_refine`: to within :data:`_SEPARATION_TOLERANCE_M`
+    when ``locate``, else only as far as to tell whether it is below ``sep``."""
+    pos = fleet.all_at(t)  # (B + 1, N, 3)
+    air = pos[..., 2] > AIRBORNE_M
+    # A straight motion's height is monotone: airborne all along, or never, if so at both ends.
+    straight = ~fleet.curved((t[:-1] + t[1:]) / 2) & (air[:-1] == air[1:])
+    exact = straight[:, iu] & straight[:, ju]
+    gap = pos[:, iu] - pos[:, ju]  # (B + 1, P, 3)
+    either = (air[:, iu] | air[:, ju])[:-1]
+    across = np.hypot(gap[..., 0], gap[..., 1])
+    length = np.hypot(across, gap[..., 2])
+    move = np.diff(gap, axis=0)  # on a straight interval the gap is gap[b] + move[b] * u, u in [0, 1]
+    reach_across = np.hypot(move[..., 0], move[..., 1])
+    reach = np.hypot(reach_across, move[..., 2])
+    # Only the pairs that the bound (ends' mean less half the move) does not clear are solved.
+    near = {"separation": exact & either & ((length[:-1] + length[1:] - reach) / 2 < sep),
+            # Downwash needs a height difference (at the same height the sphere is the cylinder), and
+            # somewhere outside the separation sphere.
+            "downwash": exact & either & ((across[:-1] + across[1:] - reach_across) / 2 < sep)
+            & ((gap[:-1, :, 2] != 0) | (gap[1:, :, 2] != 0)) & ((length[:-1] + length[1:] + reach) / 2 >= sep)}
+    h = np.diff(t)
+    out = {}
+    for rule in rules:
+        value, when = np.full(exact.shape, np.inf), np.full(exact.shape, np.nan)
+        b, q = np.nonzero(near[rule])
+        if len(b):
+            found, u = _on_line(gap[b, q], move[b, q], rule, sep, locate)
+            value[b, q], when[b, q] = found, t[b] + h[b] * u
+        b, q = np.nonzero(~exact)
+        if len(b):
+            value[b, q], when[b, q] = _refine(fleet, iu[q], ju[q], t[b], t[b + 1], rule, sep, locate)
+        out[rule] = (value, when)
+    return out
+
+
+def _on_line(a: np.ndarray, w: np.ndarray, rule: str, sep: float, locate: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The rule's least distance along straight gaps ``a + w u``, u in [0, 1] (``a``, ``w`` of shape
+    ``(M, 3)``), and the earliest ``u`` within :data:`_TIE_M` of it (nan unless ``locate``)."""
+    if rule == "separation":
+        pieces = [(np.zeros(len(a)), np.ones(len(a)))]
+        dims = slice(0, 3)
+    else:
+        # Downwash applies while |dz| < DOWNWASH_HEIGHT_M (an interval of u: dz is linear in u), outside
+        # the separation sphere (|a + w u| < sep between two roots of a quadratic in u).
+        dz0, rise = a[:, 2], w[:, 2]
+        flat = rise == 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ua, ub = (-DOWNWASH_HEIGHT_M - dz0) / rise, (DOWNWASH_HEIGHT_M - dz0) / rise
+        inside = np.abs(dz0) < DOWNWASH_HEIGHT_M
+        low = np.where(flat, np.where(inside, 0.0, 2.0), np.clip(np.minimum(ua, ub), 0.0, 1.0))
+        high = np.where(flat, np.where(inside, 1.0, -1.0), np.clip(np.maximum(ua, ub), 0.0, 1.0))
+        r1, r2 = _sphere(a, w, sep)
+        pieces = [(low, np.minimum(high, r1)), (np.maximum(low, r2), high)]
+        dims = slice(0, 2)
+    value, first = np.full(len(a), np.inf), np.full(len(a), np.nan)
+    for u0, u1 in pieces:
+        v, u = _closest_on_line(a[:, dims], w[:, dims], u0, u1)
+        if rule == "downwash":  # outside the sphere the distance across is at least sqrt(sep^2 - dz^2)
+            g = a + w * u[:, None]
+            v = np.sqrt(np.maximum(np.maximum(np.einsum("mk,mk->m", g, g), sep * sep) - g[:, 2] ** 2, 0.0))
+        v = np.where(u0 <= u1, v, np.inf)
+        if locate:  # a later piece is named only if it comes closer
+            e = _earliest_within(a[:, dims], w[:, dims], u0, u, np.where(np.isfinite(v), v, 0.0))
+            first = np.where(v < value - _TIE_M, e, first)
+        value = np.minimum(value, v)
+    return value, first
+
+
+def _sphere(a: np.ndarray, w: np.ndarray, sep: float) -> tuple[np.ndarray, np.ndarray]:
+    """The ``u`` interval ``(r1, r2)`` over which ``|a + w u| < sep`` (``(2, 2)``, beyond [0, 1], if never)."""
+    ww = np.einsum("mk,mk->m", w, w)
+    b = np.einsum("mk,mk->m", a, w)
+    c = np.einsum("mk,mk->m", a, a) - sep * sep
+    disc = b * b - ww * c
+    cross = (ww > 0) & (disc > 0)
+    always = (ww == 0) & (c < 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        root = np.sqrt(np.where(cross, disc, 0.0))
+        r1 = np.where(cross, (-b - root) / ww, np.where(always, -1.0, 2.0))
+        r2 = np.where(cross, (-b + root) / ww, 2.0)
+    return r1, r2
+
+
+def _closest_on_line(a: np.ndarray, w: np.ndarray, u0: np.ndarray, u1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The least ``|a + w u|`` for ``u`` in ``[u0, u1]``, and the ``u`` where it is reached."""
+    ww = np.einsum("mk,mk->m", w, w)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.where(ww > 0, -np.einsum("mk,mk->m", a, w) / ww, 0.0)
+    u = np.clip(u, u0, u1)
+    return np.linalg.norm(a + w * u[:, None], axis=1), u
+
+
+def _earliest_within(a: np.ndarray, w: np.ndarray, u0: np.ndarray, u: np.ndarray, value: np.ndarray) -> np.ndarray:
+    """The least ``v`` in ``[u0, u]`` with ``|a + w v| <= value + _TIE_M``: the first moment a
+    closest approach is reached, so that a pair keeping a constant distance is named where it starts."""
+    a0 = a + w * u0[:, None]
+    ww = np.einsum("mk,mk->m", w, w)
+    bw = 2 * np.einsum("mk,mk->m", a0, w)
+    c = np.einsum("mk,mk->m", a0, a0) - (value + _TIE_M) ** 2
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        v = 2 * c / (-bw + np.sqrt(np.maximum(bw * bw - 4 * ww * c, 0.0)))  # the smaller root, computed stably
+    return np.where(c <= 0, u0, np.clip(u0 + np.nan_to_num(v, nan=0.0, posinf=0.0), u0, u))
+
+
+def _refine(fleet: _Fleet, i: np.ndarray, j: np.ndarray, ta: np.ndarray, tb: np.ndarray, rule: str, sep: float,
+            locate: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The least distance (or distance across) of pairs ``(i[m], j[m])`` over ``[ta[m], tb[m]]`` at
+    the moments ``rule`` applies, by bisection with a proven bound: over an interval of length h
+    in which the pair's relative speed is at most V, a distance never falls below the mean of its
+    two ends less V h / 2 (nor rises above their mean plus V h / 2). Intervals whose bound clears
+    the target (``sep``; when ``locate``, the least value found so far) are dropped, the others
+    halved, down to V h <= :data:`_SEPARATION_TOLERANCE_M`.
+
+    Every value returned is the distance at a real moment. When ``locate``, the least over all the
+    intervals is found to within :data:`_SEPARATION_TOLERANCE_M`, with the earliest moment within
+    :data:`_TIE_M` of each interval's value; otherwise each interval's search stops at the first
+    moment below ``sep``, and a value at or above ``sep`` means the rule holds there to within
+    that tolerance. inf where the rule never applies."""
+    n = len(ta)
+    best = np.full(n, np.inf)
+    seen: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # (seed, t, value) of every moment the rule applies
+
+    def sample(seed, t):
+        """The distance across, the height difference and whether either drone is airborne at ``t``."""
+        pi, pj = fleet.at(i[seed], t), fleet.at(j[seed], t)
+        gap = pi - pj
+        across = np.hypot(gap[:, 0], gap[:, 1])
+        distance = np.hypot(across, gap[:, 2])
+        air = (pi[:, 2] > AIRBORNE_M) | (pj[:, 2] > AIRBORNE_M)
+        if rule == "separation":
+            value, applies = distance, air
+        else:
+            value, applies = across, air & (np.abs(gap[:, 2]) < DOWNWASH_HEIGHT_M) & (distance >= sep)
+        np.minimum.at(best, seed[applies], value[applies])
+        if locate:
+            seen.append((seed[applies], t[applies], value[applies]))
+        return across, gap[:, 2], air
+
+    seed = np.arange(n)
+    (xa, za, aa), (xb, zb, ab) = sample(seed, ta), sample(seed, tb)
+    while len(seed):
+        reach = fleet.velocity_bound(i[seed], j[seed], ta, tb) * (tb - ta)
+        da, db = np.hypot(xa, za), np.hypot(xb, zb)
+        low = (da + db - reach) / 2 if rule == "separation" else (xa + xb - reach) / 2
+        target = min(sep, float(best.min())) - _SEPARATION_TOLERANCE_M if locate else sep
+        # A drone's height is monotone within one motion: airborne somewhere only if at an end.
+        more = (low < target) & (aa | ab) & (reach > _SEPARATION_TOLERANCE_M)
+        if rule == "downwash":  # within the downwash height, and outside the separation sphere, somewhere
+            more &= ((np.abs(za) + np.abs(zb) - reach) / 2 < DOWNWASH_HEIGHT_M) & ((da + db + reach) / 2 >= sep)
+        if not locate:
+            more &= best[seed] >= sep  # found already
+        seed, ta, tb, xa, xb, za, zb, aa, ab = (x[more] for x in (seed, ta, tb, xa, xb, za, zb, aa, ab))
+        tm = (ta + tb) / 2
+        xm, zm, am = sample(seed, tm)
+        seed = np.concatenate([seed, seed])
+        ta, tb = np.concatenate([ta, tm]), np.concatenate([tm, tb])
+        xa, xb = np.concatenate([xa, xm]), np.concatenate([xm, xb])
+        za, zb = np.concatenate([za, zm]), np.concatenate([zm, zb])
+        aa, ab = np.concatenate([aa, am]), np.concatenate([am, ab])
+    when = np.full(n, np.nan)
+    if locate and seen:
+        s, t, v = (np.concatenate(x) for x in zip(*seen))
+        near = v <= best[s] + _TIE_M
+        when = np.full(n, np.inf)
+        np.minimum.at(when, s[near], t[near])
+        when[~np.isfinite(best)] = np.nan
+    return best, when
+
+
+def _check_pairs(paths: list[Trajectory], names: list[str], lab: Lab) -> list[Violation]:
+    """The first separation and the first downwash violation, each at the closest approach of its
+    encounter; the intervals of every pair a block at a time, so memory stays bounded."""
     n = len(paths)
     if n < 2:
         return []
-    iu, ju = np.triu_indices(n, 1)
     sep = lab.min_separation_m
-    block = max(1, _MAX_PAIR_SAMPLES // len(iu))
-    found: dict[str, Violation] = {}
-    for a in range(0, len(times), block):
-        t = times[a:a + block]
-        pos = np.stack([path.at(t) for path in paths], axis=1)  # (block, N, 3)
-        airborne = pos[..., 2] > AIRBORNE_M
-        gap = pos[:, iu] - pos[:, ju]
-        across = np.hypot(gap[..., 0], gap[..., 1])
-        distance = np.hypot(across, gap[..., 2])
-        either = airborne[:, iu] | airborne[:, ju]
-        close = (distance < sep) & either
-        # Downwash: less than DOWNWASH_HEIGHT_M above or below another, a drone keeps the separation across.
-        under = (across < sep) & (np.abs(gap[..., 2]) < DOWNWASH_HEIGHT_M) & either & ~close
-        if "separation" not in found and close.any():
-            k, q = np.argwhere(close)[0]
-            value, limit = _pair(distance[k, q], sep, 3)
-            found["separation"] = Violation("separation", f"{names[iu[q]]} and {names[ju[q]]} are {value} m apart "
-                                            f"(minimum {limit} m)", float(t[k]), names[iu[q]])
-        if "downwash" not in found and under.any():
-            k, q = np.argwhere(under)[0]
-            upper, lower = (iu[q], ju[q]) if gap[k, q, 2] > 0 else (ju[q], iu[q])
-            value, limit = _pair(across[k, q], sep, 3)
-            found["downwash"] = Violation(
-                "downwash", f"{names[upper]} is {abs(gap[k, q, 2]):.2f} m above {names[lower]} and {value} m from it "
-                f"across (less than {DOWNWASH_HEIGHT_M:g} m above or below another, a drone keeps the {limit} m "
-                "separation across)", float(t[k]), names[lower])
-        if len(found) == 2:
+    fleet = _Fleet(paths)
+    # A pair further apart than 1.25 separations is cleared on these intervals without refining.
+    grid = fleet.grid(max(sep / 2, 0.05))
+    iu, ju = np.triu_indices(n, 1)
+    block = max(1, _PAIR_VALUES // len(iu))
+    first: dict[str, tuple[int, int]] = {}
+    for a in range(0, len(grid) - 1, block):
+        for rule, (value, _) in _closest(fleet, grid[a:a + block + 1], iu, ju, sep, False).items():
+            hit = value < sep
+            if rule not in first and hit.any():
+                b, q = np.argwhere(hit)[0]
+                first[rule] = (a + int(b), int(q))
+        if len(first) == len(_RULES):
             break
-    return list(found.values())
+    return [_encounter(fleet, grid, b, int(iu[q]), int(ju[q]), rule, names, sep) for rule, (b, q) in first.items()]
+
+
+def _encounter(fleet: _Fleet, grid: np.ndarray, b: int, i: int, j: int, rule: str, names: list[str],
+               sep: float) -> Violation:
+    """The closest approach of drones ``i`` and ``j`` while they break ``rule``, from interval ``b``
+    of ``grid`` for as long as every interval does."""
+    pair = np.array([i]), np.array([j])
+    end = b
+    while end < len(grid) - 1:
+        value = _closest(fleet, grid[end:end + _PAIR_VALUES + 1], *pair, sep, False, (rule,))[rule][0][:, 0]
+        hit = value < sep
+        stop = len(hit) if hit.all() else int(np.argmin(hit))
+        end += stop
+        if stop < len(hit):
+            break
+    end = max(end, b + 1)
+    value, when = (x[:, 0] for x in _closest(fleet, grid[b:end + 1], *pair, sep, True, (rule,))[rule])
+    closest = float(value.min())
+    k = int(np.argmax(value <= closest + _TIE_M))  # the first interval that comes that close
+    t = float(when[k])
+    shown, limit = _pair(closest, sep, 3)
+    if rule == "separation":
+        return Violation("separation", f"{names[i]} and {names[j]} are {shown} m apart at their closest (minimum "
+                         f"{limit} m)", t, names[i])
+    zi, zj = fleet.at(np.array([i, j]), np.array([t, t]))[:, 2]
+    upper, lower = (i, j) if zi > zj else (j, i)
+    height = abs(float(zi - zj))  # not 0: outside the separation sphere yet closer than it across
+    above = _num(height, min(6, max(2, -math.floor(math.log10(max(height, 1e-6))))))
+    return Violation("downwash", f"{names[upper]} is {above} m above {names[lower]} and {shown} m from it "
+                     f"across at their closest (less than {DOWNWASH_HEIGHT_M:g} m above or below another, a drone "
+                     f"keeps the {limit} m separation across)", t, names[lower])
 
 
 def _check_commanded_speeds(plan: FlightPlan, lab: Lab) -> list[Violation]:
@@ -507,7 +859,7 @@ def _check_commanded_speeds(plan: FlightPlan, lab: Lab) -> list[Violation]:
             ends = np.array([(leg.x, leg.y, leg.z) for leg in d.legs]).reshape(-1, 3)
             starts = np.vstack([(*d.start, plan.altitude_m), ends[:-1]])
             durations = np.array([leg.duration_s for leg in d.legs])
-            peak = 1.0 if plan.linear else 15.0 / 8.0  # the minimum-jerk profile's top speed over its mean
+            peak = 1.0 if plan.linear else _PEAK_SPEED
             speed = peak * np.linalg.norm(ends - starts, axis=1) / np.maximum(durations, 1e-12)
             begin = plan.takeoff_s + np.concatenate([[0.0], np.cumsum(durations)[:-1]])
             what = "go_to leg"

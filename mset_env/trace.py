@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .files import load_json, shown
+from .files import atomic_output, load_json, shown
 from .missions import MAX_CELLS
 from .rollout import run_episode
 
@@ -69,29 +69,47 @@ class Trace:
                 "seed": self.seed, "steps": steps, "report": self.report}
 
     def save(self, path: str | os.PathLike) -> Path:
+        """Write the trace as JSON to ``path``: whole, beside it, then renamed over it (a link or
+        special file planted at the name is replaced, its target untouched)."""
         path = Path(path)
-        path.write_text(json.dumps(self.to_json()))
+        text = json.dumps(self.to_json())
+        with atomic_output(path) as tmp:
+            tmp.write_text(text, encoding="utf-8")
         return path
 
 
 class TraceRecorder:
-    """Records an episode step by step: pass :meth:`on_step` to
-    :func:`~mset_env.rollout.run_episode`, then call :meth:`finish`."""
+    """Records an episode world step by world step: pass :meth:`on_step` to
+    :func:`~mset_env.rollout.run_episode`, then call :meth:`finish`. A decision held for several
+    world steps (``action_repeat``) is recorded at every one of them, with its action repeated, so
+    a trace has one row per world step whatever the decision period."""
 
     def __init__(self, env) -> None:
         self.raw = env.unwrapped
-        if self.raw.action_repeat != 1:
-            raise ValueError("record traces with action_repeat=1 (one row per world step)")
         self.rows: list[list] = []
         self.actions: list[dict] = []
+        self._unmatched = 0  # world steps recorded since the last decision's actions
+        self.raw.core.on_world_step = self._world_step
 
     def on_step(self, env, actions: dict | None) -> None:
-        """Record the state after the reset (``actions`` None) or after a step with ``actions``."""
+        """Record the state after the reset (``actions`` None), or the ``actions`` of the decision
+        just stepped (its world steps were recorded as they were made)."""
         if actions is None:
-            self.rows, self.actions = [], []
-        else:
-            self.rows[-1][3] = np.asarray(self.raw.world.last_command, dtype=np.float64).copy()
-            self.actions.append({a: np.asarray(v).tolist() for a, v in actions.items()})
+            self.rows, self.actions, self._unmatched = [], [], 0
+            self._row()
+            return
+        action = {a: np.asarray(v).tolist() for a, v in actions.items()}
+        self.actions.extend(action for _ in range(self._unmatched))
+        self._unmatched = 0
+
+    def _world_step(self) -> None:
+        if not self.rows:  # stepped before the reset was recorded: not this recorder's episode
+            return
+        self.rows[-1][3] = np.asarray(self.raw.world.last_command, dtype=np.float64).copy()
+        self._row()
+        self._unmatched += 1
+
+    def _row(self) -> None:
         w = self.raw.world
         self.rows.append([w.time_s, w.pos.copy(), w.vel.copy(), np.zeros((self.raw.n_drones, 2)), w.landed.copy(),
                           w.sensing_by_drone_s.copy(), w.battery_fraction.copy()])

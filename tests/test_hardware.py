@@ -61,10 +61,20 @@ def test_a_trace_round_trips_and_matches_the_episode(trace, tmp_path):
 
 
 def test_traces_are_recorded_per_world_step(tmp_path, capsys):
+    """A decision held for five world steps is five rows of the trace, each with the decision's
+    action and the world's command at that step; the trace replays the flight as recorded."""
     assert main(["run", "--drones", "2", "--policy", "random", "--action-mode", "waypoint", "--env",
-                 "action_repeat=5", "--max-cycles", "10", "--record", str(tmp_path / "t.json")]) == 2
-    assert "record traces with action_repeat=1" in capsys.readouterr().err
-    assert not (tmp_path / "t.json").exists()
+                 "action_repeat=5", "--max-cycles", "10", "--record", str(tmp_path / "t.json")]) == 0
+    trace = hw.load_trace(tmp_path / "t.json")
+    assert len(trace.times) == 51 and np.allclose(np.diff(trace.times), 0.1)  # 10 decisions x 5 world steps
+    assert len(trace.actions) == 50
+    assert all(trace.actions[k] == trace.actions[k - k % 5] for k in range(50))  # one decision, five steps
+    assert trace.actions[0] != trace.actions[5] or trace.actions[5] != trace.actions[10]
+    # The recorded positions are where the recorded commands took the drones (within the tracking lag).
+    flown = trace.positions[0] + np.cumsum(trace.commands[:-1] * 0.1, axis=0)
+    assert np.abs(flown - trace.positions[1:]).max() < 0.05
+    for mode in ("waypoints", "setpoints"):
+        assert main(["fly", str(tmp_path / "t.json"), "--log", str(tmp_path / mode), "--mode", mode]) == 0
 
 
 def test_waypoints_stay_within_the_tolerance_of_the_trace(trace):

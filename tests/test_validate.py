@@ -236,7 +236,8 @@ def _pair_5cm_apart(d, altitude):
 @pytest.mark.parametrize("altitude,pattern", [
     (NAN, "'altitude_m' is nan"), (-0.5, "'altitude_m' is -0.5, must be positive"),
     (0.08, r"plan refused: altitude: the flight altitude 0.08 m is outside the lab's altitude band"),
-    (0.5, r"plan refused: separation: t = 0.\d+ s: drone_0 and drone_1 are 0.050 m apart \(minimum 0.250 m\)"),
+    (0.5, r"plan refused: separation: t = 0.\d+ s: drone_0 and drone_1 are 0.050 m apart at their closest "
+          r"\(minimum 0.250 m\)"),
 ])
 def test_two_drones_5cm_apart_are_refused_whatever_the_altitude_claims(capsys, tmp_path, data, mode, altitude,
                                                                         pattern):
@@ -330,18 +331,22 @@ def test_setpoints_are_validated_from_the_commands_not_the_recorded_positions(ca
     assert code == 0, err
 
 
-def test_setpoints_faster_than_the_samples_are_still_caught(data, tmp_path):
+def test_setpoints_reversing_every_tick_are_caught_at_the_tick(data, tmp_path):
     path = tmp_path / "t.json"
     path.write_text(json.dumps(data))
     trace = hw.load_trace(path)
-    # 3 m/s back and forth every 50 ms: each sample, 0.1 s apart, sees the drone where it was.
+    # 3 m/s back and forth every 50 ms: the drone never gets further than 15 cm from where it was.
     commands = np.zeros_like(trace.commands)
     commands[:-1, 0] = [[3.0, 0.0], [-3.0, 0.0]] * (len(commands) // 2)
     hover = np.broadcast_to(trace.positions[:1], trace.positions.shape)  # recorded: hovering at the pads
     fast = replace(trace, dt_s=0.05, times=np.arange(len(trace.times)) * 0.05, commands=commands, positions=hover)
-    violations = hw.validate(hw.plan_setpoints(fast), URIS, hw.Lab(sample_hz=10, max_deviation_m=0.2))
-    assert [str(v) for v in violations] == ["speed: t = 2.00 s: drone_0's setpoint 0 commands 3.00 m/s "
-                                            "(limit 1.00 m/s)"]
+    violations = hw.validate(hw.plan_setpoints(fast), URIS, hw.Lab(sample_hz=20, max_deviation_m=0.2))
+    assert [str(v) for v in violations] == [
+        "speed: t = 2.00 s: drone_0 flies at 3.00 m/s (limit 1.00 m/s)",
+        "speed: t = 2.00 s: drone_0's setpoint 0 commands 3.00 m/s (limit 1.00 m/s)",
+        # ten reversals of 6 m/s in every 0.5 s
+        "acceleration: t = 2.50 s: drone_0 accelerates at 120.00 m/s^2 over 0.5 s, counting every change of velocity "
+        "(limit 2.00 m/s^2)"]
 
 
 @pytest.mark.parametrize("dt_s,pattern", [(0.0, "plan: dt_s must be a positive number of seconds, got 0.0"),
@@ -378,11 +383,13 @@ def test_landing_onto_a_landed_drone_breaks_the_separation():
             DronePlan("drone_1", (0.5, 0.0), legs=[Leg(0.5, 0.0, 0.5, 6.0), Leg(0.0, 0.0, 0.5, 5.0)],
                       land_at_s=13.0)]
     plan = FlightPlan("waypoints", pads, 0.5, 2.0, 2.0, (-1.1, -0.75, 1.1, 0.75), 0.1, 0.1)
-    # drone_1 first flies over landed drone_0 (downwash), then lands onto it (separation).
+    # drone_1 first flies over landed drone_0 (downwash: right over it from t = 13 s), then lands
+    # onto it (separation: closest while still airborne, 0.1 m up).
     over, onto = hw.validate(plan, URIS)
-    assert over.check == "downwash" and over.t_s == pytest.approx(10.55) and over.message.startswith(
-        "drone_1 is 0.50 m above drone_0 and 0.245 m from it across")
-    assert onto.check == "separation" and 13.0 < onto.t_s < 15.0 and "drone_0 and drone_1" in onto.message
+    assert over.check == "downwash" and over.t_s == pytest.approx(13.0) and over.message.startswith(
+        "drone_1 is 0.50 m above drone_0 and 0.000 m from it across at their closest")
+    assert onto.check == "separation" and 14.0 < onto.t_s < 15.0
+    assert onto.message == "drone_0 and drone_1 are 0.100 m apart at their closest (minimum 0.250 m)"
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -421,7 +428,7 @@ def test_the_lab_comes_from_a_file_and_options_override_it(capsys, tmp_path, dat
     ({"max_altitude_m": 3.0}, "lab altitudes must satisfy min_altitude_m <= max_altitude_m <= ceiling_m"),
     ({"start_charge": 1.5}, r"lab start_charge must be in \(0, 1\], got 1.5"),
     ({"battery_reserve": 1}, r"lab battery_reserve must be in \[0, 0.9\], got 1"),
-    ({"sample_hz": 1e6}, r"lab sample_hz must be in \[10, 100\] Hz, got 1000000.0"),
+    ({"sample_hz": 1e6}, r"lab sample_hz must be in \[20, 100\] Hz, got 1000000.0"),
     ([0.3], "lab.json: a lab configuration is a JSON object of settings, got list"),
     ("{", "lab.json:1: not JSON"),
 ])
@@ -552,9 +559,10 @@ def test_a_drone_passing_low_over_a_landing_one_breaks_the_downwash_rule():
               DronePlan("drone_1", (0.0, 0.0), legs=[Leg(0.0, 0.0, 0.5, 6.0)], land_at_s=8.0)]
     plan = FlightPlan("waypoints", drones, 0.5, 2.0, 5.0, (-1.1, -0.75, 1.1, 0.75), 1.0, 0.1)
     [v] = hw.validate(plan, URIS)
-    assert v.check == "downwash" and 10.5 < v.t_s < 11.0
-    assert re.match(r"drone_0 is 0.\d\d m above drone_1 and 0.2\d\d m from it across \(less than 1 m above or "
-                    r"below another, a drone keeps the 0.250 m separation across\)", v.message)
+    # Named at the closest approach: right over drone_1, at t = 11 s.
+    assert v.check == "downwash" and v.t_s == pytest.approx(11.0)
+    assert re.match(r"drone_0 is 0.34 m above drone_1 and 0.000 m from it across at their closest \(less than 1 m "
+                    r"above or below another, a drone keeps the 0.250 m separation across\)", v.message)
     at = plan.sample([11.0])[0]
     assert np.linalg.norm(at[0] - at[1]) == pytest.approx(0.34, abs=0.01)  # a sphere would let it pass
     high = replace(plan, drones=[replace(drones[0], legs=[Leg(-1.0, 0.0, 0.5, 7.0), Leg(1.0, 0.0, 0.5, 4.0)]),
@@ -570,7 +578,7 @@ def _separation_at(distance_m):
 
 def test_messages_show_enough_digits_and_huge_numbers_briefly(capsys, tmp_path, data):
     [v] = hw.validate(_separation_at(0.2499), URIS)
-    assert "are 0.2499 m apart (minimum 0.2500 m)" in v.message
+    assert "are 0.2499 m apart at their closest (minimum 0.2500 m)" in v.message
     data["arena"] = [-1e308, -1e308, 1e308, 1e308]
     err = _refused(capsys, tmp_path, data, "waypoints", r"the trace's arena \[-1e\+308, 1e\+308\] x \[-1e\+308, "
                                                         r"1e\+308\] m does not lie inside the lab's arena")
@@ -595,7 +603,8 @@ def test_safety_options_outside_their_physical_range_are_refused(capsys, tmp_pat
 
 @pytest.mark.parametrize("content,pattern", [
     ({"accel_window_s": 1000}, r"lab accel_window_s must be in \[0.1, 1\] s, got 1000"),
-    ({"sample_hz": 1}, r"lab sample_hz must be in \[10, 100\] Hz, got 1"),
+    ({"sample_hz": 1}, r"lab sample_hz must be in \[20, 100\] Hz, got 1"),
+    ({"sample_hz": 10}, r"lab sample_hz must be in \[20, 100\] Hz, got 10"),
     ({"battery_j": 1e12}, r"lab battery_j must be in \[1665, 6660\] J, got 1000000000000.0"),
     ({"arena": [-1e308, -1e308, 1e308, 1e308]}, r"lab arena \[-1e\+308, -1e\+308, 1e\+308, 1e\+308\] must lie "
                                                 r"within 50 m of the origin"),
