@@ -1,4 +1,4 @@
-"""The Java EPOS file formats: plan files, goal files, ``epos.properties`` and the output CSVs.
+r"""The Java EPOS file formats: plan files, goal files, ``epos.properties`` and the output CSVs.
 
 - Plan file ``agent_<i>.plans``: one plan per line, ``score:v1,v2,...,vd`` (plan index = 0-based
   line number).
@@ -18,6 +18,53 @@
   goal), ``termination.csv`` (``Run,Terminal Iteration``), ``agents-position.csv``
   (``Run,agent-0..``: the agent of each vertex per run, numbered from 1) and
   ``indexes-histogram.csv`` (``Plan ID,Plan Scores,Run-0..``: how many agents end on each plan).
+  Every file written (outputs, plan and goal files) is written whole beside its name and renamed
+  over it: a link or special file planted at the name is replaced, never written through.
+
+Reading. Every input is a regular file of at most :data:`MAX_CONFIG_BYTES` (``epos.properties``)
+or :data:`MAX_DATA_BYTES` (plan, goal and shuffle files), UTF-8 text; anything else is an
+:class:`EposFileError` naming the file. Numbers are read as the Java tool reads each field, in
+both modes (``java_compat`` changes how I-EPOS runs, not what a file means):
+
+=====================================  ==========================================================
+field                                  the Java tool's parser
+=====================================  ==========================================================
+``.plans`` score and values            ``Scanner.nextDouble`` (``Locale.US``) on the text between
+                                       ``:`` and ``,`` (``FileVectorDataset.parsePlan``)
+goal (target) values                   ``Double.parseDouble`` of each ``,``-separated field, its
+                                       control and format characters (``\p{C}``) dropped first
+``weightsString`` (alpha, beta)        ``Double.parseDouble`` of each ``,``-separated field, the
+                                       value's spaces, tabs, line breaks and quotes dropped first
+                                       (anywhere in it, as the Java tool's ``propertyCleanUp``)
+``numAgents``, ``numPlans``,           ``Integer.parseInt``, the value's spaces, tabs, line
+``planDim``, ``numIterations``,        breaks and quotes dropped first, then its ``\p{C}``
+``numSimulations``, ``numChildren``,   characters (so ``1 6`` is 16, as in Java)
+``shuffle``
+shuffle file lines                     ``Integer.parseInt`` of the line, ``,`` made a space and
+                                       characters up to U+0020 trimmed
+=====================================  ==========================================================
+
+- ``Double.parseDouble``: characters up to U+0020 around the number are ignored; an optional sign;
+  ``NaN`` or ``Infinity`` spelled so; ASCII decimal digits with an optional fraction and exponent,
+  or hexadecimal ``0x<hex digits>[.<hex digits>]p<exponent>`` (the binary exponent required);
+  then an optional ``f``, ``F``, ``d`` or ``D``. Nothing else: no ``_``, no digits of other
+  scripts, no ``inf`` or ``nan``. So ``0x1p3`` is 8 and ``1d`` is 1; ``1_000`` and ``١`` are
+  refused.
+- ``Scanner.nextDouble``: exactly the text between the delimiters (no spaces around it); an
+  optional sign; decimal digits of any script (Unicode ``Nd`` in the Basic Multilingual Plane, as
+  Java's ``Character.isDigit`` reads a UTF-16 unit) with an optional fraction and exponent; the
+  score may group thousands with ``,`` (``1,000``); hexadecimal only with a point and a binary
+  exponent (``0x1.0p3``); ``NaN``, ``Infinity``; no suffix. So ``١`` and ``１`` are 1;
+  ``0x1p3``, ``1d`` and ``1_000`` are refused. Commas ending a line end its values, as in Java.
+- ``Integer.parseInt``: an optional ``+`` or ``-`` and decimal digits of any script (Java's
+  ``Character.digit``), nothing else, from -2147483648 to 2147483647.
+
+A value these parsers refuse is an :class:`EposFileError` naming the file, the line and the field,
+and so is a value they read as NaN or infinite (I-EPOS needs finite numbers). Where the Java tool
+reads a line only in part (it stops a plan's values at the first it cannot read, keeping a shorter
+plan) or fails on it (a blank line in a plan file), this reader refuses the line, or skips blank
+lines; it reads ``epos.properties`` as UTF-8 where Java reads ISO-8859-1 with ``\uXXXX`` escapes
+(the same for ASCII files, which the shipped configurations are).
 """
 
 from __future__ import annotations
@@ -26,27 +73,37 @@ import math
 import os
 import re
 import time
+import unicodedata
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..files import atomic_output, read_bounded, shown
 from .costs import GLOBAL_COSTS, SCALINGS
 from .epos import EposResult, solve
 
-__all__ = ["EposFileError", "read_plans", "write_plans", "read_goal", "write_goal", "EposConfig",
-           "read_config", "write_outputs", "run_config", "output_dir", "java_double"]
+__all__ = ["EposFileError", "MAX_CONFIG_BYTES", "MAX_DATA_BYTES", "read_plans", "write_plans", "read_goal",
+           "write_goal", "EposConfig", "read_config", "write_outputs", "run_config", "output_dir", "java_double", "parse_java_double",
+           "scan_java_double", "parse_java_int"]
+
+MAX_CONFIG_BYTES = 2**20
+"""Largest ``epos.properties`` read, in bytes (the Java tool's own are about 5 KB)."""
+MAX_DATA_BYTES = 256 * 2**20
+"""Largest plan, goal or shuffle file read, in bytes: 16 plans of 800,000 values each, written as
+``Double.toString`` writes them (about 20 bytes a value)."""
 
 
 class EposFileError(ValueError):
     """An EPOS input could not be read; the message names the file, line and problem."""
 
 
-def _read_text(path: Path) -> str:
-    """The file's text; a missing, unreadable or non-UTF-8 file is an :class:`EposFileError`
-    naming the file (and the line of the first bad byte)."""
+def _read_text(path: Path, max_bytes: int) -> str:
+    """The text of the regular file ``path`` of at most ``max_bytes``; a missing, unreadable,
+    special, oversized or non-UTF-8 file is an :class:`EposFileError` naming the file (and the
+    line of the first bad byte)."""
     try:
-        data = path.read_bytes()
+        data = read_bounded(path, max_bytes)
     except OSError as exc:
         raise EposFileError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
     try:
@@ -57,27 +114,141 @@ def _read_text(path: Path) -> str:
                             f"is it a binary file?") from None
 
 
+# ----------------------------------------------------------------------------- numbers, as Java reads them
+
+_LINE_ENDS = re.compile(r"\r\n|\r|\n")  # BufferedReader.readLine's, which Files.lines and Properties.load use
+_SCANNER_LINE_ENDS = re.compile("\r\n|[\n\r\u2028\u2029\u0085]")  # Scanner.nextLine's
+_JAVA_TRIM = "".join(map(chr, range(0x21)))  # String.trim drops every character up to U+0020
+_CLEANUP = str.maketrans("", "", " \t\n\x0b\f\r\"'")  # the Java tool's propertyCleanUp: \s and quotes
+_ASCII_DECIMAL = r"(?:[0-9]+(?:\.[0-9]*)?|\.[0-9]+)(?:[eE][+-]?[0-9]+)?"
+_PARSE_DOUBLE = re.compile(rf"[+-]?(?:NaN|Infinity|(?:{_ASCII_DECIMAL}|0[xX](?:[0-9a-fA-F]+(?:\.[0-9a-fA-F]*)?"
+                           rf"|\.[0-9a-fA-F]+)[pP][+-]?[0-9]+)[fFdD]?)")
+# Scanner's float pattern for Locale.US; \d is any Unicode decimal digit, as Java's \p{javaDigit}.
+_SCANNER_HEX = r"0[xX][0-9a-fA-F]*\.[0-9a-fA-F]+[pP][+-]?[0-9]+"  # Double.parseDouble then needs the exponent
+_SCANNER_VALUE = re.compile(rf"[+-]?(?:NaN|Infinity|{_SCANNER_HEX}|(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?)")
+_SCANNER_SCORE = re.compile(rf"[+-]?(?:NaN|Infinity|{_SCANNER_HEX}"
+                            rf"|(?:(?:[^\D0]\d?\d?(?:,\d\d\d)+|\d+)(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?)")
+_PARSE_INT = re.compile(r"[+-]?\d+")
+# Lines and fields of plain ASCII decimals, which every parser above reads as Python's float does.
+_PLAIN_PLAN = re.compile(rf"[+-]?{_ASCII_DECIMAL}:[+-]?{_ASCII_DECIMAL}(?:,[+-]?{_ASCII_DECIMAL})*,*")
+_PLAIN_VALUES = re.compile(rf"[+-]?{_ASCII_DECIMAL}(?:,[+-]?{_ASCII_DECIMAL})*")
+
+_DOUBLE_RULE = ("Double.parseDouble, which takes ASCII decimal digits with an optional fraction, exponent and "
+                "f/F/d/D suffix, hexadecimal 0x<digits>p<exponent>, NaN or Infinity")
+_SCANNER_RULE = ("Scanner.nextDouble, which takes decimal digits with an optional fraction and exponent, "
+                 "hexadecimal 0x<digits>.<digits>p<exponent>, NaN or Infinity, without spaces or a suffix")
+_INT_RULE = "Integer.parseInt, which takes an optional sign and decimal digits, from -2147483648 to 2147483647"
+
+
+def _lines(text: str, ends: re.Pattern = _LINE_ENDS) -> list[str]:
+    """The lines of ``text`` split at ``ends`` (a final line end ends the last line)."""
+    lines = ends.split(text)
+    if lines[-1] == "":
+        lines.pop()
+    return lines
+
+
+def _java_split(text: str, sep: str = ",") -> list[str]:
+    """``String.split``: the fields between ``sep``, empty fields at the end dropped."""
+    if sep not in text:
+        return [text]
+    fields = text.split(sep)
+    while fields and fields[-1] == "":
+        fields.pop()
+    return fields
+
+
+def _without_controls(text: str) -> str:
+    """The Java tool's ``clearNumericString``: ``text`` without its ``\\p{C}`` characters (control,
+    format, private-use, surrogate and unassigned code points)."""
+    return text if text.isascii() and text.isprintable() else "".join(
+        c for c in text if unicodedata.category(c)[0] != "C")
+
+
+def _double(token: str) -> float:
+    """The double of a token one of the float patterns accepted: digits of other scripts become
+    ASCII, thousands commas and a f/F/d/D suffix go, hexadecimal beyond the doubles is infinite
+    (as in Java)."""
+    if not token.isascii():
+        token = "".join(str(unicodedata.decimal(c)) if c.isdecimal() else c for c in token)
+    if "x" in token or "X" in token:
+        body = token.rstrip("fFdD")
+        try:
+            return float.fromhex(body)
+        except OverflowError:
+            return -math.inf if body.startswith("-") else math.inf
+    return float(token.replace(",", "").rstrip("fFdD"))
+
+
+def _in_bmp(token: str) -> bool:
+    """Whether every character of ``token`` is one UTF-16 unit (Java reads digits unit by unit)."""
+    return token.isascii() or all(ord(c) <= 0xFFFF for c in token)
+
+
+def parse_java_double(text: str) -> float | None:
+    """Java's ``Double.parseDouble(text)`` (see the module docstring), or None where it throws."""
+    token = text.strip(_JAVA_TRIM)
+    return _double(token) if _PARSE_DOUBLE.fullmatch(token) else None
+
+
+def scan_java_double(token: str, score: bool = False) -> float | None:
+    """What Java's ``Scanner.nextDouble`` (``Locale.US``) reads from the token ``token`` (a plan's
+    ``score`` may group thousands), or None where it reads no double."""
+    pattern = _SCANNER_SCORE if score else _SCANNER_VALUE
+    return _double(token) if pattern.fullmatch(token) and _in_bmp(token) else None
+
+
+def parse_java_int(text: str) -> int | None:
+    """Java's ``Integer.parseInt(text)`` (see the module docstring), or None where it throws."""
+    if not (_PARSE_INT.fullmatch(text) and _in_bmp(text)):
+        return None
+    sign, digits = (-1, text[1:]) if text[0] == "-" else (1, text.lstrip("+"))
+    digits = "".join(str(unicodedata.decimal(c)) for c in digits).lstrip("0") or "0"
+    value = sign * int(digits) if len(digits) <= 10 else None
+    return value if value is not None and -2**31 <= value < 2**31 else None
+
+
+def _finite(value: float, token: str, where: str, field: str) -> float:
+    if not math.isfinite(value):
+        raise EposFileError(f"{where}: {field} {shown(token)} is not finite (the Java tool reads it as "
+                            f"{java_double(value)}); I-EPOS needs finite numbers")
+    return value
+
+
+def _plan_line(line: str, where: str) -> tuple[float, list[float]]:
+    """The score and values of one plan line ``score:v1,v2,...`` (``where`` names the line)."""
+    score_text, sep, values_text = line.partition(":")
+    if not sep:
+        raise EposFileError(f"{where}: expected 'score:v1,v2,...'")
+    if _PLAIN_PLAN.fullmatch(line):
+        score, values = float(score_text), [float(v) for v in values_text.rstrip(",").split(",")]
+        if math.isfinite(score) and all(map(math.isfinite, values)):
+            return score, values
+    fields = _java_split(values_text)
+    if fields in ([], [""]):
+        raise EposFileError(f"{where}: no values after the score (expected 'score:v1,v2,...')")
+    parsed = []
+    for field, token, score in [("the score", score_text, True)] + [(f"value {k}", t, False)
+                                                                     for k, t in enumerate(fields, start=1)]:
+        value = scan_java_double(token, score)
+        if value is None:
+            raise EposFileError(f"{where}: {field} {shown(token)} is not a number as the Java tool reads plans "
+                                f"({_SCANNER_RULE})")
+        parsed.append(_finite(value, token, where, field))
+    return parsed[0], parsed[1:]
+
+
 def read_plans(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
-    """One agent's plans: ``(vectors (P, d), scores (P,))``."""
+    """One agent's plans: ``(vectors (P, d), scores (P,))``. Blank lines are skipped; a line
+    that is not ``score:v1,v2,...`` of numbers as the Java tool reads them (see the module
+    docstring), or has another number of values than the first plan, is an
+    :class:`EposFileError` naming the file, the line and the field."""
     path = Path(path)
     vectors, scores = [], []
-    for lineno, line in enumerate(_read_text(path).splitlines(), start=1):
-        text = line.strip()
-        if not text:
+    for lineno, line in enumerate(_lines(_read_text(path, MAX_DATA_BYTES), _SCANNER_LINE_ENDS), start=1):
+        if not line.strip():
             continue
-        score_text, sep, values_text = text.partition(":")
-        if not sep:
-            raise EposFileError(f"{path}:{lineno}: expected 'score:v1,v2,...'")
-        if not values_text.strip():
-            raise EposFileError(f"{path}:{lineno}: no values after the score (expected 'score:v1,v2,...')")
-        try:
-            score = float(score_text)
-            values = [float(v) for v in values_text.split(",")]
-        except ValueError:
-            bad = next(v for v in [score_text, *values_text.split(",")] if not _is_float(v))
-            raise EposFileError(f"{path}:{lineno}: value {bad.strip()!r} is not a number") from None
-        if not (math.isfinite(score) and all(math.isfinite(v) for v in values)):
-            raise EposFileError(f"{path}:{lineno}: a value is NaN or infinite")
+        score, values = _plan_line(line, f"{path}:{lineno}")
         if vectors and len(values) != len(vectors[0]):
             raise EposFileError(f"{path}:{lineno}: {len(values)} values, expected {len(vectors[0])}")
         vectors.append(values)
@@ -87,12 +258,10 @@ def read_plans(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(vectors), np.asarray(scores)
 
 
-def _is_float(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
+def _write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` whole beside ``path`` and rename it over ``path`` (:func:`atomic_output`)."""
+    with atomic_output(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
 
 
 def write_plans(path: str | os.PathLike, vectors: np.ndarray, scores: np.ndarray | None = None) -> None:
@@ -100,29 +269,38 @@ def write_plans(path: str | os.PathLike, vectors: np.ndarray, scores: np.ndarray
     vectors = np.asarray(vectors, dtype=np.float64)
     scores = np.zeros(len(vectors)) if scores is None else np.asarray(scores, dtype=np.float64)
     lines = [f"{java_double(s)}:" + ",".join(java_double(v) for v in vec) for s, vec in zip(scores, vectors)]
-    Path(path).write_text("\n".join(lines) + "\n")
+    _write_text(path, "\n".join(lines) + "\n")
 
 
 def read_goal(path: str | os.PathLike) -> np.ndarray:
-    """The goal (target) signal: the first non-empty line's comma-separated values, ``(d,)``."""
+    """The goal (target) signal: the first non-empty line's comma-separated values, ``(d,)``, each
+    read as the Java tool reads it (see the module docstring)."""
     path = Path(path)
-    lines = _read_text(path).splitlines()
+    lines = _lines(_read_text(path, MAX_DATA_BYTES))
     lineno = next((i for i, line in enumerate(lines, start=1) if line.strip()), None)
     if lineno is None:
         raise EposFileError(f"{path}: the goal file is empty")
-    fields = lines[lineno - 1].split(",")
-    try:
-        goal = np.asarray([float(v) for v in fields])
-    except ValueError:
-        bad = next(v for v in fields if not _is_float(v))
-        raise EposFileError(f"{path}:{lineno}: value {bad.strip()!r} is not a number") from None
-    if not np.all(np.isfinite(goal)):
-        raise EposFileError(f"{path}:{lineno}: a value is NaN or infinite")
-    return goal
+    line, where = lines[lineno - 1], f"{path}:{lineno}"
+    if _PLAIN_VALUES.fullmatch(line):
+        goal = np.asarray([float(v) for v in line.split(",")])
+        if np.all(np.isfinite(goal)):
+            return goal
+    fields = _java_split(line)
+    if not fields:
+        raise EposFileError(f"{where}: no value on the line")
+    goal = []
+    for k, field in enumerate(fields, start=1):
+        value = parse_java_double(_without_controls(field))
+        if value is None:
+            raise EposFileError(f"{where}: value {k} {shown(field.strip())} is not a number as the Java tool reads "
+                                f"goals ({_DOUBLE_RULE})")
+        goal.append(_finite(value, field.strip(), where, f"value {k}"))
+    return np.asarray(goal)
 
 
 def write_goal(path: str | os.PathLike, goal: np.ndarray) -> None:
-    Path(path).write_text(",".join(java_double(v) for v in np.asarray(goal, dtype=np.float64)) + "\n")
+    """Write a goal (target) file: one line of comma-separated values."""
+    _write_text(path, ",".join(java_double(v) for v in np.asarray(goal, dtype=np.float64)) + "\n")
 
 
 @dataclass
@@ -186,7 +364,7 @@ def _candidates(relative: str | Path, conf_dir: Path) -> list[Path]:
 def _read_mapping(path: Path, num_agents: int, origin: str) -> np.ndarray:
     """A shuffle file: line ``p`` holds the agent carried by vertex ``p``, a permutation of
     ``0 .. num_agents - 1``. ``origin`` names the setting for the messages."""
-    lines = _read_text(path).splitlines()
+    lines = _lines(_read_text(path, MAX_DATA_BYTES))
     while lines and not lines[-1].strip():  # trailing blank lines end the file
         lines.pop()
     if not lines:
@@ -194,14 +372,14 @@ def _read_mapping(path: Path, num_agents: int, origin: str) -> np.ndarray:
     mapping: list[int] = []
     seen: dict[int, int] = {}
     for lineno, line in enumerate(lines, start=1):
-        text = line.replace(",", " ").strip()
-        if not re.fullmatch(r"[+-]?[0-9]+", text):
-            raise EposFileError(f"{path}:{lineno}: {text!r} is not an agent index, an integer per "
-                                f"line ({origin})")
+        text = line.replace(",", " ").strip(_JAVA_TRIM)
+        agent = parse_java_int(text)
+        if agent is None:
+            raise EposFileError(f"{path}:{lineno}: {shown(text)} is not an agent index, an integer per line "
+                                f"as the Java tool reads them ({_INT_RULE}) ({origin})")
         if lineno > num_agents:
             raise EposFileError(f"{path}:{lineno}: more than the {num_agents} agent indices, one per "
                                 f"agent ({origin})")
-        agent = int(text)
         if not 0 <= agent < num_agents:
             raise EposFileError(f"{path}:{lineno}: agent index {agent} is out of range 0..{num_agents - 1} "
                                 f"for {num_agents} agents ({origin})")
@@ -230,31 +408,40 @@ def read_config(path: str | os.PathLike) -> EposConfig:
             missing or not a permutation of the agents.
     """
     path = Path(path)
-    props: dict[str, tuple[str, int]] = {}
-    for lineno, line in enumerate(_read_text(path).splitlines(), start=1):
+    props: dict[str, tuple[str, str, int]] = {}  # key: (value as a name, value as given, line)
+    for lineno, line in enumerate(_lines(_read_text(path, MAX_CONFIG_BYTES)), start=1):
         stripped = line.strip()
         if not stripped or stripped.startswith("#"):
             continue
         key, sep, value = stripped.partition("=")
         if not sep:
             continue
-        props[key.strip()] = (value.strip().strip('"').strip(), lineno)
+        props[key.strip()] = (value.strip().strip('"').strip(), value, lineno)
 
     def at(key: str) -> str:
-        return f"{path}:{props[key][1]}" if key in props else str(path)
+        return f"{path}:{props[key][2]}" if key in props else str(path)
 
     def get(key: str, default: str) -> str:
         return props[key][0] if key in props else default
 
+    def integer(key: str, low: int) -> int:
+        """The integer setting ``key`` (present), as the Java tool reads it, at least ``low``."""
+        shown_value, given, _ = props[key]
+        value = parse_java_int(_without_controls(given.translate(_CLEANUP)))
+        if value is None:
+            raise EposFileError(f"{at(key)}: {key} = {shown(shown_value)} must be an integer >= {low}, as the "
+                                f"Java tool reads it ({_INT_RULE})")
+        if value < low:
+            raise EposFileError(f"{at(key)}: {key} = {shown(shown_value)} must be an integer >= {low}")
+        return value
+
     def count(key: str) -> int | None:
         if key not in props:
             return _COUNTS[key]
-        value = props[key][0]
-        if not re.fullmatch(r"\+?[0-9]+", value) or int(value) < 1:
-            raise EposFileError(f"{at(key)}: {key} = {value!r} must be an integer >= 1")
-        if int(value) > _COUNT_LIMITS[key]:
+        value = integer(key, 1)
+        if value > _COUNT_LIMITS[key]:
             raise EposFileError(f"{at(key)}: {key} = {value} is above the largest supported, {_COUNT_LIMITS[key]}")
-        return int(value)
+        return value
 
     counts = {key: count(key) for key in _COUNTS}
     if counts["numSimulations"] * counts["numIterations"] > MAX_LOGGED:
@@ -271,10 +458,14 @@ def read_config(path: str | os.PathLike) -> EposConfig:
         raise EposFileError(f"{at('dataset')}: dataset folder not found (looked in "
                             f"{', '.join(str(c) for c in candidates)})")
     weights = get("weightsString", "0.0,0.0")
-    try:
-        alpha, beta = (float(w) for w in weights.split(","))
-    except ValueError:
-        raise EposFileError(f"{at('weightsString')}: weightsString {weights!r} must be 'alpha,beta'") from None
+    fields = _java_split(props["weightsString"][1].translate(_CLEANUP)) if "weightsString" in props else ["0", "0"]
+    if len(fields) != 2:
+        raise EposFileError(f"{at('weightsString')}: weightsString {shown(weights)} must be 'alpha,beta'")
+    alpha, beta = (parse_java_double(w) for w in fields)
+    for name, value, text in (("alpha", alpha, fields[0]), ("beta", beta, fields[1])):
+        if value is None:
+            raise EposFileError(f"{at('weightsString')}: weightsString {shown(weights)}: {name} {shown(text)} is not a "
+                                f"number as the Java tool reads it ({_DOUBLE_RULE})")
     if not (0 <= alpha <= 1 and 0 <= beta <= 1 and alpha + beta <= 1):
         raise EposFileError(f"{at('weightsString')}: weightsString {weights!r} needs 0 <= alpha, beta "
                             f"and alpha + beta <= 1")
@@ -301,10 +492,7 @@ def read_config(path: str | os.PathLike) -> EposConfig:
     num_agents = min(requested, n_files)
     shuffle = 0
     if "shuffle" in props:
-        value = props["shuffle"][0]
-        if not re.fullmatch(r"\+?[0-9]+", value):
-            raise EposFileError(f"{at('shuffle')}: shuffle = {value!r} must be an integer >= 0")
-        shuffle = int(value)
+        shuffle = integer("shuffle", 0)
         if shuffle > MAX_SHUFFLE:
             raise EposFileError(f"{at('shuffle')}: shuffle = {shuffle} is above the largest supported, {MAX_SHUFFLE}")
         if shuffle > 0 and requested > n_files:
@@ -419,7 +607,8 @@ def _stats_rows(values: np.ndarray) -> list[str]:
 
 def write_outputs(out_dir: str | os.PathLike, result: EposResult, goal: np.ndarray | None = None,
                   scores: np.ndarray | None = None, position_keys: int | None = None) -> Path:
-    """Write the Java tool's output CSVs for a result into ``out_dir``.
+    """Write the Java tool's output CSVs for a result into ``out_dir`` (created if absent; each
+    file written whole and renamed over its name, see the module docstring).
 
     ``scores`` ``(N, P)`` (by agent) are needed for ``indexes-histogram.csv``, which is written
     only with them. A ``java_compat`` result is written with the Java tool's logging quirks:
@@ -433,7 +622,7 @@ def write_outputs(out_dir: str | os.PathLike, result: EposResult, goal: np.ndarr
     for name, values in (("global-cost", result.global_cost), ("local-cost", result.local_cost),
                          ("unfairness", result.unfairness),
                          ("global-complex-cost", result.complex_cost)):
-        (out / f"{name}.csv").write_text("\n".join([f"Iteration,Mean,Stdev,{runs}", *_stats_rows(values)]) + "\n")
+        _write_text(out / f"{name}.csv", "\n".join([f"Iteration,Mean,Stdev,{runs}", *_stats_rows(values)]) + "\n")
     java = bool(result.config.get("java_compat"))
     selections = result.selections.copy()
     if java:  # the Java logger keys run 0 by vertex and later runs by agent
@@ -441,22 +630,22 @@ def write_outputs(out_dir: str | os.PathLike, result: EposResult, goal: np.ndarr
     header = "Run,Iteration," + ",".join(f"agent-{i}" for i in range(n))
     lines = [header] + [",".join([str(r), str(i), *map(str, selections[r, i])])
                         for r in range(s) for i in range(t)]
-    (out / "selected-plans.csv").write_text("\n".join(lines) + "\n")
+    _write_text(out / "selected-plans.csv", "\n".join(lines) + "\n")
     d = result.global_response.shape[2]
     lines = ["Run,Iteration," + ",".join(f"dim-{k}" for k in range(d))]
     if goal is not None:
         lines.append("-1,-1," + ",".join(map(java_double, goal)))
     lines += [",".join([str(r), str(i), *map(java_double, result.global_response[r, i])])
               for r in range(s) for i in range(t)]
-    (out / "global-response.csv").write_text("\n".join(lines) + "\n")
+    _write_text(out / "global-response.csv", "\n".join(lines) + "\n")
     lines = ["Run,Terminal Iteration"] + [f"{r},{result.termination[r]}" for r in range(s)]
-    (out / "termination.csv").write_text("\n".join(lines) + "\n")
+    _write_text(out / "termination.csv", "\n".join(lines) + "\n")
     lines = ["Run," + ",".join(f"agent-{i}" for i in range(n))]
     for r in range(s):
         # The Java logger prints the keys of its mapping for run 0, not the mapping.
         row = range(position_keys or n) if java and r == 0 else result.mappings[r]
         lines.append(f"{r + 1}," + "".join(f"{v}," for v in row))
-    (out / "agents-position.csv").write_text("\n".join(lines) + "\n")
+    _write_text(out / "agents-position.csv", "\n".join(lines) + "\n")
     if scores is not None:
         _write_histogram(out / "indexes-histogram.csv", result, np.asarray(scores, dtype=np.float64))
     return out
@@ -474,4 +663,4 @@ def _write_histogram(path: Path, result: EposResult, scores: np.ndarray) -> None
         score = scores[vertex_agent[vertices[0]], plan] if len(vertices) else math.nan
         counts = [str(int(np.sum(row == plan))) for row in final]
         lines.append(",".join([str(plan), java_double(score), *counts]))
-    path.write_text("\n".join(lines) + "\n")
+    _write_text(path, "\n".join(lines) + "\n")

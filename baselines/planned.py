@@ -16,16 +16,56 @@ from typing import Any
 
 import numpy as np
 
+from ..files import atomic_output, read_text, shown
+from ..missions import MAX_COORD_M
 from .epos import solve
 from .execution import PlanFollower, Waypoint, approach_speed, waypoints_for_route, with_cells
 from .plans import cached_plans
 from .policy import Policy
 
-__all__ = ["PlannedPolicy", "EposPolicy", "load_mset_plan_file", "write_mset_plan_file", "MsetPlanError"]
+__all__ = ["PlannedPolicy", "EposPolicy", "load_mset_plan_file", "write_mset_plan_file", "MsetPlanError",
+           "MAX_PLAN_FILE_BYTES", "MAX_WAIT_S"]
 
 
 class MsetPlanError(ValueError):
     """An M-SET waypoint plan file could not be read, or does not fit the mission."""
+
+
+MAX_PLAN_FILE_BYTES = 4 * 2**20
+"""Largest plan file read, in bytes: about 100,000 waypoints (M-SET's own files are 2 KB)."""
+MAX_WAIT_S = 86_400.0
+"""Longest hover time of one waypoint, in seconds (a day: no battery lasts an hour)."""
+
+
+def _number(value: Any) -> bool:
+    """Whether ``value`` is a real number of a numeric type (``True`` and ``'1'`` are not)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _waypoint(item: Any, where: str) -> Waypoint:
+    """One ``[[x, y], wait_s]`` of a plan file, checked (``where`` names the drone and waypoint)."""
+    if not (isinstance(item, (list, tuple)) and len(item) == 2 and isinstance(item[0], (list, tuple))
+            and len(item[0]) == 2):
+        raise MsetPlanError(f"{where}: expected [[x, y], wait_s], got {shown(item)}")
+    (x, y), wait = item
+    for name, value in (("x", x), ("y", y), ("wait", wait)):
+        if not _number(value):
+            raise MsetPlanError(f"{where}: {name} {shown(value)} is not a number (expected [[x, y], wait_s])")
+    problem = _unfit(x, y, wait)
+    if problem:
+        raise MsetPlanError(f"{where}: {problem}")
+    return Waypoint((float(x), float(y)), float(wait), None)
+
+
+def _unfit(x: float, y: float, wait: float) -> str | None:
+    """What a plan file cannot hold about a waypoint at ``(x, y)`` with hover time ``wait``
+    (compared as given: an integer of 400 digits has no float), or None."""
+    if not all(abs(v) <= MAX_COORD_M for v in (x, y)):  # also NaN
+        return (f"the point ({shown(x, 24)}, {shown(y, 24)}) is not a finite coordinate within {MAX_COORD_M:g} m "
+                f"of the origin")
+    if not 0 <= wait <= MAX_WAIT_S:
+        return f"wait {shown(wait, 24)} s must be a hover time with wait >= 0 and at most {MAX_WAIT_S:g} s"
+    return None
 
 
 def load_mset_plan_file(path: str | os.PathLike) -> list[list[Waypoint]]:
@@ -38,31 +78,28 @@ def load_mset_plan_file(path: str | os.PathLike) -> list[list[Waypoint]]:
     not know the mission. A policy flying the file (``plans=path``) checks the waypoints against
     its mission at ``reset`` and makes each timed hover inside a cell that cell's waypoint
     (:func:`.execution.with_cells`).
+
+    Raises:
+        MsetPlanError: naming the file (and the drone and waypoint) for a file that is not a
+            regular text file of at most :data:`MAX_PLAN_FILE_BYTES`, not such a literal, or has
+            a coordinate or wait that is not an ``int`` or ``float`` (a string, a bool, a set),
+            not finite, beyond :data:`~mset_env.missions.MAX_COORD_M` metres, or a wait outside
+            ``[0, MAX_WAIT_S]``.
     """
     path = Path(path)
+    text = read_text(path, MAX_PLAN_FILE_BYTES, "the plan file", MsetPlanError)
     try:
-        data = ast.literal_eval(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise MsetPlanError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
-    except (SyntaxError, ValueError) as exc:
-        raise MsetPlanError(f"{path}: not a Python literal of waypoint lists ({exc})") from None
+        data = ast.literal_eval(text)
+    except (SyntaxError, ValueError, TypeError, MemoryError, RecursionError) as exc:
+        reason = shown(str(exc) or type(exc).__name__, 120)
+        raise MsetPlanError(f"{path}: not a Python literal of waypoint lists ({reason})") from None
     if not isinstance(data, (list, tuple)) or not data:
         raise MsetPlanError(f"{path}: expected a non-empty list with one waypoint list per drone")
     plans = []
     for i, drone in enumerate(data):
         if not isinstance(drone, (list, tuple)) or len(drone) < 2:
             raise MsetPlanError(f"{path}: drone {i}: expected a list of at least two [[x, y], wait] waypoints")
-        wps = []
-        for k, item in enumerate(drone):
-            try:
-                (x, y), wait = item
-                x, y, wait = float(x), float(y), float(wait)
-            except (TypeError, ValueError):
-                raise MsetPlanError(f"{path}: drone {i}, waypoint {k}: expected [[x, y], wait_s], got {item!r}") from None
-            if not all(np.isfinite([x, y, wait])) or wait < 0:
-                raise MsetPlanError(f"{path}: drone {i}, waypoint {k}: coordinates must be finite and wait >= 0")
-            wps.append(Waypoint((x, y), wait, None))
-        plans.append(wps)
+        plans.append([_waypoint(item, f"{path}: drone {i}, waypoint {k}") for k, item in enumerate(drone)])
     return plans
 
 
@@ -72,10 +109,13 @@ def write_mset_plan_file(path: str | os.PathLike, waypoints: list[list[Waypoint]
     written to round-trip exactly; cells are not written, a policy finds them again from its
     mission). ``policy.plan_waypoints`` written this way flies as the policy flew it; M-SET's
     own tools also expect each list to begin at the drone's base (``Waypoint(start, 1.0)``).
+    The file is written whole beside ``path`` and renamed over it (a link planted at the name is
+    replaced, its target untouched).
 
-    Raises ValueError for what the file cannot hold (no drone, a drone with fewer than two
-    waypoints, a coordinate that is not finite, a negative hover time), naming the drone and the
-    waypoint.
+    Raises ValueError for what the file cannot hold, which :func:`load_mset_plan_file` would
+    refuse (no drone, a drone with fewer than two waypoints, a coordinate that is not finite or
+    beyond :data:`~mset_env.missions.MAX_COORD_M`, a hover time outside ``[0, MAX_WAIT_S]``),
+    naming the drone and the waypoint.
     """
     if not waypoints:
         raise ValueError("write_mset_plan_file: expected a waypoint list per drone, got none")
@@ -87,12 +127,13 @@ def write_mset_plan_file(path: str | os.PathLike, waypoints: list[list[Waypoint]
         items = []
         for k, wp in enumerate(drone):
             x, y, wait = float(wp.xy[0]), float(wp.xy[1]), float(wp.hover_s)
-            if not all(np.isfinite([x, y, wait])) or wait < 0:
-                raise ValueError(f"write_mset_plan_file: drone {i}, waypoint {k}: ({x}, {y}) with wait {wait}: "
-                                 f"coordinates must be finite and wait >= 0")
+            problem = _unfit(x, y, wait)
+            if problem:
+                raise ValueError(f"write_mset_plan_file: drone {i}, waypoint {k}: {problem}")
             items.append(f"[[{x!r}, {y!r}], {wait!r}]")
         drones.append("[" + ", ".join(items) + "]")
-    Path(path).write_text("[" + ", ".join(drones) + "]\n", encoding="utf-8")
+    with atomic_output(path) as tmp:
+        tmp.write_text("[" + ", ".join(drones) + "]\n", encoding="utf-8")
 
 
 def _outside(plans: list[list[Waypoint]], arena) -> tuple[int, int, tuple[float, float]] | None:

@@ -20,13 +20,13 @@ point that is not registered, and a model file that unpickles, need ``trust=True
 from __future__ import annotations
 
 import importlib
-import json
 import os
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from ..files import load_json
 from ..rollout import run_episode
 
 __all__ = ["Policy", "RandomPolicy", "ScriptedPolicy", "make_policy", "POLICIES", "MODEL_LOADERS",
@@ -175,13 +175,22 @@ def _entry_point(text: str) -> Callable[..., Any]:
     return getattr(importlib.import_module(module), attr)
 
 
+MAX_SETTINGS_BYTES = 2**20
+"""Largest ``config.json`` of training settings read, in bytes (``mset train`` writes about 2 KB)."""
+
+
 def training_settings(config_json) -> dict:
-    """The training configuration saved beside a model (``config.json``), or {} when absent."""
+    """The training configuration saved beside a model (``config.json``: its ``"config"`` object),
+    or {} when there is no such file. A file that is not a regular file of at most
+    :data:`MAX_SETTINGS_BYTES` holding a JSON object raises ``ValueError`` naming it."""
     path = Path(config_json)
-    try:
-        return json.loads(path.read_text()).get("config", {}) if path.is_file() else {}
-    except (OSError, ValueError):
+    if not os.path.lexists(path):
         return {}
+    data = load_json(path, MAX_SETTINGS_BYTES, "the training settings", ValueError)
+    settings = data.get("config", {}) if isinstance(data, dict) else None
+    if not isinstance(settings, dict):
+        raise ValueError(f"{path}: the training settings must be a JSON object with a 'config' object")
+    return settings
 
 
 FLIGHT_KEYWORDS = ("task", "waypoint_control", "n_neighbors")  # env keywords a trained model flies in

@@ -2,8 +2,9 @@
 
 :func:`fly` first validates the plan in the lab (:func:`~mset_env.hardware.validate.check_plan`;
 a refused plan raises :class:`~mset_env.hardware.validate.PlanRejected` before any log is opened
-or any command is sent), opens the logs (a folder that cannot be written, or that holds an earlier
-flight's logs, raises :class:`FlightRefused` before anything moves), connects, and checks every
+or any command is sent), opens the logs (a folder that cannot be written, that holds an earlier
+flight's logs, or whose log names are links or special files even with ``overwrite_log``, raises
+:class:`FlightRefused` before anything moves), connects, and checks every
 drone's position estimate against its planned start before arming any (the pre-arm check: on its
 pad, within the lab's ``max_deviation_m``; else :class:`FlightRefused` and nothing is armed). Then
 it arms every drone, takes off, sends each drone's ``go_to`` legs (or velocity setpoints) at their
@@ -46,12 +47,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ..files import open_output, read_text, shown
 from .backends import Backend
+from .battery import MAX_LOG_BYTES
 from .plan import FLIGHT_PERIOD_S, FlightPlan
 from .validate import AIRBORNE_M, TESTBED_LAB, Lab, check_plan
 
 __all__ = ["SAFETY_RANGES", "Safety", "FlightRefused", "FlightLog", "FlightResult", "fly", "schedule",
-           "load_telemetry", "tracking_error"]
+           "TelemetryError", "load_telemetry", "tracking_error"]
 
 # The physical range of every numeric safety setting: (low, high, unit).
 SAFETY_RANGES: dict[str, tuple[float, float, str]] = {
@@ -94,12 +97,15 @@ class FlightRefused(ValueError):
 
 class FlightLog:
     """The two CSV logs of a flight, written and flushed line by line (thread-safe). A folder that
-    already holds files is refused unless ``overwrite``."""
+    already holds files is refused unless ``overwrite``; a log name that is a symbolic link, a
+    special file or a file of several names (a hard link) is refused even then, before either log
+    is emptied (:func:`~mset_env.files.open_output`): a log is never written through a link."""
 
     def __init__(self, folder: str | os.PathLike, uris: list[str], overwrite: bool = False) -> None:
         self.folder = Path(folder)
         self.uris = uris
         self._lock = threading.Lock()
+        handles = []
         try:
             if self.folder.exists() and not self.folder.is_dir():
                 raise FlightRefused(f"the log folder {self.folder} is a file, not a folder; nothing flew")
@@ -107,11 +113,19 @@ class FlightLog:
                 raise FlightRefused(f"the log folder {self.folder} is not empty (an earlier flight's logs?); "
                                     "choose another folder or overwrite it (mset fly --overwrite-log)")
             self.folder.mkdir(parents=True, exist_ok=True)
-            self._tel = (self.folder / "telemetry.csv").open("w", newline="", encoding="utf-8")
-            self._ev = (self.folder / "events.csv").open("w", newline="", encoding="utf-8")
+            # Opened to append, and emptied once both are known to be plain files: a refused name
+            # leaves the earlier flight's other log as it was.
+            for name in ("telemetry.csv", "events.csv"):
+                handles.append(open_output(self.folder / name, "a", newline="", encoding="utf-8"))
+            for handle in handles:
+                handle.truncate(0)
         except OSError as exc:
-            raise FlightRefused(f"cannot write the log folder {self.folder} ({exc.strerror or exc}); nothing "
+            for handle in handles:
+                handle.close()
+            where = f": {exc.filename}" if exc.filename and Path(exc.filename) != self.folder else ""
+            raise FlightRefused(f"cannot write the log folder {self.folder} ({exc.strerror or exc}{where}); nothing "
                                 "flew") from None
+        self._tel, self._ev = handles
         self._tel_w, self._ev_w = csv.writer(self._tel), csv.writer(self._ev)
         self._write(self._tel, self._tel_w, ["t_s", "drone", "uri", "vbat_v", "x_m", "y_m", "z_m"])
         self._write(self._ev, self._ev_w, ["t_s", "drone", "uri", "event", "detail"])
@@ -365,13 +379,36 @@ def fly(plan: FlightPlan, backend: Backend, log_folder: str | os.PathLike, safet
             log.close()
 
 
+class TelemetryError(ValueError):
+    """A ``telemetry.csv`` that cannot be read; the message names the file, the line and the problem."""
+
+
+_TELEMETRY_COLUMNS = ("t_s", "drone", "uri", "vbat_v", "x_m", "y_m", "z_m")
+
+
 def load_telemetry(path: str | os.PathLike) -> dict[int, np.ndarray]:
-    """Per drone, the rows ``(t_s, vbat_v, x_m, y_m, z_m)`` of a ``telemetry.csv``."""
+    """Per drone, the rows ``(t_s, vbat_v, x_m, y_m, z_m)`` of a ``telemetry.csv`` (as
+    :class:`FlightLog` writes it). A file that is not a regular text file of at most
+    :data:`~mset_env.hardware.battery.MAX_LOG_BYTES`, a header other than the log's or a row
+    that is not a drone number and finite numbers raises :class:`TelemetryError` naming it."""
+    text = read_text(path, MAX_LOG_BYTES, "the telemetry", TelemetryError)
+    rows = csv.reader(text.splitlines())
+    header = next(rows, None)
+    if header is None or tuple(header) != _TELEMETRY_COLUMNS:
+        raise TelemetryError(f"{path}:1: expected the header {','.join(_TELEMETRY_COLUMNS)}, got "
+                             f"{shown(','.join(header or []))}")
     out: dict[int, list] = {}
-    with Path(path).open(newline="", encoding="utf-8") as handle:
-        for row in csv.DictReader(handle):
-            out.setdefault(int(row["drone"]), []).append(
-                [float(row[k]) for k in ("t_s", "vbat_v", "x_m", "y_m", "z_m")])
+    for lineno, row in enumerate(rows, start=2):
+        try:
+            if len(row) != len(_TELEMETRY_COLUMNS) or not row[1].isascii() or not row[1].isdigit():
+                raise ValueError
+            values = [float(row[k]) for k in (0, 3, 4, 5, 6)]
+            if not all(map(math.isfinite, values)):
+                raise ValueError
+        except ValueError:
+            raise TelemetryError(f"{path}:{lineno}: expected a drone number and finite numbers under "
+                                 f"{','.join(_TELEMETRY_COLUMNS)}, got {shown(','.join(row))}") from None
+        out.setdefault(int(row[1]), []).append(values)
     return {i: np.array(rows) for i, rows in sorted(out.items())}
 
 

@@ -225,6 +225,9 @@ def _train(args) -> int:
     except (ImportError, ValueError) as exc:
         print(f"mset train: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # an output that cannot be written, or a link planted at its name
+        print(f"mset train: cannot write {exc.filename or args.out}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
     print(f"trained {amount} in {time.perf_counter() - start:.1f} s; saved to {path}")
     return 0
 
@@ -297,17 +300,28 @@ def _run(args) -> int:
     except ValueError as exc:  # the policy cannot fly this env (action mode, plan file, a model's spaces)
         print(f"mset run: {exc}", file=sys.stderr)
         return 2
-    if recorder is not None:
-        recorder.finish(policy=str(args.policy), seed=args.seed, mission_seed=args.mission_seed).save(args.record)
+    trace = recorder.finish(policy=str(args.policy), seed=args.seed,
+                            mission_seed=args.mission_seed) if recorder is not None else None
+    env.close()
     print(report.to_json(indent=2) if args.json else report.as_table())
     schedule = getattr(policy, "schedule", None)
     if schedule is not None and not args.json:
         print(f"schedule: {schedule.summary()}")
+    try:  # each written beside its name and renamed over it: a link planted there is replaced
+        if trace is not None:
+            trace.save(args.record)
+        if args.render:
+            save_animation(frames, args.render, fps=20)
+    except OSError as exc:
+        print(f"mset run: cannot write {exc.filename or 'the output'}: {exc.strerror or exc}", file=sys.stderr)
+        return 2
+    except (ValueError, ImportError) as exc:  # an animation format that cannot be written
+        print(f"mset run: {exc}", file=sys.stderr)
+        return 2
     if args.render:
-        print(f"animation in {save_animation(frames, args.render, fps=20)}")
+        print(f"animation in {args.render}")
     if args.record:
         print(f"trace in {args.record}")
-    env.close()
     return 0
 
 
@@ -365,9 +379,13 @@ def _fly(args) -> int:
     for failure in result.failures:
         print(f"mset fly: failed: {failure}; every drone was told to land", file=sys.stderr)
     if not args.live:
-        from mset_env.hardware.flight import load_telemetry, tracking_error
+        from mset_env.hardware.flight import TelemetryError, load_telemetry, tracking_error
 
-        telemetry = load_telemetry(args.log / "telemetry.csv")
+        try:
+            telemetry = load_telemetry(args.log / "telemetry.csv")
+        except TelemetryError as exc:
+            print(f"mset fly: {exc}", file=sys.stderr)
+            return 2
         for agent, e in tracking_error(trace, plan, telemetry, result.start_s).items():
             print(f"  {agent}: RMS {100 * e['rms_m']:.1f} cm from the trace, largest {100 * e['max_m']:.1f} cm")
     return 0 if result.completed else 1
@@ -485,7 +503,7 @@ def _demo(args) -> int:
     import mset_env
     from mset_env import bench
     from mset_env.baselines.policy import make_policy
-    from mset_env.files import atomic_output
+    from mset_env.files import remove_temporaries
     from mset_env.render import save_animation
     from mset_env.rollout import run_episode
 
@@ -498,9 +516,9 @@ def _demo(args) -> int:
                 on_step=lambda e, _: frames.append(e.render()) if e.unwrapped.num_cycles % 5 == 0 else None)
     env.close()
     path = args.out / "epos-pf.gif"
+    remove_temporaries(args.out, [path.name])  # left by a demo killed while writing its animation
     try:
-        with atomic_output(path) as tmp:
-            save_animation(frames, tmp, fps=20)
+        save_animation(frames, path, fps=20)
     except OSError as exc:
         print(f"mset demo: cannot write {path}: {exc.strerror or exc}", file=sys.stderr)
         return 2

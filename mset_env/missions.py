@@ -3,7 +3,9 @@
 A :class:`Mission` is plain data (NumPy arrays, SI units). It is built in (:func:`testbed`),
 generated (:func:`grid`; :func:`mset_random`, M-SET's random maps), or loaded
 (:func:`load_mset_csv`, :func:`load_pneuma`). Every loader validates its input at the boundary and
-raises :class:`MissionError` naming the file, the line and the problem.
+raises :class:`MissionError` naming the file, the line and the problem; it reads only a regular
+file of at most :data:`MAX_MISSION_BYTES` (a mission CSV) or :data:`MAX_PNEUMA_BYTES` (a pNEUMA
+file), never a pipe or a device.
 
 Coordinates are metres in the horizontal plane; ``x`` to the right, ``y`` up. Cells are
 axis-aligned rectangles given by their centre and size.
@@ -29,6 +31,7 @@ cell centres along it (at least the cell size):
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 import re
@@ -39,6 +42,7 @@ from typing import Sequence
 import numpy as np
 
 from .energy import CRAZYFLIE_2_1
+from .files import read_bounded, read_text
 from .geometry import first_overlap
 
 __all__ = [
@@ -52,6 +56,8 @@ __all__ = [
     "MAX_REQUIREMENT",
     "MAX_CELL_ASPECT",
     "SCATTER_MAX_CELLS",
+    "MAX_MISSION_BYTES",
+    "MAX_PNEUMA_BYTES",
     "Mission",
     "testbed",
     "grid",
@@ -84,6 +90,11 @@ SCATTER_MIN_RATIO = 0.5
 """Scattered points: the smallest nearest-neighbour distance over the median one, at least."""
 SCATTER_MAX_CELLS = 5000
 """Scattered points: more than this many need an explicit cell size (their distances are O(M^2))."""
+MAX_MISSION_BYTES = 32 * 2**20
+"""Largest mission CSV read, in bytes: :data:`MAX_CELLS` rows of up to 300 characters."""
+MAX_PNEUMA_BYTES = 2 * 2**30
+"""Largest raw pNEUMA file read, in bytes (read whole: about as much memory). One drone's
+half-hour recording, the dataset's unit, is a few hundred MB."""
 
 # The lab's 2x3 screen (SPEC 3.1, M-SET's testbed.csv).
 _TESTBED_PITCH = (0.5533, 0.47)
@@ -452,12 +463,7 @@ def load_mset_csv(path: str | os.PathLike, *, cell_size: Sequence[float] | float
     src = str(path)
     if margin_m is not None and not (math.isfinite(margin_m) and margin_m >= 0):
         raise MissionError(f"{src}: margin_m {margin_m!r} must be a finite distance >= 0")
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except OSError as exc:
-        raise MissionError(f"{src}: cannot read the file ({exc.strerror or exc})") from None
-    except UnicodeDecodeError:
-        raise MissionError(f"{src}: not a text file") from None
+    text = read_text(path, MAX_MISSION_BYTES, "the mission file", MissionError, encoding="utf-8-sig")
     lines = text.splitlines()
     rows = csv.reader(lines, skipinitialspace=True)  # lazily: a list of rows would triple the memory
     first = next(((i, r) for i, r in enumerate(rows) if any(c.strip() for c in r)), None)
@@ -733,9 +739,10 @@ def load_pneuma(path: str | os.PathLike, rows: int, cols: int, *,
 def _read_pneuma(path: Path, window_s: tuple[float, float] | None):
     src = str(path)
     try:
-        handle = path.open("rb")  # decoded line by line, so that a bad byte is named by its line
+        data = read_bounded(path, MAX_PNEUMA_BYTES)
     except OSError as exc:
-        raise MissionError(f"{src}: cannot read the file ({exc.strerror or exc})") from None
+        raise MissionError(f"{src}: cannot read the pNEUMA file ({exc.strerror or exc})") from None
+    handle = io.BytesIO(data)  # decoded line by line, so that a bad byte is named by its line
     ids: list[np.ndarray] = []
     lats: list[np.ndarray] = []
     lons: list[np.ndarray] = []

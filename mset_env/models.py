@@ -26,8 +26,9 @@ not used. Flying a model needs NumPy alone, no deep-learning framework.
 
 Everything in both files is checked on loading: known keys and types (each key once), finite
 numbers, array shapes that chain from the observation size to the action space. Sizes are bounded
-before anything large is read, so a hostile file cannot exhaust memory: ``model.json`` is at most
-:data:`MAX_JSON_BYTES`; the archive's member list, each member's declared size and each ``.npy``
+before anything large is read, so a hostile file cannot exhaust memory: both are regular files
+(never a pipe or a device), ``model.json`` of at most :data:`MAX_JSON_BYTES` and ``model.npz`` of
+at most :data:`MAX_NPZ_BYTES`; the archive's member list, each member's declared size and each ``.npy``
 header (numeric dtype and shape) are checked before any array data is decompressed, and the
 arrays hold at most :data:`MAX_ELEMENTS` numbers in all. Errors name the file and the entry
 (:class:`ModelError`, the only exception a bad file raises).
@@ -35,6 +36,7 @@ arrays hold at most :data:`MAX_ELEMENTS` numbers in all. Errors name the file an
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -47,7 +49,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from .baselines.policy import Policy, check_trained_model, flight_settings
-from .files import atomic_output, load_json, shown
+from .files import atomic_output, load_json, read_bounded, shown
 
 __all__ = ["FORMAT", "VERSION", "ModelError", "PolicyNetwork", "model_paths", "is_model", "load_model",
            "save_model", "space_to_json", "torch_mlp_layers", "check_same_actions", "WeightsPolicy", "load_weights_policy",
@@ -62,6 +64,7 @@ MAX_BYTES = 8 * MAX_ELEMENTS  # the arrays' data as stored, in all (float64 at m
 MAX_SPACE_SIZE = 1_000_000  # observation size and number of discrete actions
 MAX_JSON_BYTES = 64 * 2**20  # model.json; an observation space of MAX_SPACE_SIZE bounds fits
 _MAX_NPY_HEADER = 10_000  # numpy's own limit on an .npy header
+MAX_NPZ_BYTES = MAX_BYTES + MAX_BYTES // 64 + MAX_ARRAYS * 16 * 1024  # the data, deflate's growth, the headers
 _MAX_DIRECTORY_BYTES = MAX_ARRAYS * 1024  # the zip's list of members, read whole by zipfile
 _EOCD = struct.Struct("<4s4H2LH")  # a zip's end-of-central-directory record
 
@@ -198,7 +201,7 @@ def load_model(path: str | os.PathLike) -> PolicyNetwork:
     """Read a weights-only model (see the module docstring); raises :class:`ModelError`."""
     npz_path, json_path = model_paths(path)
     for p in (npz_path, json_path):
-        if not p.is_file():
+        if not p.exists():  # other kinds of file are refused when read
             raise ModelError(f"{p}: no such model file (a model is model.npz plus model.json)")
     meta = _read_json(json_path)
     label = str(json_path)
@@ -230,13 +233,17 @@ def _read_json(path: Path) -> Any:
 
 
 def _read_arrays(path: Path) -> dict[str, np.ndarray]:
-    """The arrays of an ``.npz``, each checked from the archive's directory and its ``.npy`` header
-    before its data is decompressed."""
+    """The arrays of an ``.npz`` (a regular file of at most :data:`MAX_NPZ_BYTES`), each checked
+    from the archive's directory and its ``.npy`` header before its data is decompressed."""
     try:
-        with path.open("rb") as handle:
-            _check_directory(handle, path)
-            with zipfile.ZipFile(handle) as archive:
-                return _read_members(archive, path)
+        data = read_bounded(path, MAX_NPZ_BYTES)
+    except OSError as exc:
+        raise ModelError(f"{path}: cannot read the model's arrays ({exc.strerror or exc})") from None
+    try:
+        handle = io.BytesIO(data)
+        _check_directory(handle, path)
+        with zipfile.ZipFile(handle) as archive:
+            return _read_members(archive, path)
     except ModelError:
         raise
     # What zipfile, zlib and numpy's header reader raise for a damaged or crafted file.

@@ -13,6 +13,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from .files import atomic_output
 from .missions import Mission
 
 __all__ = ["Renderer", "EnvRenderer", "save_animation"]
@@ -231,7 +232,9 @@ class EnvRenderer:
 
 
 def save_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int = 10) -> Path:
-    """Write frames as a GIF (Pillow, always available) or MP4 (needs imageio with ffmpeg)."""
+    """Write frames as a GIF (Pillow, always available) or MP4 (needs imageio with ffmpeg). The
+    file is written whole beside ``path`` and renamed over it: a link or special file planted at
+    the name is replaced, its target untouched."""
     path = Path(path)
     if not frames:
         raise ValueError("no frames to save")
@@ -240,8 +243,9 @@ def save_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: i
         from PIL import Image
 
         images = [Image.fromarray(np.asarray(f, np.uint8)) for f in frames]
-        images[0].save(path, save_all=True, append_images=images[1:], duration=max(int(1000 / fps), 20),
-                       loop=0, optimize=False)
+        with atomic_output(path) as tmp:  # the temporary name keeps the suffix the writers go by
+            images[0].save(tmp, save_all=True, append_images=images[1:], duration=max(int(1000 / fps), 20),
+                           loop=0, optimize=False)
         return path
     if suffix == ".mp4":
         try:
@@ -249,6 +253,7 @@ def save_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: i
         except ImportError as exc:
             raise ImportError("MP4 export needs imageio and imageio-ffmpeg; use a .gif path "
                               "or pip install imageio imageio-ffmpeg") from exc
-        imageio.mimsave(path, [np.asarray(f, np.uint8) for f in frames], fps=fps)
+        with atomic_output(path) as tmp:
+            imageio.mimsave(tmp, [np.asarray(f, np.uint8) for f in frames], fps=fps)
         return path
     raise ValueError(f"unsupported animation format {suffix!r}; use .gif or .mp4")

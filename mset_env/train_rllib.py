@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -19,6 +20,7 @@ import numpy as np
 
 from .baselines.policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
 from .core import WHOLE_MISSION, resample_from
+from .files import atomic_output, open_output, temporary_name
 
 __all__ = ["RLlibConfig", "train", "export_rllib", "RLlibPolicy", "load_rllib_policy", "ENV_NAME"]
 
@@ -85,10 +87,20 @@ def _shared(agent_id, *args, **kwargs) -> str:
 def train(config: RLlibConfig, out_dir: str | os.PathLike) -> Path:
     """Train; write the checkpoint (``checkpoint/``, RLlib's own format), the shared module as a
     weights-only model (``model.npz`` + ``model.json``, see :mod:`mset_env.models`),
-    ``progress.csv`` and ``config.json``. Returns the checkpoint's path."""
+    ``progress.csv`` and ``config.json``. Returns the checkpoint's path.
+
+    No file is written through a link planted at its name: ``progress.csv`` refuses one
+    (:func:`~mset_env.files.open_output`), the other files are written beside their names and
+    renamed over them; the checkpoint is saved into a new folder that then takes the name
+    ``checkpoint``. Anything already at that name (an earlier run's checkpoint, a file, a link)
+    is refused with a ``ValueError`` before training starts, never replaced."""
+    out = Path(out_dir).resolve()
+    checkpoint = out / "checkpoint"
+    if os.path.lexists(checkpoint):
+        raise ValueError(f"{checkpoint} already exists (an earlier run's checkpoint?); choose another --out "
+                         f"folder or move it away")
     import ray
 
-    out = Path(out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
     started = False
     if not ray.is_initialized():
@@ -98,7 +110,7 @@ def train(config: RLlibConfig, out_dir: str | os.PathLike) -> Path:
     try:
         algo = _algo_config(config).build_algo()
         start = time.perf_counter()
-        with (out / "progress.csv").open("w", newline="") as handle:
+        with open_output(out / "progress.csv", "w", newline="", encoding="utf-8") as handle:
             writer = csv.writer(handle)
             writer.writerow(["iteration", "env_steps", "episode_return_mean", "seconds"])
             for it in range(config.iterations):
@@ -107,14 +119,21 @@ def train(config: RLlibConfig, out_dir: str | os.PathLike) -> Path:
                 writer.writerow([it + 1, runners.get("num_env_steps_sampled_lifetime"),
                                  runners.get("episode_return_mean"), round(time.perf_counter() - start, 2)])
                 handle.flush()
-        checkpoint = out / "checkpoint"
-        algo.save(str(checkpoint))
+        fresh = temporary_name(checkpoint)
+        fresh.mkdir()  # exclusively: nothing planted can be in it
+        try:
+            algo.save(str(fresh))
+            os.rename(fresh, checkpoint)  # fails rather than replace anything at the name
+        except BaseException:
+            shutil.rmtree(fresh, ignore_errors=True)
+            raise
         module = algo.get_module("shared")
         settings = {k: v for k, v in asdict(config).items() if k in _ENV_KEYS}
         export_rllib(module, out / "model", settings, {**asdict(config), "seconds": round(time.perf_counter() - start, 2)})
         algo.stop()
-        (out / "config.json").write_text(json.dumps({"framework": "rllib", "algorithm": "PPO",
-                                                     "config": asdict(config)}, indent=2))
+        with atomic_output(out / "config.json") as tmp:
+            tmp.write_text(json.dumps({"framework": "rllib", "algorithm": "PPO", "config": asdict(config)}, indent=2),
+                           encoding="utf-8")
         return checkpoint
     finally:
         if started:

@@ -14,8 +14,10 @@ observation. ``seed`` seeds the worlds, so ``PPO(seed=...)`` reproduces a run.
 from __future__ import annotations
 
 import functools
+import io
 import os
 import time
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
@@ -24,15 +26,21 @@ import numpy as np
 
 from .baselines.policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
 from .core import WHOLE_MISSION, EnvSettings, SwarmCore, check_seed, make_settings, resample_from
+from .files import atomic_output, open_output, read_bounded
 from .parallel import drone_spaces
 
 try:
+    from stable_baselines3.common.logger import CSVOutputFormat
     from stable_baselines3.common.vec_env import VecEnv, VecMonitor
 except ImportError as exc:
     raise ImportError("training needs the rl extra: pip install 'mset-env[rl]'") from exc
 
 __all__ = ["SB3Config", "RECIPE", "DroneSlotVecEnv", "make_vec_env", "make_supersuit_vec_env", "SeededVecEnv",
-           "make_ppo", "train", "export_sb3", "env_settings", "SB3Policy", "load_sb3_policy"]
+           "make_ppo", "train", "export_sb3", "env_settings", "SB3Policy", "load_sb3_policy", "MAX_SB3_BYTES",
+           "ProgressCSV"]
+
+MAX_SB3_BYTES = 2**30
+"""Largest SB3 model file read, in bytes (the recipe's PPO, optimizer state included, takes 0.2 MB)."""
 
 
 @dataclass
@@ -342,8 +350,10 @@ def SeededVecEnv(venv):  # noqa: N802 - behaves like a class for its users
 
 def train(config: SB3Config, out_dir: str | os.PathLike, progress: bool = False) -> Path:
     """Train PPO; write the weights-only model (``model.npz`` + ``model.json``, see
-    :mod:`mset_env.models`), the training log and, if asked, SB3 checkpoints. Returns the path
-    of ``model.npz``."""
+    :mod:`mset_env.models`), the training log (``logs/progress.csv``) and, if asked, SB3
+    checkpoints (``checkpoints/ppo_<timesteps>_steps.zip``). Returns the path of ``model.npz``.
+    No file is written through a link planted at its name: the log refuses one, the models and
+    checkpoints are written beside their names and renamed over them."""
     import torch
 
     out = Path(out_dir)
@@ -366,23 +376,73 @@ def make_ppo(config: SB3Config, env: VecEnv):
 
 
 def _train(config: SB3Config, out: Path) -> Path:
-    from stable_baselines3.common.callbacks import CheckpointCallback
-    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.logger import Logger, make_output_format
 
     env = make_vec_env(config)
     model = make_ppo(config, env)
-    formats = ["csv"] if config.log == "csv" else ["csv", "tensorboard"]
-    model.set_logger(configure(str(out / "logs"), formats))
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    formats = [ProgressCSV(logs / "progress.csv")]
+    if config.log == "tensorboard":
+        formats.append(make_output_format("tensorboard", str(logs)))
+    model.set_logger(Logger(str(logs), formats))
     callbacks = [_mission_logger()]
     if config.checkpoint_every:
-        callbacks.append(CheckpointCallback(max(1, config.checkpoint_every // env.num_envs),
-                                            str(out / "checkpoints"), name_prefix="ppo"))
+        callbacks.append(_checkpoints(max(1, config.checkpoint_every // env.num_envs), out / "checkpoints"))
     start = time.perf_counter()
     model.learn(total_timesteps=config.timesteps, callback=callbacks, progress_bar=False)
     training = {**asdict(config), "train_seconds": round(time.perf_counter() - start, 2)}
     path = export_sb3(model, out / "model", env_settings(config), training)
     env.close()
     return path
+
+
+class ProgressCSV(CSVOutputFormat):
+    """SB3's CSV log (``progress.csv``), opened with :func:`~mset_env.files.open_output` (a link
+    planted at the name is refused, never written through). SB3's writer rewrites the file from
+    its header when a new key appears, reading it back; here it rewrites a copy in memory, and the
+    file gets the new lines, or all of them after a new key."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.keys: list[str] = []
+        self.separator, self.quotechar = ",", '"'
+        self.file = io.StringIO()
+        self._disk = open_output(path, "w", encoding="utf-8")
+        self._written = 0
+
+    def write(self, key_values, key_excluded, step: int = 0) -> None:
+        keys = len(self.keys)
+        super().write(key_values, key_excluded, step)
+        text = self.file.getvalue()
+        if len(self.keys) != keys:
+            self._disk.seek(0)
+            self._disk.truncate()
+            self._disk.write(text)
+        else:
+            self._disk.write(text[self._written:])
+        self._disk.flush()
+        self._written = len(text)
+
+    def close(self) -> None:
+        self._disk.close()
+        self.file.close()
+
+
+def _checkpoints(every: int, folder: Path):
+    """A callback that saves the model every ``every`` calls as ``ppo_<timesteps>_steps.zip`` in
+    ``folder``, as SB3's ``CheckpointCallback`` names them, each written beside its name and
+    renamed over it (SB3's own save would write through a link planted at the name)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Checkpoints(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.n_calls % every == 0:
+                folder.mkdir(parents=True, exist_ok=True)
+                with atomic_output(folder / f"ppo_{self.num_timesteps}_steps.zip") as tmp:
+                    self.model.save(tmp)  # the temporary name keeps the .zip SB3 would add
+            return True
+
+    return Checkpoints()
 
 
 def _mission_logger():
@@ -447,7 +507,11 @@ class SB3Policy(Policy):
         from stable_baselines3 import PPO
 
         self.path = Path(path)
-        self.model = PPO.load(self.path, device="cpu")
+        data = _read_model(self.path)
+        try:
+            self.model = PPO.load(io.BytesIO(data), device="cpu")
+        except Exception as exc:  # noqa: BLE001 - unpickling a damaged file can raise anything
+            raise ValueError(f"{self.path}: cannot load the SB3 model ({type(exc).__name__}: {exc})") from None
         self.deterministic = deterministic
         self.trained_with = training_settings(self.path.with_name("config.json"))
         self.flies_in = flight_settings(self.trained_with)
@@ -464,15 +528,29 @@ class SB3Policy(Policy):
                 for i, a in enumerate(agents)}
 
 
+def _read_model(path: Path) -> bytes:
+    """The bytes of an SB3 model file: a regular file of at most :data:`MAX_SB3_BYTES`."""
+    try:
+        return read_bounded(path, MAX_SB3_BYTES)
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read the SB3 model ({exc.strerror or exc})") from None
+
+
 def load_sb3_policy(path: str, trust: bool = False, **kwargs):
     """A :class:`SB3Policy` when ``path`` is an SB3 model file, else None. Loading one unpickles
-    its data, so it needs ``trust=True`` (the file is recognised from its zip listing alone)."""
-    import zipfile
-
-    if not (os.path.isfile(path) and zipfile.is_zipfile(path)):
+    its data, so it needs ``trust=True`` (the file is recognised from its zip listing alone). A
+    zip whose listing cannot be read raises ``ValueError`` naming the file."""
+    if not os.path.isfile(path):
         return None
-    with zipfile.ZipFile(path) as archive:
-        if "policy.pth" not in archive.namelist():
-            return None
+    data = io.BytesIO(_read_model(Path(path)))
+    if not zipfile.is_zipfile(data):
+        return None
+    try:
+        with zipfile.ZipFile(data) as archive:
+            names = archive.namelist()
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, NotImplementedError) as exc:
+        raise ValueError(f"{path}: not a readable zip archive ({exc})") from None
+    if "policy.pth" not in names:
+        return None
     require_trust(path, "an SB3 model file unpickles its data when it is loaded", trust)
     return SB3Policy(path, **kwargs)

@@ -265,11 +265,15 @@ def test_counts_must_be_integers_of_at_least_one(tmp_path, key, value):
 
 
 @pytest.mark.parametrize("props, message", [
-    ("numChildren=100000000000000000000\n", "numChildren = 100000000000000000000 is above the largest supported, 1000"),
-    ("numIterations=1000000000000\n", "numIterations = 1000000000000 is above the largest supported, 100000"),
-    ("numSimulations=100000000000\n", "numSimulations = 100000000000 is above the largest supported, 10000"),
+    ("numChildren=1001\n", "numChildren = 1001 is above the largest supported, 1000"),
+    ("numIterations=100001\n", "numIterations = 100001 is above the largest supported, 100000"),
+    ("numSimulations=2147483647\n", "numSimulations = 2147483647 is above the largest supported, 10000"),
     ("numSimulations=10000\nnumIterations=10000\n", "numSimulations x numIterations = 100000000 is above 10000000"),
-    ("shuffle=100000000000000000000\n", "shuffle = 100000000000000000000 is above the largest supported, 10000"),
+    ("shuffle=10001\n", "shuffle = 10001 is above the largest supported, 10000"),
+    # beyond Java's int, which Integer.parseInt refuses
+    ("numChildren=2147483648\n", r"numChildren = '2147483648' must be an integer >= 1, as the Java tool reads it "
+                                 r"\(Integer\.parseInt, .* to 2147483647\)"),
+    ("shuffle=100000000000000000000\n", r"shuffle = '100000000000000000000' must be an integer >= 0, as the Java"),
 ])
 def test_counts_too_large_to_finish_are_refused(tmp_path, props, message):
     conf, _ = epos_case(tmp_path, "numAgents=3\n" + props)
@@ -290,7 +294,9 @@ def test_a_negative_num_plans_does_not_drop_plans_through_the_cli(tmp_path, caps
 @pytest.mark.parametrize("props, pattern", [
     ("weightsString = \"0.8,0.5\"\n", r"epos\.properties:3: weightsString '0\.8,0\.5' needs 0 <= alpha, beta "
                                       r"and alpha \+ beta <= 1"),
-    ("weightsString = \"nan,0\"\n", r"epos\.properties:3: weightsString 'nan,0' needs"),
+    ("weightsString = \"NaN,0\"\n", r"epos\.properties:3: weightsString 'NaN,0' needs"),
+    ("weightsString = \"nan,0\"\n", r"epos\.properties:3: weightsString 'nan,0': alpha 'nan' is not a number as "
+                                     r"the Java tool reads it \(Double\.parseDouble"),
     ("weightsString = 0.1\n", r"epos\.properties:3: weightsString '0\.1' must be 'alpha,beta'"),
     ("globalCostFunction=MAGIC\n", r"epos\.properties:3: unknown globalCostFunction 'MAGIC' \(VAR, RSS"),
     ("scaling=LOG\n", r"epos\.properties:3: unknown scaling 'LOG'"),
@@ -331,11 +337,15 @@ def test_a_binary_plan_file_is_named_with_its_line(tmp_path, capsys):
 
 @pytest.mark.parametrize("text, pattern", [
     ("0.5:\n", r"agent_0\.plans:1: no values after the score"),
-    ("0.5:1,2,3\nabc:1,2,3\n", r"agent_0\.plans:2: value 'abc' is not a number"),
-    ("0.5:1,,3\n", r"agent_0\.plans:1: value '' is not a number"),
-    ("0.5:1,2:3\n", r"agent_0\.plans:1: value '2:3' is not a number"),
+    ("0.5:1,2,3\nabc:1,2,3\n", r"agent_0\.plans:2: the score 'abc' is not a number as the Java tool reads plans "
+                              r"\(Scanner\.nextDouble"),
+    ("0.5:1,,3\n", r"agent_0\.plans:1: value 2 '' is not a number"),
+    ("0.5:1,2:3\n", r"agent_0\.plans:1: value 2 '2:3' is not a number"),
     ("\x00\x00\x00\x00\n", r"agent_0\.plans:1: expected 'score:v1,v2,\.\.\.'"),
-    ("0.5:1,2,3\n0.5:1,inf,3\n", r"agent_0\.plans:2: a value is NaN or infinite"),
+    ("0.5:1,2,3\n0.5:1,Infinity,3\n", r"agent_0\.plans:2: value 2 'Infinity' is not finite \(the Java tool reads it "
+                                      r"as Infinity\); I-EPOS needs finite numbers"),
+    ("0.5:1,2,3\n0.5:1,1e400,3\n", r"agent_0\.plans:2: value 2 '1e400' is not finite"),
+    ("0.5:1,2,3\n0.5:1,inf,3\n", r"agent_0\.plans:2: value 2 'inf' is not a number"),
     ("", r"agent_0\.plans: no plan in the file"),
 ])
 def test_garbled_plan_files_are_named_with_their_line(tmp_path, text, pattern):
@@ -357,8 +367,10 @@ def test_agents_with_other_plan_counts_or_dimensions_are_named(tmp_path):
 
 @pytest.mark.parametrize("content, pattern", [
     (b"1.0,2.0\n", r"goal\.target: 2 values, but the plans have 3 dimensions"),
-    (b"\n\n1.0,x,3.0\n", r"goal\.target:3: value 'x' is not a number"),
-    (b"1.0,nan,3.0\n", r"goal\.target:1: a value is NaN or infinite"),
+    (b"\n\n1.0,x,3.0\n", r"goal\.target:3: value 2 'x' is not a number as the Java tool reads goals "
+                       r"\(Double\.parseDouble"),
+    (b"1.0,NaN,3.0\n", r"goal\.target:1: value 2 'NaN' is not finite \(the Java tool reads it as NaN\)"),
+    (b"1.0,nan,3.0\n", r"goal\.target:1: value 2 'nan' is not a number"),
     (b"1.0,\xe9,3.0\n", r"goal\.target:1: not UTF-8 text \(byte 0xe9\)"),
     (b"  \n", r"goal\.target: the goal file is empty"),
 ])
@@ -400,3 +412,89 @@ def test_a_repeated_header_column_and_oversized_maps_are_refused(tmp_path):
         resolve_mission("grid1000x1000")
     with pytest.raises(MissionError, match="unknown mission 'grid²x²'"):
         resolve_mission("grid²x²")
+
+
+# ----------------------------------------------------------------------------- numbers as the Java tool reads them
+
+# Each spelling with what the Java tool (OpenJDK 17) reads from it, or None where it throws.
+GOAL_SPELLINGS = [("0x1p3", 8.0), ("0x1P-2", 0.25), ("0x.8p1", 1.0), ("1d", 1.0), ("1.5e3F", 1500.0), (" 2.5 ", 2.5),
+                  ("\ufeff3", 3.0), ("+.5", 0.5), ("1_000", None), ("١", None), ("１", None), ("inf", None),
+                  ("nan", None), ("0x1", None), ("1e", None), ("NaNd", None), ("1 2", None)]
+PLAN_SPELLINGS = [("١", 1.0), ("１", 1.0), ("٣e١", 30.0), ("0x1.0p3", 8.0), ("5.", 5.0), ("-.5", -0.5),
+                  ("0x1p3", None), ("0x.8", None), ("1d", None), ("1_000", None), ("nan", None), ("∞", None),
+                  (" 1", None), ("𝟏", None)]
+
+
+def _read_goal_value(tmp_path, text):
+    path = tmp_path / "goal.target"
+    path.write_text(f"1,{text},3\n", encoding="utf-8")
+    return read_goal(path)
+
+
+@pytest.mark.parametrize("text, java", GOAL_SPELLINGS)
+def test_goal_values_are_read_as_javas_double_parse_double(tmp_path, text, java):
+    if java is None:
+        with pytest.raises(EposFileError, match=r"goal\.target:1: value 2 .* is not a number as the Java tool reads "
+                                                r"goals \(Double\.parseDouble"):
+            _read_goal_value(tmp_path, text)
+    else:
+        assert _read_goal_value(tmp_path, text).tolist() == [1.0, java, 3.0]
+
+
+@pytest.mark.parametrize("text, java", PLAN_SPELLINGS)
+def test_plan_values_are_read_as_javas_scanner(tmp_path, text, java):
+    path = tmp_path / "agent_0.plans"
+    path.write_text(f"0.5:1,2\n0.25:1,{text}\n", encoding="utf-8")
+    if java is None:
+        with pytest.raises(EposFileError, match=r"agent_0\.plans:2: value 2 .* is not a number as the Java tool reads "
+                                                r"plans \(Scanner\.nextDouble"):
+            read_plans(path)
+    else:
+        assert read_plans(path)[0][1].tolist() == [1.0, java]
+
+
+def test_plan_scores_may_group_thousands_and_trailing_commas_end_the_values(tmp_path):
+    path = tmp_path / "agent_0.plans"
+    path.write_text("1,000.5:1,2,\n٢:3,4\n", encoding="utf-8")
+    vectors, scores = read_plans(path)
+    assert scores.tolist() == [1000.5, 2.0] and vectors.tolist() == [[1.0, 2.0], [3.0, 4.0]]
+    path.write_text("12,34:1,2\n")
+    with pytest.raises(EposFileError, match=r"agent_0\.plans:1: the score '12,34' is not a number"):
+        read_plans(path)
+
+
+@pytest.mark.parametrize("value, java", [("１６", 16), ("+3", 3), ("\ufeff4", 4), ('"5"', 5), ("1 2", 12),
+                                         ("1_0", None), ("0x10", None), ("2147483648", None), ("5.0", None)])
+def test_counts_are_read_as_javas_integer_parse_int(tmp_path, value, java):
+    conf, _ = epos_case(tmp_path, f"numIterations={value}\n")
+    if java is None:
+        with pytest.raises(EposFileError, match=r"epos\.properties:3: numIterations = .* must be an integer >= 1, as "
+                                                r"the Java tool reads it \(Integer\.parseInt"):
+            read_config(conf)
+    else:
+        assert read_config(conf).num_iterations == java
+
+
+@pytest.mark.parametrize("weights, java", [("0x1p-2,0.25d", (0.25, 0.25)), ("\"0.1, 0.2\"", (0.1, 0.2)),
+                                           ("0.3,0.4,", (0.3, 0.4)), ("1_0,0", None), ("٠,0", None)])
+def test_weights_are_read_as_javas_double_parse_double(tmp_path, weights, java):
+    conf, _ = epos_case(tmp_path, f"weightsString={weights}\n")
+    if java is None:
+        with pytest.raises(EposFileError, match=r"epos\.properties:3: weightsString .*: alpha .* is not a number as "
+                                                r"the Java tool reads it \(Double\.parseDouble"):
+            read_config(conf)
+    else:
+        cfg = read_config(conf)
+        assert (cfg.alpha, cfg.beta) == java
+
+
+def test_java_spellings_through_mset_epos(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    conf, data = epos_case(tmp_path, "globalCostFunction=RSS\nnumIterations=２\n")
+    (data / "goal.target").write_text("0x1p0,2d,3\n")
+    assert main(["epos", str(conf), "--out", "a"]) == 0
+    assert (tmp_path / "a" / "global-response.csv").read_text().splitlines()[1] == "-1,-1,1.0,2.0,3.0"
+    (data / "goal.target").write_text("1,2_0,3\n")
+    assert main(["epos", str(conf), "--out", "b"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "goal.target:1: value 2 '2_0' is not a number as the Java tool reads goals" in err

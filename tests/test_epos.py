@@ -229,7 +229,7 @@ def test_plan_and_goal_files_round_trip(tmp_path):
     assert np.array_equal(v, vectors) and s.tolist() == [0.25, 0.75]
     write_goal(tmp_path / "goal.target", [1.0, 2.0, 3.0])
     (tmp_path / "agent_1.plans").write_text("0.1:1,2\n0.2:1,x\n")
-    with pytest.raises(EposFileError, match=r"agent_1\.plans:2: value 'x' is not a number"):
+    with pytest.raises(EposFileError, match=r"agent_1\.plans:2: value 2 'x' is not a number"):
         read_plans(tmp_path / "agent_1.plans")
     (tmp_path / "agent_2.plans").write_text("0.1:1,2\n0.2:1,2,3\n")
     with pytest.raises(EposFileError, match=r"agent_2\.plans:2: 3 values, expected 2"):

@@ -128,7 +128,7 @@ def test_explicit_cell_size_that_overlaps_is_refused(tmp_path):
 def test_leading_spaces_and_missing_file(tmp_path):
     path = write(tmp_path, "type, id, x, y, z, value\nSENSE, 0, 0, 0, 1, 5\nSENSE,1, 1,0,1, 3\nBASE, 0, -1, -1, 0, 0\n")
     assert load_mset_csv(path).requirements.tolist() == [5, 3]
-    with pytest.raises(MissionError, match=r"nope\.csv: cannot read the file"):
+    with pytest.raises(MissionError, match=r"nope\.csv: cannot read the mission file \(No such file"):
         load_mset_csv(tmp_path / "nope.csv")
 
 
