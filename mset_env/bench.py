@@ -2,10 +2,16 @@
 
 A sweep is a list of runs, each ``(method, mission, n_drones, map, seed)``: the mission with the
 map's seeded requirements (``mission_seed=map``), flown once by the method with the episode seed
-``seed * 100003 + map``. A run's key names these five (and the action mode and env settings when
-they are not the defaults); a trained model's runs are keyed by its files' content too (see
-:func:`model_digest`), so a model retrained into the same path is flown again, never reported with
-the old one's results. What a sweep folder guarantees:
+``seed * 100003 + map``. A run's key holds everything that decides its result:
+``method|mission|n_drones|map|seed|v2:<digest>``, readable at the front, then (after the key
+format's version) a SHA-256 of the run's fully resolved env settings (every field of the
+:class:`~mset_env.core.EnvSettings` that :func:`~mset_env.core.make_settings` builds, defaults
+included: the world, the drone preset, the reward weights, the resolved ``max_cycles``, the action
+mode...), of the resolved mission's content (a rewritten mission file is another mission) and of the
+policy (its name and class, what it is built with, and the content of the files it is built from: a
+trained model's files, a plan file). So a rerun after any of these changed flies the run again and
+never reports the old result; a run whose mission, policy or settings change while its sweep runs
+fails instead of being recorded under the key planned. What a sweep folder guarantees:
 
 - Each run once. A configuration lists every method, mission, drone count, map and seed once (a
   value given twice is refused: :class:`SweepConfigError`; registered methods and built-in missions
@@ -14,17 +20,24 @@ the old one's results. What a sweep folder guarantees:
 - Nothing finished is lost. Every finished run is appended at once to ``runs.jsonl`` (one JSON
   object per line, synced), so an interrupted, killed or failing sweep keeps what it flew and a
   rerun resumes. A line cut off by an interruption (or a garbled or repeated one, or a row without
-  the fields and types of a result) is dropped when the next sweep opens the folder, which rewrites
-  the file whole and notes each line dropped; that run runs again.
+  the fields and types of a result, or with a number that is not finite) is dropped when the next
+  sweep opens the folder, which rewrites the file whole and notes each line dropped; that run runs
+  again. Rows keyed under an older key format are kept in the file but not reported (their runs
+  are flown again under the current key).
 - One sweep at a time per folder: a sweep holds an ``flock`` on ``.lock`` (released by the
   operating system when its process ends, however it ends); a second sweep fails at once with
   :class:`SweepBusyError`, naming the holder's pid. Ray workers do not take the lock (only the
   process that writes does).
-- Whole files. ``results.csv`` (and ``results.parquet`` with pyarrow), ``provenance.json``
-  (package version, git revision, configuration, seeds, machine), ``summary.md`` and the figures
-  are written to a temporary file in the folder, synced and renamed over the old one, so a crash or
-  a full disk leaves the previous version whole. An I/O error or an unusable folder raises
-  :class:`OutputError`, which names the file and keeps every finished run.
+- Whole files, never written through a link. ``results.csv`` (and ``results.parquet`` with
+  pyarrow), ``provenance.json`` (package version, git revision, configuration, the settings each
+  method flew with, seeds, machine), ``summary.md`` and the figures are written to a temporary file
+  in the folder, synced and renamed over the old one (a link or special file at the name is
+  replaced, its target untouched), so a crash or a full disk leaves the previous version whole.
+  ``.lock`` and ``runs.jsonl``, written in place, are refused if they are a symbolic link, a
+  special file or a file of several names; every file the sweep reads is refused unless it is a
+  regular file within its size bound. The sweep deletes only its own temporary files of the names
+  it writes (left by a process killed while writing), never a user's file. An I/O error or an
+  unusable folder raises :class:`OutputError`, which names the file and keeps every finished run.
 - Local worker processes end with the sweep's process, even when it is killed (each watches the
   parent's sentinel, which the operating system makes ready when the parent dies).
 - Sizes are bounded (:data:`LIMITS`): a configuration is checked on construction, whether it comes
@@ -39,6 +52,7 @@ import dataclasses
 import errno
 import hashlib
 import json
+import math
 import os
 import platform
 import re
@@ -52,7 +66,7 @@ from typing import Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 
-from .files import atomic_output, load_json
+from .files import atomic_output, load_json, open_output, read_bounded, remove_temporaries, shown
 
 try:
     import fcntl
@@ -81,6 +95,9 @@ class SweepLimits:
     max_seed: int = 2**31 - 1
     max_cycles: int = 1_000_000  # decisions per episode
     max_config_bytes: int = 16 * 2**20  # a JSON file of settings
+    # runs.jsonl, read whole when a sweep opens its folder: max_runs rows of about 21 KB (a testbed
+    # run writes 1.5 KB, 64 drones on a 10x10 map 13 KB, 256 drones on a 10x10 grid 37 KB)
+    max_runs_bytes: int = 2 * 2**30
 
 
 LIMITS = SweepLimits()
@@ -398,12 +415,23 @@ PRESETS = {
 }
 
 
+KEY_FORMAT = "v2"  # the version of a run key's tail; rows under another key are kept but not reported
+_CURRENT_KEY = re.compile(rf"[^|]+\|[^|]+\|[0-9]+\|[0-9]+\|[0-9]+\|{KEY_FORMAT}:[0-9a-f]{{24}}")
+# Fields of the env settings that the provenance leaves to the configuration (which names the
+# missions, drone counts and maps) rather than listing once per run.
+_PER_RUN = ("mission", "mission_spec", "n_drones", "mission_seed")
+
+
 @dataclass(frozen=True, order=True)
 class Run:
-    """One mission flown once. ``trust`` lets the method be one whose loading runs code (an entry
-    point, a model that unpickles: see :func:`mset_env.baselines.policy.make_policy`); ``model`` is
-    the :func:`model_digest` of a trained model's files (part of the key; the run refuses to fly a
-    model whose files have changed since)."""
+    """One mission flown once, as :func:`plan_runs` plans it. ``max_cycles``, ``action_mode`` and
+    ``env`` are what its env is made with (``max_cycles`` None: the mission's time limit);
+    ``trust`` lets the method be one whose loading runs code (an entry point, a model that
+    unpickles: see :func:`mset_env.baselines.policy.make_policy`); ``model`` is the
+    :func:`model_digest` of a trained model's files; ``digest`` is the digest of everything that
+    decides the result (the key's tail, see the module docstring), which :func:`run_one` checks
+    before it flies, so that a run whose mission, policy or settings changed since it was planned
+    is never recorded under its key."""
 
     method: str
     mission: str
@@ -415,31 +443,152 @@ class Run:
     env: dict = field(default_factory=dict, compare=False)
     trust: bool = field(default=False, compare=False)
     model: str | None = field(default=None, compare=False)
+    digest: str = field(default="", compare=False)
 
     @property
     def key(self) -> str:
-        key = f"{self.method}|{self.mission}|{self.n_drones}|{self.map}|{self.seed}"
-        if self.model is not None:
-            key += f"|model={self.model}"
-        if self.action_mode != "velocity":
-            key += f"|{self.action_mode}"
-        if self.env:
-            key += "|" + json.dumps(self.env, sort_keys=True)
-        return key
+        return _key(self, self.digest)
+
+    @property
+    def name(self) -> str:
+        """The key's readable part, ``method|mission|n_drones|map|seed``, which messages name a run by."""
+        return f"{self.method}|{self.mission}|{self.n_drones}|{self.map}|{self.seed}"
 
     @property
     def episode_seed(self) -> int:
         return self.seed * 100003 + self.map
 
 
+def _key(run: Run, digest: str) -> str:
+    """The readable part (what :func:`_row_problem` checks against the row), then the digest."""
+    return f"{run.name}|{KEY_FORMAT}:{digest}"
+
+
 def plan_runs(config: SweepConfig, trust: bool = False) -> list[Run]:
-    """Every run of ``config``, each key once (the configuration lists each value once). Reads the
-    trained models' files for their digests; :class:`RunError` if one cannot be read."""
-    digests = {m: model_digest(m) for m in config.methods}
-    flights = {m: method_settings(config, _policy(m, trust)) for m in config.methods}
-    return [Run(m, mission, n, k, s, *flights[m], trust, digests[m])
-            for mission in config.missions for n in config.drones_of(mission) for m in config.methods
-            for k in config.maps_of(mission) for s in config.seeds]
+    """Every run of ``config``, each key once (the configuration lists each value once), keyed by
+    everything that decides its result (see the module docstring). Builds each method's policy and
+    each run's env settings, and reads the trained models' and the missions' files for their
+    digests; :class:`RunError` if one cannot be read or an env cannot be built."""
+    return _plan(config, trust)[0]
+
+
+def _plan(config: SweepConfig, trust: bool) -> tuple[list[Run], dict]:
+    """The runs of ``config`` and what each method flies with (for the provenance): per method, its
+    policy's identity and, per mission, the env settings of its runs (:func:`_flown_with`)."""
+    models = {m: model_digest(m) for m in config.methods}
+    policies = {m: _policy(m, trust) for m in config.methods}
+    identities = {m: _policy_identity(m, policies[m], models[m]) for m in config.methods}
+    identity_texts = {m: _text(identities[m]) for m in config.methods}
+    flights = {m: method_settings(config, policies[m]) for m in config.methods}
+    # Each distinct env is resolved once (the methods often share theirs), as its JSON text.
+    envs: dict[tuple, tuple[dict, str]] = {}
+    runs = []
+    for mission in config.missions:
+        for n in config.drones_of(mission):
+            for m in config.methods:
+                max_cycles, action_mode, env = flights[m]
+                flight = json.dumps([max_cycles, action_mode, env], sort_keys=True)
+                for k in config.maps_of(mission):
+                    spec = (flight, mission, n, k)
+                    if spec not in envs:
+                        plain = _resolved_env(mission, n, k, max_cycles, action_mode, env)
+                        envs[spec] = plain, _text(plain)
+                    digest = _digest(envs[spec][1], identity_texts[m])
+                    runs += [Run(m, mission, n, k, s, max_cycles, action_mode, env, trust, models[m], digest)
+                             for s in config.seeds]
+    by_flight: dict[tuple, list[dict]] = {}
+    for (flight, mission, _, _), (plain, _) in envs.items():
+        by_flight.setdefault((flight, mission), []).append(plain)
+    flown_with = {key: _flown_with(plains) for key, plains in by_flight.items()}
+    flown = {}
+    for m in config.methods:
+        flight = json.dumps(list(flights[m]), sort_keys=True)
+        flown[m] = {"policy": identities[m],
+                    "missions": {mission: flown_with[flight, mission] for mission in config.missions
+                                 if (flight, mission) in flown_with}}
+    return runs, flown
+
+
+def _resolved_env(mission: str, n_drones: int, map_id: int, max_cycles: int | None, action_mode: str,
+                  env: dict) -> dict:
+    """The settings an env of the run would have, every field resolved (defaults included), by the
+    function the env itself builds them with, as JSON data (:func:`_plain`)."""
+    from .core import make_settings
+
+    try:
+        settings = make_settings("parallel_env", mission, n_drones, action_mode, max_cycles, mission_seed=map_id,
+                                 **env)
+    except (TypeError, ValueError) as exc:  # a mission file gone bad, an env setting the env refuses
+        raise RunError(f"cannot plan the runs of {mission} with {n_drones} drones on map {map_id}: {exc}") from None
+    return _plain(settings)
+
+
+def _text(plain) -> str:
+    """JSON data as one canonical text (keys sorted, no spaces), what a digest is taken of."""
+    return json.dumps(plain, sort_keys=True, separators=(",", ":"))
+
+
+def _digest(env: str, policy: str) -> str:
+    """A run key's tail: 24 hex digits (96 bits) of a SHA-256 of the run's resolved env settings
+    (the mission's content among them) and its policy's identity, each as its :func:`_text`."""
+    return hashlib.sha256(f"{env}\n{policy}".encode("utf-8")).hexdigest()[:24]
+
+
+def _policy_identity(method: str, policy, model: str | None) -> dict:
+    """What decides how a just-built policy flies: the method, the policy's class, its model's
+    digest and what it was built with (its attributes before any reset, a file it names by the
+    file's content: a plan file, a registered model's weights). The class attributes are code."""
+    kind = type(policy)
+    return {"method": method, "class": f"{kind.__module__}.{kind.__qualname__}", "model": model,
+            "built_with": _plain(getattr(policy, "__dict__", {}), files=True)}
+
+
+def _plain(value, files: bool = False, depth: int = 0):
+    """``value`` as JSON data that identifies it: dataclasses by their fields, arrays by dtype,
+    shape and a SHA-256 of their bytes, mappings and sequences item by item; with ``files``, a path
+    (or a string) that names a regular file by that file's content (:func:`model_digest`), not by
+    where it is (the package's own model is the same model wherever the package is installed).
+    Other objects stand for their type only (a policy's network, whose files are keyed instead)."""
+    if depth > 32:
+        return "<nested too deeply>"
+    if isinstance(value, (str, os.PathLike)):
+        name = os.fspath(value)
+        return {"file_sha256": model_digest(name)} if files and os.path.isfile(name) else name
+    if value is None or isinstance(value, (bool, int, float)):
+        return value
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        if value.dtype.hasobject:  # the bytes of an object array are addresses
+            return [_plain(v, files, depth + 1) for v in value.ravel()]
+        data = hashlib.sha256(np.ascontiguousarray(value).tobytes()).hexdigest()
+        return {"dtype": value.dtype.str, "shape": list(value.shape), "sha256": data}
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name), files, depth + 1) for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v, files, depth + 1) for k, v in value.items()}
+    if isinstance(value, (list, tuple, range)):
+        return [_plain(v, files, depth + 1) for v in value]
+    if isinstance(value, (set, frozenset)):
+        return sorted((_plain(v, files, depth + 1) for v in value), key=lambda v: json.dumps(v, sort_keys=True))
+    return f"<{type(value).__module__}.{type(value).__qualname__}>"
+
+
+def _flown_with(envs: list[dict]) -> dict:
+    """The env settings of a method's runs on one mission, as the provenance shows them: each field
+    (but those the configuration names) with its value, or the list of its values where the runs
+    differ (``max_cycles``, from each map's time limit, unless the sweep sets it)."""
+    out = {}
+    for name in envs[0]:
+        if name in _PER_RUN:
+            continue
+        values = list({json.dumps(env[name], sort_keys=True): env[name] for env in envs}.values())
+        try:
+            values.sort()
+        except TypeError:  # values that do not compare (dicts): in the order of the runs
+            pass
+        out[name] = values[0] if len(values) == 1 else values
+    return out
 
 
 def method_settings(config: SweepConfig, policy) -> tuple[int | None, str, dict]:
@@ -500,20 +649,32 @@ def _sweep_env(mission: str, n_drones: int, mission_seed: int | None, max_cycles
 
 
 def run_one(run: Run) -> dict:
-    """Fly one run and return its result row (the run's fields plus the flattened report)."""
+    """Fly one run and return its result row (the run's fields, the resolved ``max_cycles`` and
+    the flattened report). Refuses (``RuntimeError``) a planned run whose model, mission, policy or
+    env settings have changed since it was planned, and a flight whose row is no result (a number
+    the tables read that is missing or not finite)."""
     from mset_env.baselines.plans import plan_cache_info
     from mset_env.rollout import run_episode
 
     start = time.perf_counter()
     generated = plan_cache_info()["misses"]
-    if run.model is not None and model_digest(run.method) != run.model:
+    model = model_digest(run.method) if run.model is not None else None
+    if model != run.model:
         raise RuntimeError(f"the model {run.method} has changed since the sweep was planned; run the sweep "
                            f"again to fly the new one")
+    policy = _policy(run.method, run.trust)
+    identity = _policy_identity(run.method, policy, model)  # before reset, which adds the episode's state
     env = _sweep_env(run.mission, run.n_drones, run.map, run.max_cycles, run.action_mode, run.env)
-    report = run_episode(env, _policy(run.method, run.trust), seed=run.episode_seed)
+    settings = env.unwrapped.settings
+    digest = _digest(_text(_plain(settings)), _text(identity))
+    if run.digest and digest != run.digest:
+        env.close()
+        raise RuntimeError("the mission, the policy or the env settings of this run have changed since the sweep "
+                           "was planned; run the sweep again to fly them as they are now")
+    report = run_episode(env, policy, seed=run.episode_seed)
     env.close()
-    row = {"key": run.key, "method": run.method, "mission": run.mission, "n_drones": run.n_drones,
-           "map": run.map, "seed": run.seed, "action_mode": run.action_mode,
+    row = {"key": _key(run, digest), "method": run.method, "mission": run.mission, "n_drones": run.n_drones,
+           "map": run.map, "seed": run.seed, "action_mode": run.action_mode, "max_cycles": settings.max_cycles,
            **({"model_digest": run.model} if run.model is not None else {}),
            "team_return": round(env.unwrapped.team_return, 6),
            "wall_s": round(time.perf_counter() - start, 3),
@@ -521,6 +682,9 @@ def run_one(run: Run) -> dict:
     flat = report.to_dict()
     flat.pop("n_drones", None)
     row.update({f"report_{k}" if k in row else k: v for k, v in flat.items()})
+    problem = _row_problem(row)
+    if problem:
+        raise RuntimeError(f"the flight gave {problem}, which is no result")
     return row
 
 
@@ -528,7 +692,7 @@ def _run_named(run: Run) -> dict:
     try:
         return run_one(run)
     except Exception as exc:  # noqa: BLE001 - re-raised with the run's name
-        raise RunError(f"run {run.key} failed: {type(exc).__name__}: {exc}") from exc
+        raise RunError(f"run {run.name} failed: {type(exc).__name__}: {exc}") from exc
 
 
 def check_config(config: SweepConfig, trust: bool = False) -> None:
@@ -556,7 +720,17 @@ def check_config(config: SweepConfig, trust: bool = False) -> None:
 
 # ----------------------------------------------------------------------------- the output folder
 
-_TEMPORARY = ".*.tmp-*"
+_RESULTS = ("results.csv", "results.parquet", "provenance.json", "summary.md")
+# What open_output refuses to write through: a symbolic link, a pipe or device (ENXIO when nobody
+# reads it), a folder, another special file, a file of several names.
+_REFUSED = (errno.ELOOP, errno.ENXIO, errno.EISDIR, errno.EINVAL, errno.EMLINK)
+_MAX_PID_BYTES = 64  # the lock holder's pid and a newline, with room to spare
+
+
+def _written_names(config: SweepConfig) -> list[str]:
+    """The names a sweep of ``config`` writes in its folder (with :func:`write_report`): only their
+    temporary files, left by a process killed while writing them, are ever deleted."""
+    return ["runs.jsonl", *_RESULTS, *(figure_path(".", mission).name for mission in config.missions)]
 
 
 def _prepare_folder(out: Path) -> None:
@@ -571,13 +745,19 @@ def _prepare_folder(out: Path) -> None:
 @contextlib.contextmanager
 def _sweep_lock(out: Path) -> Iterator[None]:
     """Hold ``out/.lock`` (with this process's pid in it) for the block; the operating system drops
-    the lock when the process ends, however it ends."""
+    the lock when the process ends, however it ends. The file is opened in place, refused if it is
+    a link, a special file or a file of several names, and emptied only once the lock is held (the
+    pid of a sweep that holds it stays readable)."""
     path = out / ".lock"
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        handle = open_output(path, "ab", buffering=0)
     except OSError as exc:
+        if exc.errno in _REFUSED:
+            raise OutputError(f"{path}: cannot lock the output folder: {exc.strerror}; remove it or choose "
+                              f"another output folder") from None
         raise OutputError(f"{out}: cannot write in the output folder: {exc.strerror or exc}") from None
-    try:
+    with handle:
+        fd = handle.fileno()
         try:
             if fcntl is not None:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -591,17 +771,19 @@ def _sweep_lock(out: Path) -> Iterator[None]:
             holder = _lock_holder(path)
             raise SweepBusyError(f"{out} is in use by another sweep ({f'pid {holder}' if holder else 'pid unknown'}); "
                                  f"wait for it to end or choose another output folder") from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
+        try:
+            os.ftruncate(fd, 0)
+            handle.write(f"{os.getpid()}\n".encode())
+        except OSError as exc:
+            raise OutputError(f"{path}: cannot write the sweep's pid: {exc.strerror or exc}") from None
         yield
-    finally:
-        os.close(fd)
 
 
 def _lock_holder(path: Path) -> str | None:
+    """The pid in a held ``.lock``, or None if it holds no pid (or is no regular file of a pid)."""
     try:
-        text = path.read_text().strip()
-    except OSError:
+        text = read_bounded(path, _MAX_PID_BYTES).decode("ascii").strip()
+    except (OSError, UnicodeDecodeError):
         return None
     return text if text.isdigit() else None
 
@@ -609,21 +791,33 @@ def _lock_holder(path: Path) -> str | None:
 class _RunStore:
     """``runs.jsonl``: the finished runs, one JSON object per line, appended and synced one by one.
 
-    Opening it drops what an interruption can leave behind (a cut last line, a garbled line, a key
-    written twice by an older version) and any row without a result's fields (:func:`_row_problem`)
-    by rewriting the file whole, so every append starts on a new line; the runs of dropped lines
-    run again.
+    It is opened in place (refused if it is a link, a special file or a file of several names) and
+    read within :attr:`SweepLimits.max_runs_bytes`. Opening it drops what an interruption can leave
+    behind (a cut last line, a garbled line, a key written twice by an older version) and any row
+    that is no result (:func:`_row_problem`) by rewriting the file whole, so every append starts on
+    a new line; the runs of dropped lines run again. Rows keyed under an older key format are kept
+    (and noted): they are no results of the current key, so their runs are flown again.
     """
 
     def __init__(self, path: Path, note: Callable[[str], None]) -> None:
         self.path = path
-        self.rows, dropped, clean_end = _read_runs(path)
-        if dropped or not clean_end:
-            for line, why in dropped:
-                note(f"{path}:{line}: {why}, dropped (that run runs again)")
-            with atomic_output(path) as tmp:
-                tmp.write_text("".join(json.dumps(row) + "\n" for row in self.rows.values()), encoding="utf-8")
-        self._file = open(path, "ab", buffering=0)
+        self._file = open_output(path, "ab", buffering=0)
+        try:
+            self.rows, dropped, clean_end = _read_runs(path)
+            if dropped or not clean_end:
+                for line, why in dropped:
+                    note(f"{path}:{line}: {why}, dropped (that run runs again)")
+                with atomic_output(path) as tmp:
+                    tmp.write_text("".join(json.dumps(row) + "\n" for row in self.rows.values()), encoding="utf-8")
+                self._file.close()
+                self._file = open_output(path, "ab", buffering=0)  # the file that replaced the one opened
+        except BaseException:
+            self._file.close()
+            raise
+        older = sum(not _CURRENT_KEY.fullmatch(key) for key in self.rows)
+        if older:
+            note(f"{path}: {older} run(s) keyed under an older key format (which does not hold every env setting "
+                 f"and the mission's and the policy's content) are kept but not reported; a sweep flies them again")
 
     def append(self, row: dict) -> None:
         """Write ``row`` and sync it; on an I/O error the file is cut back to its last whole line."""
@@ -655,9 +849,18 @@ _ROW_NUMBERS = ("energy_j", "risk_ratio", "risk_events_total", "risk_events_cros
                 "distance_m")
 
 
+def _finite(value) -> bool:
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an integer beyond any float
+        return False
+
+
 def _row_problem(row: dict) -> str | None:
     """Why a JSON object of ``runs.jsonl`` is not a result row, or None if it is one: a field missing
-    or of another type, or a key that does not name the row's method, mission, drones, map and seed."""
+    or of another type, a number that is not finite (NaN, infinity; a quantity undefined for a run,
+    such as the least separation of one drone, is null), or a key that does not name the row's
+    method, mission, drones, map and seed."""
     for name, kind in _ROW_FIELDS.items():
         value = row.get(name)
         if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
@@ -667,6 +870,9 @@ def _row_problem(row: dict) -> str | None:
         value = row.get(name)
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             return f"a row whose {name!r} is missing or not a number"
+    for name, value in row.items():
+        if isinstance(value, (int, float)) and not isinstance(value, bool) and not _finite(value):
+            return f"a row whose {name!r} is {shown(value)}, not a finite number"
     named = [row["method"], row["mission"], str(row["n_drones"]), str(row["map"]), str(row["seed"])]
     if row["key"].split("|")[:5] != named:
         return "a row whose key does not name its method, mission, drones, map and seed"
@@ -675,11 +881,12 @@ def _row_problem(row: dict) -> str | None:
 
 def _read_runs(path: Path) -> tuple[dict[str, dict], list[tuple[int, str]], bool]:
     """The rows of a ``runs.jsonl`` by key (the first of each key), the lines dropped (number and
-    why), and whether the file ends with a newline (or is empty)."""
+    why), and whether the file ends with a newline (or is empty). ``OSError`` if it is no regular
+    file or larger than :attr:`SweepLimits.max_runs_bytes`."""
     rows: dict[str, dict] = {}
     dropped: list[tuple[int, str]] = []
     try:
-        data = path.read_bytes()
+        data = read_bounded(path, LIMITS.max_runs_bytes)
     except FileNotFoundError:
         return rows, dropped, True
     for number, line in enumerate(data.split(b"\n"), 1):
@@ -699,8 +906,15 @@ def _read_runs(path: Path) -> tuple[dict[str, dict], list[tuple[int, str]], bool
 
 
 def load_results(out_dir: str | os.PathLike) -> list[dict]:
-    """The rows of a sweep folder (from ``runs.jsonl``)."""
-    return list(_read_runs(Path(out_dir) / "runs.jsonl")[0].values())
+    """The results in a sweep folder's ``runs.jsonl``: its rows keyed under the current key format
+    (older rows stay in the file, not reported). Raises :class:`OutputError` if the file cannot be
+    read (not a regular file, larger than :attr:`SweepLimits.max_runs_bytes`)."""
+    path = Path(out_dir) / "runs.jsonl"
+    try:
+        rows = _read_runs(path)[0]
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot read the finished runs: {exc.strerror or exc}") from None
+    return [row for key, row in rows.items() if _CURRENT_KEY.fullmatch(key)]
 
 
 def _kept(store: _RunStore) -> str:
@@ -750,7 +964,8 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
 
     Returns the rows of ``config``'s runs. Raises :class:`SweepBusyError` if another sweep holds
     the folder, :class:`OutputError` if the folder cannot be used or written (every finished run is
-    kept in ``runs.jsonl``), :class:`RunError` if a run fails (the others finished are kept).
+    kept in ``runs.jsonl``), :class:`RunError` if a run cannot be planned (see :func:`plan_runs`) or fails
+    (the others finished are kept).
     """
     if not os.fspath(out_dir):  # Path("") would be the working directory
         raise OutputError("the output folder is an empty path; name the sweep's folder")
@@ -758,16 +973,14 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
     _prepare_folder(out)
     note = (lambda text: print(f"note: {text}", file=sys.stderr)) if progress else (lambda text: None)
     with _sweep_lock(out):
-        for stale in out.glob(_TEMPORARY):  # left by a sweep that died while writing
-            with contextlib.suppress(OSError):
-                stale.unlink()
+        remove_temporaries(out, _written_names(config))  # left by a sweep killed while writing
         try:
             store = _RunStore(out / "runs.jsonl", note)
         except OSError as exc:
             raise OutputError(f"{out / 'runs.jsonl'}: cannot open the finished runs: {exc.strerror or exc}; "
                               f"the file is unchanged") from None
         with contextlib.closing(store):
-            runs = plan_runs(config, trust)
+            runs, flown = _plan(config, trust)
             missing = [r for r in runs if r.key not in store.rows]
             todo = missing if limit is None else missing[:limit]
             bar = _Progress(len(runs), len(runs) - len(missing)) if progress else None
@@ -787,11 +1000,11 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
                 if bar:
                     bar.interrupted()
                 with contextlib.suppress(OSError):  # if this fails too, results.csv keeps its last version
-                    _write_results(out, store.rows_of(runs), config)
+                    _write_results(out, store.rows_of(runs), config, flown)
                 raise
             rows = store.rows_of(runs)
             try:
-                _write_results(out, rows, config)
+                _write_results(out, rows, config, flown)
                 if report:
                     write_report(rows, out)
             except OSError as exc:
@@ -896,7 +1109,7 @@ def _run_ray(groups: list[list[Run]], keep: Callable[[dict], None], address: str
             ray.shutdown()
 
 
-def _write_results(out: Path, rows: list[dict], config: SweepConfig) -> None:
+def _write_results(out: Path, rows: list[dict], config: SweepConfig, flown: dict) -> None:
     rows = sorted(rows, key=lambda r: (r["mission"], r["method"], r["n_drones"], r["map"], r["seed"]))
     columns: list[str] = []
     for row in rows:
@@ -917,10 +1130,12 @@ def _write_results(out: Path, rows: list[dict], config: SweepConfig) -> None:
         with atomic_output(out / "results.parquet") as tmp:
             pq.write_table(table, tmp)
     with atomic_output(out / "provenance.json") as tmp:
-        tmp.write_text(json.dumps(_provenance(config, len(rows)), indent=2), encoding="utf-8")
+        tmp.write_text(json.dumps(_provenance(config, len(rows), flown), indent=2), encoding="utf-8")
 
 
-def _provenance(config: SweepConfig, n_rows: int) -> dict:
+def _provenance(config: SweepConfig, n_rows: int, flown: dict) -> dict:
+    """What the sweep was (``config`` as given) and what each method flew with (``flown``: its
+    policy's identity and, per mission, every env setting its runs were made with, resolved)."""
     import gymnasium
     import pettingzoo
     import pymunk
@@ -936,6 +1151,9 @@ def _provenance(config: SweepConfig, n_rows: int) -> dict:
         "package": "mset-env", "version": mset_env.__version__, "git_revision": rev,
         "config": dataclasses.asdict(config), "runs": n_rows,
         "episode_seed": "seed * 100003 + map",
+        "run_key": f"method|mission|n_drones|map|seed|{KEY_FORMAT}:<SHA-256 of the resolved env settings, the "
+                   f"mission's content and the policy>",
+        "flown_with": flown,
         "machine": {"platform": platform.platform(), "python": platform.python_version(),
                     "processor": platform.processor(), "cpus": os.cpu_count()},
         "libraries": {"numpy": np.__version__, "pymunk": pymunk.version, "gymnasium": gymnasium.__version__,

@@ -107,7 +107,10 @@ def test_sweeps_in_waypoint_mode_with_env_settings_and_team_return(tmp_path):
                             max_cycles=30, env={"action_repeat": 5})
     rows = bench.sweep(cfg, tmp_path, workers=1, progress=False)
     assert [r["action_mode"] for r in rows] == ["waypoint", "waypoint"]
-    assert all(r["key"].endswith('|waypoint|{"action_repeat": 5}') for r in rows)
+    assert all(re.fullmatch(r"random\|testbed\|2\|[01]\|0\|v2:[0-9a-f]{24}", r["key"]) for r in rows)
+    assert {r["max_cycles"] for r in rows} == {30}
+    flown = json.loads((tmp_path / "provenance.json").read_text())["flown_with"]["random"]["missions"]["testbed"]
+    assert (flown["action_mode"], flown["max_cycles"], flown["action_repeat"]) == ("waypoint", 30, 5)
     assert all(r["duration_s"] <= 30 * 5 * 0.1 + 1e-9 for r in rows)
     # The team return is the episode's sum of rewards: fly the first run again by hand.
     import mset_env
@@ -469,7 +472,7 @@ def test_a_changed_model_is_flown_again_and_its_old_results_are_not_reported(tmp
                             action_mode="waypoint")
     first = bench.sweep(cfg, out, workers=1, progress=False)
     digest = bench.model_digest(cfg.methods[0])
-    assert {r["model_digest"] for r in first} == {digest} and all(f"|model={digest}" in r["key"] for r in first)
+    assert {r["model_digest"] for r in first} == {digest}
     bench.sweep(cfg, out, workers=1, progress=False)
     assert len(_store_keys(out)) == 2  # the same model: nothing flown again
     _waypoint_model(tmp_path / "m" / "model", seed=1)  # retrained into the same folder
