@@ -79,7 +79,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..files import atomic_output, read_bounded, shown
+from ..files import atomic_output, make_folder, read_bounded, shown
 from .costs import GLOBAL_COSTS, SCALINGS
 from .epos import EposResult, solve
 
@@ -292,7 +292,7 @@ def read_goal(path: str | os.PathLike) -> np.ndarray:
     for k, field in enumerate(fields, start=1):
         value = parse_java_double(_without_controls(field))
         if value is None:
-            raise EposFileError(f"{where}: value {k} {shown(field.strip())} is not a number as the Java tool reads "
+            raise EposFileError(f"{where}: value {k} {shown(field.strip(_JAVA_TRIM))} is not a number as the Java tool reads "
                                 f"goals ({_DOUBLE_RULE})")
         goal.append(_finite(value, field.strip(), where, f"value {k}"))
     return np.asarray(goal)
@@ -416,7 +416,8 @@ def read_config(path: str | os.PathLike) -> EposConfig:
         key, sep, value = stripped.partition("=")
         if not sep:
             continue
-        props[key.strip()] = (value.strip().strip('"').strip(), value, lineno)
+        # Shown in messages as trimmed as Java trims (a no-break space stays visible as \xa0).
+        props[key.strip()] = (value.strip(_JAVA_TRIM).strip('"').strip(_JAVA_TRIM), value, lineno)
 
     def at(key: str) -> str:
         return f"{path}:{props[key][2]}" if key in props else str(path)
@@ -453,10 +454,15 @@ def read_config(path: str | os.PathLike) -> EposConfig:
     for extra in ([base / "dataset", base / dataset] if dataset else [base / "dataset"]):
         if extra.absolute() not in candidates:
             candidates.append(extra.absolute())
-    dataset_dir = next((c for c in candidates if c.is_dir()), None)
+    # The first place that holds anything wins (as the working directory wins for the Java tool):
+    # something else of that name there is refused, never passed over for another place's copy.
+    dataset_dir = next((c for c in candidates if os.path.lexists(c)), None)
     if dataset_dir is None:
         raise EposFileError(f"{at('dataset')}: dataset folder not found (looked in "
                             f"{', '.join(str(c) for c in candidates)})")
+    if not dataset_dir.is_dir():
+        raise EposFileError(f"{at('dataset')}: {dataset_dir} is not a folder (the dataset folder is looked for "
+                            "there first)")
     weights = get("weightsString", "0.0,0.0")
     fields = _java_split(props["weightsString"][1].translate(_CLEANUP)) if "weightsString" in props else ["0", "0"]
     if len(fields) != 2:
@@ -508,7 +514,7 @@ def read_config(path: str | os.PathLike) -> EposConfig:
         if not setting:
             raise EposFileError(f"{at('shuffleFile')}: shuffleFile is empty; name a file of agent indices")
         places = _candidates(setting, base)
-        found = next((c for c in places if c.is_file()), None)
+        found = next((c for c in places if os.path.lexists(c)), None)  # the first place wins, as above
         if found is None:
             raise EposFileError(f"{at('shuffleFile')}: shuffleFile {setting!r} not found (looked in "
                                 f"{', '.join(str(c) for c in places)})")
@@ -566,7 +572,11 @@ def run_config(path: str | os.PathLike, out_dir: str | os.PathLike | None = None
                    alpha=cfg.alpha, beta=cfg.beta, cost=cfg.global_cost, scaling=cfg.scaling,
                    simulations=cfg.num_simulations, java_compat=java_compat, scores=scores,
                    local_cost=cfg.local_cost, mapping=cfg.mapping, shuffle=cfg.shuffle, seed=seed)
-    out = Path(out_dir) if out_dir is not None else output_dir(cfg)
+    if out_dir is None:
+        out = output_dir(cfg)
+        make_folder(out.parent)  # the Java tool's output/ folder, never a link planted in the working directory
+    else:
+        out = Path(out_dir)
     write_outputs(out, result, goal, scores=scores, position_keys=cfg.position_keys)
     return result, out
 
@@ -615,8 +625,7 @@ def write_outputs(out_dir: str | os.PathLike, result: EposResult, goal: np.ndarr
     run 0 of ``selected-plans.csv`` has a column per vertex (later runs one per agent), and run 0
     of ``agents-position.csv`` lists ``0 .. position_keys - 1`` (default N), not the mapping.
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out = make_folder(out_dir)
     s, t, n = result.selections.shape
     runs = ",".join(f"Run-{k}" for k in range(s))
     for name, values in (("global-cost", result.global_cost), ("local-cost", result.local_cost),

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ast
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -90,7 +91,12 @@ def load_mset_plan_file(path: str | os.PathLike) -> list[list[Waypoint]]:
     text = read_text(path, MAX_PLAN_FILE_BYTES, "the plan file", MsetPlanError)
     try:
         data = ast.literal_eval(text)
-    except (SyntaxError, ValueError, TypeError, MemoryError, RecursionError) as exc:
+    except ValueError as exc:  # "malformed node or string on line 3: <ast.Call object at 0x...>"
+        line = re.search(r"on line (\d+)", str(exc))
+        raise MsetPlanError(f"{path}{':' + line[1] if line else ''}: not a Python literal of waypoint lists (only "
+                            "numbers, lists and tuples; a name or a call such as float('nan') is code, which is "
+                            "never run)") from None
+    except (SyntaxError, TypeError, MemoryError, RecursionError) as exc:
         reason = shown(str(exc) or type(exc).__name__, 120)
         raise MsetPlanError(f"{path}: not a Python literal of waypoint lists ({reason})") from None
     if not isinstance(data, (list, tuple)) or not data:

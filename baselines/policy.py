@@ -162,7 +162,8 @@ def make_policy(spec: str | Policy, trust: bool = False, **kwargs) -> Policy:
             if policy is not None:
                 return policy
         raise ValueError(f"{text}: not a model file this installation can load (a weights-only model is "
-                         f"model.npz beside model.json)")
+                         f"model.npz beside model.json, an SB3 model a zip holding policy.pth, an RLlib "
+                         f"checkpoint a folder)")
     if any(sep in text for sep in (os.sep, os.altsep) if sep) or Path(text).suffix in (".npz", ".json", ".zip"):
         raise ValueError(f"{text}: no such file or folder (the path of a trained model was expected)")
     raise ValueError(f"unknown policy {spec!r}; choose one of {', '.join(sorted(POLICIES))}, the path of a "

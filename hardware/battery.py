@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from ..energy import CRAZYFLIE_2_1, DronePreset
-from ..files import read_bounded
+from ..files import parse_decimal, read_bounded
 
 __all__ = ["LIPO_OCV", "MAX_LOG_BYTES", "ocv", "soc_from_ocv", "loaded_voltage", "capacity_c", "VbatLogError",
            "load_vbat_log", "DroneEnergy",
@@ -120,14 +120,15 @@ def load_vbat_log(path: str | os.PathLike) -> dict[str, tuple[np.ndarray, np.nda
             if telemetry:
                 if len(row) != 7:
                     raise ValueError
-                t, drone, v = float(row[0]), row[1].strip(), float(row[3])
+                t, drone, v = parse_decimal(row[0]), row[1].strip(), parse_decimal(row[3])
                 for value in row[4:]:
-                    float(value)
+                    parse_decimal(value)
             else:  # the tuple "(3.81,)" is split by its comma: "(3.81", ")", then the status
                 if len(row) < 6 or not row[3].strip().startswith("(") or row[4].strip() != ")":
                     raise ValueError
-                t, drone, v = float(row[0]), row[2].strip(), float(row[3].strip()[1:])
-                int(row[1])
+                t, drone, v = parse_decimal(row[0]), row[2].strip(), parse_decimal(row[3].strip()[1:])
+                if not row[1].strip().isascii() or not row[1].strip().isdigit():
+                    raise ValueError(row[1])
         except ValueError:
             raise VbatLogError(f"{path}:{lineno}: expected {expected}, got {_show(','.join(row))}") from None
         if not math.isfinite(t):
@@ -139,6 +140,8 @@ def load_vbat_log(path: str | os.PathLike) -> dict[str, tuple[np.ndarray, np.nda
             raise VbatLogError(f"{path}:{lineno}: time {row[0].strip()!r} s of drone {drone} does not follow its "
                                f"previous sample at {samples[-1][0]!r} s; a log's times increase")
         samples.append((t, v))
+    if not rows:
+        raise VbatLogError(f"{path}: the log is empty (no voltage samples)")
     if not series:
         raise VbatLogError(f"{path}:{len(rows)}: no voltage samples in the log's {len(rows)} line(s)")
     out = {}

@@ -108,7 +108,8 @@ class FlightLog:
         handles = []
         try:
             if self.folder.exists() and not self.folder.is_dir():
-                raise FlightRefused(f"the log folder {self.folder} is a file, not a folder; nothing flew")
+                kind = "a file" if self.folder.is_file() else "a pipe, a device or a socket"
+                raise FlightRefused(f"the log folder {self.folder} is {kind}, not a folder; nothing flew")
             if self.folder.is_dir() and not overwrite and any(self.folder.iterdir()):
                 raise FlightRefused(f"the log folder {self.folder} is not empty (an earlier flight's logs?); "
                                     "choose another folder or overwrite it (mset fly --overwrite-log)")

@@ -92,6 +92,9 @@ _PAIR_VALUES = 1 << 16  # the pairs' closest approaches are computed in blocks o
 # Where a minimum-jerk motion is involved, a closest approach is found to within this (m), and
 # moments this close to a closest approach count as reaching it (the earliest one is named).
 _SEPARATION_TOLERANCE_M = 1e-6
+# Distances within this of the separation are the separation (their last digits are rounding: a
+# formation spaced exactly 0.25 m apart computes as 0.24999999999999997 m in places).
+_ROUNDING_M = 1e-9
 _TIE_M = 1e-6
 # A minimum-jerk motion (smoothstep) peaks at 15/8 of its mean speed, and its acceleration at
 # 10 / sqrt(3) times its length over its duration squared.
@@ -284,8 +287,9 @@ def validate(plan: FlightPlan, uris: list[str], lab: Lab = TESTBED_LAB, preset: 
     :class:`Lab` refuses those)."""
     out = _check_uris(plan, uris) + _check_numbers(plan, lab, period_s)
     if lab.min_separation_m < SEPARATION_FLOOR_M and not allow_separation_below_floor:
-        out.append(Violation("separation", f"the minimum separation {lab.min_separation_m:.3f} m is below the "
-                             f"{SEPARATION_FLOOR_M:.2f} m floor at which Crazyflies touch propellers; allow it "
+        value, floor = _pair(lab.min_separation_m, SEPARATION_FLOOR_M, 3)
+        out.append(Violation("separation", f"the minimum separation {value} m is below the "
+                             f"{floor} m floor at which Crazyflies touch propellers; allow it "
                              f"explicitly (mset fly --allow-separation-below-floor) to fly it anyway"))
     if not out:
         out += _check_flight_length(plan, lab, preset)
@@ -322,8 +326,17 @@ def _check_uris(plan: FlightPlan, uris: list[str]) -> list[Violation]:
     return out
 
 
-def _box(b) -> str:
-    return f"[{_num(b[0], 2)}, {_num(b[2], 2)}] x [{_num(b[1], 2)}, {_num(b[3], 2)}] m"
+def _box(b, decimals: int = 2) -> str:
+    return f"[{_num(b[0], decimals)}, {_num(b[2], decimals)}] x [{_num(b[1], decimals)}, {_num(b[3], decimals)}] m"
+
+
+def _boxes(a, b) -> tuple[str, str]:
+    """Two boxes as :func:`_box` shows them, with as many decimals as tell them apart."""
+    for decimals in range(2, 13):
+        shown = _box(a, decimals), _box(b, decimals)
+        if shown[0] != shown[1]:
+            break
+    return shown
 
 
 def _finite(*values) -> bool:
@@ -367,7 +380,8 @@ def _check_numbers(plan: FlightPlan, lab: Lab, period_s: float) -> list[Violatio
         bad(f"the trace's arena {shown(arena, 40)} is not four finite numbers", check="arena")
     elif not (room[0] - 1e-9 <= arena[0] < arena[2] <= room[2] + 1e-9
               and room[1] - 1e-9 <= arena[1] < arena[3] <= room[3] + 1e-9):
-        bad(f"the trace's arena {_box(arena)} does not lie inside the lab's arena {_box(room)} (the "
+        trace_box, lab_box = _boxes(arena, room)
+        bad(f"the trace's arena {trace_box} does not lie inside the lab's arena {lab_box} (the "
             f"{lab.margin_m:.2f} m margin around it is a safety buffer, not room to plan in)", check="arena")
     if out:
         return out  # the per-drone times below are measured from take-off, in ticks
@@ -519,10 +533,14 @@ def _check_acceleration(path: Trajectory, name: str, duration_s: float, lab: Lab
     # ticks up to rounding, hence the tolerance).
     cell = np.clip(np.ceil(t / period_s - 1e-6).astype(np.int64) - 1, 0, cells - 1)
     change = np.diff(within) + np.bincount(cell, weights=jump, minlength=cells)
-    w = max(1, int(round(lab.accel_window_s / period_s)))
+    # A window of accel_window_s holds the jumps of at most this many ticks (its length need not be
+    # a whole number of ticks: 0.176 s holds up to four); what they add up to is divided by the
+    # window's own length.
+    window = lab.accel_window_s
+    w = max(1, int(math.ceil(window / period_s - 1e-9)))
     total = np.concatenate([[0.0], np.cumsum(change)])
     width = min(w, cells)
-    acc = (total[width:] - total[:-width]) / (w * period_s)
+    acc = (total[width:] - total[:-width]) / window
     hard = acc > lab.max_accel_mps2 + 1e-9
     if not hard.any():
         return []
@@ -531,7 +549,7 @@ def _check_acceleration(path: Trajectory, name: str, duration_s: float, lab: Lab
     # The hardest window of the first stretch over the limit (the first of equals, to rounding).
     worst = first + int(np.argmax(acc[first:last] >= acc[first:last].max() - 1e-9))
     value, limit = _pair(acc[worst], lab.max_accel_mps2, 2)
-    return [Violation("acceleration", f"{name} accelerates at {value} m/s^2 over {w * period_s:g} s, counting every "
+    return [Violation("acceleration", f"{name} accelerates at {value} m/s^2 over {window:g} s, counting every "
                       f"change of velocity (limit {limit} m/s^2)", float(ticks[worst + width]), name)]
 
 
@@ -731,6 +749,22 @@ def _earliest_within(a: np.ndarray, w: np.ndarray, u0: np.ndarray, u: np.ndarray
     return np.where(c <= 0, u0, np.clip(u0 + np.nan_to_num(v, nan=0.0, posinf=0.0), u0, u))
 
 
+def _rule_at(fleet: _Fleet, i: np.ndarray, j: np.ndarray, t: np.ndarray, rule: str, sep: float):
+    """At the moments ``t[m]``, for drones ``i[m]`` and ``j[m]``: the rule's value (their distance,
+    or their distance across for downwash), whether the rule applies then (either is airborne; for
+    downwash also less than :data:`DOWNWASH_HEIGHT_M` apart in height and outside the separation
+    sphere), their distance across, their height difference and whether either is airborne."""
+    pi, pj = fleet.at(i, t), fleet.at(j, t)
+    gap = pi - pj
+    across = np.hypot(gap[:, 0], gap[:, 1])
+    distance = np.hypot(across, gap[:, 2])
+    air = (pi[:, 2] > AIRBORNE_M) | (pj[:, 2] > AIRBORNE_M)
+    if rule == "separation":
+        return distance, air, across, gap[:, 2], air
+    applies = air & (np.abs(gap[:, 2]) < DOWNWASH_HEIGHT_M) & (distance >= sep)
+    return across, applies, across, gap[:, 2], air
+
+
 def _refine(fleet: _Fleet, i: np.ndarray, j: np.ndarray, ta: np.ndarray, tb: np.ndarray, rule: str, sep: float,
             locate: bool) -> tuple[np.ndarray, np.ndarray]:
     """The least distance (or distance across) of pairs ``(i[m], j[m])`` over ``[ta[m], tb[m]]`` at
@@ -751,19 +785,11 @@ def _refine(fleet: _Fleet, i: np.ndarray, j: np.ndarray, ta: np.ndarray, tb: np.
 
     def sample(seed, t):
         """The distance across, the height difference and whether either drone is airborne at ``t``."""
-        pi, pj = fleet.at(i[seed], t), fleet.at(j[seed], t)
-        gap = pi - pj
-        across = np.hypot(gap[:, 0], gap[:, 1])
-        distance = np.hypot(across, gap[:, 2])
-        air = (pi[:, 2] > AIRBORNE_M) | (pj[:, 2] > AIRBORNE_M)
-        if rule == "separation":
-            value, applies = distance, air
-        else:
-            value, applies = across, air & (np.abs(gap[:, 2]) < DOWNWASH_HEIGHT_M) & (distance >= sep)
+        value, applies, across, dz, air = _rule_at(fleet, i[seed], j[seed], t, rule, sep)
         np.minimum.at(best, seed[applies], value[applies])
         if locate:
             seen.append((seed[applies], t[applies], value[applies]))
-        return across, gap[:, 2], air
+        return across, dz, air
 
     seed = np.arange(n)
     (xa, za, aa), (xb, zb, ab) = sample(seed, ta), sample(seed, tb)
@@ -802,7 +828,7 @@ def _check_pairs(paths: list[Trajectory], names: list[str], lab: Lab) -> list[Vi
     n = len(paths)
     if n < 2:
         return []
-    sep = lab.min_separation_m
+    sep = lab.min_separation_m - _ROUNDING_M
     fleet = _Fleet(paths)
     # A pair further apart than 1.25 separations is cleared on these intervals without refining.
     grid = fleet.grid(max(sep / 2, 0.05))
@@ -817,18 +843,27 @@ def _check_pairs(paths: list[Trajectory], names: list[str], lab: Lab) -> list[Vi
                 first[rule] = (a + int(b), int(q))
         if len(first) == len(_RULES):
             break
-    return [_encounter(fleet, grid, b, int(iu[q]), int(ju[q]), rule, names, sep) for rule, (b, q) in first.items()]
+    return [_encounter(fleet, grid, b, int(iu[q]), int(ju[q]), rule, names, sep, lab.min_separation_m)
+            for rule, (b, q) in first.items()]
 
 
 def _encounter(fleet: _Fleet, grid: np.ndarray, b: int, i: int, j: int, rule: str, names: list[str],
-               sep: float) -> Violation:
-    """The closest approach of drones ``i`` and ``j`` while they break ``rule``, from interval ``b``
-    of ``grid`` for as long as every interval does."""
+               sep: float, limit_m: float) -> Violation:
+    """The closest approach of drones ``i`` and ``j`` while they break ``rule`` (closer than
+    ``sep``) in the encounter that starts in interval ``b`` of ``grid``: the intervals from ``b`` on
+    for as long as each breaks it and the pair is still too close where the next begins (a pair
+    that parts and meets again in the next interval is a second encounter). ``limit_m`` is the
+    separation the message names."""
     pair = np.array([i]), np.array([j])
     end = b
     while end < len(grid) - 1:
-        value = _closest(fleet, grid[end:end + _PAIR_VALUES + 1], *pair, sep, False, (rule,))[rule][0][:, 0]
-        hit = value < sep
+        chunk = grid[end:end + _PAIR_VALUES + 1]
+        value = _closest(fleet, chunk, *pair, sep, False, (rule,))[rule][0][:, 0]
+        starts, applies = _rule_at(fleet, np.full(len(chunk) - 1, i), np.full(len(chunk) - 1, j), chunk[:-1], rule,
+                                   sep)[:2]
+        joined = applies & (starts < sep)
+        joined[0] |= end == b  # the encounter may begin inside its first interval
+        hit = (value < sep) & joined
         stop = len(hit) if hit.all() else int(np.argmin(hit))
         end += stop
         if stop < len(hit):
@@ -838,7 +873,7 @@ def _encounter(fleet: _Fleet, grid: np.ndarray, b: int, i: int, j: int, rule: st
     closest = float(value.min())
     k = int(np.argmax(value <= closest + _TIE_M))  # the first interval that comes that close
     t = float(when[k])
-    shown, limit = _pair(closest, sep, 3)
+    shown, limit = _pair(closest, limit_m, 3)
     if rule == "separation":
         return Violation("separation", f"{names[i]} and {names[j]} are {shown} m apart at their closest (minimum "
                          f"{limit} m)", t, names[i])
@@ -852,8 +887,19 @@ def _encounter(fleet: _Fleet, grid: np.ndarray, b: int, i: int, j: int, rule: st
 
 
 def _check_commanded_speeds(plan: FlightPlan, lab: Lab) -> list[Violation]:
-    """The speed of every command, exactly: a fast setpoint or short leg between samples still counts."""
+    """The speed of every command, exactly: a fast setpoint or short leg between samples still
+    counts, and so do the take-off and the landing (minimum-jerk climbs and descents of the flight
+    altitude, whose speed peaks at 15/8 of their mean)."""
     out = []
+    landing_s = min(d.land_at_s for d in plan.drones)
+    for what, duration, begin, option in (("take-off", plan.takeoff_s, 0.0, "--takeoff-s"),
+                                          ("landing", plan.land_s, landing_s, "--land-s")):
+        speed = _PEAK_SPEED * plan.altitude_m / duration
+        if speed > lab.max_speed_mps + 1e-9:
+            value, limit = _pair(speed, lab.max_speed_mps, 2)
+            out.append(Violation("speed", f"the {what} of {_num(plan.altitude_m, 2)} m in {duration:g} s moves at "
+                                 f"{value} m/s at its fastest, 15/8 of its mean (limit {limit} m/s); give it more "
+                                 f"time ({option})", begin + duration / 2))
     for d in plan.drones:
         if plan.mode == "waypoints":
             ends = np.array([(leg.x, leg.y, leg.z) for leg in d.legs]).reshape(-1, 3)

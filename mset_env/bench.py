@@ -66,7 +66,8 @@ from typing import Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 
-from .files import atomic_output, load_json, open_output, read_bounded, remove_temporaries, shown
+from .files import (atomic_output, check_replaceable, load_json, open_output, parse_json, read_bounded,
+                    remove_temporaries, shown)
 
 try:
     import fcntl
@@ -849,9 +850,15 @@ _ROW_NUMBERS = ("energy_j", "risk_ratio", "risk_events_total", "risk_events_cros
                 "distance_m")
 
 
+# No quantity of a mission's report comes near this; a larger number in runs.jsonl was not written
+# by a flight, and sums of 100,000 of them stay far from overflowing.
+_MAX_NUMBER = 1e18
+
+
 def _finite(value) -> bool:
+    """Whether ``value`` is a number a flight could have reported: finite, of at most ``_MAX_NUMBER``."""
     try:
-        return math.isfinite(value)
+        return math.isfinite(value) and abs(value) <= _MAX_NUMBER
     except OverflowError:  # an integer beyond any float
         return False
 
@@ -872,7 +879,7 @@ def _row_problem(row: dict) -> str | None:
             return f"a row whose {name!r} is missing or not a number"
     for name, value in row.items():
         if isinstance(value, (int, float)) and not isinstance(value, bool) and not _finite(value):
-            return f"a row whose {name!r} is {shown(value)}, not a finite number"
+            return f"a row whose {name!r} is {shown(value)}, not a finite number of at most {_MAX_NUMBER:g}"
     named = [row["method"], row["mission"], str(row["n_drones"]), str(row["map"]), str(row["seed"])]
     if row["key"].split("|")[:5] != named:
         return "a row whose key does not name its method, mission, drones, map and seed"
@@ -893,8 +900,8 @@ def _read_runs(path: Path) -> tuple[dict[str, dict], list[tuple[int, str]], bool
         if not line.strip():
             continue
         try:
-            row = json.loads(line)
-        except (ValueError, RecursionError):  # cut off by an interruption, not UTF-8, absurdly nested
+            row = parse_json(line)
+        except (ValueError, RecursionError):  # cut off, not UTF-8, a key named twice, absurdly nested
             row = None
         if not isinstance(row, dict) or not isinstance(row.get("key"), str) or row["key"] in rows:
             dropped.append((number, "a cut, garbled or repeated line"))
@@ -974,6 +981,12 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
     note = (lambda text: print(f"note: {text}", file=sys.stderr)) if progress else (lambda text: None)
     with _sweep_lock(out):
         remove_temporaries(out, _written_names(config))  # left by a sweep killed while writing
+        for name in _written_names(config)[1:]:  # written whole at the end: refuse a special file now, not then
+            try:
+                check_replaceable(out / name)
+            except OSError as exc:
+                raise OutputError(f"{exc.filename}: cannot write the results there: {exc.strerror}; remove it or "
+                                  f"choose another output folder") from None
         try:
             store = _RunStore(out / "runs.jsonl", note)
         except OSError as exc:

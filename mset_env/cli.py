@@ -9,6 +9,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+from .files import parse_json, shown
+
 
 __all__ = ["main"]
 
@@ -30,9 +32,11 @@ def _key_value(text: str) -> tuple[str, object]:
     if len(value) > 10_000:
         raise argparse.ArgumentTypeError(f"the value of {key} is {len(value)} characters long (at most 10000)")
     try:
-        return key, json.loads(value)
+        return key, parse_json(value)
     except json.JSONDecodeError:
         return key, value  # a plain string
+    except ValueError:  # a key named twice in an object: which one was meant?
+        raise argparse.ArgumentTypeError(f"the value of {key} names a key twice: {shown(value)}") from None
     except RecursionError:
         raise argparse.ArgumentTypeError(f"the value of {key} is nested too deeply") from None
 
@@ -267,6 +271,11 @@ def _export_model(args) -> int:
     return 0
 
 
+# The env arguments `mset run` sets from its own options.
+_RUN_OPTIONS = {"mission": "--mission", "n_drones": "--drones", "mission_seed": "--mission-seed",
+                "action_mode": "--action-mode", "max_cycles": "--max-cycles", "render_mode": "--render"}
+
+
 def _run(args) -> int:
     import mset_env
     from mset_env.baselines.policy import flight_env, make_policy
@@ -275,6 +284,9 @@ def _run(args) -> int:
     from mset_env.trace import TraceRecorder
 
     try:
+        for key in dict(args.env or ()):
+            if key in _RUN_OPTIONS:
+                raise ValueError(f"--env {key}=... is set by {_RUN_OPTIONS[key]}; use that option")
         kwargs = {"plans": str(args.plans)} if args.plans else {}
         policy = make_policy(args.policy, trust=args.trust_model, **kwargs)
         # A trained model flies in its own mode, decision period and task unless told otherwise.

@@ -483,7 +483,8 @@ class SwarmCore:
                 raise ValueError(f"actions have {got}, expected {shape}")
             w, i, entry = found
             numbers = action_array(entry)
-            if velocity and numbers is not None and numbers.dtype.kind != "O":
+            number = isinstance(entry, (int, np.integer)) and not isinstance(entry, bool)  # 10**20 is one number
+            if velocity and (number or numbers is not None and numbers.dtype.kind != "O"):
                 raise ValueError(f"action for {self.label(w, i)!r} has shape {numbers.shape}, expected {shape[2:]}")
             self._refuse(w, i, entry, velocity)
         for w, i in np.ndindex(*shape[:2]):  # an object array of the values as given
@@ -494,6 +495,9 @@ class SwarmCore:
 
     def _refuse(self, w: int, i: int, entry, velocity: bool) -> None:
         what = "real numbers (int or float)" if velocity else "an integer waypoint"
+        values = entry if isinstance(entry, (list, tuple)) else [entry]
+        if any(isinstance(v, int) and not isinstance(v, bool) and not _holds_number(v) for v in values):
+            what += " within float64's range (about 1.8e308)"
         raise ValueError(f"action for {self.label(w, i)!r} must be {what}, got {show(entry)}")
 
     # ------------------------------------------------------------------ stepping

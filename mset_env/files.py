@@ -11,10 +11,11 @@ reader's bound. A link to a regular file is read (inputs are the user's own); JS
 each key once (``json`` would keep the last of a repeated key silently).
 
 Writing. A file the package writes in a user's folder is either written whole beside its name and
-renamed over it (:func:`atomic_output`: a planted link or special file at the name is replaced, its
-target untouched), or opened in place by :func:`open_output` (logs written line by line, a lock),
-which refuses a link, a special file and a file with several names (a hard link) instead of writing
-through it. Temporary files carry a name no user file has by accident
+renamed over it (:func:`atomic_output`: a planted link at the name is replaced, its target
+untouched; a device, pipe, socket or folder there is refused), or opened in place by
+:func:`open_output` (logs written line by line, a lock), which refuses a link, a special file and
+a file with several names (a hard link) instead of writing through it; a folder the package makes
+inside an output folder (:func:`make_folder`) is never a planted link. Temporary files carry a name no user file has by accident
 (``.<stem>.mset-tmp-<16 hex digits><suffix>``), and :func:`remove_temporaries` deletes only those of
 the names a caller writes, regular files of this user, one name each.
 """
@@ -31,8 +32,8 @@ import stat
 from pathlib import Path
 from typing import IO, Any, Iterable, Iterator
 
-__all__ = ["read_bounded", "read_text", "load_json", "open_output", "atomic_output", "temporary_name",
-           "remove_temporaries", "sync_folder", "shown"]
+__all__ = ["read_bounded", "read_text", "parse_decimal", "parse_json", "load_json", "open_output", "atomic_output", "temporary_name",
+           "check_replaceable", "make_folder", "remove_temporaries", "sync_folder", "shown"]
 
 _NOFOLLOW = getattr(os, "O_NOFOLLOW", 0)
 _NONBLOCK = getattr(os, "O_NONBLOCK", 0)
@@ -120,12 +121,30 @@ def _unique_keys(pairs: list[tuple[str, Any]]) -> dict:
     return obj
 
 
+_DECIMAL = re.compile(r"\s*[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|inf|infinity|nan)\s*",
+                      re.IGNORECASE | re.ASCII)
+
+
+def parse_decimal(text: str) -> float:
+    """``text`` as a number if it is a plain ASCII decimal (spaces around it, ``inf`` and ``nan``
+    allowed); ``ValueError`` otherwise. ``float`` alone would also read ``1_000`` and other scripts'
+    digits (``٤.٢``), which no file the package reads means."""
+    if not _DECIMAL.fullmatch(text):
+        raise ValueError(f"{shown(text)} is not a decimal number")
+    return float(text)
+
+
+def parse_json(text: str | bytes) -> Any:
+    """``json.loads`` that refuses (``ValueError``) an object naming a key twice."""
+    return json.loads(text, object_pairs_hook=_unique_keys)
+
+
 def load_json(path: str | os.PathLike, max_bytes: int, what: str, error: type[Exception]) -> Any:
     """The JSON value of the file ``path`` (see the module docstring); anything wrong raises
     ``error("<path>: ...")``, ``what`` (e.g. ``"the trace"``) naming the content in messages."""
     text = read_text(path, max_bytes, what, error)
     try:
-        return json.loads(text, object_pairs_hook=_unique_keys)
+        return parse_json(text)
     except json.JSONDecodeError as exc:
         raise error(f"{path}:{exc.lineno}: not JSON ({exc.msg})") from None
     except _RepeatedKey as exc:
@@ -186,10 +205,12 @@ def temporary_name(path: str | os.PathLike) -> Path:
 def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     """A temporary path beside ``path`` to write to (created empty, exclusively, so no planted file
     or link is written through); when the block ends without error the file is synced and renamed
-    over ``path`` (a reader sees the old file or the new one, never a part; a link or special file
-    at ``path`` is replaced, its target untouched), otherwise it is removed. An ``OSError`` names
+    over ``path`` (a reader sees the old file or the new one, never a part; a link at ``path`` is
+    replaced, its target untouched; a device, a pipe, a socket or a folder there is refused, before
+    anything is written), otherwise it is removed. An ``OSError`` names
     ``path``, not the temporary file."""
     path = Path(path)
+    check_replaceable(path)
     tmp = temporary_name(path)
     try:
         os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | _NOFOLLOW | _CLOEXEC, 0o666))
@@ -202,6 +223,7 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
             os.fsync(fd)
         finally:
             os.close(fd)
+        check_replaceable(path)  # again: something may have been put there while the file was written
         os.replace(tmp, path)
     except BaseException as exc:
         with contextlib.suppress(OSError):
@@ -210,6 +232,32 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
             raise OSError(exc.errno, exc.strerror, str(path)) from exc
         raise
     sync_folder(path.parent)
+
+
+def check_replaceable(path: Path) -> None:
+    """Refuse (``OSError``) to rename a file over ``path`` if it is a device, a pipe, a socket or a
+    folder: a file or a link at the name is replaced (the link's target untouched), but a special
+    file is no output (``/dev/null`` given as an output must stay the device it is)."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return
+    if not (stat.S_ISREG(mode) or stat.S_ISLNK(mode)):
+        raise OSError(errno.EEXIST, f"not a regular file, but {_kind(mode)}, which is never replaced", str(path))
+
+
+def make_folder(path: str | os.PathLike) -> Path:
+    """Create the folder ``path`` (and its parents) unless it exists; refuse (``OSError`` naming
+    it) a name that is a symbolic link or no folder, so that a folder the package makes inside a
+    user's output folder (logs, checkpoints) is never reached through a link planted there."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    mode = os.lstat(path).st_mode
+    if stat.S_ISLNK(mode):
+        raise OSError(errno.ELOOP, "a symbolic link, which is never written through", str(path))
+    if not stat.S_ISDIR(mode):
+        raise OSError(errno.ENOTDIR, f"not a folder, but {_kind(mode)}", str(path))
+    return path
 
 
 def remove_temporaries(folder: str | os.PathLike, names: Iterable[str]) -> list[Path]:

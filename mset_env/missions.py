@@ -34,7 +34,6 @@ import csv
 import io
 import math
 import os
-import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Sequence
@@ -42,7 +41,7 @@ from typing import Sequence
 import numpy as np
 
 from .energy import CRAZYFLIE_2_1
-from .files import read_bounded, read_text
+from .files import parse_decimal, read_bounded, read_text
 from .geometry import first_overlap
 
 __all__ = [
@@ -575,18 +574,13 @@ def load_mset_csv(path: str | os.PathLike, *, cell_size: Sequence[float] | float
 
 
 def _parse_float(text: str, src: str, lineno: int, what: str) -> float:
-    if not _NUMBER.fullmatch(text):
-        raise MissionError(f"{src}:{lineno}: {what} {text!r} is not a number")
     try:
-        value = float(text)
+        value = parse_decimal(text)
     except ValueError:
         raise MissionError(f"{src}:{lineno}: {what} {text!r} is not a number") from None
     if not math.isfinite(value):
         raise MissionError(f"{src}:{lineno}: {what} {text!r} is not finite")
     return value
-
-
-_NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|[+-]?(inf|infinity|nan)", re.IGNORECASE | re.ASCII)
 
 
 def _parse_int(text: str, src: str, lineno: int, what: str) -> int:

@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import io
 import os
+import re
 import time
 import zipfile
 from dataclasses import asdict, dataclass, field
@@ -26,7 +27,7 @@ import numpy as np
 
 from .baselines.policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
 from .core import WHOLE_MISSION, EnvSettings, SwarmCore, check_seed, make_settings, resample_from
-from .files import atomic_output, open_output, read_bounded
+from .files import atomic_output, make_folder, open_output, read_bounded
 from .parallel import drone_spaces
 
 try:
@@ -380,15 +381,15 @@ def _train(config: SB3Config, out: Path) -> Path:
 
     env = make_vec_env(config)
     model = make_ppo(config, env)
-    logs = out / "logs"
-    logs.mkdir(parents=True, exist_ok=True)
+    logs = make_folder(out / "logs")  # never a link planted in the output folder
     formats = [ProgressCSV(logs / "progress.csv")]
     if config.log == "tensorboard":
         formats.append(make_output_format("tensorboard", str(logs)))
     model.set_logger(Logger(str(logs), formats))
     callbacks = [_mission_logger()]
     if config.checkpoint_every:
-        callbacks.append(_checkpoints(max(1, config.checkpoint_every // env.num_envs), out / "checkpoints"))
+        every = max(1, config.checkpoint_every // env.num_envs)
+        callbacks.append(_checkpoints(every, make_folder(out / "checkpoints")))
     start = time.perf_counter()
     model.learn(total_timesteps=config.timesteps, callback=callbacks, progress_bar=False)
     training = {**asdict(config), "train_seconds": round(time.perf_counter() - start, 2)}
@@ -437,7 +438,6 @@ def _checkpoints(every: int, folder: Path):
     class Checkpoints(BaseCallback):
         def _on_step(self) -> bool:
             if self.n_calls % every == 0:
-                folder.mkdir(parents=True, exist_ok=True)
                 with atomic_output(folder / f"ppo_{self.num_timesteps}_steps.zip") as tmp:
                     self.model.save(tmp)  # the temporary name keeps the .zip SB3 would add
             return True
@@ -511,7 +511,9 @@ class SB3Policy(Policy):
         try:
             self.model = PPO.load(io.BytesIO(data), device="cpu")
         except Exception as exc:  # noqa: BLE001 - unpickling a damaged file can raise anything
-            raise ValueError(f"{self.path}: cannot load the SB3 model ({type(exc).__name__}: {exc})") from None
+            # SB3 names the in-memory copy it was given (<_io.BytesIO object at 0x...>): name nothing but the file.
+            why = re.sub(r"<_io\.BytesIO object at 0x[0-9a-f]+>\s*", "", str(exc))
+            raise ValueError(f"{self.path}: cannot load the SB3 model ({type(exc).__name__}: {why})") from None
         self.deterministic = deterministic
         self.trained_with = training_settings(self.path.with_name("config.json"))
         self.flies_in = flight_settings(self.trained_with)
@@ -544,6 +546,8 @@ def load_sb3_policy(path: str, trust: bool = False, **kwargs):
         return None
     data = io.BytesIO(_read_model(Path(path)))
     if not zipfile.is_zipfile(data):
+        if Path(path).suffix.lower() == ".zip":
+            raise ValueError(f"{path}: not a zip archive (cut short or damaged?), so no SB3 model")
         return None
     try:
         with zipfile.ZipFile(data) as archive:

@@ -69,9 +69,10 @@ def is_real(value) -> bool:
 
 
 def show(value) -> str:
-    """``value`` as an error message quotes it: numbers to six significant digits (``1e+300``, not
-    its 301 digits), a few values as a list of such numbers, anything else as its ``repr``, cut
-    short."""
+    """``value`` as an error message quotes it: integers as they are (an integer of hundreds of
+    digits by its number of digits), other numbers to six significant digits (``1e+300``, not its
+    301 digits) or as many more as it takes to tell them from a bound (``10.0000001``, not ``10``),
+    a few values as a list of such numbers, anything else as its ``repr``, cut short."""
     if is_real(value):
         if isinstance(value, (int, np.integer)):
             value = int(value)
@@ -79,7 +80,12 @@ def show(value) -> str:
                 return str(value)
             if value.bit_length() > 1000:
                 return f"an integer of {int(value.bit_length() * math.log10(2)) + 1} digits"
-        return f"{float(value):.6g}"
+            return f"{value:.6g}"
+        kind = type(value)  # float32 values read as float32 (0.1, not 0.10000000149011612)
+        text = f"{float(value):.6g}"
+        if kind(text) != value:
+            text = str(value) if isinstance(value, np.floating) else repr(float(value))
+        return text
     if isinstance(value, np.ndarray) and value.size <= 8:
         value = value.tolist()
     if isinstance(value, (list, tuple)) and len(value) <= 8:
@@ -93,7 +99,8 @@ def check_count(name: str, value, minimum: int, maximum: int | None = None) -> i
     """``value`` as a Python int if it is an integer (Python or NumPy, not a bool) in
     ``minimum..maximum``; ``ValueError`` naming ``name`` otherwise."""
     if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= minimum):
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {show(value)}")
+        given = repr(float(value)) if isinstance(value, (float, np.floating)) else show(value)  # 1.0, not 1
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {given}")
     if maximum is not None and value > maximum:
         raise ValueError(f"{name} must be at most {maximum}, got {show(value)}")
     return int(value)

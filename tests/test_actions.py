@@ -179,3 +179,13 @@ def test_fuzzed_actions_are_applied_or_refused_cleanly(values):
     else:
         for a, o in obs.items():
             assert env.observation_space(a).contains(o)
+
+
+def test_an_integer_beyond_float64_and_a_lone_number_say_what_is_wrong():
+    env = mset_env.parallel_env(n_drones=1)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"^action for 'drone_0' must be real numbers \(int or float\) within "
+                                         r"float64's range \(about 1\.8e308\), got \[an integer of 401 digits, 0\]$"):
+        env.step({"drone_0": [10**400, 0]})
+    with pytest.raises(ValueError, match=r"^action for 'drone_0' has shape \(\), expected \(2,\)$"):
+        env.step({"drone_0": 10**20})

@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -408,7 +409,7 @@ def test_a_cut_last_line_is_dropped_and_that_run_flown_again(tmp_path, capsys):
     assert _results_keys(out) == _store_keys(out) == _keys(wider)
 
 
-def test_a_bad_out_is_a_clear_error_that_keeps_what_is_done(tmp_path, capsys):
+def test_a_bad_out_is_a_clear_error_that_keeps_what_is_done(tmp_path, capsys, monkeypatch):
     args = ["bench", "--methods", "greedy-pf", "--drones", "1", "--maps", "2", "--max-cycles", "20", "--workers", "1"]
     afile = tmp_path / "afile"
     afile.write_text("mine")
@@ -422,14 +423,28 @@ def test_a_bad_out_is_a_clear_error_that_keeps_what_is_done(tmp_path, capsys):
         locked.mkdir(mode=0o500)
         assert main([*args, "--out", str(locked)]) == 2
         assert "cannot write in the output folder: Permission denied" in capsys.readouterr().err
-    # A folder whose results.csv cannot be replaced: the runs are flown and kept in runs.jsonl.
+    # A folder at results.csv is never replaced: refused before anything is flown.
     out = tmp_path / "out"
     (out / "results.csv").mkdir(parents=True)
     assert main([*args, "--out", str(out)]) == 2
     err = capsys.readouterr().err
+    assert f"{out / 'results.csv'}: cannot write the results there: not a regular file, but a folder" in err
+    assert "Traceback" not in err and not (out / "runs.jsonl").exists()
+    (out / "results.csv").rmdir()
+    # results.csv that cannot be written at the end (a full disk): the runs are flown and kept in runs.jsonl.
+    written = bench.atomic_output
+
+    def full(path):
+        if Path(path).name == "results.csv":
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        return written(path)
+
+    monkeypatch.setattr(bench, "atomic_output", full)
+    assert main([*args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
     assert "cannot write the results" in err and "results.csv" in err and "Traceback" not in err
     assert len(_store_keys(out)) == 2
-    (out / "results.csv").rmdir()
+    monkeypatch.setattr(bench, "atomic_output", written)
     assert main([*args, "--out", str(out)]) == 0 and len(_results_keys(out)) == 2
 
 

@@ -145,11 +145,16 @@ def test_numbers_that_are_not_finite_never_reach_the_results(tmp_path, capsys, m
     bad = [{**rows[0], "energy_j": float("nan")}, {**rows[1], "risk_ratio": float("inf")},
            {**rows[2], "duration_s": float("-inf")}]
     store = out / "runs.jsonl"
-    store.write_text("".join(json.dumps(row) + "\n" for row in bad))  # NaN, Infinity, -Infinity
-    again = bench.sweep(cfg, out, workers=1, progress=True)
+    lines = [json.dumps(row) for row in bad]  # NaN, Infinity, -Infinity
+    huge = json.dumps({**rows[0], "energy_j": 1.7e308})
+    lines += [huge, huge.replace('"energy_j": 1.7e+308', '"energy_j": 1.0, "energy_j": 2.0')]  # a key named twice
+    store.write_text("".join(line + "\n" for line in lines))
+    again = bench.sweep(cfg, out, workers=1, progress=True, report=True)
     err = capsys.readouterr().err
-    for line, name, value in [(1, "energy_j", "nan"), (2, "risk_ratio", "inf"), (3, "duration_s", "-inf")]:
-        assert f"{store}:{line}: a row whose {name!r} is {value}, not a finite number, dropped" in err
+    for line, name, value in [(1, "energy_j", "nan"), (2, "risk_ratio", "inf"), (3, "duration_s", "-inf"),
+                              (4, "energy_j", "1.7e+308")]:
+        assert f"{store}:{line}: a row whose {name!r} is {value}, not a finite number of at most 1e+18, dropped" in err
+    assert f"{store}:5: a cut, garbled or repeated line, dropped" in err
     assert {r["key"] for r in again} == {r["key"] for r in rows} and len(_lines(out)) == 3  # flown again
     text = (out / "results.csv").read_text().lower()
     assert "nan" not in text and "inf" not in text
@@ -158,7 +163,7 @@ def test_numbers_that_are_not_finite_never_reach_the_results(tmp_path, capsys, m
     to_dict = MissionReport.to_dict
     monkeypatch.setattr(MissionReport, "to_dict", lambda self: {**to_dict(self), "mismatch_rss": float("nan")})
     with pytest.raises(bench.RunError, match=r"run random\|testbed\|1\|3\|0 failed: .*'mismatch_rss' is nan, not "
-                                             r"a finite number"):
+                                             r"a finite number of at most 1e\+18"):
         bench.sweep(bench.SweepConfig(methods=("random",), drones=(1,), maps=(3,), max_cycles=5), out, workers=1,
                     progress=False)
     assert len(_lines(out)) == 3

@@ -177,3 +177,14 @@ def test_a_crowd_pressed_into_the_corners_stays_inside_at_the_longest_control_pe
         env.step(dict(zip(env.agents, next(corners))))
         pos = env.world.pos
         assert ((pos >= [xmin, ymin]) & (pos <= [xmax, ymax])).all()
+
+
+@pytest.mark.parametrize("kwargs, shown", [({"dt_s": 1.0000001}, "got 1.0000001"),
+                                           ({"max_speed_mps": 10.0000001}, "got 10.0000001"),
+                                           ({"gust_tau_s": 3600.0001}, "got 3600.0001"),
+                                           ({"n_drones": 1.0}, "got 1.0"), ({"substeps": 4.0}, "got 4.0"),
+                                           ({"reward_weights": {"energy": 1000001}}, "got 1000001")])
+def test_a_value_just_beyond_its_bound_is_shown_with_the_digits_that_put_it_there(kwargs, shown):
+    with pytest.raises(ValueError) as error:
+        mset_env.parallel_env(**kwargs)
+    assert str(error.value).endswith(shown), error.value

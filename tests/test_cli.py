@@ -55,3 +55,11 @@ def test_empty_output_folders_and_deeply_nested_env_values_are_usage_errors(caps
     with pytest.raises(SystemExit) as exit_:
         main(["run", "--env", "a=" + "[" * 5000])
     assert exit_.value.code == 2 and "the value of a is nested too deeply" in capsys.readouterr().err
+
+
+def test_env_values_naming_a_key_twice_or_a_setting_of_an_option_are_refused(capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(["run", "--env", 'reward_weights={"energy": 1, "energy": 2}'])
+    assert exit_.value.code == 2 and "the value of reward_weights names a key twice" in capsys.readouterr().err
+    assert main(["run", "--env", "n_drones=3"]) == 2
+    assert capsys.readouterr().err == "mset run: --env n_drones=... is set by --drones; use that option\n"

@@ -203,3 +203,47 @@ def test_a_400_digit_coordinate_is_shown_briefly_in_one_line(tmp_path, capsys):
     assert main(["run", "--plans", str(path), "--drones", "1", "--policy", "epos"]) == 2
     err = one_line_error(capsys, "run")
     assert "drone 0, waypoint 1: the point (999" in err and len(err) < 300
+
+
+def test_the_first_epos_input_found_is_read_or_refused_never_passed_over(tmp_path, monkeypatch, capsys):
+    """The working directory wins, as for the Java tool: a pipe or folder named like the
+    shuffleFile there is refused, not skipped for a copy beside the configuration; likewise a file
+    named like the dataset folder."""
+    conf, data = _epos_case(tmp_path / "conf")
+    conf.write_text(conf.read_text() + "numAgents=2\nshuffleFile=perm.txt\n")
+    (conf.parent / "perm.txt").write_text("1\n0\n")  # beside the configuration: not the one meant
+    monkeypatch.chdir(tmp_path)
+    os.mkfifo(tmp_path / "perm.txt")
+    assert main(["epos", str(conf), "--out", "out"]) == 2
+    assert f"{tmp_path / 'perm.txt'}: cannot read the file (not a regular file, but a pipe" in one_line_error(capsys,
+                                                                                                           "epos")
+    (tmp_path / "perm.txt").unlink()
+    (tmp_path / "datasets").mkdir()
+    (tmp_path / "datasets" / "mine").write_text("not a folder\n")
+    assert main(["epos", str(conf), "--out", "out"]) == 2
+    assert f"{tmp_path / 'datasets' / 'mine'} is not a folder" in one_line_error(capsys, "epos")
+    assert not (tmp_path / "out").exists()
+
+
+def test_an_invisible_character_in_an_epos_number_is_shown(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    conf, data = _epos_case(tmp_path)
+    (data / "goal.target").write_text("0,1,2,3\u00a0\n")
+    assert main(["epos", str(conf), "--out", "out"]) == 2
+    assert "value 4 '3\\xa0' is not a number" in one_line_error(capsys, "epos")
+    conf.write_text(conf.read_text().replace("numIterations=2", "numIterations=\u20072"))
+    assert main(["epos", str(conf), "--out", "out"]) == 2
+    assert "numIterations = '\\u20072' must be an integer" in one_line_error(capsys, "epos")
+
+
+def test_a_cut_model_zip_and_code_in_a_plan_file_are_named_plainly(tmp_path, capsys):
+    cut = tmp_path / "model.zip"
+    cut.write_bytes(b"PK\x03\x04" + bytes(100))  # the start of a zip, no directory
+    assert main(["run", "--policy", str(cut), "--trust-model"]) == 2
+    assert f"{cut}: not a zip archive (cut short or damaged?)" in one_line_error(capsys, "run")
+    plan = tmp_path / "plan.txt"
+    plan.write_text("[[[[0, 0], 1], [[0.1, 0.1], float('nan')]]]\n")
+    assert main(["run", "--plans", str(plan), "--drones", "1", "--policy", "epos"]) == 2
+    err = one_line_error(capsys, "run")
+    assert f"{plan}:1: not a Python literal" in err and "a call such as float('nan') is code" in err
+    assert "object at 0x" not in err

@@ -5,6 +5,7 @@ files replace it; the link's target is never touched."""
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -68,6 +69,21 @@ def test_mset_run_replaces_links_at_its_trace_and_animation(tmp_path, capsys):
     assert json.loads(trace.read_text())["format"] == "mset-trace/1" and gif.read_bytes().startswith(b"GIF8")
 
 
+def test_a_special_file_at_an_output_name_is_refused_not_replaced(tmp_path, capsys):
+    """A pipe (as a device such as /dev/null given for an output) stays what it is: nothing is
+    renamed over it; one line, exit status 2."""
+    import os
+    import stat
+
+    pipe = tmp_path / "trace.json"
+    os.mkfifo(pipe)
+    assert main(["run", "--drones", "1", "--policy", "random", "--max-cycles", "5", "--record", str(pipe)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "not a regular file, but a pipe, which is never replaced" in err, err
+    assert stat.S_ISFIFO(os.lstat(pipe).st_mode)
+    assert not [p for p in tmp_path.iterdir() if p.name != "trace.json"]  # no temporary left behind
+
+
 def test_mset_epos_replaces_links_at_its_outputs(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     data = tmp_path / "datasets" / "mine"
@@ -127,6 +143,16 @@ def test_sb3_training_writes_no_output_through_a_planted_link(tmp_path, capsys):
     out = tmp_path / "run"
     run = ["train", "sb3", "--drones", "1", "--worlds-per-size", "1", "--timesteps", "128", "--max-cycles", "20",
            "--checkpoint-every", "128", "--out", str(out)]
+    for folder in ("logs", "checkpoints"):  # a folder the training makes is never a planted link
+        elsewhere = tmp_path / f"elsewhere-{folder}"
+        elsewhere.mkdir()
+        out.mkdir(exist_ok=True)
+        (out / folder).symlink_to(elsewhere, target_is_directory=True)
+        assert main(run) == 2
+        err = capsys.readouterr().err
+        assert f"{out / folder}: a symbolic link, which is never written through" in err, err
+        assert not list(elsewhere.iterdir())
+        shutil.rmtree(out)
     target = planted_link(out / "logs" / "progress.csv", tmp_path)
     assert main(run) == 2
     assert "a symbolic link, which is never written through" in capsys.readouterr().err

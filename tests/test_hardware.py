@@ -411,7 +411,9 @@ MSET_LOG = "".join(f'{k / 2},{k},1,({3.9 - (0.3 if 4 <= k < 12 else 0) - k / 100
                                                               r"got '0.6,0,radio://'"),
     (TELEMETRY.replace("1.2,0", "1.2,0,,", 1).encode(), r"bad.csv:14: expected t_s,drone,uri,vbat_v"),
     (TELEMETRY.split("\n")[0].encode(), r"bad.csv:1: no voltage samples in the log's 1 line"),
-    (b"", r"bad.csv:0: no voltage samples"),
+    (b"", r"bad.csv: the log is empty \(no voltage samples\)"),
+    (TELEMETRY.replace("4.0", "4_0", 1).encode(), r"bad.csv:\d+: expected t_s,drone,uri,vbat_v"),
+    (MSET_LOG.replace("3.9", "\u0663.\u0669", 1).encode(), r"bad.csv:1: expected elapsed_s,count,id"),
 ])
 def test_garbage_and_truncated_voltage_logs_name_the_file_and_line(tmp_path, capsys, content, pattern):
     good = tmp_path / "good.csv"

@@ -94,6 +94,7 @@ def _fly(method, mission, n, k):
     return run_episode(mset_env.parallel_env(mission, n_drones=n, mission_seed=k), make_policy(method), seed=k)
 
 
+@pytest.mark.slow  # several seconds: CI runs it with the slow tier
 def test_epos_ca_completes_with_less_risk_than_epos():
     ca, straight = _fly("epos-ca", "mset-random3x3", 16, 0), _fly("epos", "mset-random3x3", 16, 0)
     assert ca.completed and ca.risk_ratio < straight.risk_ratio

@@ -54,6 +54,7 @@ def test_sb3_trains_and_the_saved_model_flies_in_mset_run(tmp_path, capsys):
     assert report.n_drones == 2 and report.duration_s > 0
 
 
+@pytest.mark.slow  # several seconds: CI runs it with the slow tier
 def test_seeded_training_is_reproducible(tmp_path):
     import torch
 
@@ -160,6 +161,7 @@ def test_the_slot_env_answers_what_sb3_asks_a_vector_env():
         make_vec_env(SB3Config(worlds_per_size=0))
 
 
+@pytest.mark.slow  # several seconds: CI runs it with the slow tier
 def test_rllib_trains_one_iteration_and_its_checkpoint_flies(tmp_path, capsys):
     pytest.importorskip("ray.rllib")
     assert main(["train", "rllib", "--iterations", "1", "--train-batch-size", "400", "--max-cycles", "20",

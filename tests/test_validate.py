@@ -398,7 +398,7 @@ def test_the_separation_floor_needs_the_override_and_zero_is_never_allowed(capsy
         for extra in ((), ("--allow-separation-below-floor",)):
             _refused(capsys, tmp_path, data, mode, rf"lab min_separation_m must be in \(0, 5\] m, got {float(value)}",
                      "--min-separation", value, *extra)
-    _refused(capsys, tmp_path, data, mode, r"separation: the minimum separation 0.100 m is below the 0.15 m floor "
+    _refused(capsys, tmp_path, data, mode, r"separation: the minimum separation 0.100 m is below the 0.150 m floor "
                                            r".*--allow-separation-below-floor", "--min-separation", "0.1")
     code, err = _fly(capsys, tmp_path, data, mode, "--min-separation", "0.1", "--allow-separation-below-floor")
     assert code == 0, err

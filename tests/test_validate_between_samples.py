@@ -235,3 +235,57 @@ def test_the_packages_own_flights_are_refused_only_where_they_come_too_close():
                     refused += bool(violations)
     # EPOS without collision avoidance does fly drones into each other; the rest rarely come too close.
     assert 0 < refused < 200
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_a_take_off_and_landing_faster_than_the_limit_are_refused(capsys, tmp_path, mode):
+    """A 0.5-s minimum-jerk climb to 0.5 m peaks at 15/8 m/s between the 50-ms samples (they see 1.83)."""
+    hover = _trace(np.full((40, 1, 2), [-0.5, 0.0]), 0.1)
+    lab = tmp_path / "lab.json"
+    lab.write_text('{"sample_hz": 100, "max_speed_mps": 1.874, "max_accel_mps2": 10}')
+    _refused(capsys, tmp_path, hover, mode, r"speed: t = 0\.25 s: the take-off of 0\.50 m in 0\.5 s moves at "
+             r"1\.88 m/s at its fastest, 15/8 of its mean \(limit 1\.87 m/s\); give it more time \(--takeoff-s\)",
+             "--lab", str(lab), "--takeoff-s", "0.5", "--land-s", "0.5")
+    _refused(capsys, tmp_path, hover, mode, r"the landing of 0\.50 m in 0\.5 s moves at 1\.88 m/s",
+             "--lab", str(lab), "--takeoff-s", "1", "--land-s", "0.5")
+    lab.write_text('{"max_speed_mps": 1.875, "max_accel_mps2": 10}')
+    code, err = _fly(capsys, tmp_path, hover, mode, "--lab", str(lab), "--takeoff-s", "0.5", "--land-s", "0.5")
+    assert code == 0, err
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_an_acceleration_window_off_the_ticks_is_not_rounded(capsys, tmp_path, mode):
+    """One 1.9 m/s jump: 10.8 m/s^2 over a 0.176-s window (it was checked as 9.5 over 0.2 s)."""
+    x = np.concatenate([np.zeros(10), 1.9 * 0.05 * np.arange(1, 11), np.full(10, 0.95)]) - 0.5
+    jump = _trace(np.column_stack([x, np.zeros_like(x)])[:, None], 0.05)
+    lab = tmp_path / "lab.json"
+    lab.write_text('{"accel_window_s": 0.176, "max_speed_mps": 3, "max_accel_mps2": 10}')
+    _refused(capsys, tmp_path, jump, mode, r"acceleration: .*drone_0 accelerates at 10\.80 m/s\^2 over 0\.176 s",
+             "--lab", str(lab))
+    lab.write_text('{"accel_window_s": 0.2, "max_speed_mps": 3, "max_accel_mps2": 10}')
+    code, err = _fly(capsys, tmp_path, jump, mode, "--lab", str(lab))
+    assert code == 0, err
+
+
+def test_drones_exactly_the_separation_apart_fly():
+    """A formation spaced 0.25 m computes as 0.24999999999999997 m in places: that is the
+    separation, not a pass closer than it."""
+    start = np.array([[0.1, 0.0], [0.35, 0.0], [-0.4, 0.0]])  # 0.35 - 0.1 is 0.24999999999999997
+    positions = start[None] + np.linspace(0, 0.3, 31)[:, None, None] * np.array([0.0, 1.0])
+    trace = _trace(np.concatenate([positions, np.repeat(positions[-1:], 10, axis=0)]), 0.1)
+    assert np.linalg.norm(trace.positions[0, 1] - trace.positions[0, 0]) < 0.25  # rounding below it
+    for plan in (hw.plan_waypoints(trace), hw.plan_setpoints(trace)):
+        assert hw.validate(plan, URIS[:3]) == []
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_the_first_of_two_encounters_is_named_with_its_own_closest_approach(mode):
+    """Pads 0.2 m apart: the pair is too close from take-off until drone_1 flies off (closest
+    0.200 m), then meets again much closer (0.05 m): the first encounter is named."""
+    x1 = np.concatenate([np.full(10, 0.2), np.linspace(0.2, 0.5, 11), np.linspace(0.5, 0.05, 11)[1:],
+                         np.full(10, 0.05)])
+    p0 = np.zeros((len(x1), 2))
+    trace = _trace(np.stack([p0, np.column_stack([x1, np.zeros_like(x1)])], axis=1), 0.1)
+    plan = hw.plan_waypoints(trace) if mode == "waypoints" else hw.plan_setpoints(trace)
+    [v] = [v for v in hw.validate(plan, URIS[:2]) if v.check == "separation"]
+    assert "are 0.200 m apart at their closest" in v.message and v.t_s < 2.5, v
