@@ -85,7 +85,10 @@ def run(k):
     for s in range(k):
         env.reset(seed=s)
         env.step(acts)
-run(1000)
+# The allocators' high-water mark settles within a few thousand resets (0.5 to 2 MB seen after
+# 1,000 of them, however long the run); what a leak adds only grows after that: 100 bytes a reset
+# would be 1 MB over the 10,000 measured.
+run(5000)
 gc.collect()
 r0, m0 = rss(), in_use()
 run(10_000)
