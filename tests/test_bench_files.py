@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import importlib.util
 import os
 import signal
 
@@ -70,7 +71,10 @@ def test_planted_links_at_every_name_of_a_sweep_leave_their_targets_untouched(tm
     (out / "runs.jsonl").unlink()
     bench.sweep(TINY, out, workers=1, progress=False, report=True)  # the results' links are replaced
     assert target.read_text() == "the user's own data\n"
-    for name in [".lock", "runs.jsonl", *RESULTS]:
+    written = [".lock", "runs.jsonl", *RESULTS]
+    if importlib.util.find_spec("pyarrow") is None:  # results.parquet is written only with pyarrow
+        written.remove("results.parquet")
+    for name in written:
         assert (out / name).is_file() and not (out / name).is_symlink(), name
 
 

@@ -236,14 +236,18 @@ def test_an_invisible_character_in_an_epos_number_is_shown(tmp_path, monkeypatch
     assert "numIterations = '\\u20072' must be an integer" in one_line_error(capsys, "epos")
 
 
-def test_a_cut_model_zip_and_code_in_a_plan_file_are_named_plainly(tmp_path, capsys):
-    cut = tmp_path / "model.zip"
-    cut.write_bytes(b"PK\x03\x04" + bytes(100))  # the start of a zip, no directory
-    assert main(["run", "--policy", str(cut), "--trust-model"]) == 2
-    assert f"{cut}: not a zip archive (cut short or damaged?)" in one_line_error(capsys, "run")
+def test_code_in_a_plan_file_is_named_plainly(tmp_path, capsys):
     plan = tmp_path / "plan.txt"
     plan.write_text("[[[[0, 0], 1], [[0.1, 0.1], float('nan')]]]\n")
     assert main(["run", "--plans", str(plan), "--drones", "1", "--policy", "epos"]) == 2
     err = one_line_error(capsys, "run")
     assert f"{plan}:1: not a Python literal" in err and "a call such as float('nan') is code" in err
     assert "object at 0x" not in err
+
+
+def test_a_cut_model_zip_is_named_plainly(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")  # the loader of SB3 zips (the rl extra)
+    cut = tmp_path / "model.zip"
+    cut.write_bytes(b"PK\x03\x04" + bytes(100))  # the start of a zip, no directory
+    assert main(["run", "--policy", str(cut), "--trust-model"]) == 2
+    assert f"{cut}: not a zip archive (cut short or damaged?)" in one_line_error(capsys, "run")
