@@ -30,7 +30,7 @@ register_all()
 # Loaded on first access (PEP 562): name -> module that defines it.
 _LAZY = {
     "MsetParallelEnv": "parallel", "env": "parallel", "parallel_env": "parallel", "raw_env": "parallel",
-    "MsetVectorEnv": "vector", "vector_env": "vector",
+    "MsetVectorEnv": "vector", "vector_env": "vector", "TeamRewards": "vector", "tile_frames": "render",
     "MsetCentralEnv": "central", "MsetCentralVectorEnv": "central",
     "World": "world", "WorldConfig": "world",
 }
@@ -50,7 +50,7 @@ def __dir__():
 
 __all__ = [
     "CRAZYFLIE_2_1", "DronePreset", "PowerModel", "MsetParallelEnv", "env", "parallel_env", "raw_env",
-    "MsetVectorEnv", "vector_env", "MsetCentralEnv", "MsetCentralVectorEnv",
+    "MsetVectorEnv", "vector_env", "TeamRewards", "tile_frames", "MsetCentralEnv", "MsetCentralVectorEnv",
     "Mission", "MissionError", "grid", "load_mset_csv", "load_pneuma", "testbed", "MissionReport",
     "World", "WorldConfig", "pettingzoo_ids", "gymnasium_ids", "__version__",
 ]

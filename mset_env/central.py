@@ -12,9 +12,12 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .core import SwarmCore, action_array, check_seed, env_and_drone, make_settings
+from .batch import Batch
+from .core import SwarmCore, action_array, check_seed, make_settings
 from .parallel import VERSION_HISTORY, drone_spaces
-from .render import EnvRenderer
+from .render import BatchRenderer, EnvRenderer, Frames
+from .report import MissionReport
+from .vector import RENDER_MODES, autoreset_value, check_render_mode, vector_infos
 
 __all__ = ["MsetCentralEnv", "MsetCentralVectorEnv"]
 
@@ -45,7 +48,7 @@ def _joint_actions(core: SwarmCore, actions, b: int | None, active: np.ndarray) 
 class MsetCentralEnv(gymnasium.Env):
     """# M-SET, centralised (Gymnasium single-agent environment)
 
-    | Import       | `gymnasium.make("mset/TestbedCentral-v1")` (after `import mset_env`)             |
+    | Import       | `gymnasium.make("mset/TestbedCentral-v2")` (after `import mset_env`)             |
     |--------------|-----------------------------------------------------------------------------------|
     | Actions      | `velocity`: Box(-1, 1, (2 N,)), drone `i` takes entries `2i, 2i+1`; `waypoint`: MultiDiscrete([M + 2] * N) |
     | Observation  | Box of shape (N * D,): the per-drone observations of the parallel env, concatenated |
@@ -103,6 +106,12 @@ class MsetCentralEnv(gymnasium.Env):
     def report(self):
         return self.core.report(0)
 
+    def state(self) -> np.ndarray:
+        """The global state, ``(1 + 9 N + 2 M,)`` float32 (see ``MsetParallelEnv.state``)."""
+        if not self.core.started[0]:
+            raise RuntimeError("call reset() first")
+        return self.core.state(0)
+
     def render(self):
         if self.render_mode is None:
             gymnasium.logger.warn("render() called without a render_mode")
@@ -114,48 +123,80 @@ class MsetCentralEnv(gymnasium.Env):
 
 
 class MsetCentralVectorEnv(VectorEnv):
-    """``B`` central envs stepped as one array program (Gymnasium's ``NEXT_STEP`` autoreset).
+    """``B`` central envs stepped as one array program.
 
-    Equals ``SyncVectorEnv`` over ``B`` :class:`MsetCentralEnv` step for step: ``reset(seed=s)``
-    seeds env ``i`` with ``s + i``; the step after an episode ends resets that env (no seed: its
-    generator continues), ignores its action and returns its first observation with reward 0 and
-    no termination. Infos follow Gymnasium's vector convention (``info["cost"]`` with mask
-    ``info["_cost"]``, the report's numbers for the envs whose episode ended).
+    Equals ``SyncVectorEnv`` over ``B`` :class:`MsetCentralEnv` step for step, in each of
+    Gymnasium's autoreset modes (``autoreset_mode=``, NEXT_STEP by default; see
+    :class:`~mset_env.vector.MsetVectorEnv` for the three): ``reset(seed=s)`` seeds env ``i`` with
+    ``s + i``; an env that autoresets continues its own generator. Infos follow Gymnasium's vector
+    convention (``info["cost"]`` with mask ``info["_cost"]``, the report's numbers for the envs
+    whose episode ended, under SAME_STEP in ``info["final_info"]`` beside ``info["final_obs"]``).
+    ``render_mode="rgb_array"`` gives one frame per env (drawn when indexed); ``state()`` is
+    ``(B, 1 + 9 N + 2 M)``. Rewards are ``(B,)``, so Gymnasium's vector wrappers
+    (``RecordEpisodeStatistics``, ``NormalizeObservation``, ``ClipAction``, ``RecordVideo``) apply.
     """
 
-    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 1, **kwargs: Any) -> None:
-        self.core = SwarmCore(make_settings(f"{type(self).__name__}.__init__", **kwargs), num_envs,
-                              label=env_and_drone)
+    def __init__(self, num_envs: int = 1, *, render_mode: str | None = None,
+                 autoreset_mode=AutoresetMode.NEXT_STEP, **kwargs: Any) -> None:
+        self.render_mode = check_render_mode(render_mode)
+        self.batch = Batch(make_settings(f"{type(self).__name__}.__init__", **kwargs), num_envs,
+                           autoreset_value(autoreset_mode))
+        self.core = self.batch.core
         self.num_envs = self.core.b
+        self.autoreset_mode = AutoresetMode(self.batch.autoreset_mode)
+        self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
         self.single_observation_space, self.single_action_space = _spaces(self.core)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.render_mode = None
-        self._autoreset = np.zeros(self.num_envs, bool)
+        self.state_space = batch_space(spaces.Box(*self.core.state_bounds(), dtype=np.float32), self.num_envs)
+        self._renderer = BatchRenderer(self.core) if self.render_mode else None
 
     def reset(self, *, seed: int | list | None = None, options: dict | None = None):
-        b = self.num_envs
-        self._autoreset[self.core.reset_batch(seed, options)] = False
-        return self.core.observe().reshape(b, -1), {}
+        reset = self.batch.reset(seed, options)
+        if self._renderer is not None:
+            self._renderer.record(reset)
+        return self.core.observe().reshape(self.num_envs, -1), {}
 
     def step(self, actions):
-        core, b = self.core, self.num_envs
-        if not core.started.all():
-            raise RuntimeError("call reset() before step()")
-        resetting = self._autoreset
-        active = ~resetting
-        arr = _joint_actions(core, actions, b, active)
-        (_, team, costs, terminated, truncated), ended = core.step_next_autoreset(arr, resetting)
+        b = self.num_envs
+        active = self.batch.active()
+        step = self.batch.step(_joint_actions(self.core, actions, b, active), active)
         infos: dict[str, Any] = {}
-        if active.any():  # as SyncVectorEnv gathers them: reset infos are empty
-            infos["cost"], infos["_cost"] = np.where(active, costs.sum(axis=1), 0.0), active.copy()
-        for w in np.flatnonzero(ended).tolist():
-            self._add_info(infos, core.final_reports[w].numbers(), w)
-        self._autoreset = ended
-        return (core.observe().reshape(b, -1), np.where(resetting, 0.0, team), terminated, truncated, infos)
+        costs = step.costs.sum(axis=1)
+        # As SyncVectorEnv gathers them: reset infos are empty, and under SAME_STEP an ended env's
+        # last infos move under final_info.
+        shown = step.stepped if step.final_obs is None else step.stepped & ~step.ended
+        if shown.any():
+            infos["cost"], infos["_cost"] = np.where(shown, costs, 0.0), shown.copy()
+        if step.final_obs is None:
+            vector_infos(self, infos, step, "", MissionReport.numbers)
+        else:  # SAME_STEP: the ended envs' last step infos, cost included, under final_info
+            for k, w in enumerate(step.reports):
+                final = {"cost": float(costs[w]), **step.reports[w].numbers()}
+                self._add_info(infos, {"final_obs": step.final_obs[k].reshape(-1), "final_info": final}, w)
+        if self._renderer is not None:
+            self._renderer.record(step.restarted)
+        return step.obs.reshape(b, -1), np.where(step.stepped, step.team, 0.0), step.terminated, step.truncated, infos
+
+    def state(self) -> np.ndarray:
+        """``(B, 1 + 9 N + 2 M)`` float32: each env's global state."""
+        if not self.core.started.all():
+            raise RuntimeError("call reset() first")
+        return self.core.state(None)
+
+    def render(self) -> Frames | None:
+        """One frame per env (drawn when indexed), or None without a render mode."""
+        if self._renderer is None:
+            return None
+        if not self.core.started.all():
+            raise RuntimeError("call reset() before render()")
+        return self._renderer.frames()
 
     def report(self, b: int):
         """The report of env ``b``'s current (or just finished) episode."""
         return self.core.report(b)
+
+    def close_extras(self, **kwargs) -> None:
+        self._renderer = None

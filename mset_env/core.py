@@ -318,6 +318,8 @@ class SwarmCore:
         self.on_world_step: Callable[[], None] | None = None
         self._all_active.setflags(write=False)
         self.final_reports: list[MissionReport | None] = [None] * b
+        # Velocity mode: each drone's commanded velocity / top speed (held until the next decision).
+        self.command = np.zeros((b, n, 2))
         self._pair_seen = np.zeros((b, n), np.int64)
         self._wall_seen = np.zeros((b, n), np.int64)
         for w in range(b):
@@ -364,6 +366,7 @@ class SwarmCore:
             self.controller.reset(worlds, self.world.pos[worlds])
         self.priority_norm[worlds] = self.priorities[worlds] / self.n
         self.num_cycles[worlds] = 0
+        self.command[worlds] = 0.0
         self.team_return[worlds] = 0.0
         self._pair_seen[worlds] = 0
         self._wall_seen[worlds] = 0
@@ -520,6 +523,7 @@ class SwarmCore:
         ended_before = world.landed.copy() if self._mission_task else None
         if self.controller is None:
             cmd = velocity_commands(actions, s.preset.max_speed_mps)  # inactive rows are ignored
+            self.command[rows] = cmd[rows] / s.preset.max_speed_mps
         else:
             if self._mission_task:
                 self._stay_home(actions, rows)
@@ -563,20 +567,6 @@ class SwarmCore:
         else:
             rewards = np.repeat(team[:, None], self.n, axis=1) if per_drone else None
         return rewards, team, costs, terminated, truncated
-
-    def step_next_autoreset(self, actions: np.ndarray, resetting: np.ndarray):
-        """A vector env's step with Gymnasium's NEXT_STEP autoreset: the worlds in ``resetting``
-        (whose episodes ended at the last step) start new episodes, their generators continuing,
-        instead of stepping; the others take checked ``actions``. Returns :meth:`step`'s tuple
-        and the mask of the worlds whose episode ended now (their reports are final)."""
-        active = ~resetting
-        out = self.step(actions, active)
-        if np.count_nonzero(resetting):
-            self.reset(np.flatnonzero(resetting), [None] * int(np.count_nonzero(resetting)))
-        ended = out[3] | out[4]
-        if np.count_nonzero(ended):
-            self.finish(np.flatnonzero(ended))
-        return out, ended
 
     def _world_step(self, cmd: np.ndarray, active: np.ndarray, rows):
         """One world step: (team rewards (B,), individual rewards (B, N) or None, costs (B, N))."""
@@ -697,24 +687,37 @@ class SwarmCore:
         for w in np.atleast_1d(worlds).tolist():
             self.final_reports[w] = self.metrics.report(w, self.missions[w], self.agents)
 
-    def state(self, b: int = 0) -> np.ndarray:
-        """The global state of world ``b``, ``(1 + 7 N + 2 M,)`` float32."""
+    def state(self, b: int | None = 0) -> np.ndarray:
+        """The global state of world ``b``, ``(1 + 9 N + 2 M,)`` float32, or of every world
+        (``b=None``), ``(B, 1 + 9 N + 2 M)``: the time, per drone its position, velocity, battery,
+        landed flag, priority and active command, then the requirements and the sensing so far."""
         w, s = self.world, self.settings
-        per = np.column_stack([
-            (w.pos[b] - w.arena_centre) / w.arena_half,
-            np.clip(w.vel[b] / s.preset.max_speed_mps, -1, 1),
-            w.battery_fraction[b],
-            w.landed[b].astype(np.float64),
-            self.priority_norm[b],
-        ])
-        sensed = np.minimum(w.sensing_s[b] * self.inv_req_s[b], SENSED_CAP)
-        t = min(self.num_cycles[b] / max(s.max_cycles, 1), 1.0)
-        return np.concatenate([[t], np.clip(per, -1, 1).ravel(), self.req_norm[b], sensed]).astype(np.float32)
+        rows = slice(None) if b is None else slice(b, b + 1)
+        per = np.concatenate([
+            (w.pos[rows] - w.arena_centre) / w.arena_half,
+            np.clip(w.vel[rows] / s.preset.max_speed_mps, -1, 1),
+            w.battery_fraction[rows][..., None],
+            w.landed[rows][..., None].astype(np.float64),
+            self.priority_norm[rows][..., None],
+            self._commands(rows),
+        ], axis=-1)
+        sensed = np.minimum(w.sensing_s[rows] * self.inv_req_s[rows], SENSED_CAP)
+        t = np.minimum(self.num_cycles[rows] / max(s.max_cycles, 1), 1.0)
+        out = np.concatenate([t[:, None], np.clip(per, -1, 1).reshape(len(t), -1), self.req_norm[rows], sensed],
+                             axis=1).astype(np.float32)
+        return out if b is None else out[0]
+
+    def _commands(self, rows) -> np.ndarray:
+        """``(b, N, 2)`` each drone's active command: the commanded velocity / top speed (velocity
+        mode), or the point the controller flies it to, scaled like positions (waypoint mode)."""
+        if self.controller is None:
+            return self.command[rows]
+        return (self.controller.targets(rows) - self.world.arena_centre) / self.world.arena_half
 
     def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         n, m = self.n, self.settings.mission.n_cells
-        low = np.concatenate([[0.0], np.tile([-1, -1, -1, -1, 0, 0, 0], n), np.zeros(2 * m)])
-        high = np.concatenate([[1.0], np.ones(7 * n), np.ones(m), np.full(m, SENSED_CAP)])
+        low = np.concatenate([[0.0], np.tile([-1, -1, -1, -1, 0, 0, 0, -1, -1], n), np.zeros(2 * m)])
+        high = np.concatenate([[1.0], np.ones(9 * n), np.ones(m), np.full(m, SENSED_CAP)])
         return low.astype(np.float32), high.astype(np.float32)
 
     def mission_start(self, b: int = 0) -> dict[str, Any]:

@@ -124,7 +124,8 @@ class Metrics:
         for arr in (self.risk_distance_m, self.step_risk_m, self.risk_events, self.near_misses,
                     self._deadlock_steps, self._still_steps):
             arr[worlds] = 0
-        self.min_separation_m[worlds] = np.inf
+        # The closest approach counts from the start: the drones hover there, in the air.
+        self.min_separation_m[worlds] = self._closest(worlds)
         self._anchor[worlds] = self.world.pos[worlds]
         if self._dense:
             self._risk_pairs[worlds] = False
@@ -294,6 +295,19 @@ class Metrics:
         kinds[multi] = "multi"
         for wo, kind in zip(world_of.tolist(), kinds):
             self.risk_events[wo, RISK_TYPES.index(kind)] += 1
+
+    def _closest(self, worlds: np.ndarray) -> np.ndarray:
+        """``(k,)`` the distance of the closest flying pair of each of the worlds ``worlds`` now
+        (inf for none within the neighbour search)."""
+        nb = self.world.neighbours
+        if nb.dense is not None:
+            return nb.dense[worlds].min(axis=(1, 2), initial=np.inf)
+        local = np.full(self.world.b, -1)
+        local[worlds] = np.arange(len(worlds))
+        mine = local[nb.world] >= 0
+        closest = np.full(len(worlds), np.inf)
+        np.minimum.at(closest, local[nb.world[mine]], nb.d[mine])
+        return closest
 
     def _sparse_update(self, rows, risky: np.ndarray) -> np.ndarray:
         """Large swarms: pair lists instead of dense matrices. Returns the closest distance per

@@ -22,13 +22,19 @@ __all__ = ["MsetParallelEnv", "drone_spaces", "parallel_env", "env", "raw_env", 
            "ObservationLayout", "VERSION_HISTORY"]
 
 VERSION_HISTORY = """\
+- v2: no NaN in any info: `min_separation_m` counts from the start (the drones hover there), so
+  reset infos carry it, and it is absent where it is undefined (one drone; it was NaN); the native vector env's report numbers
+  moved from `infos["episode"]` (left to Gymnasium's `RecordEpisodeStatistics`) to
+  `infos["report"]`; both vector envs are `gymnasium.vector.VectorEnv`s with Gymnasium's three
+  autoreset modes, rendering and a batched `state()`; the state holds each drone's active
+  command (1 + 9 N + 2 M values, was 1 + 7 N + 2 M). Trajectories and rewards are unchanged.
 - v1, later: constructor values are bounded (see `WorldConfig` and `make_settings`; too few
   `substeps` for the settings' speeds are refused), actions must be real numbers, and a drone
   that leaves the arena stops the env with an error; the trajectories of the settings still
   accepted are unchanged.
 - v1, later: options `task="mission"` (the whole mission: the episode runs until every drone has
   landed, the batteries are out, or the usable battery's hover time; end-of-flight rewards),
-  `waypoint_control="safe"` and `mission_seeds`; the id `mset/TestbedMission-v1`. The defaults,
+  `waypoint_control="safe"` and `mission_seeds`; the id `mset/TestbedMission-v2`. The defaults,
   and so every other id, are unchanged.
 - v1: one landing rule for both action modes (a drone lands when it hovers at a base or its pad
   after having left it, so "return and land" before take-off does not land); individual rewards
@@ -53,7 +59,7 @@ def drone_spaces(settings: EnvSettings) -> tuple[spaces.Box, spaces.Space]:
 class MsetParallelEnv(ParallelEnv):
     """# M-SET drone-swarm sensing (PettingZoo parallel environment)
 
-    | Import             | `mset_env.parallel_env(...)`, `mset_env.env(...)` (AEC), or `pettingzoo.make("parallel", "mset/Testbed-v1")` |
+    | Import             | `mset_env.parallel_env(...)`, `mset_env.env(...)` (AEC), or `pettingzoo.make("parallel", "mset/Testbed-v2")` |
     |--------------------|---------------------------------------------------------------------------|
     | Actions            | continuous (`velocity`) or discrete (`waypoint`)                           |
     | Parallel API       | yes                                                                        |
@@ -62,7 +68,7 @@ class MsetParallelEnv(ParallelEnv):
     | Action values      | `velocity`: [-1, 1]; `waypoint`: {0, ..., M + 1}                           |
     | Observation shape  | (11 + 2 M + 6 K,)                                                          |
     | Observation values | see the table below; every entry has finite bounds                         |
-    | State shape        | (1 + 7 N + 2 M,)                                                           |
+    | State shape        | (1 + 9 N + 2 M,)                                                           |
 
     ## Description
     A swarm of drones (pymunk discs) flies over a grid of cells and hovers to sense them. Each cell
@@ -182,7 +188,7 @@ class MsetParallelEnv(ParallelEnv):
 
     __doc__ += "\n".join("    " + line if line else line for line in VERSION_HISTORY.splitlines()) + "\n"
 
-    metadata = {"name": "mset_v1", "render_modes": ["rgb_array", "human"], "render_fps": 10,
+    metadata = {"name": "mset_v2", "render_modes": ["rgb_array", "human"], "render_fps": 10,
                 "is_parallelizable": True}
 
     def __init__(self, mission: str | Mission = "testbed", n_drones: int = 4,

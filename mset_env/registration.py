@@ -1,12 +1,12 @@
 """Environment ids, registered with PettingZoo's and Gymnasium's registries on ``import mset_env``.
 
-Ids are generated from one table of scenarios: ``mset/<Scenario>-v1`` (PettingZoo, parallel and AEC)
-and ``mset/<Scenario>Central-v1`` (Gymnasium, one agent controlling the swarm; also
+Ids are generated from one table of scenarios: ``mset/<Scenario>-v2`` (PettingZoo, parallel and AEC)
+and ``mset/<Scenario>Central-v2`` (Gymnasium, one agent controlling the swarm; also
 ``gymnasium.make_vec(id, num_envs=B, vectorization_mode="vector_entry_point")``). Every id accepts
 the environment's keyword arguments as overrides, e.g.
-``pettingzoo.make("parallel", "mset/Grid5x5-v1", n_drones=8, action_mode="waypoint")``.
+``pettingzoo.make("parallel", "mset/Grid5x5-v2", n_drones=8, action_mode="waypoint")``.
 Entry points are strings, so registering imports no environment module. The version history is on
-the environment classes (``help(mset_env.MsetParallelEnv)``); asking for ``-v0`` names ``-v1``.
+the environment classes (``help(mset_env.MsetParallelEnv)``); asking for an older version (``-v1``, ``-v0``) names ``-v2``.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import pettingzoo
 
 __all__ = ["SCENARIOS", "VERSION", "register_all", "pettingzoo_ids", "gymnasium_ids"]
 
-VERSION = 1
+VERSION = 2
 _GRID_SIZES = ((3, 3), (5, 5), (10, 10))
 _FIELD_SUFFIX = {"random": "", "gaussian": "Gaussian", "traffic": "Traffic", "regular": "Regular"}
 

@@ -9,14 +9,15 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Iterable, Sequence
+from collections.abc import Sequence
+from typing import Callable, Iterable
 
 import numpy as np
 
 from .files import atomic_output
 from .missions import Mission
 
-__all__ = ["Renderer", "EnvRenderer", "save_animation"]
+__all__ = ["Renderer", "EnvRenderer", "BatchRenderer", "Frames", "tile_frames", "save_animation"]
 
 _BACKGROUND = np.array([245, 245, 240], np.uint8)
 _WALL = np.array([60, 60, 60], np.uint8)
@@ -229,6 +230,89 @@ class EnvRenderer:
         state = self.__dict__.copy()
         state["_renderer"] = None  # windows and surfaces are recreated on demand
         return state
+
+
+TRAIL_LENGTH = 200  # positions kept per drone for the trails
+
+
+class Frames(Sequence):
+    """One ``(H, W, 3)`` frame per world of a vector env, drawn when indexed (Gymnasium's vector
+    convention, without drawing worlds nobody looks at). The frames show the state at the time
+    of ``render()``: indexing after the env has stepped again raises ``RuntimeError``."""
+
+    def __init__(self, draw: Callable[[int], np.ndarray], count: int, is_current: Callable[[], bool]) -> None:
+        self._draw, self._count, self._is_current = draw, count, is_current
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __getitem__(self, index):
+        if isinstance(index, slice):
+            return [self[i] for i in range(*index.indices(self._count))]
+        if not -self._count <= index < self._count:
+            raise IndexError(f"frame {index} of {self._count}")
+        if not self._is_current():
+            raise RuntimeError("these frames are of an earlier step: call render() again")
+        return self._draw(index % self._count)
+
+
+def tile_frames(frames: Sequence[np.ndarray], cols: int | None = None) -> np.ndarray:
+    """Frames of one size as one grid frame, ``cols`` wide (default: as square as possible),
+    row by row; the grid's unused places are black."""
+    frames = [np.asarray(f) for f in frames]
+    if not frames:
+        raise ValueError("no frames to tile")
+    n = len(frames)
+    cols = int(cols) if cols else int(np.ceil(np.sqrt(n)))
+    rows = -(-n // cols)
+    h, w, c = frames[0].shape
+    grid = np.zeros((rows * h, cols * w, c), np.uint8)
+    for k, f in enumerate(frames):
+        r, q = divmod(k, cols)
+        grid[r * h:(r + 1) * h, q * w:(q + 1) * w] = f
+    return grid
+
+
+class BatchRenderer:
+    """The rendering of the ``B`` worlds of a core: every world's last :data:`TRAIL_LENGTH`
+    positions in one ring buffer (one array copy per step), frames drawn on demand."""
+
+    def __init__(self, core, width: int = 640) -> None:
+        self.core, self.width = core, width
+        b, n = core.b, core.n
+        self._ring = np.zeros((TRAIL_LENGTH, b, n, 2))
+        self._start = np.zeros(b, np.int64)  # the tick of each world's first position
+        self.tick = -1
+        self._renderers: dict[int, Renderer] = {}
+
+    def record(self, new_episode: np.ndarray | None = None) -> None:
+        """Keep the worlds' positions now; ``new_episode`` (``(B,)``) marks worlds that just
+        started an episode (their trails start afresh)."""
+        self.tick += 1
+        self._ring[self.tick % TRAIL_LENGTH] = self.core.world.pos
+        if new_episode is not None:
+            self._start[new_episode] = self.tick
+
+    def trails(self, b: int) -> np.ndarray:
+        """``(N, T, 2)`` world ``b``'s trail positions, oldest first."""
+        first = max(int(self._start[b]), self.tick - TRAIL_LENGTH + 1)
+        ticks = np.arange(first, self.tick + 1) % TRAIL_LENGTH
+        return self._ring[ticks, b].transpose(1, 0, 2)
+
+    def frame(self, b: int) -> np.ndarray:
+        core = self.core
+        mission = core.missions[b]
+        renderer = self._renderers.get(id(mission))
+        if renderer is None or renderer.mission is not mission:
+            if len(self._renderers) > 16:  # resampled maps: keep a few
+                self._renderers.clear()
+            renderer = self._renderers[id(mission)] = Renderer(mission, self.width,
+                                                                core.settings.world.risk_radius_m)
+        return renderer.frame(core.world.view(b), self.trails(b), core.priorities[b])
+
+    def frames(self) -> Frames:
+        tick = self.tick
+        return Frames(self.frame, self.core.b, lambda: self.tick == tick)
 
 
 def save_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int = 10) -> Path:

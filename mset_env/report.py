@@ -105,15 +105,17 @@ class MissionReport:
 
     def numbers(self) -> dict[str, float | int]:
         """:meth:`to_dict` without its strings (the mission name, the depleted drones), with
-        booleans as 0/1 and a missing minimum separation as NaN: what ``infos`` carry at the end
-        of an episode, so client libraries can turn them into tensors."""
+        booleans as 0/1, and without the quantities not yet defined (the minimum separation before
+        two drones have flown together): what ``infos`` carry, so client libraries can turn them
+        into tensors, and no number can read as a measurement that was not made."""
         out: dict[str, float | int] = {}
         for key, value in self.to_dict().items():
             if isinstance(value, str):
                 continue
             if isinstance(value, (bool, np.bool_)):
                 value = int(value)
-            out[key] = math.nan if value is None else value
+            if value is not None:
+                out[key] = value
         return out
 
     def scalars(self) -> dict[str, float | int]:

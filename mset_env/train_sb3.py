@@ -29,6 +29,8 @@ from .baselines.policy import Policy, check_trained_model, flight_settings, requ
 from .core import WHOLE_MISSION, EnvSettings, SwarmCore, check_seed, make_settings, resample_from
 from .files import atomic_output, make_folder, open_output, read_bounded
 from .parallel import drone_spaces
+from .render import BatchRenderer, tile_frames
+from .vector import check_render_mode
 
 try:
     from stable_baselines3.common.logger import CSVOutputFormat
@@ -145,15 +147,19 @@ class DroneSlotVecEnv(VecEnv):
     reset (``seed(None)``: each world continues its generator, or draws fresh entropy the first
     time). ``slots[i]`` is the slice of core ``i``'s slots. A slot's environment is its core:
     ``get_attr``, ``set_attr`` and ``env_method`` reach the cores of the slots asked (a method runs
-    once per core); ``render_mode`` is None.
+    once per core).
+
+    ``render_mode="rgb_array"``: ``render()`` is one frame, the first world of each swarm size side
+    by side (``get_images()`` gives them one by one), so SB3's ``VecVideoRecorder`` films training.
 
     Args:
         settings: one :class:`~mset_env.core.EnvSettings` per swarm size (see
             :func:`~mset_env.core.make_settings`), with one action mode and one observation size.
         worlds_per_size: worlds of each.
+        render_mode: None or ``"rgb_array"``.
     """
 
-    def __init__(self, settings: Sequence[EnvSettings], worlds_per_size: int) -> None:
+    def __init__(self, settings: Sequence[EnvSettings], worlds_per_size: int, render_mode: str | None = None) -> None:
         if not settings:
             raise ValueError("DroneSlotVecEnv needs the settings of at least one swarm size")
         if not (isinstance(worlds_per_size, (int, np.integer)) and worlds_per_size >= 1):
@@ -184,6 +190,8 @@ class DroneSlotVecEnv(VecEnv):
         self.action_mode = first.action_mode
         observation_space, action_space = drone_spaces(first)
         self._obs_dim = observation_space.shape[0]
+        self._render_mode = check_render_mode(render_mode)
+        self._renderers = [BatchRenderer(core) for core in self.cores] if render_mode else []
         super().__init__(lo, observation_space, action_space)
 
     def seed(self, seed: int | None = None) -> list[int | None]:
@@ -200,6 +208,8 @@ class DroneSlotVecEnv(VecEnv):
             j += core.b
         self._next_seeds = [None] * len(self._next_seeds)
         self.reset_infos = [{} for _ in range(self.num_envs)]
+        for renderer in self._renderers:
+            renderer.record(np.ones(renderer.core.b, bool))
         return np.concatenate([core.observe().reshape(-1, self._obs_dim) for core in self.cores])
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -228,7 +238,7 @@ class DroneSlotVecEnv(VecEnv):
             o = core.observe()
             obs[slots] = o.reshape(-1, dim)
             ended = terminated | truncated
-            if ended.any():
+            if np.count_nonzero(ended):
                 worlds = np.flatnonzero(ended)
                 ks = (slots.start + worlds[:, None] * core.n + np.arange(core.n)).ravel()
                 ended_slots.append((ks, o[worlds].reshape(-1, dim),
@@ -238,6 +248,8 @@ class DroneSlotVecEnv(VecEnv):
                 mission_ends.extend(zip(firsts.tolist(), (100 * core.mismatch_now[worlds]).tolist(), home.tolist()))
                 core.reset(worlds, [None] * len(worlds))
                 obs[ks] = core.observe(worlds).reshape(-1, dim)
+        for renderer, core in zip(self._renderers, self.cores):
+            renderer.record(core.num_cycles == 0)
         self._actions = None
         infos: list[dict[str, Any]] = [{"cost": c} for c in costs.tolist()]
         for ks, last, time_limit in ended_slots:
@@ -250,7 +262,19 @@ class DroneSlotVecEnv(VecEnv):
         return obs, rewards, dones, infos
 
     def close(self) -> None:
-        pass
+        self._renderers = []
+
+    def get_images(self) -> list[np.ndarray]:
+        """The frame of the first world of each swarm size (none without a render mode)."""
+        if not all(core.started.all() for core in self.cores):
+            raise RuntimeError("call reset() before rendering")
+        return [renderer.frame(0) for renderer in self._renderers]
+
+    def render(self, mode: str | None = None) -> np.ndarray | None:
+        """One frame: :meth:`get_images` side by side (None without a render mode)."""
+        if not self._renderers:
+            return None
+        return tile_frames(self.get_images(), cols=len(self._renderers))
 
     def _cores_of(self, indices) -> list[int]:
         """The cores of the slots ``indices``, each once, in order."""
@@ -259,7 +283,7 @@ class DroneSlotVecEnv(VecEnv):
     def get_attr(self, attr_name: str, indices=None) -> list[Any]:
         slots = _indices(indices, self.num_envs)
         if attr_name == "render_mode":
-            return [None] * len(slots)
+            return [self._render_mode] * len(slots)
         return [getattr(self.cores[self._core_of_slot[k]], attr_name) for k in slots]
 
     def set_attr(self, attr_name: str, value: Any, indices=None) -> None:

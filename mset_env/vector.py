@@ -14,16 +14,52 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv, VectorRewardWrapper
+from gymnasium.vector.utils import batch_space
 
-from .core import SwarmCore, env_and_drone, make_settings
-from .parallel import VERSION_HISTORY, drone_spaces
+from .batch import Batch
+from .core import make_settings
 from .missions import Mission
+from .parallel import VERSION_HISTORY, drone_spaces
+from .render import BatchRenderer, Frames
 from .report import MissionReport
 
-__all__ = ["MsetVectorEnv", "vector_env"]
+__all__ = ["MsetVectorEnv", "TeamRewards", "vector_env", "autoreset_value", "vector_infos"]
+
+RENDER_MODES = ("rgb_array",)
 
 
-class MsetVectorEnv:
+def autoreset_value(mode) -> str:
+    """Gymnasium's ``AutoresetMode`` (or its value or name, e.g. ``"same_step"``) as its value."""
+    if isinstance(mode, AutoresetMode):
+        return mode.value
+    for m in AutoresetMode:
+        if mode in (m.value, m.name, m.name.lower()):
+            return m.value
+    raise ValueError(f"autoreset_mode must be a gymnasium.vector.AutoresetMode "
+                     f"({', '.join(m.name for m in AutoresetMode)}), got {mode!r}")
+
+
+def check_render_mode(render_mode, allowed=RENDER_MODES) -> str | None:
+    if render_mode is not None and render_mode not in allowed:
+        raise ValueError(f"render_mode must be None or one of {list(allowed)}, got {render_mode!r}")
+    return render_mode
+
+
+def vector_infos(venv: VectorEnv, infos: dict, step, key: str, numbers) -> dict:
+    """Add to ``infos`` (Gymnasium's vector convention, with ``_key`` masks) ``numbers(report)``
+    under ``key`` for every world whose episode ended in ``step`` (a
+    :class:`~.batch.BatchStep`), and their ``final_obs`` under SAME_STEP."""
+    for k, w in enumerate(step.reports):
+        entry = {key: numbers(step.reports[w])} if key else numbers(step.reports[w])
+        if step.final_obs is not None:
+            entry = {"final_obs": step.final_obs[k], "final_info": entry}
+        venv._add_info(infos, entry, w)
+    return infos
+
+
+class MsetVectorEnv(VectorEnv):
     """# M-SET drone swarm, batched (native multi-agent vector environment)
 
     | Import        | `mset_env.vector_env(mission, n_drones, num_envs=B, action_mode=..., **config)` |
@@ -34,74 +70,121 @@ class MsetVectorEnv:
     | Rewards       | float64 array (B, N): the parallel env's rewards (team or individual)            |
     | Terminations  | bool array (B,): every drone of the env has landed                               |
     | Truncations   | bool array (B,): `max_cycles` decisions without termination                      |
-    | Autoreset     | Gymnasium's NEXT_STEP: the step after env `i` ended resets it instead            |
+    | Autoreset     | Gymnasium's NEXT_STEP (default), SAME_STEP or DISABLED (`autoreset_mode=`)       |
+    | State         | `state()`: float32 (B, 1 + 9 N + 2 M), the parallel env's `state()` of each env  |
 
-    Every argument of `mset_env.parallel_env` (see `MsetParallelEnv`) is accepted; the dynamics,
-    observations, rewards and episode ends are the parallel env's, world by world, and so are the
-    rules for actions (real numbers; errors name the env and drone, e.g. `env 2, drone_1`).
+    A `gymnasium.vector.VectorEnv`: `single_observation_space` is Box (N, D) and
+    `single_action_space` Box (N, 2) or MultiDiscrete([M + 2] * N) (one env's drones);
+    `observation_space` and `action_space` are their batches. Every argument of
+    `mset_env.parallel_env` (see `MsetParallelEnv`) is accepted; the dynamics, observations,
+    rewards and episode ends are the parallel env's, world by world, and so are the rules for
+    actions (real numbers; errors name the env and drone, e.g. `env 2, drone_1`).
+
+    Rewards are per drone, `(B, N)`. Gymnasium's wrappers that keep per-env statistics
+    (`RecordEpisodeStatistics`, `NormalizeReward`) expect `(B,)`: wrap with
+    `mset_env.TeamRewards(venv)`, which returns each env's team reward (the sum of the drones'
+    individual rewards, or the shared team reward).
 
     ## Seeding and autoreset
     `reset(seed=s)` seeds env `i` with `s + i` (a list gives one seed per env; None draws fresh
-    entropy the first time and continues each env's generator after). The step after env `i`'s
-    episode ended (its termination or truncation was True) resets env `i` without a seed (its own
-    generator continues, as `SyncVectorEnv` does), ignores its actions and returns its first
-    observation with zero rewards and False flags. `reset(options={"reset_mask": mask})` resets only
-    the envs in `mask`.
+    entropy the first time and continues each env's generator after);
+    `reset(options={"reset_mask": mask})` resets only the envs in `mask`. Autoreset modes
+    (`autoreset_mode=`, a `gymnasium.vector.AutoresetMode` or its name; `metadata["autoreset_mode"]`):
+    - NEXT_STEP (default): the step after env `i`'s episode ended (its termination or truncation
+      was True) resets env `i` without a seed (its own generator continues, as `SyncVectorEnv`
+      does), ignores its actions and returns its first observation with zero rewards and False flags.
+    - SAME_STEP: an env whose episode ends resets in the same step and returns its first
+      observation; `infos["final_obs"]` (an object array, masked by `infos["_final_obs"]`) holds
+      its last one, and `infos["final_info"]` the ended env's report.
+    - DISABLED: envs never reset by themselves; step an ended env only after resetting it with
+      `reset(options={"reset_mask": terminations | truncations})` (otherwise `RuntimeError`).
 
     ## Infos
-    `infos["cost"]`: (B, N) safety cost of each drone in the step (zero for envs that reset). When
-    episodes end, `infos["episode"]` maps each scalar of the report (`mismatch_pct`, `risk_ratio`, ...)
-    to a (B,) array (NaN for the envs that did not end) and `infos["_episode"]` is the (B,) mask of
-    the envs that ended; `venv.report(i)` is env `i`'s `MissionReport` (its last finished one until
-    it resets).
+    `infos["cost"]`: (B, N) safety cost of each drone in the step (zero for envs that reset).
+    When episodes end, `infos["report"]` maps each scalar of the report (`mismatch_pct`,
+    `risk_ratio`, ...) to a (B,) array, with `infos["_report"]` the mask of the envs that ended
+    and `infos["report"]["_<name>"]` the mask of each number (`min_separation_m` is absent for one
+    drone); under SAME_STEP the same dict is
+    `infos["final_info"]["report"]`. `venv.report(i)` is env `i`'s `MissionReport` (its last
+    finished one until it resets). Nothing in the infos is NaN. `infos["episode"]` is left to
+    Gymnasium's `RecordEpisodeStatistics`.
+
+    ## Rendering
+    `render_mode="rgb_array"`: `render()` returns one (H, W, 3) uint8 frame per env, as
+    Gymnasium's vector envs do, drawn when indexed (so looking at env 0 draws env 0 only);
+    `mset_env.tile_frames(frames)` makes one grid frame of several. Gymnasium's
+    `wrappers.vector.RecordVideo` records them (`record_first_only=True`: env 0 alone).
 
     ## Version History
     """
 
     __doc__ += "\n".join("    " + line if line else line for line in VERSION_HISTORY.splitlines()) + "\n"
 
+    metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
+
     def __init__(self, mission: str | Mission = "testbed", n_drones: int = 4, num_envs: int = 1,
-                 action_mode: str = "velocity", max_cycles: int | None = None, **kwargs: Any) -> None:
+                 action_mode: str = "velocity", max_cycles: int | None = None, *, render_mode: str | None = None,
+                 autoreset_mode=AutoresetMode.NEXT_STEP, **kwargs: Any) -> None:
+        self.render_mode = check_render_mode(render_mode)
         settings = make_settings(f"{type(self).__name__}.__init__", mission, n_drones, action_mode, max_cycles,
                                  **kwargs)
-        self.core = SwarmCore(settings, num_envs, label=env_and_drone)
+        self.batch = Batch(settings, num_envs, autoreset_value(autoreset_mode))
+        self.core = self.batch.core
         self.settings = settings
         self.num_envs = self.core.b
         self.n_drones = self.core.n
         self.agents = list(self.core.agents)
-        self.single_observation_space, self.single_action_space = drone_spaces(settings)
-        self._autoreset = np.zeros(self.num_envs, bool)
+        self.autoreset_mode = AutoresetMode(self.batch.autoreset_mode)
+        self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
+        self.drone_observation_space, self.drone_action_space = drone_spaces(settings)
+        obs, act = self.drone_observation_space, self.drone_action_space
+        n = self.n_drones
+        self.single_observation_space = spaces.Box(np.broadcast_to(obs.low, (n, *obs.shape)),
+                                                   np.broadcast_to(obs.high, (n, *obs.shape)), dtype=np.float32)
+        self.single_action_space = (spaces.Box(-1.0, 1.0, (n, 2), dtype=np.float32)
+                                    if isinstance(act, spaces.Box) else spaces.MultiDiscrete([act.n] * n))
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.state_space = batch_space(spaces.Box(*self.core.state_bounds(), dtype=np.float32), self.num_envs)
+        self._renderer = BatchRenderer(self.core) if self.render_mode else None
 
     action_mode = property(lambda self: self.settings.action_mode)
     action_repeat = property(lambda self: self.settings.action_repeat)
+    reward_mode = property(lambda self: self.settings.reward_mode)
     max_cycles = property(lambda self: self.settings.max_cycles)
     team_return = property(lambda self: self.core.team_return.copy(),
                            doc="(B,) sum of team rewards of each env's current episode.")
 
-    def reset(self, seed: int | list | None = None, options: dict | None = None):
+    def reset(self, *, seed: int | list | None = None, options: dict | None = None):
         """Reset every env (or those of ``options["reset_mask"]``); returns ``(obs, infos)``."""
-        self._autoreset[self.core.reset_batch(seed, options)] = False
+        reset = self.batch.reset(seed, options)
+        if self._renderer is not None:
+            self._renderer.record(reset)
         return self.core.observe(), {}
 
     def step(self, actions):
         """One decision of every env: ``(obs, rewards, terminations, truncations, infos)``."""
-        core = self.core
-        if not core.started.all():
-            raise RuntimeError("call reset() before step()")
-        resetting = self._autoreset
-        arr = core.check_actions(actions, ~resetting)
-        (rewards, _, costs, terminated, truncated), ended = core.step_next_autoreset(arr, resetting)
-        infos: dict[str, Any] = {"cost": costs}
-        if ended.any():
-            done = np.flatnonzero(ended)
-            numbers = [core.final_reports[w].scalars() for w in done.tolist()]
-            episode = {k: np.full(self.num_envs, np.nan) for k in numbers[0]}
-            for w, row in zip(done.tolist(), numbers):
-                for k, v in row.items():
-                    episode[k][w] = v
-            infos["episode"], infos["_episode"] = episode, ended.copy()
-        self._autoreset = ended
-        return core.observe(), rewards, terminated, truncated, infos
+        active = self.batch.active()
+        step = self.batch.step(self.core.check_actions(actions, active), active)
+        infos: dict[str, Any] = {"cost": step.costs}
+        vector_infos(self, infos, step, "report", MissionReport.scalars)
+        if self._renderer is not None:
+            self._renderer.record(step.restarted)
+        return step.obs, step.rewards, step.terminated, step.truncated, infos
+
+    def state(self) -> np.ndarray:
+        """``(B, 1 + 9 N + 2 M)`` float32: each env's global state (see ``MsetParallelEnv.state``)."""
+        if not self.core.started.all():
+            raise RuntimeError("call reset() first")
+        return self.core.state(None)
+
+    def render(self) -> Frames | None:
+        """One frame per env (drawn when indexed), or None without a render mode."""
+        if self._renderer is None:
+            return None
+        if not self.core.started.all():
+            raise RuntimeError("call reset() before render()")
+        return self._renderer.frames()
 
     def report(self, b: int) -> MissionReport:
         """Env ``b``'s mission report so far (its last finished one until it resets)."""
@@ -110,8 +193,24 @@ class MsetVectorEnv:
     def mission_start(self, b: int) -> dict[str, Any]:
         return self.core.mission_start(b)
 
-    def close(self) -> None:
-        pass
+    def close_extras(self, **kwargs) -> None:
+        self._renderer = None
+
+
+class TeamRewards(VectorRewardWrapper):
+    """A multi-agent vector env (:class:`MsetVectorEnv`) with ``(B,)`` rewards: each env's team
+    reward (the shared reward with ``reward_mode="team"``, the sum of the drones' rewards with
+    ``"individual"``, which sum to it), for Gymnasium's per-env wrappers::
+
+        venv = RecordEpisodeStatistics(TeamRewards(mset_env.vector_env(num_envs=8)))
+    """
+
+    def __init__(self, env: VectorEnv) -> None:
+        super().__init__(env)
+        self._individual = env.unwrapped.reward_mode == "individual"
+
+    def rewards(self, reward: np.ndarray) -> np.ndarray:
+        return reward.sum(axis=1) if self._individual else reward[:, 0].copy()
 
 
 def vector_env(mission: str | Mission = "testbed", n_drones: int = 4, num_envs: int = 1,

@@ -89,7 +89,7 @@ def _three_adapters(action_mode: str):
     """The PettingZoo env, the central Gymnasium env and a vector env of two worlds, reset, with
     three drones each."""
     env = mset_env.parallel_env(n_drones=3, action_mode=action_mode)
-    central = gymnasium.make("mset/TestbedCentral-v1", n_drones=3, action_mode=action_mode)
+    central = gymnasium.make("mset/TestbedCentral-v2", n_drones=3, action_mode=action_mode)
     venv = mset_env.vector_env(n_drones=3, num_envs=2, action_mode=action_mode)
     for e in (env, central, venv):
         e.reset(seed=0)

@@ -25,9 +25,9 @@ def test_demo_runs_the_quick_benchmark_and_writes_table_figure_animation(tmp_pat
 
 def test_ids(capsys):
     assert main(["ids"]) == 0
-    assert "mset/Testbed-v1" in capsys.readouterr().out
+    assert "mset/Testbed-v2" in capsys.readouterr().out
     assert main(["ids", "--gymnasium"]) == 0
-    assert "mset/TestbedCentral-v1" in capsys.readouterr().out
+    assert "mset/TestbedCentral-v2" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("argv, message", [
@@ -45,7 +45,7 @@ def test_bad_arguments_are_named(argv, message, capsys):
 
 def test_console_script_entry_point():
     out = subprocess.run([sys.executable, "-m", "mset_env.cli", "ids"], capture_output=True, text=True, check=True)
-    assert "mset/Grid3x3-v1" in out.stdout
+    assert "mset/Grid3x3-v2" in out.stdout
 
 
 def test_empty_output_folders_and_deeply_nested_env_values_are_usage_errors(capsys):

@@ -29,7 +29,7 @@ def test_torchrl_gym_env_builds_the_central_id():
     gym = pytest.importorskip("torchrl.envs.libs.gym")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        env = gym.GymEnv("mset/TestbedCentral-v1", n_drones=2, max_cycles=20)
+        env = gym.GymEnv("mset/TestbedCentral-v2", n_drones=2, max_cycles=20)
         td = env.rollout(30, break_when_any_done=False)
     assert td["next", "reward"].shape == (30, 1)
     assert env.observation_spec["observation"].shape[-1] == 2 * mset_env.parallel_env(n_drones=2).observation_space("drone_0").shape[0]

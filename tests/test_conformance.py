@@ -31,16 +31,16 @@ def warnings_as_errors():
 
 
 def test_make_right_after_import():
-    env = pettingzoo.make("parallel", "mset/Testbed-v1")
+    env = pettingzoo.make("parallel", "mset/Testbed-v2")
     assert isinstance(env, pettingzoo.ParallelEnv)
-    central = gymnasium.make("mset/TestbedCentral-v1")
+    central = gymnasium.make("mset/TestbedCentral-v2")
     obs, _ = central.reset(seed=0)
     assert central.observation_space.contains(obs)
 
 
 def test_ids_are_generated_for_each_scenario():
     ids = mset_env.pettingzoo_ids()
-    assert "mset/Testbed-v1" in ids and "mset/Grid3x3-v1" in ids and "mset/Grid10x10Traffic-v1" in ids
+    assert "mset/Testbed-v2" in ids and "mset/Grid3x3-v2" in ids and "mset/Grid10x10Traffic-v2" in ids
     assert len(ids) == len(set(ids)) == len(mset_env.gymnasium_ids())
     for pz_id in ids:
         assert pz_id in pettingzoo.parallel_registry and pz_id in pettingzoo.aec_registry
@@ -50,7 +50,7 @@ def test_ids_are_generated_for_each_scenario():
 
 # The fast tier runs the full API tests on one id per action mode and swarm size (the testbed's);
 # every other id gets them in the slow tier, and a cheap make/reset/step in the fast one.
-FAST_ID = "mset/Testbed-v1"
+FAST_ID = "mset/Testbed-v2"
 OTHER_IDS = [i for i in mset_env.pettingzoo_ids() if i != FAST_ID]
 
 
@@ -70,7 +70,7 @@ def test_every_id_makes_resets_and_steps(env_id, action_mode):
             obs, _ = env.reset()
         obs, *_ = env.step({a: env.action_space(a).sample() for a in env.agents})
     assert obs and all(env.observation_space(a).contains(o) for a, o in obs.items())
-    central_id = env_id.replace("-v1", "Central-v1")
+    central_id = env_id.replace("-v2", "Central-v2")
     central = gymnasium.make(central_id, n_drones=2, action_mode=action_mode)
     central.reset(seed=0)
     central.action_space.seed(0)
@@ -96,7 +96,7 @@ def test_aec_api_both_modes(action_mode, warnings_as_errors):
     api_test(mset_env.env(n_drones=4, action_mode=action_mode), num_cycles=500)
 
 
-@pytest.mark.parametrize("env_id", _ids("mset/TestbedCentral-v1", mset_env.gymnasium_ids()[1:]))
+@pytest.mark.parametrize("env_id", _ids("mset/TestbedCentral-v2", mset_env.gymnasium_ids()[1:]))
 def test_gymnasium_check_env(env_id, warnings_as_errors):
     env = gymnasium.make(env_id, n_drones=2)
     gym_check_env(env.unwrapped, skip_render_check=True)
@@ -106,11 +106,11 @@ def test_gymnasium_check_env(env_id, warnings_as_errors):
 def test_gymnasium_check_env_render(action_mode, warnings_as_errors):
     pytest.importorskip("pygame", reason="Gymnasium's render check opens every render mode, 'human' needs "
                                          "the render extra")
-    env = gymnasium.make("mset/TestbedCentral-v1", action_mode=action_mode, render_mode="rgb_array")
+    env = gymnasium.make("mset/TestbedCentral-v2", action_mode=action_mode, render_mode="rgb_array")
     gym_check_env(env.unwrapped)
 
 
-@pytest.mark.parametrize("env_id", ["mset/TestbedCentral-v1", "mset/Grid5x5GaussianCentral-v1"])
+@pytest.mark.parametrize("env_id", ["mset/TestbedCentral-v2", "mset/Grid5x5GaussianCentral-v2"])
 def test_sb3_check_env(env_id):
     sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
     env = gymnasium.make(env_id, n_drones=3)

@@ -1,7 +1,9 @@
 """Golden results: a change that alters what the environment or the benchmark computes fails here.
 
-Each case flies a fixed, seeded episode stream and hashes everything the env returns (observations
-byte for byte, rewards, flags, every number of the infos); the small sweep keeps every column of its
+Each case flies a fixed, seeded episode stream and hashes everything the env returns in two
+digests: the dynamics (observations byte for byte, rewards, flags, each drone's cost) and the
+infos (every key and number of them), so that a change of what the infos hold is told apart from
+a change of the trajectories; the small sweep keeps every column of its
 result rows but those that are no result (the run's key, wall time, plans generated). The values
 are in ``tests/data/golden.json``. A change that alters results on purpose regenerates them in the
 same commit and says why::
@@ -68,33 +70,41 @@ def _action(env, rng):
     return int(rng.integers(env.mission.n_cells + 2))
 
 
-def parallel_hash(kwargs: dict, steps: int) -> str:
+def parallel_hash(kwargs: dict, steps: int) -> dict[str, str]:
     """Seeded random actions for ``steps`` steps, the env reset (unseeded) whenever an episode ends."""
     env = mset_env.parallel_env(**kwargs)
     rng = np.random.default_rng(7)
-    digest = _Digest()
-    obs, infos = env.reset(seed=123)
-    digest.add([obs, infos])
+    dynamics, infos = _Digest(), _Digest()
+    obs, info = env.reset(seed=123)
+    dynamics.add(obs)
+    infos.add(info)
     for _ in range(steps):
         if not env.agents:
-            obs, infos = env.reset()
-            digest.add([obs, infos])
+            obs, info = env.reset()
+            dynamics.add(obs)
+            infos.add(info)
         actions = {a: _action(env, rng) for a in env.agents}
-        digest.add(list(env.step(actions)))
+        obs, rewards, terms, truncs, info = env.step(actions)
+        dynamics.add([obs, rewards, terms, truncs, {a: i["cost"] for a, i in info.items()}])
+        infos.add(info)
     env.close()
-    return digest.hexdigest()
+    return {"dynamics": dynamics.hexdigest(), "infos": infos.hexdigest()}
 
 
-def vector_hash(kwargs: dict, steps: int) -> str:
+def vector_hash(kwargs: dict, steps: int) -> dict[str, str]:
     venv = mset_env.vector_env(**kwargs)
     rng = np.random.default_rng(7)
-    digest = _Digest()
-    digest.add(list(venv.reset(seed=123)))
+    dynamics, infos = _Digest(), _Digest()
+    obs, info = venv.reset(seed=123)
+    dynamics.add(obs)
+    infos.add(info)
     b, n = venv.num_envs, venv.n_drones
     for _ in range(steps):
-        digest.add(list(venv.step(rng.uniform(-1, 1, (b, n, 2)))))
+        obs, rewards, terms, truncs, info = venv.step(rng.uniform(-1, 1, (b, n, 2)))
+        dynamics.add([obs, rewards, terms, truncs, info["cost"]])
+        infos.add(info)
     venv.close()
-    return digest.hexdigest()
+    return {"dynamics": dynamics.hexdigest(), "infos": infos.hexdigest()}
 
 
 def sweep_rows(out: Path) -> list[dict]:

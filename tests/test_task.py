@@ -143,7 +143,7 @@ def test_gymnasium_make_raises_the_standard_type_error_too():
     import gymnasium
 
     with pytest.raises(TypeError, match="got an unexpected keyword argument 'frameskip'"):
-        gymnasium.make("mset/TestbedCentral-v1", frameskip=4)
+        gymnasium.make("mset/TestbedCentral-v2", frameskip=4)
 
 
 def test_seeds_accept_numpy_integers_and_refuse_the_rest():
@@ -160,14 +160,15 @@ def test_old_ids_name_the_new_version():
     import gymnasium
     import pettingzoo
 
-    with pytest.raises(gymnasium.error.DeprecatedEnv, match="mset/TestbedCentral-v1"):
-        gymnasium.make("mset/TestbedCentral-v0")
-    with pytest.raises(Exception, match="v1"):
-        pettingzoo.make("parallel", "mset/Testbed-v0")
+    for old in ("v0", "v1"):
+        with pytest.raises(gymnasium.error.DeprecatedEnv, match="mset/TestbedCentral-v2"):
+            gymnasium.make(f"mset/TestbedCentral-{old}")
+        with pytest.raises(Exception, match="v2"):
+            pettingzoo.make("parallel", f"mset/Testbed-{old}")
 
 
 def test_the_contract_is_on_the_env_classes_with_a_version_history():
     for cls in (mset_env.MsetParallelEnv, mset_env.MsetCentralEnv, mset_env.MsetVectorEnv):
         doc = cls.__doc__
-        assert "## Version History" in doc and "- v1:" in doc and "- v0:" in doc
+        assert "## Version History" in doc and "- v2:" in doc and "- v1:" in doc and "- v0:" in doc
     assert "| Index" in mset_env.MsetParallelEnv.__doc__

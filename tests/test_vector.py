@@ -32,7 +32,7 @@ def test_each_env_of_a_batch_equals_a_single_env_seeded_s_plus_i(mode):
     ends = 0
     for t in range(steps):
         actions = _actions(rng, mode, b, n, n_actions)
-        resetting = venv._autoreset.copy()
+        resetting = venv.batch.ended.copy()
         obs, rewards, terms, truncs, infos = venv.step(actions)
         for i, env in enumerate(singles):
             if resetting[i]:  # NEXT_STEP: this step resets env i (no seed) and ignores its actions
@@ -46,8 +46,8 @@ def test_each_env_of_a_batch_equals_a_single_env_seeded_s_plus_i(mode):
                 if te or tr:
                     ends += 1
                     assert venv.report(i) == env.report()
-                    assert infos["_episode"][i]
-                    assert infos["episode"]["mismatch_pct"][i] == env.report().mismatch_pct
+                    assert infos["_report"][i]
+                    assert infos["report"]["mismatch_pct"][i] == env.report().mismatch_pct
             np.testing.assert_array_equal(obs[i], np.stack([o[a] for a in env.possible_agents]), err_msg=f"step {t}")
             np.testing.assert_array_equal(rewards[i], [r[a] for a in env.possible_agents])
             assert (terms[i], truncs[i]) == (te, tr)
@@ -58,7 +58,7 @@ def test_each_env_of_a_batch_equals_a_single_env_seeded_s_plus_i(mode):
 
 
 def test_make_vec_equals_sync_vector_env_over_the_central_id():
-    env_id, b, seed = "mset/TestbedCentral-v1", 4, 7
+    env_id, b, seed = "mset/TestbedCentral-v2", 4, 7
     kwargs = dict(n_drones=2, max_cycles=40)
     native = gymnasium.make_vec(env_id, num_envs=b, vectorization_mode="vector_entry_point", **kwargs)
     sync = gymnasium.make_vec(env_id, num_envs=b, vectorization_mode="sync", **kwargs)
@@ -193,7 +193,7 @@ def test_a_vector_env_of_few_drones_equals_single_envs_across_autoresets(mode):
             m = mset_env.missions.testbed().n_cells
             actions = rng.integers(0, m + 2, (b, n))
             actions[1] = rng.integers(1, m + 1, n) if venv.core.num_cycles[1] < 6 else m + 1
-        resetting = venv._autoreset.copy()
+        resetting = venv.batch.ended.copy()
         subset_steps += bool(resetting.any() and not resetting.all())
         obs, rewards, *_ = venv.step(actions)
         for i, env in enumerate(singles):
