@@ -12,29 +12,29 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .batch import Batch
-from .core import SwarmCore, action_array, check_seed, make_settings
+from .workers import make_batch
+from .core import EnvSettings, SwarmCore, action_array, check_seed, make_settings
 from .parallel import VERSION_HISTORY, drone_spaces
-from .render import BatchRenderer, EnvRenderer, Frames
+from .render import EnvRenderer, Frames
 from .report import MissionReport
-from .vector import RENDER_MODES, autoreset_value, check_render_mode, vector_infos
+from .vector import RENDER_MODES, autoreset_value, batch_frames, check_render_mode, vector_infos
 
 __all__ = ["MsetCentralEnv", "MsetCentralVectorEnv"]
 
 
-def _spaces(core: SwarmCore) -> tuple[spaces.Box, spaces.Space]:
+def _spaces(settings: EnvSettings) -> tuple[spaces.Box, spaces.Space]:
     """The joint spaces: every drone's observation concatenated, its actions side by side."""
-    n = core.n
-    obs, act = drone_spaces(core.settings)
+    n = settings.n_drones
+    obs, act = drone_spaces(settings)
     joint_obs = spaces.Box(np.tile(obs.low, n), np.tile(obs.high, n), dtype=np.float32)
     if isinstance(act, spaces.Box):
         return joint_obs, spaces.Box(-1.0, 1.0, (2 * n,), dtype=np.float32)
     return joint_obs, spaces.MultiDiscrete([act.n] * n)
 
 
-def _joint_actions(core: SwarmCore, actions, b: int | None, active: np.ndarray) -> np.ndarray:
+def _joint_actions(core, actions, b: int | None, active: np.ndarray) -> np.ndarray:
     """``(2N,)`` or ``(N,)`` joint actions of one env (``b`` = None), or ``(b, 2N)`` or ``(b, N)``
-    of ``b`` envs -> the core's checked ``(b, N, ...)`` array."""
+    of ``b`` envs -> the checked ``(b, N, ...)`` array of ``core`` (a core or a batch)."""
     per_drone = 2 if core.settings.action_mode == "velocity" else 1
     expected = (per_drone * core.n,) if b is None else (b, per_drone * core.n)
     flat = action_array(actions)
@@ -74,7 +74,7 @@ class MsetCentralEnv(gymnasium.Env):
                              f"got {render_mode!r}")
         self.core = SwarmCore(make_settings(f"{type(self).__name__}.__init__", **kwargs), 1)
         self.render_mode = render_mode
-        self.observation_space, self.action_space = _spaces(self.core)
+        self.observation_space, self.action_space = _spaces(self.core.settings)
         self._renderer = EnvRenderer(render_mode, self.metadata["render_fps"])
         self._over = True
 
@@ -139,30 +139,29 @@ class MsetCentralVectorEnv(VectorEnv):
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, *, render_mode: str | None = None,
-                 autoreset_mode=AutoresetMode.NEXT_STEP, **kwargs: Any) -> None:
+                 autoreset_mode=AutoresetMode.NEXT_STEP, num_workers: int = 1, **kwargs: Any) -> None:
         self.render_mode = check_render_mode(render_mode)
-        self.batch = Batch(make_settings(f"{type(self).__name__}.__init__", **kwargs), num_envs,
-                           autoreset_value(autoreset_mode))
-        self.core = self.batch.core
-        self.num_envs = self.core.b
+        settings = make_settings(f"{type(self).__name__}.__init__", **kwargs)
+        self.batch = make_batch(settings, num_envs, autoreset_value(autoreset_mode), render_mode is not None,
+                                num_workers)
+        self.core = getattr(self.batch, "core", None)  # the in-process core (None with worker processes)
+        self.settings = settings
+        self.num_envs = self.batch.num_envs
         self.autoreset_mode = AutoresetMode(self.batch.autoreset_mode)
         self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
-        self.single_observation_space, self.single_action_space = _spaces(self.core)
+        self.single_observation_space, self.single_action_space = _spaces(settings)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.state_space = batch_space(spaces.Box(*self.core.state_bounds(), dtype=np.float32), self.num_envs)
-        self._renderer = BatchRenderer(self.core) if self.render_mode else None
+        self.state_space = batch_space(spaces.Box(*self.batch.state_bounds(), dtype=np.float32), self.num_envs)
 
     def reset(self, *, seed: int | list | None = None, options: dict | None = None):
-        reset = self.batch.reset(seed, options)
-        if self._renderer is not None:
-            self._renderer.record(reset)
-        return self.core.observe().reshape(self.num_envs, -1), {}
+        self.batch.reset(seed, options)
+        return self.batch.observe().reshape(self.num_envs, -1), {}
 
     def step(self, actions):
-        b = self.num_envs
-        active = self.batch.active()
-        step = self.batch.step(_joint_actions(self.core, actions, b, active), active)
+        b, batch = self.num_envs, self.batch
+        active = batch.active()
+        step = batch.step(_joint_actions(batch, actions, b, active), active)
         infos: dict[str, Any] = {}
         costs = step.costs.sum(axis=1)
         # As SyncVectorEnv gathers them: reset infos are empty, and under SAME_STEP an ended env's
@@ -176,27 +175,20 @@ class MsetCentralVectorEnv(VectorEnv):
             for k, w in enumerate(step.reports):
                 final = {"cost": float(costs[w]), **step.reports[w].numbers()}
                 self._add_info(infos, {"final_obs": step.final_obs[k].reshape(-1), "final_info": final}, w)
-        if self._renderer is not None:
-            self._renderer.record(step.restarted)
         return step.obs.reshape(b, -1), np.where(step.stepped, step.team, 0.0), step.terminated, step.truncated, infos
 
     def state(self) -> np.ndarray:
         """``(B, 1 + 9 N + 2 M)`` float32: each env's global state."""
-        if not self.core.started.all():
-            raise RuntimeError("call reset() first")
-        return self.core.state(None)
+        return self.batch.state()
 
     def render(self) -> Frames | None:
         """One frame per env (drawn when indexed), or None without a render mode."""
-        if self._renderer is None:
-            return None
-        if not self.core.started.all():
-            raise RuntimeError("call reset() before render()")
-        return self._renderer.frames()
+        return None if self.render_mode is None else batch_frames(self.batch)
 
     def report(self, b: int):
         """The report of env ``b``'s current (or just finished) episode."""
-        return self.core.report(b)
+        return self.batch.report(b)
 
     def close_extras(self, **kwargs) -> None:
-        self._renderer = None
+        if getattr(self, "batch", None) is not None:  # also after a constructor that raised
+            self.batch.close()

@@ -15,14 +15,14 @@ single env reset with seed ``s + b``. NumPy only (no PettingZoo, no Gymnasium).
 from __future__ import annotations
 
 import math
-import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
 import numpy as np
 
-from .controller import GIVE_WAY_M, SMALL_BATCH, WaypointController, give_way, landing, velocity_commands
+from .actions import ActionCheck, action_array
+from .controller import GIVE_WAY_M, WaypointController, give_way, landing, velocity_commands
 from .energy import CRAZYFLIE_2_1, DronePreset
 from .metrics import Metrics
 from .missions import Mission, is_generated, resolve_mission
@@ -32,7 +32,7 @@ from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, SENSED_CAP, Observer,
 from .world import MAX_SPEED_MPS, World, WorldConfig, check_count, check_physics, check_real, is_real, show
 
 __all__ = ["ACTION_MODES", "TASKS", "WAYPOINT_CONTROLS", "EnvSettings", "make_settings", "mission_time_limit_s", "resample_from",
-           "SwarmCore", "action_array", "check_seed", "env_and_drone"]
+           "SwarmCore", "action_array", "check_seed", "check_observation_size", "env_and_drone", "state_bounds"]
 
 ACTION_MODES = ("velocity", "waypoint")
 REWARD_MODES = ("team", "individual")
@@ -219,52 +219,26 @@ def _item(value):
     return value.item() if isinstance(value, np.ndarray) else value
 
 
-# NumPy's kinds of real numbers: bool, signed and unsigned integer, floating.
-_REAL_KINDS = "biuf"
-
-
-def action_array(actions) -> np.ndarray | None:
-    """``actions`` as a NumPy array: of NumPy's own dtype when that holds real numbers, else an
-    object array of the values as given (NumPy turns every number listed with a string into a
-    string, so only the values as given tell which one was not a number); None when the values
-    do not nest into an array."""
-    try:
-        arr = np.asarray(actions)
-        return arr if arr.dtype.kind in _REAL_KINDS else np.asarray(actions, dtype=object)
-    except (ValueError, TypeError):
-        return None
-
-
-def _holds_number(value) -> bool:
-    """Whether an action may hold ``value``: a bool, or a real number within float64's range."""
-    if isinstance(value, int) and not isinstance(value, bool):
-        return abs(value) <= sys.float_info.max
-    return is_real(value) or isinstance(value, (bool, np.bool_))
-
-
-def _misshaped(actions, shape: tuple):
-    """``(world, drone, action)`` of the first action of nested ``actions`` that does not have
-    shape ``shape[2:]``; None when they do not nest as ``shape[:2]``."""
-    try:
-        if len(actions) != shape[0]:
-            return None
-        for w, row in enumerate(actions):
-            if len(row) != shape[1]:
-                return None
-            for i, entry in enumerate(row):
-                try:
-                    if np.shape(entry) != shape[2:]:
-                        return w, i, entry
-                except ValueError:  # its own values do not nest
-                    return w, i, entry
-    except TypeError:  # not sequences
-        return None
-    return None
-
-
 def env_and_drone(world: int, drone: int) -> str:
     """How vector envs name a drone in errors."""
     return f"env {world}, drone_{drone}"
+
+
+def state_bounds(settings: EnvSettings) -> tuple[np.ndarray, np.ndarray]:
+    """The bounds of :meth:`SwarmCore.state` under ``settings``."""
+    n, m = settings.n_drones, settings.mission.n_cells
+    low = np.concatenate([[0.0], np.tile([-1, -1, -1, -1, 0, 0, 0, -1, -1], n), np.zeros(2 * m)])
+    high = np.concatenate([[1.0], np.ones(9 * n), np.ones(m), np.full(m, SENSED_CAP)])
+    return low.astype(np.float32), high.astype(np.float32)
+
+
+def check_observation_size(b: int, settings: EnvSettings) -> None:
+    """Refuse ``b`` worlds whose observations would exceed :data:`MAX_OBSERVATION_VALUES`."""
+    n, m = settings.n_drones, settings.mission.n_cells
+    values = b * n * (OWN + 2 * m + NEIGHBOUR * settings.n_neighbors)
+    if values > MAX_OBSERVATION_VALUES:
+        raise ValueError(f"{b} world(s) x {n} drones x {m} cells make {values} observation values "
+                         f"per step, more than {MAX_OBSERVATION_VALUES} (2 GB): use fewer worlds, drones or cells")
 
 
 class SwarmCore:
@@ -281,12 +255,10 @@ class SwarmCore:
         self.settings = s = settings
         self.b = b = check_count("num_envs", num_worlds, 1)
         self.n = n = s.n_drones
-        values = b * n * (OWN + 2 * s.mission.n_cells + NEIGHBOUR * s.n_neighbors)
-        if values > MAX_OBSERVATION_VALUES:
-            raise ValueError(f"{b} world(s) x {n} drones x {s.mission.n_cells} cells make {values} observation values "
-                             f"per step, more than {MAX_OBSERVATION_VALUES} (2 GB): use fewer worlds, drones or cells")
+        check_observation_size(b, s)
         self.agents = [f"drone_{i}" for i in range(n)]
         self.label = label or _drone_name
+        self.check_actions = ActionCheck(b, n, s.action_mode, s.mission.n_cells + 2, self.label)
         self.world = World(s.mission, n, b, s.preset, s.world)
         self.metrics = Metrics(self.world)
         self.observer = Observer(self.world, s.n_neighbors)
@@ -373,27 +345,6 @@ class SwarmCore:
         self.mismatch_now[worlds] = self._mismatch(worlds)
         self.started[worlds] = True
 
-    def reset_batch(self, seed=None, options: dict | None = None) -> np.ndarray:
-        """A vector env's ``reset(seed, options)``: world ``i`` seeded ``seed + i`` (or
-        ``seed[i]`` for a list; None continues each world's generator), only the worlds of
-        ``options["reset_mask"]`` when given. Returns the mask of the worlds reset."""
-        b = self.b
-        if seed is None or isinstance(seed, (int, np.integer)):
-            first = check_seed(seed)
-            seeds = [None] * b if first is None else [first + i for i in range(b)]
-        else:
-            seeds = [check_seed(s) for s in seed]
-            if len(seeds) != b:
-                raise ValueError(f"{len(seeds)} seeds for {b} envs")
-        mask = np.ones(b, bool)
-        if options and "reset_mask" in options:
-            mask = np.asarray(options["reset_mask"], bool)
-            if mask.shape != (b,):
-                raise ValueError(f"reset_mask must have shape ({b},), got {mask.shape}")
-        worlds = np.flatnonzero(mask)
-        self.reset(worlds, [seeds[w] for w in worlds])
-        return mask
-
     def _sensed_units(self, rows) -> np.ndarray:
         """``(b, M)`` sensing of the worlds ``rows`` in requirement units."""
         sensed = self.world.sensing_s[rows]
@@ -418,90 +369,6 @@ class SwarmCore:
         return self.observer.observe(rows, time, self.priority_norm[rows], self.req_norm[rows], self.inv_req_s[rows])
 
     # ------------------------------------------------------------------ actions
-
-    def check_actions(self, actions, active: np.ndarray) -> np.ndarray:
-        """Validate ``(B, N, 2)`` velocity or ``(B, N)`` waypoint actions of the active worlds;
-        raise ValueError naming the first bad drone. Returns a float64 or int64 array.
-
-        Every adapter's actions come here (nested sequences or arrays of that shape). Actions are
-        real numbers of a numeric type: Python or NumPy integers and floats, and bools as the
-        numbers 0 and 1 (Gymnasium's ``Box`` and ``MultiDiscrete`` contain bool arrays, and NumPy
-        turns a bool listed with numbers into a number before any check could see it). Strings,
-        bytes, complex numbers, None and other objects are refused, as are NaN and infinities in
-        the active worlds; finite velocities outside [-1, 1] are clipped when they are applied. A
-        waypoint is an integer in ``0..M+1`` or a float with such a value (``3.0``: the number 3,
-        as float arrays of waypoints hold it).
-        """
-        s = self.settings
-        velocity = s.action_mode == "velocity"
-        shape = (self.b, self.n, 2) if velocity else (self.b, self.n)
-        arr = action_array(actions)
-        if arr is None or arr.shape != shape or arr.dtype.kind == "O":
-            arr = self._explain_actions(actions, arr, shape)
-        rows = active if np.count_nonzero(active) < self.b else slice(None)
-        if velocity:
-            if arr.dtype != np.float64:
-                arr = arr.astype(np.float64)
-            if arr.size <= 2 * SMALL_BATCH:  # a few values: Python floats are cheaper than NumPy calls
-                in_range = all(-1.0 <= v <= 1.0 for v in arr[rows].ravel().tolist())
-            else:
-                in_range = bool((np.abs(arr[rows]) <= 1.0).all())
-            if not in_range:
-                bad = ~np.isfinite(arr).all(axis=2) & active[:, None]
-                if bad.any():
-                    w, i = np.argwhere(bad)[0]
-                    raise ValueError(f"action for {self.label(w, i)!r} is not finite: {show(arr[w, i])}")
-            return arr
-        if arr.dtype.kind != "f":  # integers (or bools): only the range to check
-            if arr.size <= SMALL_BATCH:  # a few values: Python numbers are cheaper than NumPy calls
-                if all(0 <= v < self.n_actions for v in arr.ravel().tolist()):
-                    return arr.astype(np.int64)
-            elif bool(((arr >= 0) & (arr < self.n_actions)).all()):
-                return arr.astype(np.int64)
-            arr = arr.astype(np.float64)  # the general check below names the drone
-        elif arr.size <= SMALL_BATCH:
-            values = arr.ravel().tolist()
-            if all(v.is_integer() and 0 <= v < self.n_actions for v in values):
-                return np.array(values, dtype=np.int64).reshape(arr.shape)
-        ok = np.isfinite(arr) & (arr == np.round(arr))
-        inside = ok & (arr >= 0) & (arr < self.n_actions)
-        bad = ~inside & active[:, None]
-        if bad.any():
-            w, i = np.argwhere(bad)[0]
-            value = arr[w, i]
-            if not ok[w, i]:
-                raise ValueError(f"action for {self.label(w, i)!r} must be an integer waypoint, got {show(value)}")
-            raise ValueError(f"action for {self.label(w, i)!r} is {show(value)}, outside 0..{self.n_actions - 1}")
-        return np.where(inside, arr, 0).astype(np.int64)  # inactive worlds' values are not used
-
-    def _explain_actions(self, actions, arr: np.ndarray | None, shape: tuple) -> np.ndarray:
-        """Raise ValueError for ``actions`` (read as ``arr``, see :func:`action_array`) that are
-        not real numbers of ``shape``, naming the first drone to blame where there is one. Values
-        that are real numbers NumPy keeps as objects (integers beyond int64) come back as float64."""
-        velocity = len(shape) == 3
-        if arr is None or arr.shape != shape:
-            found = _misshaped(actions, shape) if not isinstance(actions, np.ndarray) else None
-            if found is None:
-                got = f"shape {arr.shape}" if arr is not None else "values that do not form an array"
-                raise ValueError(f"actions have {got}, expected {shape}")
-            w, i, entry = found
-            numbers = action_array(entry)
-            number = isinstance(entry, (int, np.integer)) and not isinstance(entry, bool)  # 10**20 is one number
-            if velocity and (number or numbers is not None and numbers.dtype.kind != "O"):
-                raise ValueError(f"action for {self.label(w, i)!r} has shape {numbers.shape}, expected {shape[2:]}")
-            self._refuse(w, i, entry, velocity)
-        for w, i in np.ndindex(*shape[:2]):  # an object array of the values as given
-            entry = arr[w, i]
-            if not all(_holds_number(v) for v in (entry.tolist() if velocity else [entry])):
-                self._refuse(w, i, entry.tolist() if velocity else entry, velocity)
-        return arr.astype(np.float64)
-
-    def _refuse(self, w: int, i: int, entry, velocity: bool) -> None:
-        what = "real numbers (int or float)" if velocity else "an integer waypoint"
-        values = entry if isinstance(entry, (list, tuple)) else [entry]
-        if any(isinstance(v, int) and not isinstance(v, bool) and not _holds_number(v) for v in values):
-            what += " within float64's range (about 1.8e308)"
-        raise ValueError(f"action for {self.label(w, i)!r} must be {what}, got {show(entry)}")
 
     # ------------------------------------------------------------------ stepping
 
@@ -715,10 +582,7 @@ class SwarmCore:
         return (self.controller.targets(rows) - self.world.arena_centre) / self.world.arena_half
 
     def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        n, m = self.n, self.settings.mission.n_cells
-        low = np.concatenate([[0.0], np.tile([-1, -1, -1, -1, 0, 0, 0, -1, -1], n), np.zeros(2 * m)])
-        high = np.concatenate([[1.0], np.ones(9 * n), np.ones(m), np.full(m, SENSED_CAP)])
-        return low.astype(np.float32), high.astype(np.float32)
+        return state_bounds(self.settings)
 
     def mission_start(self, b: int = 0) -> dict[str, Any]:
         """What an offline planner may know before flight: the mission, the preset, the world

@@ -310,10 +310,6 @@ class BatchRenderer:
                                                                 core.settings.world.risk_radius_m)
         return renderer.frame(core.world.view(b), self.trails(b), core.priorities[b])
 
-    def frames(self) -> Frames:
-        tick = self.tick
-        return Frames(self.frame, self.core.b, lambda: self.tick == tick)
-
 
 def save_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int = 10) -> Path:
     """Write frames as a GIF (Pillow, always available) or MP4 (needs imageio with ffmpeg). The

@@ -18,11 +18,11 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv, VectorRewardWrapper
 from gymnasium.vector.utils import batch_space
 
-from .batch import Batch
+from .workers import make_batch
 from .core import make_settings
 from .missions import Mission
 from .parallel import VERSION_HISTORY, drone_spaces
-from .render import BatchRenderer, Frames
+from .render import Frames
 from .report import MissionReport
 
 __all__ = ["MsetVectorEnv", "TeamRewards", "vector_env", "autoreset_value", "vector_infos"]
@@ -45,6 +45,14 @@ def check_render_mode(render_mode, allowed=RENDER_MODES) -> str | None:
     if render_mode is not None and render_mode not in allowed:
         raise ValueError(f"render_mode must be None or one of {list(allowed)}, got {render_mode!r}")
     return render_mode
+
+
+def batch_frames(batch) -> Frames:
+    """The frames of a batch's worlds now (drawn when indexed, refused after its next step)."""
+    if not batch.started:
+        raise RuntimeError("call reset() before render()")
+    tick = batch.tick
+    return Frames(batch.frame, batch.num_envs, lambda: batch.tick == tick)
 
 
 def vector_infos(venv: VectorEnv, infos: dict, step, key: str, numbers) -> dict:
@@ -85,6 +93,15 @@ class MsetVectorEnv(VectorEnv):
     `mset_env.TeamRewards(venv)`, which returns each env's team reward (the sum of the drones'
     individual rewards, or the shared team reward).
 
+    ## Worker processes
+    `num_workers=P` (default 1: in this process) shards the B worlds over P worker processes (at
+    most one per world) that step in parallel on shared memory: the observations, rewards, infos
+    and reports are the same bytes for every P. A worker that dies raises
+    `mset_env.workers.WorkerError` in the parent and closes the env; `close()` stops the workers,
+    and workers whose parent died exit by themselves. Workers are fresh interpreters, so scripts
+    need no `if __name__ == "__main__"` guard. It pays from a few hundred worlds (per step each
+    worker still pays the core's fixed cost of its NumPy calls).
+
     ## Seeding and autoreset
     `reset(seed=s)` seeds env `i` with `s + i` (a list gives one seed per env; None draws fresh
     entropy the first time and continues each env's generator after);
@@ -124,16 +141,17 @@ class MsetVectorEnv(VectorEnv):
 
     def __init__(self, mission: str | Mission = "testbed", n_drones: int = 4, num_envs: int = 1,
                  action_mode: str = "velocity", max_cycles: int | None = None, *, render_mode: str | None = None,
-                 autoreset_mode=AutoresetMode.NEXT_STEP, **kwargs: Any) -> None:
+                 autoreset_mode=AutoresetMode.NEXT_STEP, num_workers: int = 1, **kwargs: Any) -> None:
         self.render_mode = check_render_mode(render_mode)
         settings = make_settings(f"{type(self).__name__}.__init__", mission, n_drones, action_mode, max_cycles,
                                  **kwargs)
-        self.batch = Batch(settings, num_envs, autoreset_value(autoreset_mode))
-        self.core = self.batch.core
+        self.batch = make_batch(settings, num_envs, autoreset_value(autoreset_mode), render_mode is not None,
+                                num_workers)
+        self.core = getattr(self.batch, "core", None)  # the in-process core (None with worker processes)
         self.settings = settings
-        self.num_envs = self.core.b
-        self.n_drones = self.core.n
-        self.agents = list(self.core.agents)
+        self.num_envs = self.batch.num_envs
+        self.n_drones = self.batch.n
+        self.agents = list(self.batch.agents)
         self.autoreset_mode = AutoresetMode(self.batch.autoreset_mode)
         self.metadata = {**self.metadata, "autoreset_mode": self.autoreset_mode}
         self.drone_observation_space, self.drone_action_space = drone_spaces(settings)
@@ -145,56 +163,47 @@ class MsetVectorEnv(VectorEnv):
                                     if isinstance(act, spaces.Box) else spaces.MultiDiscrete([act.n] * n))
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.state_space = batch_space(spaces.Box(*self.core.state_bounds(), dtype=np.float32), self.num_envs)
-        self._renderer = BatchRenderer(self.core) if self.render_mode else None
+        self.state_space = batch_space(spaces.Box(*self.batch.state_bounds(), dtype=np.float32), self.num_envs)
 
     action_mode = property(lambda self: self.settings.action_mode)
     action_repeat = property(lambda self: self.settings.action_repeat)
     reward_mode = property(lambda self: self.settings.reward_mode)
     max_cycles = property(lambda self: self.settings.max_cycles)
-    team_return = property(lambda self: self.core.team_return.copy(),
+    team_return = property(lambda self: self.batch.team_return,
                            doc="(B,) sum of team rewards of each env's current episode.")
 
     def reset(self, *, seed: int | list | None = None, options: dict | None = None):
         """Reset every env (or those of ``options["reset_mask"]``); returns ``(obs, infos)``."""
-        reset = self.batch.reset(seed, options)
-        if self._renderer is not None:
-            self._renderer.record(reset)
-        return self.core.observe(), {}
+        self.batch.reset(seed, options)
+        return self.batch.observe(), {}
 
     def step(self, actions):
         """One decision of every env: ``(obs, rewards, terminations, truncations, infos)``."""
-        active = self.batch.active()
-        step = self.batch.step(self.core.check_actions(actions, active), active)
+        batch = self.batch
+        active = batch.active()
+        step = batch.step(batch.check_actions(actions, active), active)
         infos: dict[str, Any] = {"cost": step.costs}
         vector_infos(self, infos, step, "report", MissionReport.scalars)
-        if self._renderer is not None:
-            self._renderer.record(step.restarted)
         return step.obs, step.rewards, step.terminated, step.truncated, infos
 
     def state(self) -> np.ndarray:
         """``(B, 1 + 9 N + 2 M)`` float32: each env's global state (see ``MsetParallelEnv.state``)."""
-        if not self.core.started.all():
-            raise RuntimeError("call reset() first")
-        return self.core.state(None)
+        return self.batch.state()
 
     def render(self) -> Frames | None:
         """One frame per env (drawn when indexed), or None without a render mode."""
-        if self._renderer is None:
-            return None
-        if not self.core.started.all():
-            raise RuntimeError("call reset() before render()")
-        return self._renderer.frames()
+        return None if self.render_mode is None else batch_frames(self.batch)
 
     def report(self, b: int) -> MissionReport:
         """Env ``b``'s mission report so far (its last finished one until it resets)."""
-        return self.core.report(b)
+        return self.batch.report(b)
 
     def mission_start(self, b: int) -> dict[str, Any]:
-        return self.core.mission_start(b)
+        return self.batch.mission_start(b)
 
     def close_extras(self, **kwargs) -> None:
-        self._renderer = None
+        if getattr(self, "batch", None) is not None:  # also after a constructor that raised
+            self.batch.close()
 
 
 class TeamRewards(VectorRewardWrapper):

@@ -7,8 +7,11 @@ What is measured (SPEC section 8):
 1. the single PettingZoo env at N = 1, 4, 16, 64, 256 drones against mpe2's ``simple_spread`` with
    the same number of agents;
 2. the native vector env at B = 1, 16, 256, 1024 worlds of 4 drones (env-steps/s = B x steps/s),
-   against mpe2's single env at N = 4 from table 1;
-3. VMAS ``navigation`` with 4 agents on CPU (one torch thread) at the same B;
+   against mpe2's single env at N = 4 from table 1, in two states: fresh episodes (timed right
+   after reset, drones near their bases) and steady state (after ``STEADY_STEPS`` steps of random
+   actions, long enough for drones to reach the walls and stay in contact with them; no episode
+   ends), and at B = 256 and 1024 with its worlds sharded over 1 and 2 worker processes;
+3. VMAS ``navigation`` with 4 agents on CPU at the same B, with one and with two torch threads;
 4. the resident memory the vector env adds at B = 1024 (after its reset and 100 steps);
 5. the neighbour search alone at growing N and constant density, to show it does not grow as N^2.
 
@@ -55,6 +58,8 @@ def parse_args() -> argparse.Namespace:
 
 SIZES = (1, 4, 16, 64, 256)  # drones in one single env (table 1)
 BATCHES = (1, 16, 256, 1024)  # worlds in one vector env (table 2)
+WORKER_BATCHES = (256, 1024)  # timed with 1 and 2 worker processes
+STEADY_STEPS = 100  # 10 s of random actions: drones reach the walls (the issue measured 8 s)
 VECTOR_DRONES = 4  # drones per world in the vector env and agents in VMAS navigation
 POOL = 64  # pre-sampled joint actions, reused in turn
 TARGET_S = 0.5  # duration of one timing
@@ -127,13 +132,25 @@ def vector_actions(b: int) -> np.ndarray:
     return rng.uniform(-1, 1, (POOL, b, VECTOR_DRONES, 2)).astype(np.float32)
 
 
-def mset_vector(b: int, pool: np.ndarray) -> Callable[[int], None]:
-    venv = mset_env.vector_env("testbed", n_drones=VECTOR_DRONES, num_envs=b)
+def mset_vector(b: int, pool: np.ndarray, workers: int = 1, steady: bool = False) -> Callable[[int], None]:
+    """The vector env: fresh (its default episodes, timed from reset) or steady (no episode end,
+    :data:`STEADY_STEPS` steps of random actions before any timing)."""
+    kwargs = {"max_cycles": 10**9} if steady else {}
+    venv = mset_env.vector_env("testbed", n_drones=VECTOR_DRONES, num_envs=b, num_workers=workers, **kwargs)
     venv.reset(seed=SEED)
+    if steady:
+        run_batched(venv, pool, STEADY_STEPS)
     return partial(run_batched, venv, pool)
 
 
-def vmas_navigation(b: int) -> Callable[[int], None]:
+def with_torch_threads(threads: int, run: Callable[[int], None], steps: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+    run(steps)
+
+
+def vmas_navigation(b: int, threads: int = 1) -> Callable[[int], None]:
     import torch
     import vmas
 
@@ -143,7 +160,7 @@ def vmas_navigation(b: int) -> Callable[[int], None]:
     gen = torch.Generator().manual_seed(SEED)
     # One (B, 2) tensor per agent, in [-1, 1] (navigation's action range).
     pool = [[torch.rand(b, 2, generator=gen) * 2 - 1 for _ in range(VECTOR_DRONES)] for _ in range(POOL)]
-    return partial(run_batched, env, pool)
+    return partial(with_torch_threads, threads, partial(run_batched, env, pool))
 
 
 # ---------------------------------------------------------------- timing and memory
@@ -288,8 +305,13 @@ def main() -> None:
     for b in BATCHES:
         run = vector_runs[b] if b in vector_runs else mset_vector(b, vector_actions(b))
         cases["vector", b] = Case(run, b)
+        cases["vector steady", b] = Case(mset_vector(b, vector_actions(b), steady=True), b)
+        if b in WORKER_BATCHES:
+            cases["vector 2 workers", b] = Case(mset_vector(b, vector_actions(b), workers=2), b)
+            cases["vector steady 2 workers", b] = Case(mset_vector(b, vector_actions(b), workers=2, steady=True), b)
         if not vmas_why:
             cases["vmas", b] = Case(vmas_navigation(b), b)
+            cases["vmas 2 threads", b] = Case(vmas_navigation(b, threads=2), b)
 
     for case in cases.values():
         case.warm_up(target_s)
@@ -309,12 +331,21 @@ def main() -> None:
 
     mpe2_4 = median("mpe2", VECTOR_DRONES)
     print(f"\nVector env, {VECTOR_DRONES} drones per world, env-steps/s = B x steps/s (median):\n")
-    print(f"| B | mset-env vector | VMAS navigation (CPU, 1 thread) | vs VMAS "
-          f"| vs mpe2 single (N = {VECTOR_DRONES}) |")
-    print("|---|---|---|---|---|")
+    print(f"| B | mset-env vector, fresh | steady | VMAS navigation (CPU, 1 thread) | VMAS, 2 threads "
+          f"| fresh vs VMAS 1 thread | fresh vs mpe2 single (N = {VECTOR_DRONES}) |")
+    print("|---|---|---|---|---|---|---|")
     for b in BATCHES:
         ours, theirs = median("vector", b), median("vmas", b)
-        print(f"| {b} | {rate(ours)} | {rate(theirs)} | {ratio(ours, theirs)} | {ratio(ours, mpe2_4)} |")
+        print(f"| {b} | {rate(ours)} | {rate(median('vector steady', b))} | {rate(theirs)} "
+              f"| {rate(median('vmas 2 threads', b))} | {ratio(ours, theirs)} | {ratio(ours, mpe2_4)} |")
+
+    print("\nVector env sharded over worker processes (num_workers), env-steps/s (median):\n")
+    print("| B | fresh, 1 worker | fresh, 2 workers | speed-up | steady, 1 worker | steady, 2 workers | speed-up |")
+    print("|---|---|---|---|---|---|---|")
+    for b in WORKER_BATCHES:
+        f1, f2 = median("vector", b), median("vector 2 workers", b)
+        s1, s2 = median("vector steady", b), median("vector steady 2 workers", b)
+        print(f"| {b} | {rate(f1)} | {rate(f2)} | {ratio(f2, f1)} | {rate(s1)} | {rate(s2)} | {ratio(s2, s1)} |")
 
     print(f"\nMemory: the vector env at B = {MEMORY_BATCH}, N = {VECTOR_DRONES} adds {memory_mb:.1f} MB "
           f"resident (after reset and {MEMORY_STEPS} steps).")
@@ -328,7 +359,7 @@ def main() -> None:
 
     print("\nTimings (steps per timing; env-steps/s min to max over the repeats):")
     for (kind, size), case in cases.items():
-        print(f"  {kind} {'B' if kind in ('vector', 'vmas') else 'N'}={size}: {case.steps} steps; "
+        print(f"  {kind} {'B' if kind.startswith(('vector', 'vmas')) else 'N'}={size}: {case.steps} steps; "
               f"{rate(min(case.rates))} to {rate(max(case.rates))}")
     load_end = os.getloadavg()
     print(f"load average at end {load_end[0]:.2f} {load_end[1]:.2f} {load_end[2]:.2f}")

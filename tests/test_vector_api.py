@@ -256,7 +256,7 @@ def test_vec_video_recorder_films_the_drone_slot_vec_env(tmp_path):
     assert len(videos) == 1 and videos[0].stat().st_size > 1000
 
 
-@pytest.mark.parametrize("mode", ["SameStep", "Disabled"])
+@pytest.mark.parametrize("mode", [pytest.param("SameStep", marks=pytest.mark.slow), "Disabled"])
 def test_torchrl_gym_wrapper_over_make_vec_passes_check_env_specs(mode):
     torchrl_gym = pytest.importorskip("torchrl.envs.libs.gym")
     from torchrl.envs.utils import check_env_specs
@@ -302,6 +302,7 @@ def _seed_tests(env_id: str, action_mode: str) -> None:
         seed_test(lambda: pettingzoo.make("aec", env_id, action_mode=action_mode))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("action_mode", ["velocity", "waypoint"])
 def test_pettingzoo_seed_tests_pass_on_the_testbed_id(action_mode):
     _seed_tests("mset/Testbed-v2", action_mode)

@@ -1,0 +1,368 @@
+"""The worlds of a vector env sharded over worker processes that step in parallel on shared memory.
+
+:class:`ShardedBatch` has the interface of :class:`~.batch.Batch`. World ``i`` lives in the worker
+whose contiguous shard holds it, as a :class:`~.batch.Batch` of its own, so each world computes
+exactly what it computes in one process: results are bit-identical for every number of workers.
+Per step the parent checks the actions, writes them into one shared-memory block, wakes every
+worker through its pipe and waits; each worker steps its worlds and writes their observations,
+rewards, costs and flags into its rows of the block, and sends back only the reports (and, under
+SAME_STEP, the last observations) of the worlds whose episode ended.
+
+The workers are fresh interpreters (``python -c``, the parent's ``sys.path``) talking over a socket
+pair, not ``multiprocessing`` children: nothing of the user's main module runs again in them, so a
+script needs no ``if __name__ == "__main__"`` guard and notebooks work. A worker that dies makes
+the parent raise :class:`WorkerError` and shut the others down; a worker whose parent dies sees
+its socket close and exits.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import traceback
+import weakref
+from multiprocessing import resource_tracker, shared_memory
+from multiprocessing.connection import Connection, wait
+from typing import Any
+
+import numpy as np
+
+from .actions import ActionCheck
+from .batch import Batch, BatchStep, EpisodeRules, reset_mask, world_seeds
+from .core import EnvSettings, check_observation_size, env_and_drone, state_bounds
+from .report import MissionReport
+from .task import observation_bounds
+from .world import check_count
+
+__all__ = ["MAX_WORKERS", "ShardedBatch", "WorkerError", "make_batch", "shard_bounds"]
+
+_ALIGN = 64
+MAX_WORKERS = 1024
+JOIN_TIMEOUT_S = 5.0
+
+
+class WorkerError(RuntimeError):
+    """A worker process of a vector env died; the vector env is closed."""
+
+
+def shard_bounds(num_envs: int, num_workers: int) -> list[tuple[int, int]]:
+    """Contiguous ``(lo, hi)`` shards of ``num_envs`` worlds over ``num_workers`` workers, the
+    first ``num_envs % num_workers`` one world larger."""
+    base, extra = divmod(num_envs, num_workers)
+    bounds, lo = [], 0
+    for k in range(num_workers):
+        hi = lo + base + (k < extra)
+        bounds.append((lo, hi))
+        lo = hi
+    return bounds
+
+
+def _specs(settings: EnvSettings, b: int) -> dict[str, tuple[tuple[int, ...], str]]:
+    n = settings.n_drones
+    dim = observation_bounds(settings.mission.n_cells, settings.n_neighbors)[0].shape[0]
+    actions = ((b, n, 2), "f8") if settings.action_mode == "velocity" else ((b, n), "i8")
+    specs = {"obs": ((b, n, dim), "f4"), "actions": actions, "rewards": ((b, n), "f8"), "team": ((b,), "f8"),
+             "costs": ((b, n), "f8")}
+    for flag in ("active", "terminated", "truncated", "stepped", "ended", "restarted"):
+        specs[flag] = ((b,), "?")
+    return specs
+
+
+class _Shared:
+    """Named arrays in one shared-memory block (created, or attached by name)."""
+
+    def __init__(self, specs: dict, name: str | None = None) -> None:
+        offsets, size = {}, 0
+        for key, (shape, dtype) in specs.items():
+            offsets[key] = size
+            size += -(-int(np.prod(shape)) * np.dtype(dtype).itemsize // _ALIGN) * _ALIGN
+        self.owner = name is None
+        self.shm = shared_memory.SharedMemory(name=name, create=self.owner, size=max(size, _ALIGN))
+        if not self.owner:  # attached: the block is the parent's to free, not this process's tracker's
+            resource_tracker.unregister(self.shm._name, "shared_memory")
+        self.arrays = {key: np.ndarray(shape, dtype, buffer=self.shm.buf, offset=offsets[key])
+                       for key, (shape, dtype) in specs.items()}
+
+    def close(self) -> None:
+        self.arrays = {}
+        try:
+            self.shm.close()
+            if self.owner:
+                self.shm.unlink()
+        except (BufferError, FileNotFoundError):
+            pass
+
+
+_BOOT = ("import json, os, sys; sys.path[:0] = json.loads(os.environ['MSET_WORKER_PATH']); "
+         "from mset_env.workers import _main; _main(int(sys.argv[1]))")
+
+
+def _main(fd: int) -> None:
+    """A worker process: its first message says what to build, then it serves commands."""
+    conn = Connection(fd)
+    try:
+        _work(conn, *conn.recv())
+    except (EOFError, OSError, KeyboardInterrupt):  # the parent is gone, or stopped us
+        pass
+
+
+def _work(conn, settings: EnvSettings, lo: int, hi: int, mode: str, render: bool, name: str, specs: dict) -> None:
+    """A worker's loop: its shard of the worlds as a :class:`Batch`, commands from the socket."""
+    shared = _Shared(specs, name)
+    rows = {key: arr[lo:hi] for key, arr in shared.arrays.items()}
+    try:
+        batch = Batch(settings, hi - lo, mode, render, label=lambda w, i: env_and_drone(lo + w, i))
+    except Exception as exc:  # the parent checked the settings; anything else is reported
+        conn.send(("error", exc, traceback.format_exc()))
+        shared.close()
+        return
+    try:
+        while True:
+            try:
+                command, args = conn.recv()
+            except (EOFError, OSError):  # the parent is gone
+                return
+            try:
+                if command == "close":
+                    conn.send(("ok", None))
+                    return
+                conn.send(("ok", _serve(batch, rows, lo, command, args)))
+            except Exception as exc:
+                conn.send(("error", exc, traceback.format_exc()))
+    finally:
+        rows.clear()
+        shared.close()
+
+
+def _serve(batch: Batch, rows: dict, lo: int, command: str, args: tuple) -> Any:
+    if command == "step":
+        step = batch.step(rows["actions"].copy(), rows["active"].copy())
+        for key in ("obs", "rewards", "team", "costs", "terminated", "truncated", "stepped", "ended", "restarted"):
+            rows[key][...] = getattr(step, key)
+        return {lo + w: r for w, r in step.reports.items()}, step.final_obs
+    if command == "reset":
+        seeds, mask = args
+        batch.reset_worlds(seeds, mask)
+        rows["obs"][...] = batch.observe()
+        return None
+    if command == "ping":
+        return None
+    if command in ("state", "team_return"):
+        value = getattr(batch, command)
+        return value() if callable(value) else value
+    if command in ("report", "mission_start", "frame"):
+        return getattr(batch, command)(*args)
+    raise ValueError(f"unknown worker command {command!r}")
+
+
+def _shut_down(procs: list, conns: list, shared: _Shared) -> None:
+    """Stop the workers (asking first, then terminating), free the shared memory."""
+    for conn, proc in zip(conns, procs):
+        if proc.poll() is None:
+            try:
+                conn.send(("close", ()))
+            except (OSError, ValueError):
+                pass
+    for proc in procs:
+        try:
+            proc.wait(JOIN_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    for conn in conns:
+        conn.close()
+    shared.close()
+
+
+def _start_worker(args: tuple) -> tuple[subprocess.Popen, Connection]:
+    mine, theirs = socket.socketpair()
+    env = {**os.environ, "MSET_WORKER_PATH": json.dumps([p for p in sys.path if isinstance(p, str)])}
+    try:
+        proc = subprocess.Popen([sys.executable, "-c", _BOOT, str(theirs.fileno())], pass_fds=[theirs.fileno()],
+                                env=env, stdin=subprocess.DEVNULL)
+    finally:
+        theirs.close()
+    conn = Connection(mine.detach())
+    conn.send(args)
+    return proc, conn
+
+
+class ShardedBatch:
+    """``B`` worlds over ``num_workers`` worker processes (at most one per world), with the
+    interface and the numbers of :class:`~.batch.Batch`."""
+
+    def __init__(self, settings: EnvSettings, num_envs: int, autoreset_mode: str = "NextStep",
+                 render: bool = False, num_workers: int = 2) -> None:
+        b = check_count("num_envs", num_envs, 1)
+        check_observation_size(b, settings)
+        self.rules = EpisodeRules(b, autoreset_mode)
+        self.settings, self.num_envs, self.n = settings, b, settings.n_drones
+        self.agents = [f"drone_{i}" for i in range(self.n)]
+        self.autoreset_mode = autoreset_mode
+        self.check_actions = ActionCheck(b, self.n, settings.action_mode, settings.mission.n_cells + 2, env_and_drone)
+        self.bounds = shard_bounds(b, min(check_count("num_workers", num_workers, 1), b))
+        self._owner = np.repeat(np.arange(len(self.bounds)), [hi - lo for lo, hi in self.bounds])
+        self._started = np.zeros(b, bool)
+        self.tick = 0
+        specs = _specs(settings, b)
+        self._shared = _Shared(specs)
+        self._arrays = self._shared.arrays
+        self._procs: list[subprocess.Popen] = []
+        self._conns: list[Connection] = []
+        self._closed = False
+        self._finalizer = weakref.finalize(self, _shut_down, self._procs, self._conns, self._shared)
+        for lo, hi in self.bounds:
+            proc, conn = _start_worker((settings, lo, hi, autoreset_mode, render, self._shared.shm.name, specs))
+            self._procs.append(proc)
+            self._conns.append(conn)
+        self._all("ping")
+
+    @property
+    def num_workers(self) -> int:
+        return len(self.bounds)
+
+    @property
+    def pids(self) -> list[int]:
+        return [p.pid for p in self._procs]
+
+    # ------------------------------------------------------------------ the workers
+
+    def _send(self, k: int, command: str, args: tuple = ()) -> None:
+        if self._closed:
+            raise RuntimeError("the vector env is closed")
+        try:
+            self._conns[k].send((command, args))
+        except (OSError, ValueError):
+            self._died(k, command)
+
+    def _receive(self, workers: list[int], command: str) -> list[Any]:
+        """The replies of ``workers`` in order; a worker that died raises :class:`WorkerError`,
+        one that raised re-raises its exception here."""
+        replies: dict[int, Any] = {}
+        pending = {self._conns[k]: k for k in workers}
+        failure = None
+        while pending:
+            for ready in wait(list(pending)):  # readable: a reply, or the end of a dead worker's socket
+                k = pending.pop(ready)
+                try:
+                    status, *payload = ready.recv()
+                except (EOFError, OSError):
+                    self._died(k, command)
+                if status == "error" and failure is None:
+                    failure = payload
+                replies[k] = payload[0] if status == "ok" else None
+        if failure is not None:
+            exc, remote = failure
+            raise exc from RuntimeError(f"in a worker process:\n{remote}")
+        return [replies[k] for k in workers]
+
+    def _all(self, command: str, args_of=lambda k: ()) -> list[Any]:
+        workers = list(range(len(self.bounds)))
+        for k in workers:
+            self._send(k, command, args_of(k))
+        return self._receive(workers, command)
+
+    def _one(self, b: int, command: str, *args) -> Any:
+        if not 0 <= b < self.num_envs:
+            raise IndexError(f"env {b} of {self.num_envs}")
+        k = int(self._owner[b])
+        self._send(k, command, (b - self.bounds[k][0], *args))
+        return self._receive([k], command)[0]
+
+    def _died(self, k: int, command: str):
+        proc = self._procs[k]
+        try:
+            code = proc.wait(1.0)
+        except subprocess.TimeoutExpired:
+            code = None
+        lo, hi = self.bounds[k]
+        self.close()
+        raise WorkerError(f"worker {k} (pid {proc.pid}, envs {lo}..{hi - 1}) died during {command!r} "
+                          f"(exit code {code}); the vector env is closed")
+
+    # ------------------------------------------------------------------ the Batch interface
+
+    @property
+    def started(self) -> bool:
+        return bool(self._started.all())
+
+    @property
+    def ended(self) -> np.ndarray:
+        return self.rules.ended
+
+    def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return state_bounds(self.settings)
+
+    def reset(self, seed=None, options: dict | None = None) -> np.ndarray:
+        mask = reset_mask(options, self.num_envs)
+        self.reset_worlds(world_seeds(seed, self.num_envs), mask)
+        return mask
+
+    def reset_worlds(self, seeds: list[int | None], mask: np.ndarray) -> None:
+        self._all("reset", lambda k: (seeds[slice(*self.bounds[k])], mask[slice(*self.bounds[k])]))
+        self._started |= mask
+        self.rules.ended[mask] = False
+        self.tick += 1
+
+    def observe(self) -> np.ndarray:
+        return self._arrays["obs"].copy()
+
+    def active(self) -> np.ndarray:
+        if self._closed:
+            raise RuntimeError("the vector env is closed")
+        return self.rules.active(self.started)
+
+    def step(self, actions: np.ndarray, active: np.ndarray) -> BatchStep:
+        a = self._arrays
+        a["actions"][...] = actions
+        a["active"][...] = active
+        replies = self._all("step")
+        reports: dict[int, MissionReport] = {}
+        finals = []
+        for shard_reports, final_obs in replies:
+            reports.update(shard_reports)
+            if final_obs is not None:
+                finals.append(final_obs)
+        ended = a["ended"].copy()
+        self.rules.after_step(ended)
+        self.tick += 1
+        return BatchStep(a["obs"].copy(), a["rewards"].copy(), a["team"].copy(), a["costs"].copy(),
+                         a["terminated"].copy(), a["truncated"].copy(), a["stepped"].copy(), ended,
+                         a["restarted"].copy(), reports, np.concatenate(finals) if finals else None)
+
+    def state(self) -> np.ndarray:
+        if not self.started:
+            raise RuntimeError("call reset() first")
+        return np.concatenate(self._all("state"))
+
+    @property
+    def team_return(self) -> np.ndarray:
+        return np.concatenate(self._all("team_return"))
+
+    def report(self, b: int) -> MissionReport:
+        return self._one(b, "report")
+
+    def mission_start(self, b: int) -> dict[str, Any]:
+        return self._one(b, "mission_start")
+
+    def frame(self, b: int) -> np.ndarray:
+        return self._one(b, "frame")
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._arrays = {}
+            self._finalizer()
+
+
+def make_batch(settings: EnvSettings, num_envs: int, autoreset_mode: str = "NextStep", render: bool = False,
+               num_workers: int = 1):
+    """The worlds of a vector env: in this process (``num_workers=1``) or sharded over worker
+    processes (:class:`~.workers.ShardedBatch`)."""
+    workers = check_count("num_workers", num_workers, 1, MAX_WORKERS)
+    if workers == 1:
+        return Batch(settings, num_envs, autoreset_mode, render)
+    return ShardedBatch(settings, num_envs, autoreset_mode, render, workers)

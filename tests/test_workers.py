@@ -1,0 +1,167 @@
+"""Vector envs sharded over worker processes: the same bytes for every number of workers, a dead
+worker raises in the parent, and no process outlives its env or its parent."""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.vector import AutoresetMode
+
+import mset_env
+from mset_env.workers import WorkerError, shard_bounds
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    try:  # a zombie not yet reaped counts as gone
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def _run(venv, mode: str, steps: int, seed: int) -> list[bytes]:
+    """Everything the env returns, step by step, as bytes (infos and reports pickled)."""
+    b, n = venv.num_envs, venv.n_drones
+    rng = np.random.default_rng(seed)
+    out = [pickle.dumps(venv.reset(seed=seed))]
+    n_actions = venv.settings.mission.n_cells + 2
+    for _ in range(steps):
+        actions = rng.uniform(-1, 1, (b, n, 2)) if mode == "velocity" else rng.integers(0, n_actions, (b, n))
+        obs, rewards, terms, truncs, infos = venv.step(actions)
+        out.append(obs.tobytes() + rewards.tobytes() + terms.tobytes() + truncs.tobytes() + pickle.dumps(infos))
+    reports = json.dumps([venv.report(i).to_dict() for i in range(b)])  # exact: floats as their repr
+    out.append(reports.encode() + venv.state().tobytes() + venv.team_return.tobytes())
+    return out
+
+
+def _same_bytes(mode: str, steps: int, counts: tuple[int, ...]) -> None:
+    kwargs = dict(n_drones=3, num_envs=12, action_mode=mode, max_cycles=60)
+    if mode == "waypoint":
+        kwargs["action_repeat"] = 2
+    runs = {}
+    for workers in (1, *counts):
+        venv = mset_env.vector_env(num_workers=workers, **kwargs)
+        runs[workers] = _run(venv, mode, steps, seed=21)
+        venv.close()
+    assert len(runs[1]) == steps + 2
+    for workers in counts:
+        for t, (a, b) in enumerate(zip(runs[1], runs[workers])):
+            assert a == b, f"{workers} workers differ at step {t}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["velocity", "waypoint"])
+def test_one_two_and_three_workers_give_the_same_bytes_for_500_steps_with_autoresets(mode):
+    _same_bytes(mode, 500, (2, 3))
+
+
+@pytest.mark.parametrize("mode", ["velocity", "waypoint"])
+def test_two_workers_give_the_same_bytes_across_an_autoreset(mode):
+    _same_bytes(mode, 70, (2,))
+
+
+@pytest.mark.parametrize("autoreset", [AutoresetMode.SAME_STEP, AutoresetMode.DISABLED], ids=lambda m: m.name)
+def test_the_central_vector_env_with_workers_is_the_in_process_one(autoreset):
+    kwargs = dict(num_envs=5, vectorization_mode="vector_entry_point", n_drones=2, max_cycles=15,
+                  autoreset_mode=autoreset)
+    one = gymnasium.make_vec("mset/TestbedCentral-v2", **kwargs)
+    two = gymnasium.make_vec("mset/TestbedCentral-v2", num_workers=2, **kwargs)
+    np.testing.assert_array_equal(one.reset(seed=2)[0], two.reset(seed=2)[0])
+    one.action_space.seed(0)
+    for t in range(40):
+        actions = one.action_space.sample()
+        a, b = one.step(actions), two.step(actions)
+        assert pickle.dumps(a) == pickle.dumps(b), f"step {t}"
+        done = a[2] | a[3]
+        if autoreset == AutoresetMode.DISABLED and done.any():
+            np.testing.assert_array_equal(one.reset(options={"reset_mask": done})[0],
+                                          two.reset(options={"reset_mask": done})[0])
+    two.close()
+
+
+def test_rendering_and_errors_reach_across_the_workers():
+    venv = mset_env.vector_env(n_drones=2, num_envs=4, num_workers=2, render_mode="rgb_array")
+    local = mset_env.vector_env(n_drones=2, num_envs=4, render_mode="rgb_array")
+    for env in (venv, local):
+        env.reset(seed=3)
+        for _ in range(4):
+            env.step(np.full((4, 2, 2), 0.4))
+    np.testing.assert_array_equal(venv.render()[3], local.render()[3])
+    bad = np.zeros((4, 2, 2))
+    bad[3, 1, 1] = np.inf
+    with pytest.raises(ValueError, match="env 3, drone_1.*not finite"):
+        venv.step(bad)
+    with pytest.raises(IndexError):
+        venv.report(4)
+    assert venv.mission_start(2)["priorities"].tolist() == local.mission_start(2)["priorities"].tolist()
+    venv.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        venv.step(np.zeros((4, 2, 2)))
+
+
+def test_a_killed_worker_raises_in_the_parent_within_5_s_and_no_process_is_left():
+    venv = mset_env.vector_env(n_drones=2, num_envs=6, num_workers=3)
+    venv.reset(seed=0)
+    pids = venv.batch.pids
+    assert len(pids) == 3 and all(_alive(p) for p in pids)
+    venv.step(np.zeros((6, 2, 2)))
+    os.kill(pids[1], signal.SIGKILL)
+    start = time.monotonic()
+    with pytest.raises(WorkerError, match=r"worker 1 \(pid \d+, envs 2\.\.3\) died during 'step'.*closed"):
+        venv.step(np.zeros((6, 2, 2)))
+    assert time.monotonic() - start < 5.0
+    assert not any(_alive(p) for p in pids)
+
+
+def test_workers_exit_when_their_parent_is_killed(tmp_path):
+    script = textwrap.dedent("""
+        import sys, time, numpy as np, mset_env
+        venv = mset_env.vector_env(n_drones=2, num_envs=4, num_workers=2)
+        venv.reset(seed=0)
+        venv.step(np.zeros((4, 2, 2)))
+        print(*venv.batch.pids, flush=True)
+        time.sleep(60)
+    """)  # no __main__ guard: the workers never run the user's script
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    pids = [int(p) for p in parent.stdout.readline().split()]
+    assert len(pids) == 2 and all(_alive(p) for p in pids)
+    parent.kill()
+    parent.wait()
+    deadline = time.monotonic() + 5.0
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not any(_alive(p) for p in pids)
+
+
+def test_closing_frees_the_workers_and_the_shared_memory():
+    venv = mset_env.vector_env(n_drones=2, num_envs=3, num_workers=2)
+    name = venv.batch._shared.shm.name
+    pids = venv.batch.pids
+    venv.close()
+    assert not any(_alive(p) for p in pids)
+    assert not os.path.exists(f"/dev/shm/{name.lstrip('/')}")
+
+
+def test_shards_and_bad_worker_counts():
+    assert shard_bounds(12, 3) == [(0, 4), (4, 8), (8, 12)]
+    assert shard_bounds(7, 3) == [(0, 3), (3, 5), (5, 7)]
+    for bad in (0, -1, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="num_workers"):
+            mset_env.vector_env(num_envs=4, num_workers=bad)
+    venv = mset_env.vector_env(num_envs=2, num_workers=5)  # at most one worker per world
+    assert venv.batch.num_workers == 2
+    venv.close()
