@@ -8,7 +8,6 @@ from typing import Callable
 
 import numpy as np
 
-from .controller import SMALL_BATCH
 from .world import is_real, show
 
 __all__ = ["ActionCheck", "action_array"]
@@ -87,10 +86,7 @@ class ActionCheck:
         if velocity:
             if arr.dtype != np.float64:
                 arr = arr.astype(np.float64)
-            if arr.size <= 2 * SMALL_BATCH:  # a few values: Python floats are cheaper than NumPy calls
-                in_range = all(-1.0 <= v <= 1.0 for v in arr[rows].ravel().tolist())
-            else:
-                in_range = bool((np.abs(arr[rows]) <= 1.0).all())
+            in_range = bool((np.abs(arr[rows]) <= 1.0).all())
             if not in_range:
                 bad = ~np.isfinite(arr).all(axis=2) & active[:, None]
                 if bad.any():
@@ -98,16 +94,9 @@ class ActionCheck:
                     raise ValueError(f"action for {self.label(w, i)!r} is not finite: {show(arr[w, i])}")
             return arr
         if arr.dtype.kind != "f":  # integers (or bools): only the range to check
-            if arr.size <= SMALL_BATCH:  # a few values: Python numbers are cheaper than NumPy calls
-                if all(0 <= v < self.n_actions for v in arr.ravel().tolist()):
-                    return arr.astype(np.int64)
-            elif bool(((arr >= 0) & (arr < self.n_actions)).all()):
+            if bool(((arr >= 0) & (arr < self.n_actions)).all()):
                 return arr.astype(np.int64)
             arr = arr.astype(np.float64)  # the general check below names the drone
-        elif arr.size <= SMALL_BATCH:
-            values = arr.ravel().tolist()
-            if all(v.is_integer() and 0 <= v < self.n_actions for v in values):
-                return np.array(values, dtype=np.int64).reshape(arr.shape)
         ok = np.isfinite(arr) & (arr == np.round(arr))
         inside = ok & (arr >= 0) & (arr < self.n_actions)
         bad = ~inside & active[:, None]

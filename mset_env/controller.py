@@ -24,7 +24,6 @@ NumPy only; shapes carry the batch of worlds first.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
@@ -41,24 +40,9 @@ def approach_speed(dist: np.ndarray, max_speed: float, accel: float, dt: float) 
     return np.minimum(np.minimum(max_speed, np.sqrt(accel * dist)), dist * (0.5 / dt))
 
 
-# Up to this many velocity commands, plain Python floats beat NumPy's per-call overhead (the same
-# IEEE operations in the same order, so the same results bit for bit).
-SMALL_BATCH = 16
-
-
 def velocity_commands(actions: np.ndarray, max_speed_mps: float) -> np.ndarray:
     """``(..., 2)`` finite actions -> ground velocities in m/s: each entry clipped to ``[-1, 1]``,
     vectors longer than 1 scaled back to length 1, times the top speed. A new array."""
-    if isinstance(actions, np.ndarray) and actions.dtype == np.float64 and actions.size <= 2 * SMALL_BATCH:
-        out = []
-        for x, y in actions.reshape(-1, 2).tolist():
-            x, y = min(max(x, -1.0), 1.0), min(max(y, -1.0), 1.0)
-            norm2 = x * x + y * y
-            if norm2 > 1.0:  # dividing the others by sqrt(1) = 1 changes nothing
-                scale = math.sqrt(norm2)
-                x, y = x / scale, y / scale
-            out.append((x * max_speed_mps, y * max_speed_mps))
-        return np.array(out, dtype=np.float64).reshape(actions.shape)
     arr = np.minimum(np.maximum(actions, -1.0), 1.0, dtype=np.float64)
     norm2 = arr[..., 0] * arr[..., 0] + arr[..., 1] * arr[..., 1]
     if np.count_nonzero(norm2 > 1.0):
@@ -166,8 +150,6 @@ class WaypointController:
         """Take new waypoint actions (``(b, N)`` integers in ``0..M+1``) for the worlds ``rows``;
         a switch to "hover" holds the position the drone has now."""
         wp = self.waypoint[rows]
-        if wp.size <= SMALL_BATCH and wp.tolist() == np.asarray(actions).tolist():
-            return  # the same waypoints again: nothing changes (no switch to "hover")
         start_hover = (actions == 0) & (wp != 0)
         hold = self.hold[rows]
         hold[start_hover] = pos[start_hover]
@@ -198,16 +180,6 @@ class WaypointController:
         """Velocity commands ``(b, N, 2)`` towards the targets: top speed, slowing to stop on them."""
         delta = self._targets[rows] - pos
         dist = np.hypot(delta[..., 0], delta[..., 1])
-        if dist.size <= SMALL_BATCH:  # a few drones: approach_speed in Python floats, bit for bit
-            top, accel, gain = self.max_speed_mps, self.accel_mps2, 0.5 / self.dt_s
-            out = []
-            for (dx, dy), d in zip(delta.reshape(-1, 2).tolist(), dist.ravel().tolist()):
-                if d > 1e-9:
-                    scale = min(min(top, math.sqrt(accel * d)), d * gain) / d
-                    out.append((dx * scale, dy * scale))
-                else:
-                    out.append((dx * 0.0, dy * 0.0))
-            return np.array(out, dtype=np.float64).reshape(delta.shape)
         v = approach_speed(dist, self.max_speed_mps, self.accel_mps2, self.dt_s)
         scale = np.divide(v, dist, out=np.zeros_like(dist), where=dist > 1e-9)
         return delta * scale[..., None]

@@ -28,7 +28,7 @@ from .metrics import Metrics
 from .missions import Mission, is_generated, resolve_mission
 from .report import MissionReport
 from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, SENSED_CAP, Observer, episode_end, flight_end_reward,
-                   individual_reward, mismatch, team_reward, team_reward_of_sums, unmet_fraction)
+                   individual_reward, mismatch, team_reward, unmet_fraction)
 from .world import MAX_SPEED_MPS, World, WorldConfig, check_count, check_physics, check_real, is_real, show
 
 __all__ = ["ACTION_MODES", "TASKS", "WAYPOINT_CONTROLS", "EnvSettings", "make_settings", "mission_time_limit_s", "resample_from",
@@ -212,11 +212,6 @@ def mission_time_limit_s(preset: DronePreset, config: WorldConfig) -> float:
 
 def _drone_name(world: int, drone: int) -> str:
     return f"drone_{drone}"
-
-
-def _item(value):
-    """A one-world ``(1,)`` array as a Python number (numbers as they are)."""
-    return value.item() if isinstance(value, np.ndarray) else value
 
 
 def env_and_drone(world: int, drone: int) -> str:
@@ -416,16 +411,9 @@ class SwarmCore:
                 team[rows] += terms.sum(axis=1)
                 if individual is not None:
                     individual[rows] += terms
-        if self.b == 1 and isinstance(rows, slice):  # one world: scalars instead of one-element array operations
-            self.num_cycles[0] += 1
-            self.team_return[0] += team[0]
-            all_landed = world.any_landed and bool(world.landed.all())
-            terminated = np.array([all_landed])
-            truncated = np.array([not all_landed and int(self.num_cycles[0]) >= s.max_cycles])
-        else:
-            self.num_cycles[rows] += 1
-            self.team_return[rows] += team[rows]
-            terminated, truncated = episode_end(world.all_landed, self.num_cycles, s.max_cycles)
+        self.num_cycles[rows] += 1
+        self.team_return[rows] += team[rows]
+        terminated, truncated = episode_end(world.all_landed, self.num_cycles, s.max_cycles)
         if not isinstance(rows, slice):
             terminated &= active
             truncated &= active
@@ -466,13 +454,8 @@ class SwarmCore:
             improvement = before - after
         else:  # nothing sensed: the mismatch is unchanged
             improvement = 0.0
-        if self.b == 1 and isinstance(rows, slice):  # one world: Python numbers after the sums
-            team_rows = np.array([team_reward_of_sums(
-                s.reward_weights, _item(improvement), world.step_energy_j.sum(axis=1).item(),
-                risk.sum(axis=1).item() if self.metrics.any_risk else None, _item(contacts))])
-        else:
-            team_rows = team_reward(s.reward_weights, improvement, world.step_energy_j[rows],
-                                    risk if self.metrics.any_risk else None, contacts)
+        team_rows = team_reward(s.reward_weights, improvement, world.step_energy_j[rows],
+                                risk if self.metrics.any_risk else None, contacts)
         if isinstance(rows, slice):
             team, costs = team_rows, np.array(cost)
         else:

@@ -28,7 +28,7 @@ from .geometry import distance_to_edges
 from .missions import Mission
 from .report import RISK_TYPES, MissionReport, mismatch_pct, mismatch_rss, under_over_pct
 from .spatial import DENSE_LIMIT, expand_ranges
-from .world import SMALL_WORLD as SMALL_SWARM, World
+from .world import World
 
 __all__ = ["RISK_TYPES", "HEAD_ON_COS", "classify_encounter", "Metrics"]
 
@@ -84,7 +84,6 @@ class Metrics:
         cfg = world.config
         self._dense = world.n <= DENSE_LIMIT
         self._wall_free = world.arena_half - cfg.wall_risk_m
-        self._wall_free_list, self._centre_list = self._wall_free.tolist(), world.arena_centre.tolist()
         self._deadlock_d2 = cfg.deadlock_distance_m ** 2
         self.risk_distance_m = np.zeros((b, n))
         self.step_risk_m = np.zeros((b, n))
@@ -103,13 +102,6 @@ class Metrics:
         # An upper bound of every drone's idle-step count (while at most the window, no drone is
         # deadlocked and the comparison is skipped).
         self._still_bound = 0
-        # While only :meth:`_few_deadlocks` steps every world, it keeps the anchors and idle counts
-        # as Python lists (``(anchors, counts)``), written back to the arrays when anything else
-        # needs them (:meth:`_arrays`); None: the arrays hold them.
-        self._few_state: tuple[list, list] | None = None
-        # The same for :meth:`_few_update`'s pairs (i < j) within the risk and near-miss radii:
-        # ``(risk pairs, near pairs)``, sets of ``(world, i, j)``; None: the pair masks hold them.
-        self._few_pairs: tuple[set, set] | None = None
         if self._dense:
             self._upper = np.triu(np.ones((n, n), bool), k=1)  # each pair once
             self._risk_pairs = np.zeros((b, n, n), bool)
@@ -120,7 +112,6 @@ class Metrics:
 
     def reset(self, worlds) -> None:
         worlds = np.atleast_1d(np.asarray(worlds, dtype=np.int64))
-        self._arrays()
         for arr in (self.risk_distance_m, self.step_risk_m, self.risk_events, self.near_misses,
                     self._deadlock_steps, self._still_steps):
             arr[worlds] = 0
@@ -145,20 +136,11 @@ class Metrics:
         w = self.world
         cfg = w.config
         every = isinstance(rows, slice) and rows == slice(None)  # the update covers every world
-        if every and self._dense and w.b * w.n <= SMALL_SWARM:
-            self._few_update()
-            self._track_deadlock(rows, every)
-            return
-        self._arrays()
         risky = self._near_wall(w.pos[rows])
         if self._dense:
             dense = w.neighbours.dense[rows]
-            if w.b == 1 and every:  # one world: its closest pair is the smallest entry
-                closest = None
-                nearest = float(dense.min())
-            else:
-                closest = dense.reshape(dense.shape[0], w.n * w.n).min(axis=1, initial=np.inf)
-                nearest = float(closest.min(initial=np.inf))
+            closest = dense.reshape(dense.shape[0], w.n * w.n).min(axis=1, initial=np.inf)
+            nearest = float(closest.min(initial=np.inf))
             if nearest < cfg.risk_radius_m:
                 within = dense < cfg.risk_radius_m
                 risky |= within.any(axis=2)
@@ -180,11 +162,7 @@ class Metrics:
                 self._near_pairs_set = not every
         else:
             closest = self._sparse_update(rows, risky)
-        if closest is None:
-            if nearest < self.min_separation_m[0]:
-                self.min_separation_m[0] = nearest
-        else:
-            self.min_separation_m[rows] = np.minimum(self.min_separation_m[rows], closest)
+        self.min_separation_m[rows] = np.minimum(self.min_separation_m[rows], closest)
         if w.any_landed:
             risky &= w.was_flying[rows]
         self.any_risk = bool(np.count_nonzero(risky))
@@ -198,73 +176,6 @@ class Metrics:
             self._step_risk_set = not every
         self._track_deadlock(rows, every)
 
-    def _few_update(self) -> None:
-        """:meth:`update` of every world for a few drones with dense distances, in Python numbers
-        (NumPy's per-call cost would dominate): the same comparisons over each pair ``i < j`` (the
-        distance matrix is symmetric), the same sums. The pairs within the risk and near-miss radii
-        stay Python sets from step to step (see :meth:`_arrays`)."""
-        w = self.world
-        cfg, n = w.config, w.n
-        r, near_r = cfg.risk_radius_m, cfg.near_miss_m
-        reach = max(r, near_r)
-        risky = self._near_wall_few(w.pos)
-        if self._few_pairs is None:
-            self._few_pairs = tuple({(b, i, j) for b, i, j in zip(*np.nonzero(arr & self._upper))}
-                                    for arr in (self._risk_pairs, self._near_pairs))
-        risk_before, near_before = self._few_pairs
-        risk_now, near_now, new = set(), set(), []
-        separation = self.min_separation_m
-        for b, rows in enumerate(w.neighbours.dense.tolist()):
-            closest = min(map(min, rows))
-            if closest < separation[b]:
-                separation[b] = closest
-            if closest >= reach:
-                continue
-            for i, row in enumerate(rows):
-                for j in range(i + 1, n):
-                    d = row[j]
-                    if d < r:
-                        risky[b * n + i] = risky[b * n + j] = True
-                        risk_now.add((b, i, j))
-                        if (b, i, j) not in risk_before:
-                            new.append((b, i, j))
-                    if d < near_r:
-                        near_now.add((b, i, j))
-                        if (b, i, j) not in near_before:
-                            self.near_misses[b] += 1
-        self._few_pairs = (risk_now, near_now)
-        if new:  # classified as the array path classifies them
-            self._new_events(slice(None), self._pair_mask(new, symmetric=False), self._pair_mask(risk_now))
-        if w.any_landed:
-            risky = [k and f for k, f in zip(risky, w.was_flying.ravel().tolist())]
-        self.any_risk = True in risky
-        if self.any_risk:
-            step_risk = w.step_distance_m * np.array(risky).reshape(self.step_risk_m.shape)
-            self.risk_distance_m += step_risk
-            self.step_risk_m[...] = step_risk
-            self._step_risk_set = True
-        elif self._step_risk_set:
-            self.step_risk_m[...] = 0.0
-            self._step_risk_set = False
-
-    def _pair_mask(self, pairs, symmetric: bool = True) -> np.ndarray:
-        """``(B, N, N)`` mask of the pairs ``(world, i, j)``, ``i < j`` (and ``(j, i)`` if ``symmetric``)."""
-        mask = np.zeros((self.world.b, self.world.n, self.world.n), bool)
-        for b, i, j in pairs:
-            mask[b, i, j] = True
-            if symmetric:
-                mask[b, j, i] = True
-        return mask
-
-    def _near_wall_few(self, pos: np.ndarray) -> list[bool]:
-        """:meth:`_near_wall` of a few drones as a flat list, in Python floats (the same operations)."""
-        w = self.world
-        (cx, cy), (fx, fy) = self._centre_list, self._wall_free_list
-        near = [abs(x - cx) > fx or abs(y - cy) > fy for x, y in pos.reshape(-1, 2).tolist()]
-        if w.obstacle_edges is not None:
-            near = [a or b for a, b in zip(near, self._near_obstacle(pos).tolist())]
-        return near
-
     def _near_obstacle(self, pos: np.ndarray) -> np.ndarray:
         """``(b * N,)``: drones within ``wall_risk_m`` of an obstacle's edge."""
         w = self.world
@@ -273,8 +184,6 @@ class Metrics:
     def _near_wall(self, pos: np.ndarray) -> np.ndarray:
         """``(b, N)``: drones within ``wall_risk_m`` of a wall or obstacle."""
         w = self.world
-        if pos.size <= 2 * SMALL_SWARM:  # a few drones: Python floats, the same operations
-            return np.array(self._near_wall_few(pos), dtype=bool).reshape(pos.shape[:-1])
         near = (np.abs(pos - w.arena_centre) > self._wall_free).any(axis=-1)
         if w.obstacle_edges is not None:
             near |= self._near_obstacle(pos).reshape(near.shape)
@@ -343,10 +252,6 @@ class Metrics:
     def _track_deadlock(self, rows, every: bool) -> None:
         """Advance the idle clocks of the worlds ``rows`` (``every``: all of them)."""
         w = self.world
-        if every and self._still_steps.size <= SMALL_SWARM:
-            self._few_deadlocks()
-            return
-        self._arrays()
         pos = w.pos[rows]
         anchor = self._anchor[rows]  # a view for all worlds, a copy for some
         away = pos - anchor
@@ -365,42 +270,6 @@ class Metrics:
                 self._still_bound = int(still.max(initial=0))
         if not isinstance(rows, slice):
             self._anchor[rows], self._still_steps[rows] = anchor, still
-
-    def _few_deadlocks(self) -> None:
-        """:meth:`_track_deadlock` of every world for a few drones, in Python numbers (NumPy's
-        per-call cost would dominate): the same comparisons, so the same counts. The anchors and
-        idle counts stay Python lists from step to step (see :meth:`_arrays`)."""
-        w = self.world
-        if self._few_state is None:
-            self._few_state = (self._anchor.reshape(-1, 2).tolist(), self._still_steps.ravel().tolist())
-        anchor, still = self._few_state
-        d2 = self._deadlock_d2
-        for k, (xy, busy) in enumerate(zip(w.pos.reshape(-1, 2).tolist(), w.busy.ravel().tolist())):
-            ax, ay = anchor[k]
-            dx, dy = xy[0] - ax, xy[1] - ay
-            if dx * dx + dy * dy > d2 or busy:  # moved on, sensing, at a base or landed
-                anchor[k] = xy
-                still[k] = 0
-            else:
-                still[k] += 1
-        self._still_bound += 1
-        if self._still_bound > self._window_steps:
-            self._still_bound = max(still)
-            if self._still_bound > self._window_steps:  # the time beyond the window
-                self._deadlock_steps += np.array(still).reshape(self._still_steps.shape) > self._window_steps
-
-    def _arrays(self) -> None:
-        """Write :meth:`_few_update`'s pair sets back to the pair masks and :meth:`_few_deadlocks`'
-        lists back to the anchor and idle-count arrays."""
-        if self._few_pairs is not None:
-            self._risk_pairs[...], self._near_pairs[...] = map(self._pair_mask, self._few_pairs)
-            self._risk_pairs_set = self._near_pairs_set = True
-            self._few_pairs = None
-        if self._few_state is not None:
-            anchor, still = self._few_state
-            self._anchor[...] = np.array(anchor).reshape(self._anchor.shape)
-            self._still_steps[...] = np.array(still, dtype=np.int64).reshape(self._still_steps.shape)
-            self._few_state = None
 
     @property
     def deadlock_s(self) -> np.ndarray:

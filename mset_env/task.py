@@ -26,12 +26,11 @@ These terms go to the drone itself (individual rewards) or are summed into the t
 
 from __future__ import annotations
 
-import struct
 from dataclasses import dataclass
 
 import numpy as np
 
-from .world import SMALL_WORLD, World
+from .world import World
 
 __all__ = ["DEFAULT_REWARD_WEIGHTS", "OWN", "NEIGHBOUR", "ObservationLayout", "observation_bounds",
            "Observer", "mismatch", "unmet_fraction", "team_reward", "team_reward_of_sums", "individual_reward",
@@ -131,10 +130,6 @@ class Observer:
         self._own_mask = np.array([1.0, 1.0, 1.0, 1.0, 0.0, 0.0])
         self._scale6 = np.concatenate([self._neighbour_scale, [1.0, 1.0]])
         self._augs: dict[int, np.ndarray] = {}  # per number of worlds, the (x, y, vx, vy, priority, 1) rows
-        # The few-drone encoder's constants as Python floats.
-        self._few = (*self._inv_half.tolist(), *(-self._centre_scaled).tolist(), *(-self._inv_size).tolist(),
-                     self._inv_speed, world._inv_battery_j, *self._neighbour_scale.tolist(),
-                     self._pads_scaled.tolist())
 
     def layout(self) -> ObservationLayout:
         w = self.world
@@ -155,8 +150,6 @@ class Observer:
         w, m = self.world, self.m
         state = w.state[rows]
         nb, n = len(state), w.n
-        if nb * n <= SMALL_WORLD and w.neighbours.dense is not None:
-            return self._observe_few(rows, state, time_fraction, priority_norm, req_norm, inv_req_s)
         obs = np.zeros((nb, n, self.dim), np.float32)  # float64 values are rounded once, on writing
         # Entries 0..5 are affine in (x, y, vx, vy): each is one product (the other terms are
         # exact zeros, so the result does not depend on how the product is summed) plus an offset.
@@ -175,58 +168,6 @@ class Observer:
         if self.k and n > 1:
             self._neighbours(rows, state, priority_norm, obs[..., OWN + 2 * m:])
         return obs
-
-    def _observe_few(self, rows, state: np.ndarray, time_fraction: np.ndarray, priority_norm: np.ndarray,
-                     req_norm: np.ndarray, inv_req_s: np.ndarray) -> np.ndarray:
-        """:meth:`observe` for a few drones in Python floats (NumPy's per-call cost would dominate):
-        each entry by the array code's IEEE operations in its order, rounded to float32 once, so
-        the same observations bit for bit. Neighbours are ordered by a stable sort of the dense
-        distances, as ``np.argsort(kind="stable")`` orders them; the entries of one out of range
-        are the array code's values times 0.0 (zeros with their signs)."""
-        w = self.world
-        nb, n = state.shape[0], w.n
-        ihx, ihy, ocx, ocy, isx, isy, iv, ib, sx, sy, svx, svy, pads = self._few
-        radius, take = self._radius, min(self.k, n - 1)
-        dense = w.neighbours.dense[rows].tolist() if self.k and n > 1 else None
-        pad_zeros = [0.0] * (NEIGHBOUR * (self.k if dense is None else self.k - take))
-        energy = w.energy_j[rows].tolist()
-        at_spot = w.at_spot[rows].tolist()
-        landed = w.landed[rows].tolist() if w.any_landed else None
-        sensed = (w.sensing_s[rows] * inv_req_s).tolist()
-        flat: list[float] = []
-        for b, (drones, t, prio, req) in enumerate(zip(state.tolist(), time_fraction.tolist(),
-                                                       priority_norm.tolist(), req_norm.tolist())):
-            cells = req + [s if s < SENSED_CAP else SENSED_CAP for s in sensed[b]]
-            for i, (x, y, vx, vy) in enumerate(drones):
-                # + 0.0: the matrix product's sum turns a zero product into +0.0, as here.
-                ux, uy = vx * iv + 0.0, vy * iv + 0.0
-                ux = 1.0 if ux > 1.0 else (-1.0 if ux < -1.0 else ux)
-                uy = 1.0 if uy > 1.0 else (-1.0 if uy < -1.0 else uy)
-                e = 1.0 - energy[b][i] * ib
-                px, py = pads[i]
-                flat += ((x * ihx + 0.0) + ocx, (y * ihy + 0.0) + ocy, ux, uy,
-                         (x * isx + 0.0) + px, (y * isy + 0.0) + py,
-                         e if e > 0.0 else 0.0, t, prio[i], 1.0 if at_spot[b][i] else 0.0,
-                         1.0 if landed is not None and landed[b][i] else 0.0)
-                flat += cells
-                if dense is None:  # no neighbours to observe
-                    flat += pad_zeros
-                    continue
-                row = dense[b][i]
-                for j in sorted(range(n), key=row.__getitem__)[:take]:
-                    ox, oy, ovx, ovy = drones[j]
-                    if row[j] < radius:  # in range: relative positions inside +-1 already
-                        dvx, dvy = (ovx - vx) * svx, (ovy - vy) * svy
-                        flat += ((ox - x) * sx, (oy - y) * sy,
-                                 1.0 if dvx > 1.0 else (-1.0 if dvx < -1.0 else dvx),
-                                 1.0 if dvy > 1.0 else (-1.0 if dvy < -1.0 else dvy), prio[j], 1.0)
-                    else:  # saturating and scaling keep the signs (priorities are positive)
-                        flat += ((ox - x) * 0.0, (oy - y) * 0.0, (ovx - vx) * 0.0, (ovy - vy) * 0.0, 0.0, 0.0)
-                flat += pad_zeros
-        out = np.empty((nb, n, self.dim), np.float32)
-        # float32 rounding, as NumPy's (no value is beyond float32's range); struct caches the format
-        struct.pack_into(f"{len(flat)}f", out, 0, *flat)
-        return out
 
     def _index_grids(self, nb: int) -> tuple[np.ndarray, np.ndarray]:
         """Flat indices for fancy indexing (cached): ``(nb, 1, 1)`` ``world * N``, the first drone of
@@ -329,7 +270,7 @@ def team_reward(weights: dict, improvement: np.ndarray, energy_j: np.ndarray, ri
 
 def team_reward_of_sums(weights: dict, improvement, energy_j, risk_m, contacts):
     """:func:`team_reward` from the swarm's sums: energy ``(b,)``, risk distance ``(b,)`` (None: no
-    risk); ``(b,)`` arrays or, for one world, Python numbers (the same operations, bit for bit)."""
+    risk)."""
     risk = 0.0 if risk_m is None else weights["risk"] * risk_m
     return weights["mismatch"] * improvement - weights["energy"] * energy_j - risk - weights["contact"] * contacts
 

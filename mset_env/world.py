@@ -54,11 +54,6 @@ _WALL = 2
 _POS_VEL = pmb.BodyFields.POSITION | pmb.BodyFields.VELOCITY
 _NOISE_BLOCK = 64  # actuation-noise steps drawn at once per world
 _EVERY = slice(None)  # the rows of every world
-# Up to this many drones in the stepped worlds, per-drone arithmetic runs in Python floats, cheaper
-# than NumPy's per-call cost at that size (the same IEEE operations, so the same results).
-SMALL_WORLD = 8
-# The same for the distances to every landing spot (bases + 1 per drone), for this many drones.
-_SMALL_SPOTS = 4
 _SLACK_MARGIN_M = 1e-9  # covers the rounding of distances computed in different ways
 
 
@@ -372,7 +367,6 @@ class World:
         # Few cells: one comparison against all of them is cheapest; many: a bucket index.
         self._cell_index = CellIndex(self._cell_lo, self._cell_hi) if mission.n_cells > 16 else None
         self._cell_ids = np.arange(1, mission.n_cells + 1)
-        self._cell_list = cells.tolist()  # (x_lo, y_lo, x_hi, y_hi) of each cell, for a few drones
         # Missions may have cells overlapping by up to the loader's tolerance (1e-9 m): a drone in
         # two cells then senses the lowest-numbered one, as the bucket index finds it.
         self._cells_touch = self._cell_index is None and bool(np.any(
@@ -386,7 +380,6 @@ class World:
         # Where drone i may land: any base, or its own pad (the last entry), ``(N, bases + 1, 2)``.
         self._spots = np.concatenate([np.broadcast_to(mission.bases, (self.n, mission.n_bases, 2)),
                                       self.pads[:, None, :]], axis=1)
-        self._spot_lists = self._spots.tolist()
         b, n, m = self.b, self.n, mission.n_cells
         self.spaces: list[pymunk.Space | None] = [None] * b
         self._shapes: list[list[pymunk.Circle]] = [[] for _ in range(b)]
@@ -615,10 +608,7 @@ class World:
         if cfg.actuation_noise_mps > 0:
             # No drone holds a commanded velocity exactly; the seeded jitter also keeps perfectly
             # symmetric stand-offs (two discs pushing head-on) from lasting forever.
-            if self.b == 1 and rows is _EVERY:  # one world: basic indexing
-                cmd = cmd + self._noise[0, int(self._noise_at[0])]
-            else:
-                cmd = cmd + self._noise[self._all[rows], self._noise_at[rows]]
+            cmd = cmd + self._noise[self._all[rows], self._noise_at[rows]]
             _add_at(self._noise_at, rows, 1)
         if self.any_landed:
             cmd = cmd * self.flying[rows][..., None]  # landed drones' control bodies stay still
@@ -654,26 +644,22 @@ class World:
             self._noise_left = int(_NOISE_BLOCK - self._noise_at.max())
 
         pos = state[..., :2]
-        if not self._wind_on and flying.size <= SMALL_WORLD:
-            dist, airspeed, hovering = self._few_motions(prev, state, flying)
-        else:
-            # Displacement and velocity side by side: one pass gives distance and speed.
-            motion = np.concatenate((pos - prev, state[..., 2:]), axis=-1)
-            disp = motion[..., :2].copy() if self._wind_on else None
-            motion *= motion
-            norms = np.sqrt(motion[..., 0::2] + motion[..., 1::2])
-            dist, speed = norms[..., 0], norms[..., 1]
-            hovering = speed <= cfg.hover_speed_mps
-            if self.any_landed:
-                hovering &= flying
-            airspeed = None
+        # Displacement and velocity side by side: one pass gives distance and speed.
+        motion = np.concatenate((pos - prev, state[..., 2:]), axis=-1)
+        disp = motion[..., :2].copy() if self._wind_on else None
+        motion *= motion
+        norms = np.sqrt(motion[..., 0::2] + motion[..., 1::2])
+        dist, speed = norms[..., 0], norms[..., 1]
+        hovering = speed <= cfg.hover_speed_mps
+        if self.any_landed:
+            hovering &= flying
         self.hovering[rows] = hovering
 
         # Energy from the mean air velocity over the step.
         if self._wind_on:
             air = disp / cfg.dt_s - self.wind_mps()[rows][:, None, :]
             airspeed = np.sqrt(air[..., 0] * air[..., 0] + air[..., 1] * air[..., 1])
-        elif airspeed is None:  # not found above
+        else:
             airspeed = dist / cfg.dt_s
         energy = _interp(airspeed, self._power_v, self._power_w_dt)
         if self.any_landed:
@@ -699,34 +685,11 @@ class World:
             self.land(depleted)
         self._update_spots(rows, dist)
         # Neither deadlocked nor idle: sensing, over a base or pad, or landed.
-        if rows is _EVERY and self.busy.size <= SMALL_WORLD:  # a few drones: Python numbers
-            self.busy[:] = np.array([c >= 0 or a or g for c, a, g in zip(
-                self.cell_of.ravel().tolist(), self.at_spot.ravel().tolist(), self.landed.ravel().tolist())
-            ]).reshape(self.busy.shape)
-            return
         at_spot = self.at_spot[rows]
         busy = (self.cell_of[rows] >= 0) | at_spot if self.any_hovering else at_spot
         if self.any_landed:
             busy = busy | self.landed[rows]
         self.busy[rows] = busy
-
-    def _few_motions(self, prev: np.ndarray, state: np.ndarray, flying: np.ndarray):
-        """``(dist, airspeed, hovering)`` ``(b, N)`` of a step without wind for a few drones, in
-        Python floats (NumPy's per-call cost would dominate): the array code's operations in its
-        order, so the same values bit for bit."""
-        cfg = self.config
-        hover, dt = cfg.hover_speed_mps, cfg.dt_s
-        dist, air, hovering = [], [], []
-        for (x, y, vx, vy), (px, py), up in zip(state.reshape(-1, 4).tolist(), prev.reshape(-1, 2).tolist(),
-                                                flying.ravel().tolist()):
-            dx, dy = x - px, y - py
-            d = math.sqrt(dx * dx + dy * dy)
-            dist.append(d)
-            air.append(d / dt)
-            hovering.append(up and math.sqrt(vx * vx + vy * vy) <= hover)
-        shape = flying.shape
-        return (np.array(dist).reshape(shape), np.array(air).reshape(shape),
-                np.array(hovering, dtype=bool).reshape(shape))
 
     def _apply_wind(self, worlds, h: float) -> None:
         cfg = self.config
@@ -756,9 +719,6 @@ class World:
     def _sense(self, rows, pos: np.ndarray, hovering: np.ndarray) -> None:
         """Accrue sensing for hovering drones inside a cell and record each drone's cell."""
         nb, n = pos.shape[0], self.n
-        if rows is _EVERY and self._cell_index is None and hovering.size <= SMALL_WORLD:
-            self._sense_few(pos, hovering)
-            return
         self.any_hovering = bool(np.count_nonzero(hovering))
         if not self.any_hovering:  # nobody hovers: nobody senses
             self.cell_of[rows] = -1
@@ -793,31 +753,6 @@ class World:
         by_drone = self.sensing_by_drone_s[rows]
         by_drone[world, drone, c] += self._sense_step
         self.sensing_by_drone_s[rows] = by_drone
-
-    def _sense_few(self, pos: np.ndarray, hovering: np.ndarray) -> None:
-        """:meth:`_sense` of every world for a few drones and few cells, in Python numbers (NumPy's
-        per-call cost would dominate): the same comparisons, and each cell's sensing grows by
-        (drones sensing it) times the step, once, as the array code adds it."""
-        cells, n, step = self._cell_list, self.n, self._sense_step
-        found = []
-        counts: dict[tuple[int, int], int] = {}
-        hovers = hovering.ravel().tolist()
-        for k, ((x, y), h) in enumerate(zip(pos.reshape(-1, 2).tolist(), hovers)):
-            c = -1
-            if h:
-                for j, (lx, ly, hx, hy) in enumerate(cells):
-                    if lx < x < hx and ly < y < hy:  # the lowest-numbered cell that holds it
-                        c = j
-                        w = k // n
-                        counts[w, j] = counts.get((w, j), 0) + 1
-                        self.sensing_by_drone_s[w, k - w * n, j] += step
-                        break
-            found.append(c)
-        self.cell_of[:] = np.array(found).reshape(self.cell_of.shape)
-        self.any_hovering = True in hovers
-        self.sensed_any = bool(counts)
-        for (w, j), count in counts.items():
-            self.sensing_s[w, j] += count * step
 
     def _find_neighbours(self, rows) -> None:
         if self._mask_inf is not None:
@@ -856,10 +791,6 @@ class World:
         """``(b, N)`` squared distance from each drone of the worlds ``rows`` to the nearest base
         or its own start pad."""
         pos = _at(self.pos, rows)
-        if pos.size <= 2 * _SMALL_SPOTS:  # a few drones: Python floats, the same operations
-            d2 = [min((x - sx) * (x - sx) + (y - sy) * (y - sy) for sx, sy in spots)
-                  for (x, y), spots in zip(pos.reshape(-1, 2).tolist(), self._spot_lists * (pos.size // (2 * self.n)))]
-            return np.array(d2).reshape(pos.shape[:-1])
         d = pos[..., None, :] - self._spots  # (b, N, bases + 1, 2)
         d *= d
         return (d[..., 0] + d[..., 1]).min(axis=2)

@@ -69,8 +69,7 @@ DEADLOCK_MISSION = dict(bases=[(0.0, 0.0), (0.0, 0.6)], cells=((1.2, 0.0),), siz
 
 def test_an_idle_drone_away_from_cells_and_bases_is_deadlocked_beyond_the_window():
     """Idle 15 s, then 8 s, with a 5 s window: about 10 + 3 s deadlocked; the drone on its pad none.
-    The few-drone path (one world of two drones) and the array path (a vector env of five such
-    worlds) count the same steps."""
+    One world and a vector env of five such worlds count the same steps."""
     from conftest import open_mission
 
     plan = _idle_plan()
@@ -85,7 +84,6 @@ def test_an_idle_drone_away_from_cells_and_bases_is_deadlocked_beyond_the_window
     assert env.unwrapped.report().deadlock_s == per_drone.sum()
 
     venv = mset_env.vector_env(open_mission(**DEADLOCK_MISSION), n_drones=2, num_envs=5, max_cycles=len(plan) + 5)
-    assert venv.core.b * venv.core.n > metrics.SMALL_SWARM  # the array path
     venv.reset(seed=4)
     for step in plan:
         venv.step(np.broadcast_to(np.asarray(step, np.float32), (5, 2, 2)).copy())

@@ -115,11 +115,10 @@ def test_vector_actions_are_checked_naming_the_env_and_drone():
         wp.step(np.array([[0, 1.5], [0, 0]]))
 
 
-def test_the_few_drone_paths_equal_the_array_paths(monkeypatch):
-    """One world of four drones runs the world's, the metrics' and the observer's Python-float
-    paths; a vector env of three such worlds (12 drones) their array paths. In a cramped arena
-    with an obstacle (risk events, near misses, wall risk, sensing, landings) both agree bit for bit."""
-    from mset_env import Mission, metrics, world
+def test_a_batch_is_its_single_envs_in_a_cramped_arena():
+    """A vector env of three worlds of four drones and three single envs, in a cramped arena with
+    an obstacle (risk events, near misses, wall risk, sensing, landings), agree bit for bit."""
+    from mset_env import Mission
 
     mission = Mission(name="cramped", cell_centres=np.array([[0.0, -0.5], [-0.5, 0.5]]),
                       cell_sizes=np.array([0.6, 0.6]), requirements=np.array([3.0, 3.0]),
@@ -128,11 +127,7 @@ def test_the_few_drone_paths_equal_the_array_paths(monkeypatch):
                       obstacles=(np.array([[0.4, -0.1], [0.6, -0.1], [0.6, 0.1], [0.4, 0.1]]),))
     b, n, seed, steps = 3, 4, 11, 400
     kwargs = dict(n_drones=n, max_cycles=steps, hover_speed_mps=0.2)
-    few_sensing = []  # the worlds whose sensing took the few-drone path
-    sense_few = world.World._sense_few
-    monkeypatch.setattr(world.World, "_sense_few", lambda self, *a: (few_sensing.append(self), sense_few(self, *a)))
     venv = mset_env.vector_env(mission, num_envs=b, **kwargs)
-    assert b * n > world.SMALL_WORLD and b * n > metrics.SMALL_SWARM
     singles = [mset_env.parallel_env(mission, **kwargs) for _ in range(b)]
     obs, _ = venv.reset(seed=seed)
     for i, env in enumerate(singles):
@@ -156,10 +151,6 @@ def test_the_few_drone_paths_equal_the_array_paths(monkeypatch):
             if not env.agents:
                 reports[i] = env.report()
                 assert venv.report(i) == reports[i]
-        if t == 0:  # the few-drone paths ran
-            assert singles[0].unwrapped.core.metrics._few_pairs is not None
-            assert singles[0].unwrapped.core.world in few_sensing
-            assert venv.core.world not in few_sensing
     assert all(r is not None for r in reports)
     assert sum(sum(r.risk_events.values()) for r in reports) > 0
     assert sum(r.near_misses for r in reports) > 0
@@ -237,20 +228,3 @@ def test_a_drone_in_two_touching_cells_senses_the_lower_numbered_one(n_cells):
     assert sensing[0] == pytest.approx(1.0) and sensing[1] == 0.0  # 10 steps of 0.1 s, in cell 0 only
     assert venv.report(0).sensing == sensing
     assert single.unwrapped.core.world.cell_of[0].tolist() == [0, -1, -1]
-
-
-def test_the_few_drone_observation_keeps_the_array_codes_signed_zeros(monkeypatch):
-    """Zero products (a drone at x = -0.0 in an arena centred on 0, a velocity of -0.0) come out of
-    the array code's matrix product as +0.0; the few-drone encoder gives the same bytes."""
-    from mset_env import task
-
-    env = mset_env.parallel_env("testbed", n_drones=4)
-    env.reset(seed=0)
-    core = env.unwrapped.core
-    world = core.world
-    world.state[0, 0] = [-0.0, 0.3, -0.0, -0.0]
-    world.state[0, 1, 2:] = [-0.0, 1e-300]
-    few = core.observe()
-    monkeypatch.setattr(task, "SMALL_WORLD", 0)  # the array path, on the same world
-    array = core.observe()
-    assert few.tobytes() == array.tobytes()
