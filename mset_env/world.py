@@ -364,14 +364,9 @@ class World:
         self._steps_since_full_reset = 0  # world steps since every world was last reset
         cells = mission.cell_bounds()
         self._cell_lo, self._cell_hi = cells[:, :2], cells[:, 2:]
-        # Few cells: one comparison against all of them is cheapest; many: a bucket index.
-        self._cell_index = CellIndex(self._cell_lo, self._cell_hi) if mission.n_cells > 16 else None
-        self._cell_ids = np.arange(1, mission.n_cells + 1)
-        # Missions may have cells overlapping by up to the loader's tolerance (1e-9 m): a drone in
-        # two cells then senses the lowest-numbered one, as the bucket index finds it.
-        self._cells_touch = self._cell_index is None and bool(np.any(
-            np.triu((self._cell_lo[:, None] < self._cell_hi[None]).all(-1)
-                    & (self._cell_lo[None] < self._cell_hi[:, None]).all(-1), k=1)))
+        # A bucket index finds each drone's cell (a drone in two cells, which missions may overlap
+        # by up to the loader's tolerance of 1e-9 m, senses the lowest-numbered one).
+        self._cell_index = CellIndex(self._cell_lo, self._cell_hi)
         self.obstacle_edges = polygon_edges(mission.obstacles)
         xmin, ymin, xmax, ymax = mission.arena
         self.arena_centre = np.array([(xmin + xmax) / 2, (ymin + ymax) / 2])
@@ -724,21 +719,6 @@ class World:
             self.cell_of[rows] = -1
             self.sensed_any = False
             return
-        if self._cell_index is None:
-            # Few cells: a one-hot (b, N, M) of the cell each hovering drone senses (at most one
-            # per drone) does the whole accounting in a few array calls.
-            p = pos[..., None, :]
-            inside = (p > self._cell_lo) & (p < self._cell_hi)
-            onehot = inside[..., 0] & inside[..., 1] & hovering[..., None]
-            if self._cells_touch:  # a drone in two cells senses the lower-numbered one
-                onehot &= np.cumsum(onehot, axis=-1) == 1
-            self.cell_of[rows] = onehot @ self._cell_ids - 1  # the one cell id, or 0
-            self.sensed_any = bool(np.count_nonzero(onehot))
-            if self.sensed_any:
-                self.sensing_s[rows] += onehot.sum(axis=1) * self._sense_step
-                self.sensing_by_drone_s[rows] += onehot * self._sense_step
-            return
-        # Many cells: a bucket index finds each drone's cell.
         cell = self._cell_index.locate(pos.reshape(-1, 2)).reshape(nb, n)
         cell = np.where(hovering, cell, -1)
         self.cell_of[rows] = cell
