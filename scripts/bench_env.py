@@ -1,6 +1,6 @@
-"""Env-steps per second with random actions: mset-env against mpe2 and VMAS, all in one run.
+"""Env-steps per second with random actions: mset-env against mpe2, VMAS and JaxMARL, all in one run.
 
-    python scripts/bench_env.py [--repeats 5] [--quick] [--skip-mpe2] [--skip-vmas]
+    python scripts/bench_env.py [--repeats 5] [--quick] [--skip-mpe2] [--skip-vmas] [--skip-jaxmarl]
 
 What is measured (SPEC section 8):
 
@@ -11,9 +11,23 @@ What is measured (SPEC section 8):
    after reset, drones near their bases) and steady state (after ``STEADY_STEPS`` steps of random
    actions, long enough for drones to reach the walls and stay in contact with them; no episode
    ends), and at B = 256 and 1024 with its worlds sharded over 1 and 2 worker processes;
-3. VMAS ``navigation`` with 4 agents on CPU at the same B, with one and with two torch threads;
-4. the resident memory the vector env adds at B = 1024 (after its reset and 100 steps);
-5. the neighbour search alone at growing N and constant density, to show it does not grow as N^2.
+3. VMAS ``navigation`` with 4 agents on CPU at the same B, with one and with two torch threads,
+   and JaxMARL's MPE ``simple_spread`` (``MPE_simple_spread_v3``, 4 agents, 4 landmarks,
+   continuous actions) on CPU at the same B: one ``jax.jit(jax.vmap(env.step))`` call steps the
+   B envs (JaxMARL resets ended episodes inside its step, every 25 steps);
+4. the pymunk-alone ceiling of one core for "one pymunk space per world": at B = 256 and 1024, B
+   pymunk spaces built as ``mset_env.world.World`` builds a world's (4 dynamic drone discs, a
+   kinematic control body per drone dragging its disc through a pivot joint with the env's
+   ``max_force`` and ``max_bias``, the walls as static segments, the two collision handlers, which
+   count contacts in Python ints), stepped in pure Python: each env step sets every control body's
+   velocity from the same random actions as the vector env's, then steps each space ``substeps``
+   times by ``dt / substeps`` (the defaults of ``WorldConfig``). It is timed fresh (from the start
+   pads) and steady (after ``STEADY_STEPS`` steps), each called through ``Space.step`` and through
+   Chipmunk's ``cpSpaceStep`` directly (the call the env makes, without ``Space.step``'s Python
+   bookkeeping); the native vector env with one worker, fresh and steady, is given as a fraction
+   of these worlds stepped per second;
+5. the resident memory the vector env adds at B = 1024 (after its reset and 100 steps);
+6. the neighbour search alone at growing N and constant density, to show it does not grow as N^2.
 
 Method: every environment gets pre-sampled random actions (a pool of joint actions reused in turn),
 so only the environments' own work is timed. Each configuration is warmed up, then given a fixed
@@ -21,8 +35,16 @@ number of steps chosen so that one timing takes about ``TARGET_S``. Repeats are 
 k runs every configuration once) so that a drift in machine load hits all of them alike, and each
 figure is the median over the repeats. An mset single env whose episode ends is reset inside the
 timed loop; the vector env resets its worlds by itself; VMAS does not reset by itself and is left
-running, as its step cost does not depend on it. mpe2 and VMAS are benchmark-only dependencies
-(``pip install mpe2``; ``pip install vmas`` needs torch); each is skipped when it does not import.
+running, as its step cost does not depend on it. JaxMARL's pool holds JAX arrays (the actions and
+the B PRNG keys of each step); its step is compiled during setup, by one step, so compilation is in
+neither the warm-up nor the timings, and each timed step waits for its results
+(``jax.block_until_ready``) before the next is dispatched, so that JAX's asynchronous dispatch
+cannot leave work running past the clock. It runs on XLA's CPU backend with its default threading.
+The pymunk-alone worlds get their random actions as pre-computed Python tuples of velocities (the
+env's action-to-velocity mapping, applied once to the pool), so no NumPy runs in their loop; they
+never reset (the vector env's fresh worlds do when their episodes end). mpe2, VMAS and JaxMARL are
+benchmark-only dependencies (``pip install mpe2``; ``pip install vmas`` needs torch;
+``pip install jaxmarl "jax[cpu]"``); each is skipped when it does not import.
 """
 
 from __future__ import annotations
@@ -35,6 +57,7 @@ import os
 import platform
 import resource
 import statistics
+import sys
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -45,6 +68,7 @@ import numpy as np
 
 import mset_env
 from mset_env import spatial
+from mset_env.controller import velocity_commands
 
 
 def parse_args() -> argparse.Namespace:
@@ -53,14 +77,17 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--quick", action="store_true", help="1 repeat and short timings (smoke test)")
     parser.add_argument("--skip-mpe2", action="store_true", help="do not measure mpe2 simple_spread")
     parser.add_argument("--skip-vmas", action="store_true", help="do not measure VMAS navigation")
+    parser.add_argument("--skip-jaxmarl", action="store_true", help="do not measure JaxMARL MPE simple_spread")
     return parser.parse_args()
 
 
 SIZES = (1, 4, 16, 64, 256)  # drones in one single env (table 1)
 BATCHES = (1, 16, 256, 1024)  # worlds in one vector env (table 2)
 WORKER_BATCHES = (256, 1024)  # timed with 1 and 2 worker processes
+CEILING_BATCHES = (256, 1024)  # worlds stepped by pymunk alone (the one-core ceiling)
+JAXMARL_ENV = "MPE_simple_spread_v3"
 STEADY_STEPS = 100  # 10 s of random actions: drones reach the walls (the issue measured 8 s)
-VECTOR_DRONES = 4  # drones per world in the vector env and agents in VMAS navigation
+VECTOR_DRONES = 4  # drones per world in the vector env, agents in VMAS navigation and JaxMARL simple_spread
 POOL = 64  # pre-sampled joint actions, reused in turn
 TARGET_S = 0.5  # duration of one timing
 QUICK_TARGET_S = 0.1
@@ -163,6 +190,160 @@ def vmas_navigation(b: int, threads: int = 1) -> Callable[[int], None]:
     return partial(with_torch_threads, threads, partial(run_batched, env, pool))
 
 
+def jaxmarl_module():
+    """jaxmarl on JAX's CPU backend. Importing it prints which optional environments it found, and
+    one of its modules (MABrax) resets ``sys.stdout`` and ``sys.stderr``: its prints are sent to
+    the null device at the file-descriptor level and both streams are put back."""
+    os.environ.setdefault("JAX_PLATFORMS", "cpu")
+    streams = sys.stdout, sys.stderr
+    streams[0].flush()
+    saved_fd = os.dup(1)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+            try:
+                return importlib.import_module("jaxmarl")
+            finally:
+                sys.stdout.flush()
+                os.dup2(saved_fd, 1)
+    finally:
+        os.close(saved_fd)
+        sys.stdout, sys.stderr = streams
+
+
+def run_jax(step, block, carry: dict, pool: list, steps: int) -> None:
+    state = carry["state"]
+    for k in range(steps):
+        keys, actions = pool[k % len(pool)]
+        out = step(keys, state, actions)
+        block(out)  # this step's results exist before the next is dispatched (and before the clock stops)
+        state = out[1]
+    carry["state"] = state
+
+
+def jaxmarl_spread(b: int) -> Callable[[int], None]:
+    """JaxMARL's MPE simple_spread, B envs of 4 agents and 4 landmarks (as mpe2's N = 4), stepped
+    by one jitted, vmapped call; JaxMARL's step resets ended episodes itself."""
+    import jax
+    from jaxmarl.environments.mpe.default_params import CONTINUOUS_ACT
+
+    env = jaxmarl_module().make(JAXMARL_ENV, num_agents=VECTOR_DRONES, num_landmarks=VECTOR_DRONES,
+                                action_type=CONTINUOUS_ACT)
+    reset_key, action_key, step_key = jax.random.split(jax.random.PRNGKey(SEED), 3)
+    _, state = jax.jit(jax.vmap(env.reset))(jax.random.split(reset_key, b))
+    step = jax.jit(jax.vmap(env.step))
+    pool = []
+    for k in range(POOL):  # (B PRNG keys, {agent: (B, 5) actions in [0, 1]}), its action space
+        keys = jax.random.split(jax.random.fold_in(action_key, k), len(env.agents))
+        actions = {a: jax.random.uniform(key, (b, env.action_space(a).shape[0])) for a, key in zip(env.agents, keys)}
+        pool.append((jax.random.split(jax.random.fold_in(step_key, k), b), actions))
+    pool = jax.block_until_ready(pool)
+    run = partial(run_jax, step, jax.block_until_ready, {"state": state}, pool)
+    run(1)  # compiles the step now: no compilation in the warm-up or the timings
+    return run
+
+
+class ContactCount:
+    """The contact counters of one pymunk-alone world, in Python ints, filled by the collision
+    handlers as ``mset_env.world._ContactLog`` fills the env's (which are NumPy arrays)."""
+
+    def __init__(self, shapes: list) -> None:
+        self.drone_of = {shape: i for i, shape in enumerate(shapes)}
+        self.drone_drone = self.drone_wall = 0
+        self.pair_by_drone = [0] * len(shapes)
+        self.wall_by_drone = [0] * len(shapes)
+
+    def drones(self, arbiter, space, data) -> None:
+        a, b = arbiter.shapes
+        self.drone_drone += 1
+        self.pair_by_drone[self.drone_of[a]] += 1
+        self.pair_by_drone[self.drone_of[b]] += 1
+
+    def wall(self, arbiter, space, data) -> None:
+        self.wall_by_drone[self.drone_of[arbiter.shapes[0]]] += 1
+        self.drone_wall += 1
+
+
+def pymunk_space(mission, preset, config, pads: np.ndarray):
+    """One world's pymunk space as ``mset_env.world.World._build_space`` builds it, and its control
+    bodies (in drone order)."""
+    import pymunk
+
+    drone_type, wall_type = 1, 2  # the collision types of mset_env.world
+    space = pymunk.Space()
+    space.collision_slop = config.collision_slop_m
+    space.damping = 1.0
+    xmin, ymin, xmax, ymax = mission.arena
+    half = config.wall_thickness_m
+    corners = [(xmin - half, ymin - half), (xmax + half, ymin - half),
+               (xmax + half, ymax + half), (xmin - half, ymax + half)]
+    statics = [pymunk.Segment(space.static_body, corners[k], corners[(k + 1) % 4], half) for k in range(4)]
+    statics += [pymunk.Poly(space.static_body, [tuple(v) for v in poly]) for poly in mission.obstacles]
+    for s in statics:
+        s.collision_type = wall_type
+        s.friction = 0.0
+        s.elasticity = 0.0
+    space.add(*statics)
+    shapes, controls = [], []
+    for i in range(len(pads)):
+        body = pymunk.Body(preset.mass_kg, math.inf)
+        body.position = tuple(pads[i])
+        shape = pymunk.Circle(body, preset.radius_m)
+        shape.collision_type = drone_type
+        shape.friction = 0.0
+        shape.elasticity = 0.2
+        shape.filter = pymunk.ShapeFilter(group=i + 1)
+        ctrl = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+        ctrl.position = body.position
+        joint = pymunk.PivotJoint(ctrl, body, (0, 0), (0, 0))
+        joint.max_bias = 0.0
+        joint.max_force = preset.mass_kg * preset.accel_limit_mps2
+        space.add(body, shape, ctrl, joint)
+        shapes.append(shape)
+        controls.append(ctrl)
+    log = ContactCount(shapes)
+    space.on_collision(drone_type, drone_type, begin=log.drones)
+    space.on_collision(drone_type, wall_type, begin=log.wall)
+    space.step(0.0)  # as the env does: pymunk's first-step checks
+    return space, controls
+
+
+def run_pymunk(worlds: list, pool: list, step, h: float, substeps: int, steps: int) -> None:
+    for k in range(steps):
+        for (handle, controls), velocities in zip(worlds, pool[k % len(pool)]):
+            for ctrl, v in zip(controls, velocities):
+                ctrl.velocity = v
+            for _ in range(substeps):
+                step(handle, h)
+
+
+def pymunk_alone(b: int, pool: np.ndarray, direct: bool = False, steady: bool = False) -> Callable[[int], None]:
+    """B worlds of :data:`VECTOR_DRONES` drones stepped by pymunk alone, through ``Space.step`` or
+    (``direct``) Chipmunk's ``cpSpaceStep`` as the env calls it; the actions ``pool`` are the
+    vector env's, made velocities by the env's own mapping, as Python tuples."""
+    import pymunk
+
+    venv = mset_env.vector_env("testbed", n_drones=VECTOR_DRONES, num_envs=1)  # the vector env's world settings
+    venv.reset(seed=SEED)
+    world = venv.core.world
+    mission, preset, config, pads = world.mission, world.preset, world.config, world.pads.copy()
+    venv.close()
+    velocities = velocity_commands(pool.astype(np.float64), preset.max_speed_mps)
+    pool_v = [[[tuple(v) for v in drones] for drones in worlds] for worlds in velocities.tolist()]
+    built = [pymunk_space(mission, preset, config, pads) for _ in range(b)]
+    if direct:
+        from pymunk._chipmunk_cffi import lib
+
+        step, worlds = lib.cpSpaceStep, [(space._space, controls) for space, controls in built]
+    else:
+        step, worlds = pymunk.Space.step, built
+    run = partial(run_pymunk, worlds, pool_v, step, config.dt_s / config.substeps, config.substeps)
+    run.spaces = [space for space, _ in built]  # keeps the spaces alive behind their cffi handles
+    if steady:
+        run(STEADY_STEPS)
+    return run
+
+
 # ---------------------------------------------------------------- timing and memory
 
 @dataclass
@@ -242,6 +423,10 @@ def ratio(a: float, b: float) -> str:
     return f"{r:,.0f}x" if r >= 100 else f"{r:.1f}x"
 
 
+def fraction(a: float, b: float) -> str:
+    return "-" if math.isnan(a) or math.isnan(b) else f"{a / b:.2f}"
+
+
 def version(dist: str) -> str:
     try:
         return metadata.version(dist)
@@ -268,6 +453,7 @@ def main() -> None:
 
     mpe2_why = "--skip-mpe2" if args.skip_mpe2 else unavailable(simple_spread_module)
     vmas_why = "--skip-vmas" if args.skip_vmas else unavailable(lambda: importlib.import_module("vmas"))
+    jaxmarl_why = "--skip-jaxmarl" if args.skip_jaxmarl else unavailable(jaxmarl_module)
     if vmas_why is None:
         import torch
 
@@ -275,7 +461,7 @@ def main() -> None:
 
     print(f"python {platform.python_version()}, numpy {version('numpy')}, pymunk {version('pymunk')}, "
           f"mset-env {version('mset-env')}, mpe2 {version('mpe2')}, vmas {version('vmas')}, "
-          f"torch {version('torch')}")
+          f"torch {version('torch')}, jaxmarl {version('jaxmarl')}, jax {version('jax')}, jaxlib {version('jaxlib')}")
     affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     print(f"{platform.platform()}, {os.cpu_count()} CPUs ({affinity} usable), "
           f"load average at start {load_start[0]:.2f} {load_start[1]:.2f} {load_start[2]:.2f}")
@@ -284,6 +470,8 @@ def main() -> None:
         print(f"mpe2 simple_spread skipped ({mpe2_why})")
     if vmas_why:
         print(f"VMAS navigation skipped ({vmas_why})")
+    if jaxmarl_why:
+        print(f"JaxMARL simple_spread skipped ({jaxmarl_why})")
 
     # Memory first, before the other environments fill a heap that the measured one could reuse;
     # a small vector env stepped beforehand keeps one-off costs (lazy imports, caches) out of it.
@@ -312,6 +500,12 @@ def main() -> None:
         if not vmas_why:
             cases["vmas", b] = Case(vmas_navigation(b), b)
             cases["vmas 2 threads", b] = Case(vmas_navigation(b, threads=2), b)
+        if not jaxmarl_why:
+            cases["jaxmarl", b] = Case(jaxmarl_spread(b), b)
+    for b in CEILING_BATCHES:
+        for direct, call in ((False, "Space.step"), (True, "cpSpaceStep")):
+            for steady, state in ((False, "fresh"), (True, "steady")):
+                cases[f"pymunk {call} {state}", b] = Case(pymunk_alone(b, vector_actions(b), direct, steady), b)
 
     for case in cases.values():
         case.warm_up(target_s)
@@ -332,12 +526,14 @@ def main() -> None:
     mpe2_4 = median("mpe2", VECTOR_DRONES)
     print(f"\nVector env, {VECTOR_DRONES} drones per world, env-steps/s = B x steps/s (median):\n")
     print(f"| B | mset-env vector, fresh | steady | VMAS navigation (CPU, 1 thread) | VMAS, 2 threads "
-          f"| fresh vs VMAS 1 thread | fresh vs mpe2 single (N = {VECTOR_DRONES}) |")
-    print("|---|---|---|---|---|---|---|")
+          f"| JaxMARL simple_spread (CPU, jit + vmap) | fresh vs VMAS 1 thread | fresh vs JaxMARL "
+          f"| fresh vs mpe2 single (N = {VECTOR_DRONES}) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for b in BATCHES:
-        ours, theirs = median("vector", b), median("vmas", b)
+        ours, theirs, jax_rate = median("vector", b), median("vmas", b), median("jaxmarl", b)
         print(f"| {b} | {rate(ours)} | {rate(median('vector steady', b))} | {rate(theirs)} "
-              f"| {rate(median('vmas 2 threads', b))} | {ratio(ours, theirs)} | {ratio(ours, mpe2_4)} |")
+              f"| {rate(median('vmas 2 threads', b))} | {rate(jax_rate)} | {ratio(ours, theirs)} "
+              f"| {ratio(ours, jax_rate)} | {ratio(ours, mpe2_4)} |")
 
     print("\nVector env sharded over worker processes (num_workers), env-steps/s (median):\n")
     print("| B | fresh, 1 worker | fresh, 2 workers | speed-up | steady, 1 worker | steady, 2 workers | speed-up |")
@@ -346,6 +542,18 @@ def main() -> None:
         f1, f2 = median("vector", b), median("vector 2 workers", b)
         s1, s2 = median("vector steady", b), median("vector steady 2 workers", b)
         print(f"| {b} | {rate(f1)} | {rate(f2)} | {ratio(f2, f1)} | {rate(s1)} | {rate(s2)} | {ratio(s2, s1)} |")
+
+    print(f"\npymunk alone (one core) vs the vector env, {VECTOR_DRONES} drones per world, worlds stepped per "
+          f"second (median); the vector env with 1 worker as a fraction of each ceiling:\n")
+    print("| B | state | pymunk alone, Space.step | pymunk alone, cpSpaceStep | vector env, 1 worker "
+          "| of the Space.step ceiling | of the cpSpaceStep ceiling |")
+    print("|---|---|---|---|---|---|---|")
+    for b in CEILING_BATCHES:
+        for state, kind in (("fresh", "vector"), ("steady", "vector steady")):
+            ours = median(kind, b)
+            wrapped, direct = median(f"pymunk Space.step {state}", b), median(f"pymunk cpSpaceStep {state}", b)
+            print(f"| {b} | {state} | {rate(wrapped)} | {rate(direct)} | {rate(ours)} "
+                  f"| {fraction(ours, wrapped)} | {fraction(ours, direct)} |")
 
     print(f"\nMemory: the vector env at B = {MEMORY_BATCH}, N = {VECTOR_DRONES} adds {memory_mb:.1f} MB "
           f"resident (after reset and {MEMORY_STEPS} steps).")
@@ -359,8 +567,8 @@ def main() -> None:
 
     print("\nTimings (steps per timing; env-steps/s min to max over the repeats):")
     for (kind, size), case in cases.items():
-        print(f"  {kind} {'B' if kind.startswith(('vector', 'vmas')) else 'N'}={size}: {case.steps} steps; "
-              f"{rate(min(case.rates))} to {rate(max(case.rates))}")
+        letter = "B" if kind.startswith(("vector", "vmas", "jaxmarl", "pymunk")) else "N"
+        print(f"  {kind} {letter}={size}: {case.steps} steps; {rate(min(case.rates))} to {rate(max(case.rates))}")
     load_end = os.getloadavg()
     print(f"load average at end {load_end[0]:.2f} {load_end[1]:.2f} {load_end[2]:.2f}")
 
