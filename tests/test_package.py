@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import os
 import pickle
 import subprocess
 import sys
@@ -108,3 +109,32 @@ def test_ten_thousand_resets_do_not_grow_native_memory(config):
     assert rss_growth < 2 * 1024 * 1024, f"10,000 resets grew the process by {rss_growth} bytes"
     if malloc_growth != -1:
         assert malloc_growth < 256 * 1024, f"10,000 resets left {malloc_growth} more bytes allocated"
+
+
+@pytest.mark.slow
+def test_a_non_editable_install_ships_and_imports_every_module(tmp_path):
+    """``pip install .`` (not the editable install): every module of the source tree is in the
+    installed package and imports from there, with the package data."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    target = tmp_path / "site"
+    subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
+                    "--target", str(target), str(root)], check=True, cwd=tmp_path)
+    modules = [f"mset_env.{p.stem}" for p in (root / "mset_env").glob("*.py") if p.stem != "__init__"]
+    for folder in ("baselines", "hardware"):
+        modules += [f"mset_env.{folder}.{p.stem}" for p in (root / folder).glob("*.py") if p.stem != "__init__"]
+    assert len(modules) > 40
+    code = ("import importlib, sys, mset_env\n"
+            f"assert mset_env.__file__.startswith({str(target)!r}), mset_env.__file__\n"
+            f"for name in {modules!r}:\n"
+            "    importlib.import_module(name)\n"
+            "from mset_env.models import model_paths\n"
+            "print(len(sys.modules))\n")
+    # -S: no site processing, so the editable install's path hook is not loaded; the third-party
+    # libraries come from the venv's site-packages, after the installed copy.
+    site = [p for p in sys.path if p.endswith("site-packages")]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(target), *site])}
+    out = subprocess.run([sys.executable, "-S", "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert list((target / "mset_env" / "trained").glob("*.npz")), "the shipped model is missing"
