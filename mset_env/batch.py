@@ -165,6 +165,15 @@ class Batch:
         """``(B,)`` the worlds whose actions the next step takes (their actions are checked)."""
         return self.rules.active(self.started)
 
+    def step_async(self, actions: np.ndarray, active: np.ndarray) -> None:
+        """Start :meth:`step` (in this process: kept for :meth:`step_wait`)."""
+        self._pending = (actions, active)
+
+    def step_wait(self) -> BatchStep:
+        actions, active = self._pending
+        del self._pending
+        return self.step(actions, active)
+
     def step(self, actions: np.ndarray, active: np.ndarray) -> BatchStep:
         """One decision of the ``active`` worlds (see :meth:`active`) with checked ``actions``."""
         core = self.core

@@ -120,6 +120,8 @@ def _build_parser() -> argparse.ArgumentParser:
     sb3.add_argument("--timesteps", type=_positive_int, default=None, help="default: the recipe's")
     sb3.add_argument("--worlds-per-size", type=_positive_int, default=None,
                      help="worlds per swarm size in the training vector env (default: the recipe's)")
+    sb3.add_argument("--workers", type=_positive_int, default=1,
+                     help="worker processes stepping each swarm size's worlds (the same model for every count)")
     sb3.add_argument("--seed", type=int, default=0)
     sb3.add_argument("--checkpoint-every", type=int, default=0, help="timesteps between checkpoints (0: none)")
     sb3.add_argument("--log", choices=["csv", "tensorboard"], default="csv")
@@ -225,7 +227,7 @@ def _train(args) -> int:
             config = SB3Config(**common, **given, checkpoint_every=args.checkpoint_every, log=args.log)
             amount = f"{config.timesteps} timesteps"
         start = time.perf_counter()
-        path = train(config, args.out)
+        path = train(config, args.out, num_workers=args.workers) if args.framework == "sb3" else train(config, args.out)
     except (ImportError, ValueError) as exc:
         print(f"mset train: {exc}", file=sys.stderr)
         return 2

@@ -29,8 +29,9 @@ from .baselines.policy import Policy, check_trained_model, flight_settings, requ
 from .core import WHOLE_MISSION, EnvSettings, SwarmCore, check_seed, make_settings, resample_from
 from .files import atomic_output, make_folder, open_output, read_bounded
 from .parallel import drone_spaces
-from .render import BatchRenderer, tile_frames
+from .render import tile_frames
 from .vector import check_render_mode
+from .workers import make_batch
 
 try:
     from stable_baselines3.common.logger import CSVOutputFormat
@@ -159,7 +160,8 @@ class DroneSlotVecEnv(VecEnv):
         render_mode: None or ``"rgb_array"``.
     """
 
-    def __init__(self, settings: Sequence[EnvSettings], worlds_per_size: int, render_mode: str | None = None) -> None:
+    def __init__(self, settings: Sequence[EnvSettings], worlds_per_size: int, render_mode: str | None = None,
+                 num_workers: int = 1) -> None:
         if not settings:
             raise ValueError("DroneSlotVecEnv needs the settings of at least one swarm size")
         if not (isinstance(worlds_per_size, (int, np.integer)) and worlds_per_size >= 1):
@@ -173,25 +175,28 @@ class DroneSlotVecEnv(VecEnv):
             if s.n_neighbors != first.n_neighbors:
                 raise ValueError("the swarm sizes of one DroneSlotVecEnv must share the observation size: got "
                                  f"n_neighbors {first.n_neighbors} and {s.n_neighbors}")
-        self.cores: list[SwarmCore] = []
+        self._render_mode = check_render_mode(render_mode)
+        # SB3's convention is Gymnasium's SAME_STEP: an ended world starts its next episode at once.
+        self.batches = []
         self.slots: list[slice] = []
         lo = 0
         for s in settings:
-            core = SwarmCore(s, int(worlds_per_size), label=_slot_label(lo, s.n_drones))
-            self.cores.append(core)
-            self.slots.append(slice(lo, lo + core.b * core.n))
-            lo += core.b * core.n
-        drones_per_world = [c.n for c in self.cores for _ in range(c.b)]
-        self._core_of_slot = np.repeat(np.arange(len(self.cores)), [c.b * c.n for c in self.cores])
+            batch = make_batch(s, int(worlds_per_size), "SameStep", render_mode is not None, num_workers,
+                               label=_slot_label(lo, s.n_drones))
+            self.batches.append(batch)
+            self.slots.append(slice(lo, lo + batch.num_envs * batch.n))
+            lo += batch.num_envs * batch.n
+        # In this process, each swarm size's SwarmCore (None with worker processes).
+        self.cores: list[SwarmCore | None] = [getattr(b, "core", None) for b in self.batches]
+        drones_per_world = [b.n for b in self.batches for _ in range(b.num_envs)]
+        self._core_of_slot = np.repeat(np.arange(len(self.batches)), [b.num_envs * b.n for b in self.batches])
         self._world_of_slot = np.repeat(np.arange(len(drones_per_world)), drones_per_world)
-        self._all_worlds = [np.ones(c.b, bool) for c in self.cores]
+        self._all_worlds = [np.ones(b.num_envs, bool) for b in self.batches]
         self._next_seeds: list[int | None] = [None] * len(drones_per_world)
         self._actions: np.ndarray | None = None
         self.action_mode = first.action_mode
         observation_space, action_space = drone_spaces(first)
         self._obs_dim = observation_space.shape[0]
-        self._render_mode = check_render_mode(render_mode)
-        self._renderers = [BatchRenderer(core) for core in self.cores] if render_mode else []
         super().__init__(lo, observation_space, action_space)
 
     def seed(self, seed: int | None = None) -> list[int | None]:
@@ -203,14 +208,12 @@ class DroneSlotVecEnv(VecEnv):
     def reset(self) -> np.ndarray:
         """Start a new episode in every world; ``(num_envs, D)`` observations."""
         j = 0
-        for core in self.cores:
-            core.reset(np.arange(core.b), self._next_seeds[j:j + core.b])
-            j += core.b
+        for batch in self.batches:
+            batch.reset_worlds(self._next_seeds[j:j + batch.num_envs], np.ones(batch.num_envs, bool))
+            j += batch.num_envs
         self._next_seeds = [None] * len(self._next_seeds)
         self.reset_infos = [{} for _ in range(self.num_envs)]
-        for renderer in self._renderers:
-            renderer.record(np.ones(renderer.core.b, bool))
-        return np.concatenate([core.observe().reshape(-1, self._obs_dim) for core in self.cores])
+        return np.concatenate([batch.observe().reshape(-1, self._obs_dim) for batch in self.batches])
 
     def step_async(self, actions: np.ndarray) -> None:
         actions = np.asarray(actions)
@@ -220,9 +223,14 @@ class DroneSlotVecEnv(VecEnv):
         self._actions = actions
 
     def step_wait(self):
-        """One decision of every world: ``(observations, rewards, dones, infos)``."""
+        """One decision of every world: ``(observations, rewards, dones, infos)``. The swarm sizes
+        step at once (with worker processes, in parallel)."""
         if self._actions is None:
             raise RuntimeError("call step_async(actions) before step_wait()")
+        for batch, slots, every in zip(self.batches, self.slots, self._all_worlds):
+            actions = self._actions[slots].reshape(batch.num_envs, batch.n, *self.action_space.shape)
+            batch.step_async(batch.check_actions(actions, every), every)
+        self._actions = None
         dim = self._obs_dim
         obs = np.empty((self.num_envs, dim), np.float32)
         rewards = np.empty(self.num_envs, np.float32)
@@ -230,27 +238,19 @@ class DroneSlotVecEnv(VecEnv):
         costs = np.empty(self.num_envs)
         ended_slots = []
         mission_ends = []
-        for core, slots, every in zip(self.cores, self.slots, self._all_worlds):
-            actions = self._actions[slots].reshape(core.b, core.n, *self.action_space.shape)
-            r, _, c, terminated, truncated = core.step(core.check_actions(actions, every))
-            rewards[slots] = r.ravel()
-            costs[slots] = c.ravel()
-            o = core.observe()
-            obs[slots] = o.reshape(-1, dim)
-            ended = terminated | truncated
-            if np.count_nonzero(ended):
-                worlds = np.flatnonzero(ended)
-                ks = (slots.start + worlds[:, None] * core.n + np.arange(core.n)).ravel()
-                ended_slots.append((ks, o[worlds].reshape(-1, dim),
-                                    np.repeat(truncated[worlds] & ~terminated[worlds], core.n)))
-                firsts = slots.start + worlds * core.n
-                home = core.world.landed_at_base[worlds].all(axis=1)
-                mission_ends.extend(zip(firsts.tolist(), (100 * core.mismatch_now[worlds]).tolist(), home.tolist()))
-                core.reset(worlds, [None] * len(worlds))
-                obs[ks] = core.observe(worlds).reshape(-1, dim)
-        for renderer, core in zip(self._renderers, self.cores):
-            renderer.record(core.num_cycles == 0)
-        self._actions = None
+        for batch, slots in zip(self.batches, self.slots):
+            step = batch.step_wait()
+            n = batch.n
+            rewards[slots] = step.rewards.ravel()
+            costs[slots] = step.costs.ravel()
+            obs[slots] = step.obs.reshape(-1, dim)
+            if step.reports:
+                worlds = np.fromiter(step.reports, np.int64, len(step.reports))
+                ks = (slots.start + worlds[:, None] * n + np.arange(n)).ravel()
+                ended_slots.append((ks, step.final_obs.reshape(-1, dim),
+                                    np.repeat(step.truncated[worlds] & ~step.terminated[worlds], n)))
+                for w, report in step.reports.items():
+                    mission_ends.append((slots.start + w * n, report.mismatch_pct, all(report.landed_at_base)))
         infos: list[dict[str, Any]] = [{"cost": c} for c in costs.tolist()]
         for ks, last, time_limit in ended_slots:
             dones[ks] = True
@@ -262,36 +262,47 @@ class DroneSlotVecEnv(VecEnv):
         return obs, rewards, dones, infos
 
     def close(self) -> None:
-        self._renderers = []
+        for batch in self.batches:
+            batch.close()
 
     def get_images(self) -> list[np.ndarray]:
         """The frame of the first world of each swarm size (none without a render mode)."""
-        if not all(core.started.all() for core in self.cores):
+        if self._render_mode is None:
+            return []
+        if not all(batch.started for batch in self.batches):
             raise RuntimeError("call reset() before rendering")
-        return [renderer.frame(0) for renderer in self._renderers]
+        return [batch.frame(0) for batch in self.batches]
 
     def render(self, mode: str | None = None) -> np.ndarray | None:
         """One frame: :meth:`get_images` side by side (None without a render mode)."""
-        if not self._renderers:
+        if self._render_mode is None:
             return None
-        return tile_frames(self.get_images(), cols=len(self._renderers))
+        return tile_frames(self.get_images(), cols=len(self.batches))
 
     def _cores_of(self, indices) -> list[int]:
         """The cores of the slots ``indices``, each once, in order."""
         return sorted({int(self._core_of_slot[k]) for k in _indices(indices, self.num_envs)})
 
+    def _core(self, i: int) -> SwarmCore:
+        core = self.cores[i]
+        if core is None:
+            raise RuntimeError("with worker processes the swarm sizes' cores are in the workers: "
+                               "get_attr reads the batches' own attributes, set_attr and env_method are unavailable")
+        return core
+
     def get_attr(self, attr_name: str, indices=None) -> list[Any]:
         slots = _indices(indices, self.num_envs)
         if attr_name == "render_mode":
             return [self._render_mode] * len(slots)
-        return [getattr(self.cores[self._core_of_slot[k]], attr_name) for k in slots]
+        owners = [self.cores[i] if self.cores[i] is not None else self.batches[i] for i in range(len(self.batches))]
+        return [getattr(owners[self._core_of_slot[k]], attr_name) for k in slots]
 
     def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
         for i in self._cores_of(indices):
-            setattr(self.cores[i], attr_name, value)
+            setattr(self._core(i), attr_name, value)
 
     def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
-        results = {i: getattr(self.cores[i], method_name)(*method_args, **method_kwargs)
+        results = {i: getattr(self._core(i), method_name)(*method_args, **method_kwargs)
                    for i in self._cores_of(indices)}
         return [results[int(self._core_of_slot[k])] for k in _indices(indices, self.num_envs)]
 
@@ -306,11 +317,12 @@ def _settings(config: SB3Config) -> list[EnvSettings]:
             for n in _drone_counts(config)]
 
 
-def make_vec_env(config: SB3Config) -> VecMonitor:
+def make_vec_env(config: SB3Config, num_workers: int = 1) -> VecMonitor:
     """The shared-policy vector environment of a config: ``worlds_per_size`` worlds of each drone
-    count in ``n_drones``, one slot per drone (:class:`DroneSlotVecEnv`), with episode returns and
-    lengths in the log (``VecMonitor``)."""
-    return VecMonitor(DroneSlotVecEnv(_settings(config), config.worlds_per_size))
+    count in ``n_drones``, one slot per drone (:class:`DroneSlotVecEnv`; each count's worlds over
+    ``num_workers`` worker processes, the same numbers for every count of workers), with episode
+    returns and lengths in the log (``VecMonitor``)."""
+    return VecMonitor(DroneSlotVecEnv(_settings(config), config.worlds_per_size, num_workers=num_workers))
 
 
 def make_supersuit_vec_env(config: SB3Config) -> VecMonitor:
@@ -373,8 +385,9 @@ def SeededVecEnv(venv):  # noqa: N802 - behaves like a class for its users
     return _seeded_wrapper_class()(venv)
 
 
-def train(config: SB3Config, out_dir: str | os.PathLike, progress: bool = False) -> Path:
-    """Train PPO; write the weights-only model (``model.npz`` + ``model.json``, see
+def train(config: SB3Config, out_dir: str | os.PathLike, progress: bool = False, num_workers: int = 1) -> Path:
+    """Train PPO (the env's worlds of each swarm size over ``num_workers`` worker processes: the
+    same model for every count, only faster where stepping dominates); write the weights-only model (``model.npz`` + ``model.json``, see
     :mod:`mset_env.models`), the training log (``logs/progress.csv``) and, if asked, SB3
     checkpoints (``checkpoints/ppo_<timesteps>_steps.zip``). Returns the path of ``model.npz``.
     No file is written through a link planted at its name: the log refuses one, the models and
@@ -386,7 +399,7 @@ def train(config: SB3Config, out_dir: str | os.PathLike, progress: bool = False)
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads)
     try:
-        return _train(config, out)
+        return _train(config, out, num_workers)
     finally:
         torch.set_num_threads(threads)
 
@@ -400,10 +413,10 @@ def make_ppo(config: SB3Config, env: VecEnv):
                ent_coef=config.ent_coef, seed=config.seed, verbose=0, device="cpu")
 
 
-def _train(config: SB3Config, out: Path) -> Path:
+def _train(config: SB3Config, out: Path, num_workers: int = 1) -> Path:
     from stable_baselines3.common.logger import Logger, make_output_format
 
-    env = make_vec_env(config)
+    env = make_vec_env(config, num_workers)
     model = make_ppo(config, env)
     logs = make_folder(out / "logs")  # never a link planted in the output folder
     formats = [ProgressCSV(logs / "progress.csv")]

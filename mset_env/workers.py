@@ -195,14 +195,14 @@ class ShardedBatch:
     interface and the numbers of :class:`~.batch.Batch`."""
 
     def __init__(self, settings: EnvSettings, num_envs: int, autoreset_mode: str = "NextStep",
-                 render: bool = False, num_workers: int = 2) -> None:
+                 render: bool = False, num_workers: int = 2, label=env_and_drone) -> None:
         b = check_count("num_envs", num_envs, 1)
         check_observation_size(b, settings)
         self.rules = EpisodeRules(b, autoreset_mode)
         self.settings, self.num_envs, self.n = settings, b, settings.n_drones
         self.agents = [f"drone_{i}" for i in range(self.n)]
         self.autoreset_mode = autoreset_mode
-        self.check_actions = ActionCheck(b, self.n, settings.action_mode, settings.mission.n_cells + 2, env_and_drone)
+        self.check_actions = ActionCheck(b, self.n, settings.action_mode, settings.mission.n_cells + 2, label)
         self.bounds = shard_bounds(b, min(check_count("num_workers", num_workers, 1), b))
         self._owner = np.repeat(np.arange(len(self.bounds)), [hi - lo for lo, hi in self.bounds])
         self._started = np.zeros(b, bool)
@@ -316,10 +316,20 @@ class ShardedBatch:
         return self.rules.active(self.started)
 
     def step(self, actions: np.ndarray, active: np.ndarray) -> BatchStep:
+        self.step_async(actions, active)
+        return self.step_wait()
+
+    def step_async(self, actions: np.ndarray, active: np.ndarray) -> None:
+        """Hand the checked actions to the workers and let them step (see :meth:`step_wait`)."""
         a = self._arrays
         a["actions"][...] = actions
         a["active"][...] = active
-        replies = self._all("step")
+        for k in range(len(self.bounds)):
+            self._send(k, "step")
+
+    def step_wait(self) -> BatchStep:
+        a = self._arrays
+        replies = self._receive(list(range(len(self.bounds))), "step")
         reports: dict[int, MissionReport] = {}
         finals = []
         for shard_reports, final_obs in replies:
@@ -359,10 +369,11 @@ class ShardedBatch:
 
 
 def make_batch(settings: EnvSettings, num_envs: int, autoreset_mode: str = "NextStep", render: bool = False,
-               num_workers: int = 1):
+               num_workers: int = 1, label=env_and_drone):
     """The worlds of a vector env: in this process (``num_workers=1``) or sharded over worker
-    processes (:class:`~.workers.ShardedBatch`)."""
+    processes (:class:`~.workers.ShardedBatch`); ``label(world, drone)`` names a drone in the
+    action errors."""
     workers = check_count("num_workers", num_workers, 1, MAX_WORKERS)
     if workers == 1:
-        return Batch(settings, num_envs, autoreset_mode, render)
-    return ShardedBatch(settings, num_envs, autoreset_mode, render, workers)
+        return Batch(settings, num_envs, autoreset_mode, render, label)
+    return ShardedBatch(settings, num_envs, autoreset_mode, render, workers, label)

@@ -54,6 +54,7 @@ def test_a_rerun_skips_finished_runs(tmp_path):
     assert len(lines) == 12 and len({json.loads(l)["key"] for l in lines}) == 12
 
 
+@pytest.mark.slow
 def test_a_killed_sweep_resumes_to_the_uninterrupted_result(tmp_path):
     reference = bench.sweep(SMALL, tmp_path / "ref", workers=1, progress=False)
     out = tmp_path / "killed"

@@ -101,6 +101,7 @@ def _instance(seed, n=7, p=4, d=5):
 @settings(max_examples=40, deadline=None)
 @given(st.integers(0, 10**6), st.sampled_from(["var", "rss", "rmse", "xcorr", "sqr"]),
        st.sampled_from(["unit-length", "std", "min-max"]), st.integers(1, 4), st.booleans())
+@pytest.mark.slow
 def test_root_cost_never_increases_and_response_is_the_sum(seed, cost, scaling, k, java):
     plans, target = _instance(seed, n=int(np.random.default_rng(seed).integers(1, 20)))
     r = solve(plans, target, cost=cost, scaling=scaling, children=k, iterations=15, simulations=2,

@@ -205,6 +205,7 @@ def test_the_shipped_model_loads_without_trust_and_flies_a_testbed_mission_in_ms
     assert report["completed"] and report["contacts"] == 0 and report["mismatch_pct"] < 60
 
 
+@pytest.mark.slow
 def test_one_sweep_flies_the_planners_and_the_shipped_model_each_in_its_own_mode(tmp_path):
     from mset_env import bench
 

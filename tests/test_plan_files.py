@@ -181,7 +181,7 @@ def _native_and_file(tmp_path, seed: int, method: str):
 
 
 @pytest.mark.parametrize("method", PLANNED)
-@pytest.mark.parametrize("seed", [2, 4])
+@pytest.mark.parametrize("seed", [2, pytest.param(4, marks=pytest.mark.slow)])
 def test_a_plan_flown_from_its_file_gives_the_native_report(tmp_path, seed, method):
     a, b = _native_and_file(tmp_path, seed, method)
     assert b == a

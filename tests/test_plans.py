@@ -58,6 +58,7 @@ def test_routes_start_at_the_env_start_positions():
     assert np.allclose(ps.starts, start["start_positions"])
 
 
+@pytest.mark.slow
 def test_epos_beats_independent_greedy_and_random_choices_on_forty_testbed_maps():
     scores = {"epos": [], "greedy": [], "random": []}
     for s in range(40):
@@ -187,6 +188,7 @@ def _digest(plan_sets) -> str:
     return h.hexdigest()[:16]
 
 
+@pytest.mark.slow
 def test_plans_are_the_ones_the_benchmark_tables_were_made_with():
     """Golden digests of routes, hovers and energies (to 1e-6): the testbed's maps 0..39 at N = 1..4
     (exact tours; the README's tables), 5x5 grids with tours of up to 25 cells, and an 8x8 grid

@@ -272,6 +272,7 @@ def test_epos_pf_flies_home_when_its_battery_would_no_longer_take_it_there():
     assert policy.followers[0].index == 20  # at the last waypoint: its pad
 
 
+@pytest.mark.slow
 def test_epos_pf_never_cuts_a_testbed_plan_short():
     """On the testbed the plans fit the battery with room to spare: the rule above never acts."""
     for seed in range(3):

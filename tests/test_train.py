@@ -195,6 +195,7 @@ def test_rllib_trains_one_iteration_and_its_checkpoint_flies(tmp_path, capsys):
         make_policy(str(checkpoint), trust=True).reset(env, seed=0)
 
 
+@pytest.mark.slow
 def test_one_policy_can_train_on_several_drone_counts(tmp_path, capsys):
     venv = make_vec_env(SB3Config(n_drones=(2, 3), worlds_per_size=2, max_cycles=5))
     assert venv.num_envs == 2 * (2 + 3)

@@ -15,7 +15,7 @@ def _actions(rng, mode, b, n, n_actions):
     return rng.integers(0, n_actions, (b, n))
 
 
-@pytest.mark.parametrize("mode", ["velocity", "waypoint"])
+@pytest.mark.parametrize("mode", ["velocity", pytest.param("waypoint", marks=pytest.mark.slow)])
 def test_each_env_of_a_batch_equals_a_single_env_seeded_s_plus_i(mode):
     b, n, steps, seed = 8, 3, 500, 40
     kwargs = dict(mission="testbed", n_drones=n, action_mode=mode, max_cycles=50)

@@ -165,3 +165,27 @@ def test_shards_and_bad_worker_counts():
     venv = mset_env.vector_env(num_envs=2, num_workers=5)  # at most one worker per world
     assert venv.batch.num_workers == 2
     venv.close()
+
+
+def test_the_drone_slot_vec_env_with_workers_is_the_in_process_one():
+    pytest.importorskip("stable_baselines3")
+    from mset_env.core import make_settings
+    from mset_env.train_sb3 import DroneSlotVecEnv
+
+    settings = [make_settings("test", n_drones=n, max_cycles=20) for n in (2, 3)]
+    one, two = DroneSlotVecEnv(settings, 3), DroneSlotVecEnv(settings, 3, num_workers=2)
+    for venv in (one, two):
+        venv.seed(5)
+    np.testing.assert_array_equal(one.reset(), two.reset())
+    rng = np.random.default_rng(1)
+    ends = 0
+    for t in range(45):
+        actions = rng.uniform(-1, 1, (one.num_envs, 2))
+        a, b = one.step(actions), two.step(actions)
+        assert pickle.dumps(a) == pickle.dumps(b), f"step {t}"
+        ends += int(a[2].sum())
+    assert ends >= 2 * one.num_envs
+    assert two.get_attr("n", [0, 6]) == [2, 3]
+    with pytest.raises(RuntimeError, match="worker processes"):
+        two.env_method("set_max_cycles", 9)
+    two.close()
