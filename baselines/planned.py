@@ -22,7 +22,7 @@ from ..missions import MAX_COORD_M
 from .epos import solve
 from .execution import PlanFollower, Waypoint, approach_speed, waypoints_for_route, with_cells
 from .plans import cached_plans
-from .policy import Policy
+from ..policy import Policy
 
 __all__ = ["PlannedPolicy", "EposPolicy", "load_mset_plan_file", "write_mset_plan_file", "MsetPlanError",
            "MAX_PLAN_FILE_BYTES", "MAX_WAIT_S"]

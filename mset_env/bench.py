@@ -191,7 +191,7 @@ def _same_file(name: str) -> str:
 def _methods(value) -> tuple[str, ...]:
     """Registered policies in lower case (make_policy reads them in any case); a weights-only model
     as its ``.npz`` (its folder and either file name one model); other paths normalised."""
-    from mset_env.baselines.policy import POLICIES
+    from mset_env.policy import POLICIES
     from mset_env.models import is_model, model_paths
 
     names = _names("methods", value)
@@ -428,7 +428,7 @@ class Run:
     """One mission flown once, as :func:`plan_runs` plans it. ``max_cycles``, ``action_mode`` and
     ``env`` are what its env is made with (``max_cycles`` None: the mission's time limit);
     ``trust`` lets the method be one whose loading runs code (an entry point, a model that
-    unpickles: see :func:`mset_env.baselines.policy.make_policy`); ``model`` is the
+    unpickles: see :func:`mset_env.policy.make_policy`); ``model`` is the
     :func:`model_digest` of a trained model's files; ``digest`` is the digest of everything that
     decides the result (the key's tail, see the module docstring), which :func:`run_one` checks
     before it flies, so that a run whose mission, policy or settings changed since it was planned
@@ -595,9 +595,9 @@ def _flown_with(envs: list[dict]) -> dict:
 def method_settings(config: SweepConfig, policy) -> tuple[int | None, str, dict]:
     """``(max_cycles, action_mode, env)`` a method flies the sweep in: the policy's own
     (``policy.flies_in``), with what the sweep sets explicitly taking precedence (see
-    :func:`mset_env.baselines.policy.flight_env`). So one sweep flies the paper's methods in velocity
+    :func:`mset_env.policy.flight_env`). So one sweep flies the paper's methods in velocity
     mode and a waypoint model in its own mode, decision period and task."""
-    from mset_env.baselines.policy import flight_env
+    from mset_env.policy import flight_env
 
     return flight_env(policy, config.action_mode, config.max_cycles, config.env)
 
@@ -607,7 +607,7 @@ def model_digest(method: str) -> str | None:
     names no file (a registered policy, an entry point). The files are a weights-only model's
     ``.npz`` and ``.json``, a model file (an SB3 zip), or every file of a model folder (an RLlib
     checkpoint), each with its name and size. Raises :class:`RunError` if one cannot be read."""
-    from mset_env.baselines.policy import POLICIES
+    from mset_env.policy import POLICIES
     from mset_env.models import is_model, model_paths
 
     if method.lower() in POLICIES:
@@ -635,7 +635,7 @@ def model_digest(method: str) -> str | None:
 
 def _policy(method: str, trust: bool):
     """The one place a sweep makes its policies (the runs and :func:`check_config`)."""
-    from mset_env.baselines.policy import make_policy
+    from mset_env.policy import make_policy
 
     return make_policy(method, trust=trust)
 
@@ -966,7 +966,7 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
         use_ray: run as Ray tasks, on ``ray_address`` (a cluster) or a local Ray.
         progress: show a progress bar and notes on stderr.
         limit: stop after this many new runs (the rest are left for a rerun).
-        trust: allow methods whose loading runs code (see :func:`mset_env.baselines.policy.make_policy`).
+        trust: allow methods whose loading runs code (see :func:`mset_env.policy.make_policy`).
         report: also write ``summary.md`` and the figure of each mission (:func:`write_report`).
 
     Returns the rows of ``config``'s runs. Raises :class:`SweepBusyError` if another sweep holds

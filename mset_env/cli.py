@@ -239,7 +239,7 @@ def _train(args) -> int:
 
 
 def _export_model(args) -> int:
-    from mset_env.baselines.policy import make_policy
+    from mset_env.policy import make_policy
     from mset_env.models import model_paths
 
     out = args.out / "model" if args.out.is_dir() else args.out
@@ -280,7 +280,7 @@ _RUN_OPTIONS = {"mission": "--mission", "n_drones": "--drones", "mission_seed": 
 
 def _run(args) -> int:
     import mset_env
-    from mset_env.baselines.policy import flight_env, make_policy
+    from mset_env.policy import flight_env, make_policy
     from mset_env.render import save_animation
     from mset_env.rollout import run_episode
     from mset_env.trace import TraceRecorder
@@ -516,7 +516,7 @@ def _report_sweep(rows, out: Path, elapsed: float) -> None:
 def _demo(args) -> int:
     import mset_env
     from mset_env import bench
-    from mset_env.baselines.policy import make_policy
+    from mset_env.policy import make_policy
     from mset_env.files import remove_temporaries
     from mset_env.render import save_animation
     from mset_env.rollout import run_episode

@@ -48,7 +48,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from .baselines.policy import Policy, check_trained_model, flight_settings
+from .policy import Policy, check_trained_model, flight_settings
 from .files import atomic_output, load_json, read_bounded, shown
 
 __all__ = ["FORMAT", "VERSION", "ModelError", "PolicyNetwork", "model_paths", "is_model", "load_model",
@@ -469,7 +469,7 @@ def check_same_actions(network: PolicyNetwork, predict, samples: int = 512, seed
 class WeightsPolicy(Policy):
     """A weights-only model as a policy: the shared network acts for each drone from its own
     observation (greedy actions). Refuses an env whose spaces or decision period differ from the
-    model's (see :func:`mset_env.baselines.policy.check_trained_model`)."""
+    model's (see :func:`mset_env.policy.check_trained_model`)."""
 
     name = "model"
 

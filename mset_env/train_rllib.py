@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from .baselines.policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
+from .policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
 from .core import WHOLE_MISSION, resample_from
 from .files import atomic_output, open_output, temporary_name
 

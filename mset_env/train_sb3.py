@@ -25,7 +25,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .baselines.policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
+from .policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
 from .core import WHOLE_MISSION, EnvSettings, SwarmCore, check_seed, make_settings, resample_from
 from .files import atomic_output, make_folder, open_output, read_bounded
 from .parallel import drone_spaces

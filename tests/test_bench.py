@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from mset_env import bench, files
-from mset_env.baselines.policy import RandomPolicy
+from mset_env.policy import RandomPolicy
 from mset_env.cli import main
 
 SMALL = bench.SweepConfig(methods=("epos", "greedy-pf"), drones=(1, 2), maps=(0, 1, 2), seeds=(0,))
@@ -116,7 +116,7 @@ def test_sweeps_in_waypoint_mode_with_env_settings_and_team_return(tmp_path):
     assert all(r["duration_s"] <= 30 * 5 * 0.1 + 1e-9 for r in rows)
     # The team return is the episode's sum of rewards: fly the first run again by hand.
     import mset_env
-    from mset_env.baselines.policy import make_policy, run_episode
+    from mset_env.policy import make_policy, run_episode
 
     env = mset_env.parallel_env("testbed", n_drones=2, mission_seed=0, max_cycles=30, action_mode="waypoint",
                                 action_repeat=5)

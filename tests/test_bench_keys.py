@@ -13,7 +13,7 @@ import re
 import pytest
 
 from mset_env import bench, core
-from mset_env.baselines.policy import POLICIES, RandomPolicy
+from mset_env.policy import POLICIES, RandomPolicy
 from mset_env.cli import main
 from mset_env.report import MissionReport
 

@@ -12,7 +12,7 @@ import pytest
 
 import mset_env
 from mset_env import CRAZYFLIE_2_1, WorldConfig
-from mset_env.baselines.policy import make_policy
+from mset_env.policy import make_policy
 from mset_env.rollout import run_episode
 from mset_env.world import _BOUNDS, min_substeps, top_speed_mps
 

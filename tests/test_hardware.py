@@ -16,7 +16,7 @@ import pytest
 
 import mset_env
 from mset_env import hardware as hw
-from mset_env.baselines.policy import make_policy
+from mset_env.policy import make_policy
 from mset_env.cli import main
 from mset_env.hardware.battery import VbatLogError, estimate_energy, estimate_log, load_vbat_log
 from mset_env.hardware.flight import load_telemetry, tracking_error

@@ -106,7 +106,7 @@ def test_the_parser_sees_imports_inside_functions_and_relative_ones():
     assert "mset_env.bench" in graph["mset_env.cli"]  # `from mset_env import bench` inside a function
     assert "mset_env.hardware" in graph["mset_env.cli"]  # `from mset_env import hardware as hw`
     assert "mset_env.trace" in graph["mset_env.hardware"]  # `from ..trace import ...` in an __init__
-    assert "mset_env.baselines.policy" in graph["mset_env.baselines.planned"]  # `from .policy import Policy`
+    assert "mset_env.policy" in graph["mset_env.baselines.planned"]  # `from ..policy import Policy`
     assert "mset_env" not in graph["mset_env.baselines.planned"]  # parent packages are not edges
 
 
@@ -122,10 +122,33 @@ def test_the_cycle_finder_finds_a_cycle():
 
 
 def test_the_policy_registry_imports_no_method_and_no_training_framework():
-    reached = _closure(import_graph(), "mset_env.baselines.policy")
+    reached = _closure(import_graph(), "mset_env.policy")
     for module in ("planned", "potential", "scheduling"):
         assert f"mset_env.baselines.{module}" not in reached
     assert not reached & {"mset_env.train_sb3", "mset_env.train_rllib", "mset_env.env", "mset_env.central"}
+
+
+# The layer on top: the only modules of the environment package that may import the methods or the
+# hardware adapter (the policy registry reaches them through string entry points).
+TOP_LAYER = {"mset_env.cli", "mset_env.bench"}
+
+
+def test_the_environment_package_imports_baselines_and_hardware_only_from_the_top_layer():
+    graph = import_graph()
+    own = [m for m in graph if m.startswith("mset_env.") and not m.startswith(("mset_env.baselines", "mset_env.hardware"))]
+    assert "mset_env.core" in own and "mset_env.policy" in own and "mset_env.train_sb3" in own
+    offenders = {m: sorted(d for d in graph[m] if d.startswith(("mset_env.baselines", "mset_env.hardware")))
+                 for m in own if m not in TOP_LAYER}
+    assert not {m: d for m, d in offenders.items() if d}, offenders
+    reached = set().union(*(_closure(graph, m) for m in own if m not in TOP_LAYER))
+    assert not {m for m in reached if m.startswith(("mset_env.baselines", "mset_env.hardware"))}
+
+
+def test_the_old_policy_path_is_the_same_registry():
+    from mset_env import policy
+    from mset_env.baselines import policy as old
+
+    assert old.make_policy is policy.make_policy and old.POLICIES is policy.POLICIES and old.Policy is policy.Policy
 
 
 def test_the_episode_loop_imports_no_environment():

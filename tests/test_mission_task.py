@@ -194,7 +194,7 @@ def test_the_safe_controller_keeps_four_drones_sent_to_one_cell_apart():
 # ----------------------------------------------------------------------------- the shipped model
 
 def test_the_shipped_model_loads_without_trust_and_flies_a_testbed_mission_in_mset_run(capsys):
-    from mset_env.baselines.policy import make_policy
+    from mset_env.policy import make_policy
     from mset_env.cli import main
 
     policy = make_policy("ppo-testbed")  # weights-only: no trust flag

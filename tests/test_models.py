@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 import mset_env
-from mset_env.baselines.policy import UntrustedModelError, make_policy, run_episode
+from mset_env.policy import UntrustedModelError, make_policy, run_episode
 from mset_env import models
 from mset_env.cli import main
 from mset_env.models import ModelError, load_model, save_model
@@ -91,7 +91,7 @@ def test_an_npz_that_carries_a_pickle_is_refused(tmp_path):
 def test_an_unregistered_entry_point_needs_trust_and_is_not_imported(tmp_path, monkeypatch):
     sentinel = tmp_path / "sentinel"
     (tmp_path / "hostile_policy.py").write_text(f"open({str(sentinel)!r}, 'w').close()\n"
-                                                "from mset_env.baselines.policy import RandomPolicy as factory\n")
+                                                "from mset_env.policy import RandomPolicy as factory\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     with pytest.raises(UntrustedModelError, match="'hostile_policy:factory': making this policy imports"):
         make_policy("hostile_policy:factory")

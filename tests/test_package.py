@@ -117,10 +117,18 @@ def test_a_non_editable_install_ships_and_imports_every_module(tmp_path):
     installed package and imports from there, with the package data."""
     from pathlib import Path
 
+    import shutil
+
     root = Path(__file__).resolve().parents[1]
+    source = tmp_path / "source"  # a copy: the build writes its build/ folder beside the sources
+    source.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy2(root / name, source / name)
+    for folder in ("mset_env", "baselines", "hardware"):
+        shutil.copytree(root / folder, source / folder, ignore=shutil.ignore_patterns("__pycache__"))
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
-                    "--target", str(target), str(root)], check=True, cwd=tmp_path)
+                    "--target", str(target), str(source)], check=True, cwd=tmp_path)
     modules = [f"mset_env.{p.stem}" for p in (root / "mset_env").glob("*.py") if p.stem != "__init__"]
     for folder in ("baselines", "hardware"):
         modules += [f"mset_env.{folder}.{p.stem}" for p in (root / folder).glob("*.py") if p.stem != "__init__"]

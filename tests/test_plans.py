@@ -285,7 +285,7 @@ def test_the_cache_keeps_the_plan_sets_used_last(empty_cache):
 
 
 def test_methods_flown_on_one_map_share_its_plans(empty_cache):
-    from mset_env.baselines.policy import make_policy
+    from mset_env.policy import make_policy
 
     env = mset_env.parallel_env("testbed", n_drones=4, mission_seed=5)
     env.reset(seed=5)

@@ -10,7 +10,7 @@ from conftest import MSET_REF, open_mission
 from mset_env.baselines.execution import Waypoint
 from mset_env.baselines.planned import MsetPlanError, load_mset_plan_file
 from mset_env.baselines.plans import route_length
-from mset_env.baselines.policy import (POLICIES, Policy, RandomPolicy, ScriptedPolicy, make_policy, register_policy,
+from mset_env.policy import (POLICIES, Policy, RandomPolicy, ScriptedPolicy, make_policy, register_policy,
                                        run_episode)
 
 METHODS = ["epos", "epos-ca", "epos-pf", "greedy-pf"]

@@ -11,7 +11,7 @@ pytest.importorskip("stable_baselines3")
 pytest.importorskip("supersuit")
 
 import mset_env  # noqa: E402
-from mset_env.baselines.policy import make_policy, run_episode  # noqa: E402
+from mset_env.policy import make_policy, run_episode  # noqa: E402
 from mset_env.cli import main  # noqa: E402
 from mset_env.core import make_settings  # noqa: E402
 from mset_env.train_sb3 import (DroneSlotVecEnv, SB3Config, make_supersuit_vec_env, make_vec_env,  # noqa: E402

@@ -15,7 +15,7 @@ from hypothesis import given, settings, strategies as st
 
 import mset_env
 from mset_env import hardware as hw
-from mset_env.baselines.policy import flight_env, make_policy
+from mset_env.policy import flight_env, make_policy
 from mset_env.cli import main
 from mset_env.hardware.validate import AIRBORNE_M, DOWNWASH_HEIGHT_M
 from mset_env.rollout import run_episode
