@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from ..checks import is_json_number
 from ..files import atomic_output, read_text, shown
 from ..missions import MAX_COORD_M
 from .epos import solve
@@ -40,7 +41,7 @@ MAX_WAIT_S = 86_400.0
 
 def _number(value: Any) -> bool:
     """Whether ``value`` is a real number of a numeric type (``True`` and ``'1'`` are not)."""
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return is_json_number(value)
 
 
 def _waypoint(item: Any, where: str) -> Waypoint:

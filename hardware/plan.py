@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..checks import is_json_number
 from ..trace import MAX_DT_S, MIN_DT_S, Trace
 
 __all__ = ["FLIGHT_PERIOD_S", "Leg", "DronePlan", "FlightPlan", "Trajectory", "plan_waypoints", "plan_setpoints",
@@ -151,8 +152,7 @@ class Trajectory:
 
 def _check_range(name: str, value, low: float, high: float, low_ok: bool = False, unit: str = "") -> None:
     """Refuse ``value`` unless it is a number in ``(low, high]`` (``[low, high]`` if ``low_ok``)."""
-    if not (isinstance(value, (int, float)) and not isinstance(value, bool)
-            and (low < value <= high or (low_ok and value == low))):
+    if not (is_json_number(value) and (low < value <= high or (low_ok and value == low))):
         raise ValueError(f"{name} must be a number in {'[' if low_ok else '('}{low:g}, {high:g}]{unit}, "
                          f"got {value!r}")
 

@@ -8,7 +8,7 @@ from typing import Callable
 
 import numpy as np
 
-from .world import is_real, show
+from .checks import is_integer, is_real, show
 
 __all__ = ["ActionCheck", "action_array"]
 
@@ -31,7 +31,7 @@ def action_array(actions) -> np.ndarray | None:
 
 def _holds_number(value) -> bool:
     """Whether an action may hold ``value``: a bool, or a real number within float64's range."""
-    if isinstance(value, int) and not isinstance(value, bool):
+    if is_integer(value):
         return abs(value) <= sys.float_info.max
     return is_real(value) or isinstance(value, (bool, np.bool_))
 
@@ -120,7 +120,7 @@ class ActionCheck:
                 raise ValueError(f"actions have {got}, expected {shape}")
             w, i, entry = found
             numbers = action_array(entry)
-            number = isinstance(entry, (int, np.integer)) and not isinstance(entry, bool)  # 10**20 is one number
+            number = is_integer(entry)  # 10**20 is one number
             if velocity and (number or numbers is not None and numbers.dtype.kind != "O"):
                 raise ValueError(f"action for {self.label(w, i)!r} has shape {numbers.shape}, expected {shape[2:]}")
             self._refuse(w, i, entry, velocity)
@@ -133,6 +133,6 @@ class ActionCheck:
     def _refuse(self, w: int, i: int, entry, velocity: bool) -> None:
         what = "real numbers (int or float)" if velocity else "an integer waypoint"
         values = entry if isinstance(entry, (list, tuple)) else [entry]
-        if any(isinstance(v, int) and not isinstance(v, bool) and not _holds_number(v) for v in values):
+        if any(is_integer(v) and not _holds_number(v) for v in values):
             what += " within float64's range (about 1.8e308)"
         raise ValueError(f"action for {self.label(w, i)!r} must be {what}, got {show(entry)}")

@@ -66,6 +66,8 @@ from typing import Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 
+from .checks import is_integer, is_json_number
+from .settings import per_run_names
 from .files import (atomic_output, check_replaceable, load_json, open_output, parse_json, read_bounded,
                     remove_temporaries, shown)
 
@@ -104,7 +106,7 @@ class SweepLimits:
 LIMITS = SweepLimits()
 
 # Set by the sweep for each run; an ``env`` setting may not override them.
-_RUN_ARGUMENTS = ("mission", "n_drones", "mission_seed", "max_cycles", "action_mode")
+_RUN_ARGUMENTS = per_run_names()  # the settings each run sets (mset_env.settings)
 
 
 class SweepConfigError(ValueError):
@@ -292,7 +294,7 @@ def parse_maps(value) -> tuple[int, ...]:
             value = [_map_number(part) for part in text.split(",")]
         else:
             raise SweepConfigError(f"maps: {value!r} is not a count (40), a range (1000-1039) or a list (3,7,9)")
-    if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+    if is_integer(value):
         if not 1 <= value <= LIMITS.max_maps:
             raise SweepConfigError(f"maps: a count of {value} maps is outside 1..{LIMITS.max_maps}")
         value = range(int(value))
@@ -878,7 +880,7 @@ def _row_problem(row: dict) -> str | None:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             return f"a row whose {name!r} is missing or not a number"
     for name, value in row.items():
-        if isinstance(value, (int, float)) and not isinstance(value, bool) and not _finite(value):
+        if is_json_number(value) and not _finite(value):
             return f"a row whose {name!r} is {shown(value)}, not a finite number of at most {_MAX_NUMBER:g}"
     named = [row["method"], row["mission"], str(row["n_drones"]), str(row["map"]), str(row["seed"])]
     if row["key"].split("|")[:5] != named:

@@ -16,56 +16,44 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import make_dataclass, replace
 from typing import Any, Callable
 
 import numpy as np
 
 from .actions import ActionCheck, action_array
 from .controller import GIVE_WAY_M, WaypointController, give_way, landing, velocity_commands
-from .energy import CRAZYFLIE_2_1, DronePreset
+from .energy import DronePreset
 from .metrics import Metrics
 from .missions import Mission, is_generated, resolve_mission
 from .report import MissionReport
 from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, SENSED_CAP, Observer, episode_end, flight_end_reward,
                    individual_reward, mismatch, team_reward, unmet_fraction)
-from .world import MAX_SPEED_MPS, World, WorldConfig, check_count, check_physics, check_real, is_real, show
+from .checks import check_count, is_integer, is_real, show
+from .settings import ACTION_MODES, ENV_SETTINGS, MAX_CYCLES, TASKS, WAYPOINT_CONTROLS, WORLD_SETTINGS, check_all
+from .world import World, WorldConfig, check_physics
 
 __all__ = ["ACTION_MODES", "TASKS", "WAYPOINT_CONTROLS", "EnvSettings", "make_settings", "mission_time_limit_s", "resample_from",
            "SwarmCore", "action_array", "check_seed", "check_observation_size", "env_and_drone", "state_bounds"]
 
-ACTION_MODES = ("velocity", "waypoint")
-REWARD_MODES = ("team", "individual")
-TASKS = ("sensing", "mission")
-WAYPOINT_CONTROLS = ("direct", "safe")
+def _env_settings_class() -> type:
+    """:class:`EnvSettings`: a frozen dataclass with a field per :data:`~mset_env.settings.ENV_SETTINGS`
+    entry (``mission`` the resolved :class:`~mset_env.missions.Mission`, ``max_cycles`` resolved,
+    ``preset`` with ``max_speed_mps`` applied, ``reward_weights`` merged with the defaults,
+    ``mission_seeds`` a tuple), plus ``mission_spec`` (the mission as given) and ``world`` (the
+    :class:`~mset_env.world.WorldConfig`)."""
+    fields_ = [(s.name, Any) for s in ENV_SETTINGS]
+    fields_.insert(1, ("mission_spec", Any))
+    fields_.append(("world", WorldConfig))
+    cls = make_dataclass("EnvSettings", fields_, frozen=True,
+                         namespace={"__doc__": "Validated settings of an environment (what its constructor was "
+                                               "given, resolved); see :func:`make_settings`."})
+    cls.__module__ = __name__  # pickles by name, as a class written here would
+    return cls
 
 
-@dataclass(frozen=True)
-class EnvSettings:
-    """Validated settings of an environment (what its constructor was given)."""
+EnvSettings = _env_settings_class()
 
-    mission: Mission
-    mission_spec: Any
-    n_drones: int
-    action_mode: str
-    max_cycles: int
-    mission_seed: int | None
-    preset: DronePreset
-    n_neighbors: int
-    reward_mode: str
-    reward_weights: dict
-    action_repeat: int
-    resample_mission: bool
-    world: WorldConfig = field(default_factory=WorldConfig)
-    task: str = "sensing"
-    waypoint_control: str = "direct"
-    mission_seeds: tuple[int, ...] | None = None
-
-
-MAX_DRONES = 100_000  # drones of one world
-MAX_NEIGHBORS = 64  # neighbours in an observation
-MAX_ACTION_REPEAT = 100_000
-MAX_CYCLES = 10**9  # decisions of an episode
 MAX_REWARD_WEIGHT = 1e6  # magnitude of a reward weight: rewards and returns stay far from overflow
 MAX_OBSERVATION_VALUES = 500_000_000  # B x N x observation size: 2 GB of float32 observations
 
@@ -74,80 +62,56 @@ def check_seed(seed) -> int | None:
     """A seed as Python int (NumPy integers accepted), or None; ValueError otherwise."""
     if seed is None:
         return None
-    if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0:
+    if is_integer(seed) and seed >= 0:
         return int(seed)
     raise ValueError(f"seed must be None or an integer >= 0, got {seed!r}")
 
 
 def make_settings(owner: str, mission: str | Mission = "testbed", n_drones: int = 4,
-                  action_mode: str = "velocity", max_cycles: int | None = None, *,
-                  mission_seed: int | None = None, preset: DronePreset = CRAZYFLIE_2_1,
-                  max_speed_mps: float | None = None, n_neighbors: int = 4, reward_mode: str = "team",
-                  reward_weights: dict[str, float] | None = None, action_repeat: int = 1,
-                  resample_mission: bool = False, task: str = "sensing", waypoint_control: str = "direct",
-                  mission_seeds=None, **world_config: Any) -> EnvSettings:
+                  action_mode: str = "velocity", max_cycles: int | None = None, **kwargs: Any) -> EnvSettings:
     """Check every constructor value and build :class:`EnvSettings`.
 
-    Unknown keywords raise Python's own ``TypeError: <owner>() got an unexpected keyword argument
-    '...'``; bad values a ``ValueError`` naming the argument and what it may be. Numbers are Python
-    or NumPy integers and floats (not bools or strings). The bounds:
-
-    | Argument         | Allowed                                                           |
-    |------------------|-------------------------------------------------------------------|
-    | `n_drones`       | integer 1..100000                                                 |
-    | `max_cycles`     | integer 1..10^9 decisions (default: the time limit / (`dt_s` x `action_repeat`)) |
-    | `max_speed_mps`  | (0, 10] m/s (default: the preset's top speed, itself at most 10 m/s) |
-    | `n_neighbors`    | integer 0..64                                                     |
-    | `action_repeat`  | integer 1..100000                                                 |
-    | `reward_weights` | a mapping of names in `DEFAULT_REWARD_WEIGHTS` to numbers in [-10^6, 10^6] |
-    | `mission_seed`, `mission_seeds` entries | integers >= 0                              |
-    | `**world_config` | the fields of :class:`~mset_env.world.WorldConfig`, within its bounds and its substep rule |
+    The settings, their defaults and bounds are :data:`mset_env.settings.ENV_SETTINGS` (and
+    :data:`~mset_env.settings.WORLD_SETTINGS` for ``**world_config``, the fields of
+    :class:`~mset_env.world.WorldConfig`). Unknown keywords raise Python's own ``TypeError:
+    <owner>() got an unexpected keyword argument '...'``; bad values a ``ValueError`` naming the
+    argument and what it may be. Numbers are Python or NumPy integers and floats (not bools or
+    strings). Beyond each setting's own check: ``resample_mission`` needs a generated built-in
+    mission, ``mission_seeds`` needs ``resample_mission``, the default ``max_cycles`` (the time
+    limit / (``dt_s`` x ``action_repeat``)) must be within its bound, and the world settings must
+    satisfy the substep rule for the drone.
     """
-    known = set(WorldConfig.field_names())
-    for name in world_config:
-        if name not in known:
+    world_names = set(WORLD_SETTINGS.names())
+    env_names = set(ENV_SETTINGS.names())
+    for name in kwargs:
+        if name not in world_names and name not in env_names:
             raise TypeError(f"{owner}() got an unexpected keyword argument {name!r}")
-    if action_mode not in ACTION_MODES:
-        raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
-    if reward_mode not in REWARD_MODES:
-        raise ValueError(f"reward_mode must be 'team' or 'individual', got {reward_mode!r}")
-    if task not in TASKS:
-        raise ValueError(f"task must be one of {TASKS}, got {task!r}")
-    if waypoint_control not in WAYPOINT_CONTROLS:
-        raise ValueError(f"waypoint_control must be one of {WAYPOINT_CONTROLS}, got {waypoint_control!r}")
-    n_drones = check_count("n_drones", n_drones, 1, MAX_DRONES)
-    action_repeat = check_count("action_repeat", action_repeat, 1, MAX_ACTION_REPEAT)
-    n_neighbors = check_count("n_neighbors", n_neighbors, 0, MAX_NEIGHBORS)
-    if mission_seed is not None:
-        mission_seed = check_count("mission_seed", mission_seed, 0)
-    if not isinstance(preset, DronePreset):
-        raise ValueError(f"preset must be a DronePreset, got {type(preset).__name__}")
-    if max_speed_mps is not None:
-        preset = preset.with_speed(check_real("max_speed_mps", max_speed_mps, 0.0, MAX_SPEED_MPS, "m/s", low_open=True,
-                                              kind="a positive finite number"))
-    weights = _reward_weights(reward_weights)
-    config = WorldConfig(**world_config)
+    given = {"mission": mission, "n_drones": n_drones, "action_mode": action_mode, "max_cycles": max_cycles,
+             **{k: v for k, v in kwargs.items() if k in env_names}}
+    v = check_all(ENV_SETTINGS, given)
+    preset = v["preset"]
+    if v["max_speed_mps"] is not None:
+        preset = preset.with_speed(v["max_speed_mps"])
+    weights = _reward_weights(v["reward_weights"])
+    config = WorldConfig(**{k: val for k, val in kwargs.items() if k in world_names})
     check_physics(preset, config)
-    resolved = resolve_mission(mission, seed=mission_seed)
-    if resample_mission and not is_generated(mission):
+    resolved = resolve_mission(mission, seed=v["mission_seed"])
+    if v["resample_mission"] and not is_generated(mission):
         raise ValueError(f"resample_mission needs a generated built-in mission (testbed, grid...), "
                          f"got {mission!r}")
-    pool = _seed_pool(mission_seeds)
-    if pool is not None and not resample_mission:
+    pool = _seed_pool(v["mission_seeds"])
+    if pool is not None and not v["resample_mission"]:
         raise ValueError("mission_seeds is the pool resample_mission draws from: pass resample_mission=True too")
+    max_cycles = v["max_cycles"]
     if max_cycles is None:
-        limit_s = mission_time_limit_s(preset, config) if task == "mission" else resolved.time_limit_s
-        max_cycles = int(math.ceil(limit_s / (config.dt_s * action_repeat) - 1e-9))
+        limit_s = mission_time_limit_s(preset, config) if v["task"] == "mission" else resolved.time_limit_s
+        max_cycles = int(math.ceil(limit_s / (config.dt_s * v["action_repeat"]) - 1e-9))
         if max_cycles > MAX_CYCLES:
             raise ValueError(f"max_cycles must be at most {MAX_CYCLES}, and its default, the time limit of "
-                             f"{show(limit_s)} s / (dt_s {show(config.dt_s)} s x action_repeat {action_repeat}), is "
+                             f"{show(limit_s)} s / (dt_s {show(config.dt_s)} s x action_repeat {v['action_repeat']}), is "
                              f"{show(max_cycles)}: pass a smaller max_cycles")
-    max_cycles = check_count("max_cycles", max_cycles, 1, MAX_CYCLES)
-    return EnvSettings(mission=resolved, mission_spec=mission, n_drones=n_drones, action_mode=action_mode,
-                       max_cycles=max_cycles, mission_seed=mission_seed, preset=preset, n_neighbors=n_neighbors,
-                       reward_mode=reward_mode, reward_weights=weights, action_repeat=action_repeat,
-                       resample_mission=bool(resample_mission), world=config, task=task,
-                       waypoint_control=waypoint_control, mission_seeds=pool)
+    return EnvSettings(**{**v, "mission": resolved, "mission_spec": mission, "max_cycles": max_cycles,
+                          "preset": preset, "reward_weights": weights, "mission_seeds": pool, "world": config})
 
 
 def _reward_weights(given) -> dict[str, float]:

@@ -49,6 +49,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from .policy import Policy, check_trained_model, flight_settings
+from .checks import is_json_number
 from .files import atomic_output, load_json, read_bounded, shown
 
 __all__ = ["FORMAT", "VERSION", "ModelError", "PolicyNetwork", "model_paths", "is_model", "load_model",
@@ -155,7 +156,7 @@ def _numbers(values: Any, size: int, label: str) -> np.ndarray:
     """``size`` float32 numbers or infinities (a space's bounds)."""
     if not isinstance(values, list) or len(values) != size:
         raise ModelError(f"{label} must be a list of {size} numbers")
-    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+    if not all(is_json_number(v) for v in values):
         raise ModelError(f"{label} must hold numbers only")
     # Compared as Python numbers: an integer of any size, never converted to a float that overflows.
     big = next((v for v in values if abs(v) > _FLOAT32_MAX and not (isinstance(v, float) and math.isinf(v))), None)

@@ -4,6 +4,7 @@ with one world. Its contract is the docstring of :class:`MsetParallelEnv` (``hel
 
 from __future__ import annotations
 
+import inspect
 from typing import Any
 
 import numpy as np
@@ -12,10 +13,10 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils import parallel_to_aec, wrappers
 
 from .core import ACTION_MODES, EnvSettings, SwarmCore, check_seed, make_settings
-from .energy import CRAZYFLIE_2_1, DronePreset
 from .missions import Mission
 from .render import EnvRenderer
 from .report import MissionReport
+from .settings import ENV_SETTINGS, arguments_line, markdown_table, signature
 from .task import DEFAULT_REWARD_WEIGHTS, ObservationLayout, observation_bounds
 
 __all__ = ["MsetParallelEnv", "drone_spaces", "parallel_env", "env", "raw_env", "DEFAULT_REWARD_WEIGHTS", "ACTION_MODES",
@@ -145,10 +146,11 @@ class MsetParallelEnv(ParallelEnv):
     key; the steps in between carry `cost` only.
 
     ## Arguments
-    `parallel_env(mission="testbed", n_drones=4, action_mode="velocity", render_mode=None,
-    max_cycles=None, *, mission_seed=None, preset=CRAZYFLIE_2_1, max_speed_mps=None, n_neighbors=4,
-    reward_mode="team", reward_weights=None, action_repeat=1, resample_mission=False, task="sensing",
-    waypoint_control="direct", mission_seeds=None, **world_config)`
+    ```
+    {arguments}
+    ```
+
+    {settings}
 
     - `mission`: a built-in name (`testbed`, `grid5x5`, `grid5x5-gaussian`, ...), the path of an
       M-SET CSV file, or a `Mission`. `mission_seed` seeds generated requirements (e.g. the
@@ -187,26 +189,19 @@ class MsetParallelEnv(ParallelEnv):
     """
 
     __doc__ += "\n".join("    " + line if line else line for line in VERSION_HISTORY.splitlines()) + "\n"
+    __doc__ = __doc__.replace("{arguments}", arguments_line("parallel_env", "render_mode=None").replace("\n", "\n    "))
+    __doc__ = __doc__.replace("{settings}", markdown_table(ENV_SETTINGS).replace("\n", "\n    "))
 
     metadata = {"name": "mset_v2", "render_modes": ["rgb_array", "human"], "render_fps": 10,
                 "is_parallelizable": True}
 
-    def __init__(self, mission: str | Mission = "testbed", n_drones: int = 4,
-                 action_mode: str = "velocity", render_mode: str | None = None,
-                 max_cycles: int | None = None, *, mission_seed: int | None = None,
-                 preset: DronePreset = CRAZYFLIE_2_1, max_speed_mps: float | None = None,
-                 n_neighbors: int = 4, reward_mode: str = "team",
-                 reward_weights: dict[str, float] | None = None, action_repeat: int = 1,
-                 resample_mission: bool = False, task: str = "sensing", waypoint_control: str = "direct",
-                 mission_seeds=None, **world_config: Any) -> None:
+    def __init__(self, mission: str | Mission = "testbed", n_drones: int = 4, action_mode: str = "velocity",
+                 render_mode: str | None = None, max_cycles: int | None = None, **kwargs: Any) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
                              f"got {render_mode!r}")
         settings = make_settings(f"{type(self).__name__}.__init__", mission, n_drones, action_mode, max_cycles,
-                                 mission_seed=mission_seed, preset=preset, max_speed_mps=max_speed_mps,
-                                 n_neighbors=n_neighbors, reward_mode=reward_mode, reward_weights=reward_weights,
-                                 action_repeat=action_repeat, resample_mission=resample_mission, task=task,
-                                 waypoint_control=waypoint_control, mission_seeds=mission_seeds, **world_config)
+                                 **kwargs)
         self.core = SwarmCore(settings, 1)
         self.settings = settings
         self.render_mode = render_mode
@@ -359,6 +354,12 @@ def parallel_env(mission: str | Mission = "testbed", n_drones: int = 4, action_m
                  render_mode: str | None = None, max_cycles: int | None = None, **kwargs) -> MsetParallelEnv:
     """Create the parallel environment (see :class:`MsetParallelEnv` for every argument)."""
     return MsetParallelEnv(mission, n_drones, action_mode, render_mode, max_cycles, **kwargs)
+
+
+# The signatures show every setting with its default (mset_env.settings declares them).
+_RENDER = (inspect.Parameter("render_mode", inspect.Parameter.POSITIONAL_OR_KEYWORD, default=None),)
+MsetParallelEnv.__init__.__signature__ = signature(_RENDER)
+parallel_env.__signature__ = signature(_RENDER).replace(parameters=list(signature(_RENDER).parameters.values())[1:])
 
 
 def raw_env(**kwargs):

@@ -32,6 +32,7 @@ import numpy as np
 
 from .files import load_json
 from .rollout import run_episode
+from .settings import flight_names
 
 __all__ = ["Policy", "RandomPolicy", "ScriptedPolicy", "make_policy", "POLICIES", "MODEL_LOADERS",
            "register_policy", "run_episode", "check_trained_model", "training_settings", "flight_settings", "flight_env",
@@ -198,7 +199,8 @@ def training_settings(config_json) -> dict:
     return settings
 
 
-FLIGHT_KEYWORDS = ("task", "waypoint_control", "n_neighbors")  # env keywords a trained model flies in
+FLIGHT_FIELDS = flight_names("field")  # a training config's fields a trained model flies in
+FLIGHT_KEYWORDS = flight_names("keyword")  # ... and its env keywords
 
 
 def flight_settings(settings: dict) -> dict:
@@ -206,7 +208,7 @@ def flight_settings(settings: dict) -> dict:
     training config) must fly in: ``action_mode``, ``action_repeat``, ``max_cycles`` (when the
     training fixed it) and, from its env keywords, ``task``, ``waypoint_control`` and
     ``n_neighbors``. Its mission, drones and physics are the flight's own business."""
-    out = {k: settings[k] for k in ("action_mode", "action_repeat", "max_cycles") if settings.get(k) is not None}
+    out = {k: settings[k] for k in FLIGHT_FIELDS if settings.get(k) is not None}
     env = settings.get("env_kwargs") or {}
     if isinstance(env, dict):
         out.update({k: env[k] for k in FLIGHT_KEYWORDS if k in env})

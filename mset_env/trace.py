@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .checks import is_integer, is_json_number
 from .files import atomic_output, load_json, shown
 from .missions import MAX_CELLS
 from .rollout import run_episode
@@ -315,11 +316,11 @@ def _actions(path: Path, steps: list[dict], agents: list[str], n_cells: int) -> 
         for agent in agents:
             value = action[agent]
             if waypoint:
-                ok = isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= n_cells + 1
+                ok = is_integer(value) and 0 <= value <= n_cells + 1
                 what = f"a waypoint in 0..{n_cells + 1} (hover, the {n_cells} cells, home)"
             else:
                 ok = (isinstance(value, list) and len(value) == 2
-                      and all(isinstance(v, (int, float)) and not isinstance(v, bool) and _finite(v) for v in value))
+                      and all(is_json_number(v) and _finite(v) for v in value))
                 what = "two finite numbers (a velocity action)"
             if not ok:
                 raise TraceError(f"{path}: step {k}: 'action' of {agent} is {shown(value)}, must be {what}")

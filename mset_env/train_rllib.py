@@ -21,6 +21,7 @@ import numpy as np
 from .policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
 from .core import WHOLE_MISSION, resample_from
 from .files import atomic_output, open_output, temporary_name
+from .settings import recorded_settings
 
 __all__ = ["RLlibConfig", "train", "export_rllib", "RLlibPolicy", "load_rllib_policy", "ENV_NAME"]
 
@@ -128,7 +129,7 @@ def train(config: RLlibConfig, out_dir: str | os.PathLike) -> Path:
             shutil.rmtree(fresh, ignore_errors=True)
             raise
         module = algo.get_module("shared")
-        settings = {k: v for k, v in asdict(config).items() if k in _ENV_KEYS}
+        settings = recorded_settings(config)
         export_rllib(module, out / "model", settings, {**asdict(config), "seconds": round(time.perf_counter() - start, 2)})
         algo.stop()
         with atomic_output(out / "config.json") as tmp:
@@ -140,7 +141,6 @@ def train(config: RLlibConfig, out_dir: str | os.PathLike) -> Path:
             ray.shutdown()
 
 
-_ENV_KEYS = ("mission", "n_drones", "action_mode", "max_cycles", "action_repeat", "mission_seeds", "env_kwargs")
 
 
 def _greedy(module, obs: np.ndarray) -> np.ndarray:

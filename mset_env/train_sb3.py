@@ -30,6 +30,7 @@ from .core import WHOLE_MISSION, EnvSettings, SwarmCore, check_seed, make_settin
 from .files import atomic_output, make_folder, open_output, read_bounded
 from .parallel import drone_spaces
 from .render import tile_frames
+from .settings import recorded_settings
 from .vector import check_render_mode
 from .workers import make_batch
 
@@ -505,10 +506,7 @@ def _mission_logger():
 
 def env_settings(config: SB3Config) -> dict:
     """The env settings a model trained with ``config`` flies in (``model.json``'s ``env``)."""
-    return {"mission": config.mission, "n_drones": config.n_drones, "action_mode": config.action_mode,
-            "max_cycles": config.max_cycles, "action_repeat": config.action_repeat,
-            "mission_seed": config.mission_seed, "mission_seeds": config.mission_seeds,
-            "env_kwargs": config.env_kwargs}
+    return recorded_settings(config)
 
 
 def export_sb3(model, stem: str | os.PathLike, env: dict, training: dict | None = None) -> Path:

@@ -35,7 +35,7 @@ from .batch import Batch, BatchStep, EpisodeRules, reset_mask, world_seeds
 from .core import EnvSettings, check_observation_size, env_and_drone, state_bounds
 from .report import MissionReport
 from .task import observation_bounds
-from .world import check_count
+from .checks import check_count
 
 __all__ = ["MAX_WORKERS", "ShardedBatch", "WorkerError", "make_batch", "shard_bounds"]
 

@@ -36,15 +36,18 @@ Randomness. Each world has its own seeded streams: the actuation noise (drawn in
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import field, fields, make_dataclass
+from typing import Any
 
 import numpy as np
 import pymunk
 import pymunk.batch as pmb
 
+from .checks import check_count, check_real, show
 from .energy import CRAZYFLIE_2_1, DronePreset, power_table
 from .geometry import polygon_edges, start_positions
 from .missions import Mission
+from .settings import MAX_SPEED_MPS, MAX_SUBSTEP_S, MAX_SUBSTEPS, SUBSTEP_RADII, WORLD_SETTINGS, markdown_table
 from .spatial import DENSE_LIMIT, CellIndex, pairs_within
 
 __all__ = ["WorldConfig", "World", "WorldView", "Neighbours", "min_substeps", "top_speed_mps"]
@@ -57,120 +60,24 @@ _EVERY = slice(None)  # the rows of every world
 _SLACK_MARGIN_M = 1e-9  # covers the rounding of distances computed in different ways
 
 
-def is_real(value) -> bool:
-    """Whether ``value`` is a real number of a numeric type: a Python or NumPy integer or float, not
-    a bool (a flag given for a number is a mistake), a string, a complex number or anything else."""
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+def _world_config() -> type:
+    """:class:`WorldConfig`, a frozen dataclass with a field per :data:`~mset_env.settings.WORLD_SETTINGS`
+    entry, each value checked (and kept as the check returns it: Python numbers) when made."""
 
+    def __post_init__(self) -> None:
+        for setting in WORLD_SETTINGS:
+            object.__setattr__(self, setting.name, setting.check(setting.name, getattr(self, setting.name)))
 
-def show(value) -> str:
-    """``value`` as an error message quotes it: integers as they are (an integer of hundreds of
-    digits by its number of digits), other numbers to six significant digits (``1e+300``, not its
-    301 digits) or as many more as it takes to tell them from a bound (``10.0000001``, not ``10``),
-    a few values as a list of such numbers, anything else as its ``repr``, cut short."""
-    if is_real(value):
-        if isinstance(value, (int, np.integer)):
-            value = int(value)
-            if value.bit_length() <= 40:
-                return str(value)
-            if value.bit_length() > 1000:
-                return f"an integer of {int(value.bit_length() * math.log10(2)) + 1} digits"
-            return f"{value:.6g}"
-        kind = type(value)  # float32 values read as float32 (0.1, not 0.10000000149011612)
-        text = f"{float(value):.6g}"
-        if kind(text) != value:
-            text = str(value) if isinstance(value, np.floating) else repr(float(value))
-        return text
-    if isinstance(value, np.ndarray) and value.size <= 8:
-        value = value.tolist()
-    if isinstance(value, (list, tuple)) and len(value) <= 8:
-        text = "[" + ", ".join(show(v) for v in value) + "]"
-    else:
-        text = " ".join(repr(value).split())  # one line
-    return text if len(text) <= 80 else text[:77] + "..."
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
 
-
-def check_count(name: str, value, minimum: int, maximum: int | None = None) -> int:
-    """``value`` as a Python int if it is an integer (Python or NumPy, not a bool) in
-    ``minimum..maximum``; ``ValueError`` naming ``name`` otherwise."""
-    if not (isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= minimum):
-        given = repr(float(value)) if isinstance(value, (float, np.floating)) else show(value)  # 1.0, not 1
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {given}")
-    if maximum is not None and value > maximum:
-        raise ValueError(f"{name} must be at most {maximum}, got {show(value)}")
-    return int(value)
-
-
-def check_real(name: str, value, low: float, high: float, unit: str = "", low_open: bool = False,
-               kind: str | None = None) -> float:
-    """``value`` as a Python float if it is a real number in ``[low, high]`` (``(low, high]`` with
-    ``low_open``); ``ValueError`` naming ``name``, ``kind`` (what it must be, by default said from
-    the range) and the range otherwise."""
-    if is_real(value) and (low < value if low_open else low <= value) and value <= high:
-        return float(value)
-    if kind is None:
-        kind = "a positive number" if low > 0 or low_open else "a finite number >= 0" if low == 0 else "a finite number"
-    interval = f"{'(' if low_open else '['}{show(low)}, {show(high)}]{' ' + unit if unit else ''}"
-    raise ValueError(f"{name} must be {kind} in {interval}, got {show(value)}")
-
-
-MAX_SUBSTEPS = 1000  # physics substeps per control step (cost grows with them)
-MAX_SUBSTEP_S = 0.1  # longest physics substep
-# Longest move of a drone in one physics substep, in drone radii.
-SUBSTEP_RADII = 0.5
-MAX_SPEED_MPS = 10.0  # top speed of a drone (the preset's or ``max_speed_mps``)
-MAX_WIND_MPS = 20.0  # magnitude of the mean wind
-MAX_GUST_STD_MPS = 5.0
-MAX_DISTANCE_M = 100.0  # the radii and distances of the metrics and of landing
-
-# The bounds of WorldConfig's real-valued fields: (lowest, highest, unit, lowest excluded).
-_BOUNDS = {
-    "dt_s": (1e-3, 1.0, "s", False),
-    "risk_radius_m": (0.0, MAX_DISTANCE_M, "m", True),
-    "wall_risk_m": (0.0, MAX_DISTANCE_M, "m", False),
-    "near_miss_m": (0.0, MAX_DISTANCE_M, "m", False),
-    "neighbor_radius_m": (0.0, MAX_DISTANCE_M, "m", True),
-    "hover_speed_mps": (0.0, MAX_SPEED_MPS, "m/s", False),
-    "landing_radius_m": (0.0, MAX_DISTANCE_M, "m", True),
-    "quality": (0.0, 10.0, "", False),
-    "gust_std_mps": (0.0, MAX_GUST_STD_MPS, "m/s", False),
-    "gust_tau_s": (0.0, 3600.0, "s", True),
-    "deadlock_window_s": (0.0, 3600.0, "s", True),
-    "deadlock_distance_m": (0.0, MAX_DISTANCE_M, "m", True),
-    "actuation_noise_mps": (0.0, 1.0, "m/s", False),
-    "collision_slop_m": (0.0, 0.1, "m", True),
-    "wall_thickness_m": (0.0, MAX_DISTANCE_M, "m", True),
-}
-
-
-@dataclass(frozen=True)
-class WorldConfig:
-    """Simulation settings (SI units). Every field can be passed to the environments as a keyword.
+    doc = """Simulation settings (SI units). Every field can be passed to the environments as a keyword.
 
     Every value is checked when the config is made, against these bounds (a ``ValueError`` names
     the field and its range); together with the substep rule below they keep every run finite
-    and every drone inside the walls:
+    and every drone inside the walls (the table is :data:`mset_env.settings.WORLD_SETTINGS`):
 
-    | Field                 | Default    | Allowed                 | Meaning                                      |
-    |-----------------------|------------|-------------------------|----------------------------------------------|
-    | `dt_s`                | 0.1        | [0.001, 1] s            | control period: one decision, one step       |
-    | `substeps`            | 4          | integer 1..1000, and the substep rule | pymunk steps per control step  |
-    | `risk_radius_m`       | 0.25       | (0, 100] m              | D_min of the risk distance, centre to centre |
-    | `wall_risk_m`         | 0.125      | [0, 100] m              | the same for walls and obstacles             |
-    | `near_miss_m`         | 0.15       | [0, 100] m              | pairs closer than this are near misses       |
-    | `neighbor_radius_m`   | 1.0        | (0, 100] m              | drones a drone observes                      |
-    | `hover_speed_mps`     | 0.02       | [0, 10] m/s             | at or below it a drone hovers (senses, lands)|
-    | `landing_radius_m`    | 0.05       | (0, 100] m              | how close to a base or pad a drone lands     |
-    | `battery_reserve`     | 0.0        | [0, 1)                  | fraction of the battery not usable           |
-    | `quality`             | 1.0        | [0, 10]                 | sensing seconds per second of hover          |
-    | `wind_mps`            | (0, 0)     | two numbers, magnitude <= 20 m/s | mean wind                           |
-    | `gust_std_mps`        | 0.0        | [0, 5] m/s              | gust standard deviation per axis             |
-    | `gust_tau_s`          | 2.0        | (0, 3600] s             | gust correlation time (Ornstein-Uhlenbeck)   |
-    | `deadlock_window_s`   | 5.0        | (0, 3600] s             | idle this long: deadlocked                   |
-    | `deadlock_distance_m` | 0.05       | (0, 100] m              | ... within this distance of one point        |
-    | `actuation_noise_mps` | 0.002      | [0, 1] m/s              | standard deviation of the command's jitter   |
-    | `collision_slop_m`    | 0.001      | (0, 0.1] m              | overlap pymunk leaves uncorrected            |
-    | `wall_thickness_m`    | 0.01       | (0, 100] m              | half the thickness of the walls              |
+    """ + markdown_table(WORLD_SETTINGS).replace("\n", "\n    ") + """
 
     Numbers are Python or NumPy integers and floats (not bools or strings). The substep rule
     (checked by :class:`World`, which knows the drone): a physics substep, ``dt_s / substeps``,
@@ -180,45 +87,14 @@ class WorldConfig:
     :func:`min_substeps` gives the fewest substeps that satisfy it). At the defaults a substep is
     0.025 s and moves a Crazyflie at most 0.0027 m.
     """
+    cls = make_dataclass("WorldConfig", [(s.name, Any, field(default=s.default)) for s in WORLD_SETTINGS],
+                         frozen=True, namespace={"__post_init__": __post_init__, "field_names": classmethod(field_names),
+                                                 "__doc__": doc})
+    cls.__module__ = __name__  # pickles by name, as a class written here would
+    return cls
 
-    dt_s: float = 0.1
-    substeps: int = 4
-    risk_radius_m: float = 0.25
-    wall_risk_m: float = 0.125
-    near_miss_m: float = 0.15
-    neighbor_radius_m: float = 1.0
-    hover_speed_mps: float = 0.02
-    landing_radius_m: float = 0.05
-    battery_reserve: float = 0.0
-    quality: float = 1.0
-    wind_mps: tuple[float, float] = (0.0, 0.0)
-    gust_std_mps: float = 0.0
-    gust_tau_s: float = 2.0
-    deadlock_window_s: float = 5.0
-    deadlock_distance_m: float = 0.05
-    actuation_noise_mps: float = 0.002
-    collision_slop_m: float = 1e-3
-    wall_thickness_m: float = 0.01
 
-    def __post_init__(self) -> None:
-        for name, (low, high, unit, low_open) in _BOUNDS.items():
-            check_real(name, getattr(self, name), low, high, unit, low_open)
-        check_count("substeps", self.substeps, 1, MAX_SUBSTEPS)
-        if not (is_real(self.battery_reserve) and 0.0 <= self.battery_reserve < 1.0):
-            raise ValueError(f"battery_reserve must be in [0, 1), got {show(self.battery_reserve)}")
-        try:
-            wind = tuple(self.wind_mps)
-        except TypeError:
-            wind = ()
-        if not (len(wind) == 2 and all(is_real(v) and -MAX_WIND_MPS <= v <= MAX_WIND_MPS for v in wind)
-                and math.hypot(*map(float, wind)) <= MAX_WIND_MPS):  # comparisons first: NaN fails them
-            raise ValueError(f"wind_mps must be two finite numbers (x, y) in m/s of magnitude at most "
-                             f"{show(MAX_WIND_MPS)}, got {show(self.wind_mps)}")
-        object.__setattr__(self, "wind_mps", tuple(float(v) for v in wind))
-
-    @classmethod
-    def field_names(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in fields(cls))
+WorldConfig = _world_config()
 
 
 def drag_coefficient(preset: DronePreset) -> float:

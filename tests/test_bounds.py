@@ -3,6 +3,7 @@ constructor values are checked with a ValueError naming the argument)."""
 
 from __future__ import annotations
 
+import math
 import re
 import time
 from dataclasses import replace
@@ -11,10 +12,11 @@ import numpy as np
 import pytest
 
 import mset_env
+import mset_env.settings
 from mset_env import CRAZYFLIE_2_1, WorldConfig
 from mset_env.policy import make_policy
 from mset_env.rollout import run_episode
-from mset_env.world import _BOUNDS, min_substeps, top_speed_mps
+from mset_env.world import min_substeps, top_speed_mps
 
 
 @pytest.mark.parametrize("kwargs, message", [
@@ -87,13 +89,52 @@ def test_the_wind_a_drone_holds_against_is_where_drag_meets_its_acceleration_lim
     assert drag == pytest.approx(CRAZYFLIE_2_1.mass_kg * CRAZYFLIE_2_1.accel_limit_mps2)
 
 
-def test_every_bound_is_in_the_table_of_the_docstring():
-    rows = {line.split("|")[1].strip(" `"): line for line in WorldConfig.__doc__.splitlines()
-            if line.strip().startswith("| `")}
-    assert set(rows) == set(WorldConfig.field_names())
-    for name, (low, high, unit, low_open) in _BOUNDS.items():
-        interval = f"{'(' if low_open else '['}{low:g}, {high:g}] {unit}".strip()
-        assert interval in rows[name], name
+def test_the_tables_of_the_settings_are_derived_from_their_declarations():
+    from pathlib import Path
+
+    from mset_env.settings import ENV_SETTINGS, WORLD_SETTINGS, markdown_table
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    for table in (ENV_SETTINGS, WORLD_SETTINGS):
+        assert markdown_table(table) in readme, "regenerate the README's tables: python -m mset_env.settings"
+    doc = "\n".join(line.strip() for line in WorldConfig.__doc__.splitlines())
+    assert markdown_table(WORLD_SETTINGS) in doc
+    assert "\n".join(line.strip() for line in markdown_table(ENV_SETTINGS).splitlines()) in \
+        "\n".join(line.strip() for line in mset_env.MsetParallelEnv.__doc__.splitlines())
+    assert set(WORLD_SETTINGS.names()) == set(WorldConfig.field_names())
+
+
+def _edges(setting):
+    """(accepted, refused) values at the edges of a bounded setting's range."""
+    check = setting.check
+    low, high = check.low, check.high
+    if check.integer:
+        accepted = [low] + ([high] if high is not None else [])
+        refused = [low - 1] + ([high + 1] if high is not None else [])
+    else:
+        accepted = [high] + ([] if check.low_open else [low])
+        refused = [math.nextafter(high, math.inf), low if check.low_open else math.nextafter(low, -math.inf)]
+    return accepted, refused
+
+
+@pytest.mark.parametrize("name", [s.name for s in mset_env.settings.SETTINGS if hasattr(s.check, "low")])
+def test_every_bounded_setting_takes_its_edges_and_refuses_just_beyond(name):
+    """Probed through the env's own constructor check (make_settings), world and env settings alike;
+    the substep rule is kept out of the way with enough substeps and a slow drone."""
+    from mset_env.core import make_settings
+    from mset_env.settings import SETTINGS
+
+    setting = SETTINGS[name]
+    accepted, refused = _edges(setting)
+    base = {"substeps": 1000, "max_speed_mps": 0.1}
+    for value in accepted:
+        try:
+            make_settings("test", **{**base, name: value})
+        except ValueError as exc:  # only the substep rule may refuse an edge (a huge dt_s or speed)
+            assert "substeps must be at least" in str(exc), (name, value, exc)
+    for value in refused:
+        with pytest.raises(ValueError, match=rf"^{name} must be"):
+            make_settings("test", **{**base, name: value})
 
 
 def test_a_drone_that_leaves_the_arena_stops_the_env():

@@ -119,7 +119,7 @@ def test_infos_hold_only_numbers_and_the_report_numbers_at_the_end():
     ({"reward_weights": {"energy": float("inf")}}, "reward_weights\\['energy'\\] must be a finite number"),
     ({"reward_weights": {"speed": 1.0}}, "unknown reward weight 'speed'"),
     ({"action_mode": "teleport"}, "action_mode must be one of"),
-    ({"reward_mode": "solo"}, "reward_mode must be 'team' or 'individual'"),
+    ({"reward_mode": "solo"}, "reward_mode must be one of"),
     ({"render_mode": "ascii"}, "render_mode must be None or one of"),
 ])
 def test_bad_constructor_values_name_the_argument(kwargs, message):
