@@ -15,11 +15,11 @@ What is measured (SPEC section 8):
    and JaxMARL's MPE ``simple_spread`` (``MPE_simple_spread_v3``, 4 agents, 4 landmarks,
    continuous actions) on CPU at the same B: one ``jax.jit(jax.vmap(env.step))`` call steps the
    B envs (JaxMARL resets ended episodes inside its step, every 25 steps);
-4. the pymunk-alone ceiling of one core for "one pymunk space per world": at B = 256 and 1024, B
-   pymunk spaces built as ``mset_env.world.World`` builds a world's (4 dynamic drone discs, a
-   kinematic control body per drone dragging its disc through a pivot joint with the env's
-   ``max_force`` and ``max_bias``, the walls as static segments, the two collision handlers, which
-   count contacts in Python ints), stepped in pure Python: each env step sets every control body's
+4. the pymunk-alone ceiling of one core for "one pymunk space per world": at B = 256 and 1024, the
+   vector env's own B pymunk spaces, built by its reset (4 dynamic drone discs, a kinematic
+   control body per drone dragging its disc through a pivot joint with the env's ``max_force``
+   and ``max_bias``, the walls as static segments, the env's two collision handlers), stepped
+   without the env in pure Python: each env step sets every control body's
    velocity from the same random actions as the vector env's, then steps each space ``substeps``
    times by ``dt / substeps`` (the defaults of ``WorldConfig``). It is timed fresh (from the start
    pads) and steady (after ``STEADY_STEPS`` steps), each called through ``Space.step`` and through
@@ -243,71 +243,6 @@ def jaxmarl_spread(b: int) -> Callable[[int], None]:
     return run
 
 
-class ContactCount:
-    """The contact counters of one pymunk-alone world, in Python ints, filled by the collision
-    handlers as ``mset_env.world._ContactLog`` fills the env's (which are NumPy arrays)."""
-
-    def __init__(self, shapes: list) -> None:
-        self.drone_of = {shape: i for i, shape in enumerate(shapes)}
-        self.drone_drone = self.drone_wall = 0
-        self.pair_by_drone = [0] * len(shapes)
-        self.wall_by_drone = [0] * len(shapes)
-
-    def drones(self, arbiter, space, data) -> None:
-        a, b = arbiter.shapes
-        self.drone_drone += 1
-        self.pair_by_drone[self.drone_of[a]] += 1
-        self.pair_by_drone[self.drone_of[b]] += 1
-
-    def wall(self, arbiter, space, data) -> None:
-        self.wall_by_drone[self.drone_of[arbiter.shapes[0]]] += 1
-        self.drone_wall += 1
-
-
-def pymunk_space(mission, preset, config, pads: np.ndarray):
-    """One world's pymunk space as ``mset_env.world.World._build_space`` builds it, and its control
-    bodies (in drone order)."""
-    import pymunk
-
-    drone_type, wall_type = 1, 2  # the collision types of mset_env.world
-    space = pymunk.Space()
-    space.collision_slop = config.collision_slop_m
-    space.damping = 1.0
-    xmin, ymin, xmax, ymax = mission.arena
-    half = config.wall_thickness_m
-    corners = [(xmin - half, ymin - half), (xmax + half, ymin - half),
-               (xmax + half, ymax + half), (xmin - half, ymax + half)]
-    statics = [pymunk.Segment(space.static_body, corners[k], corners[(k + 1) % 4], half) for k in range(4)]
-    statics += [pymunk.Poly(space.static_body, [tuple(v) for v in poly]) for poly in mission.obstacles]
-    for s in statics:
-        s.collision_type = wall_type
-        s.friction = 0.0
-        s.elasticity = 0.0
-    space.add(*statics)
-    shapes, controls = [], []
-    for i in range(len(pads)):
-        body = pymunk.Body(preset.mass_kg, math.inf)
-        body.position = tuple(pads[i])
-        shape = pymunk.Circle(body, preset.radius_m)
-        shape.collision_type = drone_type
-        shape.friction = 0.0
-        shape.elasticity = 0.2
-        shape.filter = pymunk.ShapeFilter(group=i + 1)
-        ctrl = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
-        ctrl.position = body.position
-        joint = pymunk.PivotJoint(ctrl, body, (0, 0), (0, 0))
-        joint.max_bias = 0.0
-        joint.max_force = preset.mass_kg * preset.accel_limit_mps2
-        space.add(body, shape, ctrl, joint)
-        shapes.append(shape)
-        controls.append(ctrl)
-    log = ContactCount(shapes)
-    space.on_collision(drone_type, drone_type, begin=log.drones)
-    space.on_collision(drone_type, wall_type, begin=log.wall)
-    space.step(0.0)  # as the env does: pymunk's first-step checks
-    return space, controls
-
-
 def run_pymunk(worlds: list, pool: list, step, h: float, substeps: int, steps: int) -> None:
     for k in range(steps):
         for (handle, controls), velocities in zip(worlds, pool[k % len(pool)]):
@@ -323,14 +258,15 @@ def pymunk_alone(b: int, pool: np.ndarray, direct: bool = False, steady: bool = 
     vector env's, made velocities by the env's own mapping, as Python tuples."""
     import pymunk
 
-    venv = mset_env.vector_env("testbed", n_drones=VECTOR_DRONES, num_envs=1)  # the vector env's world settings
+    # The vector env's own spaces (bodies, joints, walls, collision handlers), built by its reset,
+    # then stepped without the env.
+    venv = mset_env.vector_env("testbed", n_drones=VECTOR_DRONES, num_envs=b)
     venv.reset(seed=SEED)
     world = venv.core.world
-    mission, preset, config, pads = world.mission, world.preset, world.config, world.pads.copy()
-    venv.close()
-    velocities = velocity_commands(pool.astype(np.float64), preset.max_speed_mps)
+    config = world.config
+    velocities = velocity_commands(pool.astype(np.float64), world.preset.max_speed_mps)
     pool_v = [[[tuple(v) for v in drones] for drones in worlds] for worlds in velocities.tolist()]
-    built = [pymunk_space(mission, preset, config, pads) for _ in range(b)]
+    built = [(world.spaces[w], world._controls[w]) for w in range(b)]
     if direct:
         from pymunk._chipmunk_cffi import lib
 
@@ -338,7 +274,7 @@ def pymunk_alone(b: int, pool: np.ndarray, direct: bool = False, steady: bool = 
     else:
         step, worlds = pymunk.Space.step, built
     run = partial(run_pymunk, worlds, pool_v, step, config.dt_s / config.substeps, config.substeps)
-    run.spaces = [space for space, _ in built]  # keeps the spaces alive behind their cffi handles
+    run.venv = venv  # keeps the spaces alive behind their cffi handles
     if steady:
         run(STEADY_STEPS)
     return run
