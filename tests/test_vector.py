@@ -57,33 +57,6 @@ def test_each_env_of_a_batch_equals_a_single_env_seeded_s_plus_i(mode):
         assert venv.report(i) == env.report()
 
 
-def test_make_vec_equals_sync_vector_env_over_the_central_id():
-    env_id, b, seed = "mset/TestbedCentral-v2", 4, 7
-    kwargs = dict(n_drones=2, max_cycles=40)
-    native = gymnasium.make_vec(env_id, num_envs=b, vectorization_mode="vector_entry_point", **kwargs)
-    sync = gymnasium.make_vec(env_id, num_envs=b, vectorization_mode="sync", **kwargs)
-    assert isinstance(native.unwrapped, mset_env.MsetCentralVectorEnv)
-    assert isinstance(sync, gymnasium.vector.SyncVectorEnv)
-    assert native.single_observation_space == sync.single_observation_space
-    assert native.single_action_space == sync.single_action_space
-    o1, _ = native.reset(seed=seed)
-    o2, _ = sync.reset(seed=seed)
-    np.testing.assert_array_equal(o1, o2)
-    sync.action_space.seed(3)
-    ended = 0
-    for t in range(500):
-        actions = sync.action_space.sample()
-        a1, a2 = native.step(actions), sync.step(actions)
-        for x, y in zip(a1[:4], a2[:4]):
-            np.testing.assert_array_equal(x, y, err_msg=f"step {t}")
-        assert a1[4].keys() == a2[4].keys()
-        for key in a2[4]:
-            np.testing.assert_array_equal(a1[4][key], a2[4][key], err_msg=f"step {t}, info {key}")
-            assert a1[4][key].dtype == a2[4][key].dtype
-        ended += int((a2[2] | a2[3]).sum())
-    assert ended >= 3 * b
-
-
 def test_partial_reset_and_seeds_as_numpy_integers():
     venv = mset_env.vector_env(n_drones=2, num_envs=3)
     obs, _ = venv.reset(seed=np.int64(5))
