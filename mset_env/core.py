@@ -449,9 +449,6 @@ class SwarmCore:
         """``(world, i, j)`` (world counted within ``rows``) of the flying pairs ``i < j`` closer
         than :data:`~mset_env.controller.GIVE_WAY_M`."""
         nb = self.world.neighbours
-        if nb.dense is not None:
-            close = np.triu(nb.dense[rows] < GIVE_WAY_M, k=1)
-            return np.nonzero(close)
         worlds = np.arange(self.b)[rows]
         local = np.full(self.b, -1)
         local[worlds] = np.arange(len(worlds))

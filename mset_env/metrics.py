@@ -5,9 +5,10 @@ when another flying drone is within ``risk_radius_m`` (centre to centre) or a wa
 ``wall_risk_m``, to its risk distance. A pair entering the risk radius is one event, classified when
 it starts by :func:`classify_encounter` (``multi`` when a third drone is within the radius of both).
 Pairs entering ``near_miss_m`` are near misses; the smallest distance between flying drones is the
-minimum separation (in swarms above ``spatial.DENSE_LIMIT`` drones, where pairs come from the
-bucketed search, only pairs within the search radius, ``max(risk, near-miss, neighbour radius)``,
-count: a large swarm whose drones never come that close reports none).
+minimum separation (from the world's pairs, :class:`~mset_env.world.Neighbours`: in swarms above
+``spatial.DENSE_LIMIT`` drones, where pairs come from the bucketed search, only pairs within the
+search radius, ``max(risk, near-miss, neighbour radius)``, count: a large swarm whose drones never
+come that close reports none).
 
 Deadlock, from the state alone (the same rule for every policy, planned or learned): a flying drone
 that is neither sensing nor at a base and has stayed within ``deadlock_distance_m`` of one point for
@@ -27,7 +28,7 @@ import numpy as np
 from .geometry import distance_to_edges
 from .missions import Mission
 from .report import RISK_TYPES, MissionReport, mismatch_pct, mismatch_rss, under_over_pct
-from .spatial import DENSE_LIMIT, expand_ranges
+from .spatial import expand_ranges
 from .world import World
 
 __all__ = ["RISK_TYPES", "HEAD_ON_COS", "classify_encounter", "Metrics"]
@@ -82,7 +83,6 @@ class Metrics:
         self.world = world
         b, n = world.b, world.n
         cfg = world.config
-        self._dense = world.n <= DENSE_LIMIT
         self._wall_free = world.arena_half - cfg.wall_risk_m
         self._deadlock_d2 = cfg.deadlock_distance_m ** 2
         self.risk_distance_m = np.zeros((b, n))
@@ -96,19 +96,15 @@ class Metrics:
         self._still_steps = np.zeros((b, n), np.int64)
         # A drone idle this many steps in a row is deadlocked (window / control period, rounded).
         self._window_steps = max(1, int(round(cfg.deadlock_window_s / cfg.dt_s)))
-        # Whether the pair masks and step_risk_m may hold something else than False / 0 (else
-        # clearing them again is skipped).
-        self._risk_pairs_set = self._near_pairs_set = self._step_risk_set = True
+        # Whether step_risk_m may hold something else than 0 (else clearing it again is skipped).
+        self._step_risk_set = True
         # An upper bound of every drone's idle-step count (while at most the window, no drone is
         # deadlocked and the comparison is skipped).
         self._still_bound = 0
-        if self._dense:
-            self._upper = np.triu(np.ones((n, n), bool), k=1)  # each pair once
-            self._risk_pairs = np.zeros((b, n, n), bool)
-            self._near_pairs = np.zeros((b, n, n), bool)
-        else:
-            self._risk_keys = np.empty(0, np.int64)
-            self._near_keys = np.empty(0, np.int64)
+        # The pairs within the risk and near-miss radii after the last step, as sorted keys
+        # (world * N + i) * N + j, i < j: a pair entering a radius is one event.
+        self._risk_keys = np.empty(0, np.int64)
+        self._near_keys = np.empty(0, np.int64)
 
     def reset(self, worlds) -> None:
         worlds = np.atleast_1d(np.asarray(worlds, dtype=np.int64))
@@ -118,14 +114,14 @@ class Metrics:
         # The closest approach counts from the start: the drones hover there, in the air.
         self.min_separation_m[worlds] = self._closest(worlds)
         self._anchor[worlds] = self.world.pos[worlds]
-        if self._dense:
-            self._risk_pairs[worlds] = False
-            self._near_pairs[worlds] = False
-        else:
-            self._risk_keys = self._drop_worlds(self._risk_keys, worlds)
-            self._near_keys = self._drop_worlds(self._near_keys, worlds)
+        self._risk_keys = self._drop_worlds(self._risk_keys, worlds)
+        self._near_keys = self._drop_worlds(self._near_keys, worlds)
 
     def _drop_worlds(self, keys: np.ndarray, worlds: np.ndarray) -> np.ndarray:
+        if not len(keys):
+            return keys
+        if len(worlds) == self.world.b:
+            return keys[:0]
         n = self.world.n
         return keys[~np.isin(keys // (n * n), worlds)]
 
@@ -134,34 +130,9 @@ class Metrics:
     def update(self, rows) -> None:
         """Account the last step of the worlds ``rows`` (a slice or an index array)."""
         w = self.world
-        cfg = w.config
         every = isinstance(rows, slice) and rows == slice(None)  # the update covers every world
         risky = self._near_wall(w.pos[rows])
-        if self._dense:
-            dense = w.neighbours.dense[rows]
-            closest = dense.reshape(dense.shape[0], w.n * w.n).min(axis=1, initial=np.inf)
-            nearest = float(closest.min(initial=np.inf))
-            if nearest < cfg.risk_radius_m:
-                within = dense < cfg.risk_radius_m
-                risky |= within.any(axis=2)
-                new = within & ~self._risk_pairs[rows] & self._upper
-                self._risk_pairs[rows] = within
-                self._risk_pairs_set = True
-                if np.count_nonzero(new):
-                    self._new_events(rows, new, within)
-            elif self._risk_pairs_set:  # nobody within the risk radius: no event, nothing to remember
-                self._risk_pairs[rows] = False
-                self._risk_pairs_set = not every
-            if nearest < cfg.near_miss_m:
-                near = dense < cfg.near_miss_m
-                self.near_misses[rows] += (near & ~self._near_pairs[rows] & self._upper).sum(axis=(1, 2))
-                self._near_pairs[rows] = near
-                self._near_pairs_set = True
-            elif self._near_pairs_set:
-                self._near_pairs[rows] = False
-                self._near_pairs_set = not every
-        else:
-            closest = self._sparse_update(rows, risky)
+        closest = self._pair_update(rows, risky)
         self.min_separation_m[rows] = np.minimum(self.min_separation_m[rows], closest)
         if w.any_landed:
             risky &= w.was_flying[rows]
@@ -189,14 +160,6 @@ class Metrics:
             near |= self._near_obstacle(pos).reshape(near.shape)
         return near
 
-    def _new_events(self, rows, new: np.ndarray, within: np.ndarray) -> None:
-        """Classify the pairs that entered the risk radius (``new``: ``(b, N, N)`` upper triangle)."""
-        w = self.world
-        worlds = np.arange(w.b)[rows]
-        k, a, b = np.nonzero(new)
-        multi = (within[k, a] & within[k, b]).any(axis=1)
-        self._record(worlds[k], a, b, multi)
-
     def _record(self, world_of: np.ndarray, a: np.ndarray, b: np.ndarray, multi: np.ndarray) -> None:
         w = self.world
         kinds = classify_encounter(w.pos[world_of, a], w.pos[world_of, b], w.vel[world_of, a],
@@ -209,8 +172,6 @@ class Metrics:
         """``(k,)`` the distance of the closest flying pair of each of the worlds ``worlds`` now
         (inf for none within the neighbour search)."""
         nb = self.world.neighbours
-        if nb.dense is not None:
-            return nb.dense[worlds].min(axis=(1, 2), initial=np.inf)
         local = np.full(self.world.b, -1)
         local[worlds] = np.arange(len(worlds))
         mine = local[nb.world] >= 0
@@ -218,36 +179,62 @@ class Metrics:
         np.minimum.at(closest, local[nb.world[mine]], nb.d[mine])
         return closest
 
-    def _sparse_update(self, rows, risky: np.ndarray) -> np.ndarray:
-        """Large swarms: pair lists instead of dense matrices. Returns the closest distance per
-        stepped world and marks the risky drones in ``risky`` (``(b, N)``)."""
+    def _pair_update(self, rows, risky: np.ndarray) -> np.ndarray:
+        """Risk events and near misses from the world's pairs of the stepped worlds ``rows``.
+        Returns the closest distance per stepped world and marks the risky drones in ``risky``
+        (``(b, N)``)."""
         w, cfg, nb = self.world, self.world.config, self.world.neighbours
         n = w.n
-        worlds = np.arange(w.b)[rows]
-        local = np.full(w.b, -1)
-        local[worlds] = np.arange(len(worlds))
-        mine = local[nb.world] >= 0
-        pw, pi, pj, pd = nb.world[mine], nb.i[mine], nb.j[mine], nb.d[mine]
-        closest = np.full(len(worlds), np.inf)
-        np.minimum.at(closest, local[pw], pd)
+        if isinstance(rows, slice):  # every world stepped: every pair is theirs
+            stepped, local_of = None, None
+            pw, pi, pj, pd = nb.world, nb.i, nb.j, nb.d
+            lw = pw
+            count = w.b
+        else:
+            local_of = np.full(w.b, -1)
+            local_of[rows] = np.arange(len(rows))
+            mine = local_of[nb.world] >= 0
+            pw, pi, pj, pd = nb.world[mine], nb.i[mine], nb.j[mine], nb.d[mine]
+            lw = local_of[pw]
+            stepped, count = rows, len(rows)
+        closest = np.full(count, np.inf)
+        if len(pd):
+            np.minimum.at(closest, lw, pd)
         r = pd < cfg.risk_radius_m
-        risky[local[pw[r]], pi[r]] = True
-        risky[local[pw[r]], pj[r]] = True
-        keys = (pw[r] * n + pi[r]) * n + pj[r]
-        stale = np.isin(self._risk_keys // (n * n), worlds)
-        new = np.setdiff1d(keys, self._risk_keys[stale], assume_unique=True)
-        self._risk_keys = np.union1d(self._risk_keys[~stale], keys)
+        if np.count_nonzero(r):
+            risky[lw[r], pi[r]] = True
+            risky[lw[r], pj[r]] = True
+        keys = np.sort((pw[r] * n + pi[r]) * n + pj[r])
+        new, self._risk_keys = self._entered(self._risk_keys, keys, stepped)
         if len(new):
             world_of, rest = np.divmod(new, n * n)
             a, b = np.divmod(rest, n)
             self._record(world_of, a, b, _has_common_neighbour(world_of, a, b, pw[r], pi[r], pj[r], n))
         close = pd < cfg.near_miss_m
-        near_keys = (pw[close] * n + pi[close]) * n + pj[close]
-        stale = np.isin(self._near_keys // (n * n), worlds)
-        fresh = np.setdiff1d(near_keys, self._near_keys[stale], assume_unique=True)
-        np.add.at(self.near_misses, fresh // (n * n), 1)
-        self._near_keys = np.union1d(self._near_keys[~stale], near_keys)
+        fresh, self._near_keys = self._entered(self._near_keys, np.sort((pw[close] * n + pi[close]) * n + pj[close]),
+                                               stepped)
+        if len(fresh):
+            np.add.at(self.near_misses, fresh // (n * n), 1)
         return closest
+
+    def _entered(self, before: np.ndarray, now: np.ndarray, stepped) -> tuple[np.ndarray, np.ndarray]:
+        """``(keys of now not in before, the keys to keep)``: ``before`` and ``now`` are sorted pair
+        keys; ``now`` replaces the keys of the worlds ``stepped`` (None: of every world)."""
+        if stepped is not None and len(before):
+            n2 = self.world.n * self.world.n
+            theirs = np.isin(before // n2, stepped)
+            kept, before = before[~theirs], before[theirs]
+        else:
+            kept = None
+        if not len(now):
+            new = now
+        elif not len(before):
+            new = now
+        else:
+            at = np.minimum(np.searchsorted(before, now), len(before) - 1)
+            new = now[before[at] != now]
+        keep = now if kept is None or not len(kept) else np.union1d(kept, now)
+        return new, keep
 
     def _track_deadlock(self, rows, every: bool) -> None:
         """Advance the idle clocks of the worlds ``rows`` (``every``: all of them)."""

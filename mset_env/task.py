@@ -120,16 +120,9 @@ class Observer:
         self._offset[:, 0:2] = -self._centre_scaled
         self._offset[:, 4:6] = self._pads_scaled
         self._radius = cfg.neighbor_radius_m
-        self._grids: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         # Relative (x, y, vx, vy) of a neighbour -> observation entries.
         self._neighbour_scale = np.array([1 / self._radius, 1 / self._radius,
                                           0.5 * self._inv_speed, 0.5 * self._inv_speed])
-        # A neighbour's six entries in one pass (small swarms): from (x, y, vx, vy, priority, 1) of
-        # the neighbour minus (x, y, vx, vy, 0, 0) of the drone, scaled, saturated and times its
-        # validity: the relative state, the neighbour's priority and 1, exactly as entry by entry.
-        self._own_mask = np.array([1.0, 1.0, 1.0, 1.0, 0.0, 0.0])
-        self._scale6 = np.concatenate([self._neighbour_scale, [1.0, 1.0]])
-        self._augs: dict[int, np.ndarray] = {}  # per number of worlds, the (x, y, vx, vy, priority, 1) rows
 
     def layout(self) -> ObservationLayout:
         w = self.world
@@ -169,51 +162,22 @@ class Observer:
             self._neighbours(rows, state, priority_norm, obs[..., OWN + 2 * m:])
         return obs
 
-    def _index_grids(self, nb: int) -> tuple[np.ndarray, np.ndarray]:
-        """Flat indices for fancy indexing (cached): ``(nb, 1, 1)`` ``world * N``, the first drone of
-        each world in ``(nb * N, ...)`` arrays, and ``(nb, N, 1)`` ``(world * N + drone) * N``, the
-        first entry of each drone's row in ``(nb * N * N)`` arrays."""
-        grids = self._grids.get(nb)
-        if grids is None:
-            n = self.world.n
-            first = np.arange(nb)[:, None, None] * n
-            grids = self._grids[nb] = (first, (first + np.arange(n)[None, :, None]) * n)
-        return grids
-
     def _neighbours(self, rows, state: np.ndarray, priority_norm: np.ndarray, out: np.ndarray) -> None:
         """Fill ``out`` (``(b, N, 6K)``) with the K nearest flying neighbours of each drone."""
         w = self.world
         nb, n, k = out.shape[0], w.n, self.k
         block = out.reshape(nb, n, k, NEIGHBOUR)
         neighbours = w.neighbours
-        if neighbours.dense is not None:
-            # Small swarms: every drone's nearest `take` others, masked by range (landed drones
-            # are at infinite distance in the dense matrix, so they are never neighbours).
-            dense = neighbours.dense[rows]
-            take = min(k, n - 1)
-            order = np.argsort(dense, axis=2, kind="stable")[..., :take]
-            world_first, row_first = self._index_grids(nb)
-            other = world_first + order  # flat (world, drone) index of each neighbour
-            valid = dense.reshape(-1)[row_first + order] < self._radius
-            aug = self._augs.get(nb)
-            if aug is None:
-                aug = self._augs[nb] = np.ones((nb, n, NEIGHBOUR))
-            aug[..., 0:4] = state
-            aug[..., 4] = priority_norm
-            rel = aug.reshape(-1, NEIGHBOUR)[other] - (aug * self._own_mask)[:, :, None, :]
-            rel *= self._scale6
-            # Saturates the relative velocity; positions of neighbours in range are inside +-1
-            # already, priorities and the flag in [0, 1]; those out of range are zeroed (the
-            # others multiplied by 1, which changes nothing).
-            np.minimum(np.maximum(rel, -1.0, out=rel), 1.0, out=rel)
-            rel *= valid[..., None]
-            block[..., :take, :] = rel
+        if isinstance(rows, slice):  # every world: the pairs' worlds are the rows
+            keep = neighbours.d < self._radius
+            lw = neighbours.world[keep]
+        else:
+            local = np.full(w.b, -1)
+            local[rows] = np.arange(nb)
+            keep = (local[neighbours.world] >= 0) & (neighbours.d < self._radius)
+            lw = local[neighbours.world[keep]]
+        if not np.count_nonzero(keep):  # nobody has a neighbour in range
             return
-        worlds = np.arange(w.b)[rows]
-        local = np.full(w.b, -1)
-        local[worlds] = np.arange(nb)
-        keep = (local[neighbours.world] >= 0) & (neighbours.d < self._radius)
-        lw = local[neighbours.world[keep]]
         pi, pj, pd = neighbours.i[keep], neighbours.j[keep], neighbours.d[keep]
         owner = np.concatenate([lw * n + pi, lw * n + pj])
         other = np.concatenate([lw * n + pj, lw * n + pi])
@@ -224,8 +188,6 @@ class Observer:
         rank = np.arange(len(owner)) - start[owner]
         use = rank < k
         owner, other, slot = owner[use], other[use], rank[use]
-        if not len(owner):
-            return
         flat_state = state.reshape(nb * n, 4)
         flat = block.reshape(nb * n, k, NEIGHBOUR)
         rel = (flat_state[other] - flat_state[owner]) * self._neighbour_scale

@@ -177,24 +177,23 @@ class _ContactLog:
 
 
 class Neighbours:
-    """Flying drones near each other after the last step, in every world.
+    """The pairs of flying drones after the last step, in every world: ``(world, i, j, d)`` with
+    ``i < j``, sorted by world, ``i`` and ``j``. Swarms of up to ``DENSE_LIMIT`` drones list every
+    flying pair (from their distance matrix, so the closest approach is exact at any distance);
+    larger ones the pairs closer than the search radius (bucketed), so that the pair search does
+    not grow as ``N^2``."""
 
-    Small swarms (``N <= DENSE_LIMIT``) keep ``dense``, the ``(B, N, N)`` distance matrix (inf on
-    the diagonal and for landed drones); large ones keep the pairs ``(world, i, j, d)`` with
-    ``i < j`` closer than the search radius (``dense`` is None).
-    """
+    __slots__ = ("world", "i", "j", "d")
 
-    __slots__ = ("dense", "world", "i", "j", "d")
-
-    def __init__(self, dense=None, world=None, i=None, j=None, d=None) -> None:
-        self.dense, self.world, self.i, self.j, self.d = dense, world, i, j, d
+    def __init__(self, world=None, i=None, j=None, d=None) -> None:
+        empty = np.empty(0, np.int64)
+        self.world = empty if world is None else world
+        self.i = empty if i is None else i
+        self.j = empty if j is None else j
+        self.d = np.empty(0) if d is None else d
 
     def within(self, radius: float, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pairs ``(i, j, d)`` of world ``b`` with ``i < j`` and ``d < radius``."""
-        if self.dense is not None:
-            d = self.dense[b]
-            i, j = np.nonzero(np.triu(d < radius, k=1))
-            return i, j, d[i, j]
         keep = (self.world == b) & (self.d < radius)
         return self.i[keep], self.j[keep], self.d[keep]
 
@@ -299,9 +298,8 @@ class World:
         self.sensed_any = False  # whether any drone of the last stepped worlds sensed
         self.any_hovering = True  # whether any drone of the last stepped worlds hovered
         self.gust = np.zeros((b, 2))
-        # Added to the dense distance matrix: inf on the diagonal and for landed drones.
-        self._mask_inf = np.broadcast_to(np.diag(np.full(n, np.inf)), (b, n, n)).copy() \
-            if n <= DENSE_LIMIT else None
+        # Small swarms: every pair i < j of a world (triangle order), their distances computed at once.
+        self._all_pairs = np.triu_indices(n, k=1) if n <= DENSE_LIMIT else None
         self.neighbours = Neighbours()
 
     # ------------------------------------------------------------------ episodes
@@ -331,8 +329,6 @@ class World:
             self._steps_since_full_reset = 0
         self.any_landed = bool(np.count_nonzero(self.landed))
         self._noise_left = int(_NOISE_BLOCK - self._noise_at.max())
-        if self._mask_inf is not None:
-            self._mask_inf[worlds] = np.diag(np.full(n, np.inf))
         self._find_neighbours(worlds)
 
     def _build_space(self, w: int) -> None:
@@ -448,9 +444,6 @@ class World:
             self._shapes[w][i].filter = pymunk.ShapeFilter(group=i + 1, categories=0, mask=0)
             self._controls[w][i].velocity = (0.0, 0.0)
             self._bodies[w][i].velocity = (0.0, 0.0)
-            if self._mask_inf is not None:
-                self._mask_inf[w, i, :] = np.inf
-                self._mask_inf[w, :, i] = np.inf
         self.vel[which] = 0.0
         self.hovering[which] = False
         self.cell_of[which] = -1
@@ -611,37 +604,30 @@ class World:
         self.sensing_by_drone_s[rows] = by_drone
 
     def _find_neighbours(self, rows) -> None:
-        if self._mask_inf is not None:
-            if self.neighbours.dense is None:
-                self.neighbours = Neighbours(dense=np.full((self.b, self.n, self.n), np.inf))
-            pos = self.pos[rows]
-            diff = pos[:, :, None, :] - pos[:, None, :, :]
-            if isinstance(rows, slice):  # written in place, into a view of the matrix
-                dense = self.neighbours.dense[rows]
-                np.hypot(diff[..., 0], diff[..., 1], out=dense)
-                dense += self._mask_inf[rows]
-            else:
-                dense = np.hypot(diff[..., 0], diff[..., 1])
-                dense += self._mask_inf[rows]
-                self.neighbours.dense[rows] = dense
-            return
-        # Large swarms: a bucketed pair search over the flying drones of every world at once.
+        """:attr:`neighbours` of the worlds ``rows`` after their step (the others' are kept)."""
         nb = self.neighbours
-        keep_old = None
-        if nb.world is not None and not isinstance(rows, slice):
-            keep_old = ~np.isin(nb.world, rows)
         worlds = np.arange(self.b)[rows]
-        flying = self.flying[worlds]
-        w_idx, d_idx = np.nonzero(flying)
-        w_of = worlds[w_idx]
-        i, j, d = pairs_within(self.pos[w_of, d_idx], self._query_radius, group=w_of)
-        parts = (w_of[i], d_idx[i], d_idx[j], d)
-        if keep_old is not None and keep_old.any():
-            parts = tuple(np.concatenate([old[keep_old], new]) for old, new in
-                          zip((nb.world, nb.i, nb.j, nb.d), parts))
-            order = np.lexsort((parts[2], parts[1], parts[0]))
-            parts = tuple(p[order] for p in parts)
-        self.neighbours = Neighbours(None, *parts)
+        if self._all_pairs is not None:  # every flying pair, from the pairs' coordinate differences
+            pi, pj = self._all_pairs
+            pos = self.pos[worlds]
+            d = np.hypot(pos[:, pi, 0] - pos[:, pj, 0], pos[:, pi, 1] - pos[:, pj, 1])
+            flying = self.flying[worlds]
+            w_idx, p_idx = np.nonzero(flying[:, pi] & flying[:, pj])
+            parts = (worlds[w_idx], pi[p_idx], pj[p_idx], d[w_idx, p_idx])
+        else:  # large swarms: a bucketed pair search over the flying drones of every world at once
+            flying = self.flying[worlds]
+            w_idx, d_idx = np.nonzero(flying)
+            w_of = worlds[w_idx]
+            i, j, d = pairs_within(self.pos[w_of, d_idx], self._query_radius, group=w_of)
+            parts = (w_of[i], d_idx[i], d_idx[j], d)
+        if not isinstance(rows, slice) and len(nb.world):
+            keep_old = ~np.isin(nb.world, worlds)
+            if keep_old.any():
+                parts = tuple(np.concatenate([old[keep_old], new]) for old, new in
+                              zip((nb.world, nb.i, nb.j, nb.d), parts))
+                order = np.lexsort((parts[2], parts[1], parts[0]))
+                parts = tuple(p[order] for p in parts)
+        self.neighbours = Neighbours(*parts)
 
     def _spot_distance2(self, rows=_EVERY) -> np.ndarray:
         """``(b, N)`` squared distance from each drone of the worlds ``rows`` to the nearest base

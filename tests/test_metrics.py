@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import mset_env
-from mset_env import metrics, world
+from mset_env import world
 from mset_env.metrics import _has_common_neighbour, classify_encounter
 
 
@@ -21,11 +21,12 @@ def _fly(n, seed=3, steps=60):
     return env.report(), np.stack(trace)
 
 
-def test_large_swarms_pair_search_gives_the_dense_results(monkeypatch):
+def test_the_bucketed_pair_search_gives_the_all_pairs_results(monkeypatch):
+    """The rules read one pair list; only how the world finds the pairs differs with the swarm's
+    size (every pair up to DENSE_LIMIT drones, the pairs within the search radius above)."""
     sparse_report, sparse_obs = _fly(60)  # above DENSE_LIMIT: bucketed pairs
     assert sparse_report.risk_events_total > 0 and sparse_report.risk_events["multi"] > 0
     monkeypatch.setattr(world, "DENSE_LIMIT", 100)
-    monkeypatch.setattr(metrics, "DENSE_LIMIT", 100)
     dense_report, dense_obs = _fly(60)
     assert dense_report == sparse_report
     np.testing.assert_array_equal(dense_obs, sparse_obs)
