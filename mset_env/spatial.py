@@ -109,12 +109,20 @@ class CellIndex:
 
     Cells are hashed once into square buckets the size of the largest cell, so a query tests each
     point against the few cells of its bucket (``O(N)``, not ``O(N M)``). Points on a cell's edge
-    are outside it (interiors only), so a point lies in at most one cell.
+    are outside it (interiors only), so a point lies in at most one cell (of cells that overlap,
+    as missions may by a rounding tolerance, the lowest-numbered).
+
+    The tables are laid out so that a query is a few whole-array calls: a border of empty buckets
+    around the grid catches every point off it (its bucket indices clipped onto the border), and
+    each bucket lists its cells in ascending order, then "no cell" entries (an empty box, never
+    entered), then a last entry ``-1`` whose box is the whole plane, so that the first box a point
+    is inside names its cell, or -1.
     """
 
     def __init__(self, lo: np.ndarray, hi: np.ndarray) -> None:
         self.lo = np.asarray(lo, dtype=np.float64)
         self.hi = np.asarray(hi, dtype=np.float64)
+        m = len(self.lo)
         self.side = float(np.max(self.hi - self.lo))
         self.origin = self.lo.min(axis=0)
         extent = self.hi.max(axis=0) - self.origin
@@ -122,27 +130,29 @@ class CellIndex:
         buckets: dict[tuple[int, int], list[int]] = {}
         first = np.floor((self.lo - self.origin) / self.side).astype(int)
         last = np.minimum(np.floor((self.hi - self.origin) / self.side).astype(int), self.shape - 1)
-        for c in range(len(self.lo)):
+        for c in range(m):
             for bx in range(first[c, 0], last[c, 0] + 1):
                 for by in range(first[c, 1], last[c, 1] + 1):
                     buckets.setdefault((bx, by), []).append(c)
         width = max(len(v) for v in buckets.values())
-        # One extra bucket row and column of "no cell" catches points outside the grid.
-        table = np.full((self.shape[0] + 1, self.shape[1] + 1, width), -1, dtype=np.int64)
+        # Bucket (bx, by) of the grid is entry (bx + 1, by + 1): row and column 0 and the last ones
+        # are the border. Entry m is "no cell", the last column -1 the catch-all.
+        self._padded = (int(self.shape[0]) + 2, int(self.shape[1]) + 2)
+        table = np.full((*self._padded, width + 1), m, dtype=np.int64)
+        table[..., -1] = -1
         for (bx, by), cells in buckets.items():
-            table[bx, by, :len(cells)] = cells
-        self.table = table
-        # A sentinel cell that contains nothing, for the -1 entries.
-        self._lo = np.vstack([self.lo, [np.inf, np.inf]])
-        self._hi = np.vstack([self.hi, [-np.inf, -np.inf]])
+            table[bx + 1, by + 1, :len(cells)] = cells
+        self.table = table.reshape(-1, width + 1)  # by flat bucket index
+        # Each cell's box as (lo_x, lo_y, -hi_x, -hi_y): a point (x, y, -x, -y) above all four
+        # is inside. Row m is empty (never entered), the last row, of -1, the whole plane.
+        self._box = np.vstack([np.hstack([self.lo, -self.hi]), np.full(4, np.inf), np.full(4, -np.inf)])
 
     def locate(self, pos: np.ndarray) -> np.ndarray:
         """``(N,)`` cell index per point, -1 where the point is in no cell."""
-        b = np.floor((pos - self.origin) / self.side).astype(np.int64)
-        outside = (b < 0).any(axis=1) | (b >= self.shape).any(axis=1)
-        b[outside] = self.shape  # the "no cell" bucket
-        cand = self.table[b[:, 0], b[:, 1]]  # (N, C)
-        p = pos[:, None, :]
-        inside = ((p > self._lo[cand]) & (p < self._hi[cand])).all(axis=2)
-        hit = inside.any(axis=1)
-        return np.where(hit, cand[np.arange(len(pos)), inside.argmax(axis=1)], -1)
+        b = np.floor((pos - self.origin) / self.side)
+        b += 1.0  # the border's offset (small integers: exact)
+        bucket = np.ravel_multi_index(b.astype(np.intp).T, self._padded, mode="clip")
+        cand = self.table[bucket]  # (N, C)
+        q = np.concatenate((pos, -pos), axis=1)
+        inside = (q[:, None, :] > self._box[cand]).all(axis=2)
+        return cand[np.arange(len(pos)), inside.argmax(axis=1)]
