@@ -268,6 +268,8 @@ class World:
         self._noise = np.zeros((b, _NOISE_BLOCK, n, 2))
         self._noise_at = np.zeros(b, np.int64)
         self._all = np.arange(b)
+        # (dx^2, dy^2, vx^2, vy^2) -> (dx^2 + dy^2, vx^2 + vy^2), as a matrix product's left factor.
+        self._pair_sums = np.array([[1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
         self.state = np.zeros((b, n, 4))
         self.pos, self.vel = self.state[..., :2], self.state[..., 2:]
         self.time_s = np.zeros(b)
@@ -469,15 +471,16 @@ class World:
                 return
         cmd = _at(velocity_cmd, rows)
         self.last_command[rows] = cmd
+        flying = _at(self.flying, rows)
         if cfg.actuation_noise_mps > 0:
             # No drone holds a commanded velocity exactly; the seeded jitter also keeps perfectly
             # symmetric stand-offs (two discs pushing head-on) from lasting forever.
-            cmd = cmd + self._noise[self._all[rows], self._noise_at[rows]]
+            cmd = cmd + self._noise[_at(self._all, rows), _at(self._noise_at, rows)]
             _add_at(self._noise_at, rows, 1)
         if self.any_landed:
-            cmd = cmd * self.flying[rows][..., None]  # landed drones' control bodies stay still
+            cmd = cmd * flying[..., None]  # landed drones' control bodies stay still
         out = self._vel_out
-        out[rows, self._drone_rows] = self.vel[rows]
+        out[rows, self._drone_rows] = _at(self.vel, rows)
         out[rows, self._ctrl_rows] = cmd
         ios = [self._io[w] or self._space_io(w) for w in worlds]
         self.contacts.any_new = False
@@ -495,10 +498,11 @@ class World:
             substeps = cfg.substeps
             raw = [io.advance(h, substeps) for io in ios]
         if self.any_landed:
-            self.was_flying[rows] = self.flying[rows]
-        prev = _at(self.pos, rows).copy()
+            self.was_flying[rows] = flying
         state = (raw[0][None] if len(raw) == 1 else np.stack(raw))[:, self._drone_rows]
-        flying = _at(self.flying, rows)
+        # Displacement and velocity side by side (a copy: `state` is pymunk's buffer).
+        motion = state.copy()
+        motion[..., :2] -= _at(self.pos, rows)
         self.state[rows] = state  # landed drones sit still: zero velocity and no contacts
         _add_at(self.time_s, rows, cfg.dt_s)
         self._noise_left -= 1
@@ -508,12 +512,13 @@ class World:
             self._noise_left = int(_NOISE_BLOCK - self._noise_at.max())
 
         pos = state[..., :2]
-        # Displacement and velocity side by side: one pass gives distance and speed.
-        motion = np.concatenate((pos - prev, state[..., 2:]), axis=-1)
         disp = motion[..., :2].copy() if self._wind_on else None
         motion *= motion
-        norms = np.sqrt(motion[..., 0::2] + motion[..., 1::2])
-        dist, speed = norms[..., 0], norms[..., 1]
+        # One product sums the squares of each pair into two contiguous rows, the distance's and
+        # the speed's (each a sum of two squares and exact zeros: the same as adding the pair).
+        norms = self._pair_sums @ motion.reshape(-1, 4).T
+        np.sqrt(norms, out=norms)
+        dist, speed = norms.reshape(2, *motion.shape[:2])
         hovering = speed <= cfg.hover_speed_mps
         if self.any_landed:
             hovering &= flying
@@ -533,7 +538,7 @@ class World:
         _add_at(self.distance_m, rows, dist)
         self.step_distance_m[rows] = dist
 
-        self._sense(rows, pos, hovering)
+        sensing = self._sense(rows, pos, hovering)
         self._find_neighbours(rows)
         self._steps_since_full_reset += 1
         if self._steps_since_full_reset < self._battery_safe_steps:  # no battery can be empty yet
@@ -548,11 +553,12 @@ class World:
             self.depleted |= depleted
             self.land(depleted)
         self._update_spots(rows, dist)
-        # Neither deadlocked nor idle: sensing, over a base or pad, or landed.
-        at_spot = self.at_spot[rows]
-        busy = (self.cell_of[rows] >= 0) | at_spot if self.any_hovering else at_spot
+        # Neither deadlocked nor idle: sensing, over a base or pad, or landed (a drone whose
+        # battery ran out in this step sensed, if it did, before it landed: busy either way).
+        at_spot = _at(self.at_spot, rows)
+        busy = at_spot if sensing is None else sensing | at_spot
         if self.any_landed:
-            busy = busy | self.landed[rows]
+            busy = busy | _at(self.landed, rows)
         self.busy[rows] = busy
 
     def _apply_wind(self, worlds, h: float) -> None:
@@ -580,21 +586,23 @@ class World:
         self._force_io[w] = (force, buf)
         return force, buf
 
-    def _sense(self, rows, pos: np.ndarray, hovering: np.ndarray) -> None:
-        """Accrue sensing for hovering drones inside a cell and record each drone's cell."""
+    def _sense(self, rows, pos: np.ndarray, hovering: np.ndarray) -> np.ndarray | None:
+        """Accrue sensing for hovering drones inside a cell and record each drone's cell. Returns
+        the ``(b, N)`` mask of the drones that sensed, None when none hovered."""
         nb, n = pos.shape[0], self.n
         self.any_hovering = bool(np.count_nonzero(hovering))
         if not self.any_hovering:  # nobody hovers: nobody senses
             self.cell_of[rows] = -1
             self.sensed_any = False
-            return
+            return None
         cell = self._cell_index.locate(pos.reshape(-1, 2)).reshape(nb, n)
         cell = np.where(hovering, cell, -1)
         self.cell_of[rows] = cell
-        world, drone = np.nonzero(cell >= 0)
-        self.sensed_any = bool(len(world))
+        sensing = cell >= 0
+        self.sensed_any = bool(np.count_nonzero(sensing))
         if not self.sensed_any:
-            return
+            return sensing
+        world, drone = np.nonzero(sensing)
         m = self.mission.n_cells
         c = cell[world, drone]
         count = np.bincount(world * m + c, minlength=nb * m).reshape(nb, m)
@@ -602,6 +610,7 @@ class World:
         by_drone = self.sensing_by_drone_s[rows]
         by_drone[world, drone, c] += self._sense_step
         self.sensing_by_drone_s[rows] = by_drone
+        return sensing
 
     def _find_neighbours(self, rows) -> None:
         """:attr:`neighbours` of the worlds ``rows`` after their step (the others' are kept)."""
