@@ -31,7 +31,7 @@ from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, SENSED_CAP, Observer,
                    individual_reward, mismatch, team_reward, unmet_fraction)
 from .checks import check_count, is_integer, is_real, show
 from .settings import ACTION_MODES, ENV_SETTINGS, MAX_CYCLES, TASKS, WAYPOINT_CONTROLS, WORLD_SETTINGS, check_all
-from .world import World, WorldConfig, check_physics
+from .world import _EVERY, World, WorldConfig, _add_at, _at, check_physics
 
 __all__ = ["ACTION_MODES", "TASKS", "WAYPOINT_CONTROLS", "EnvSettings", "make_settings", "mission_time_limit_s", "resample_from",
            "SwarmCore", "action_array", "check_seed", "check_observation_size", "env_and_drone", "state_bounds"]
@@ -249,8 +249,6 @@ class SwarmCore:
         self.on_world_step: Callable[[], None] | None = None
         self._all_active.setflags(write=False)
         self.final_reports: list[MissionReport | None] = [None] * b
-        # Velocity mode: each drone's commanded velocity / top speed (held until the next decision).
-        self.command = np.zeros((b, n, 2))
         self._pair_seen = np.zeros((b, n), np.int64)
         self._wall_seen = np.zeros((b, n), np.int64)
         for w in range(b):
@@ -297,7 +295,6 @@ class SwarmCore:
             self.controller.reset(worlds, self.world.pos[worlds])
         self.priority_norm[worlds] = self.priorities[worlds] / self.n
         self.num_cycles[worlds] = 0
-        self.command[worlds] = 0.0
         self.team_return[worlds] = 0.0
         self._pair_seen[worlds] = 0
         self._wall_seen[worlds] = 0
@@ -320,12 +317,11 @@ class SwarmCore:
         mask[rows] = which
         self.world.land(mask)
 
-    def observe(self, rows=slice(None)) -> np.ndarray:
-        """``(b, N, D)`` float32 observations of the worlds ``rows``."""
-        time = self.num_cycles[rows] / max(self.settings.max_cycles, 1)
-        if isinstance(rows, slice) and rows == slice(None):  # every world: the arrays themselves
-            return self.observer.observe(rows, time, self.priority_norm, self.req_norm, self.inv_req_s)
-        return self.observer.observe(rows, time, self.priority_norm[rows], self.req_norm[rows], self.inv_req_s[rows])
+    def observe(self, rows=_EVERY) -> np.ndarray:
+        """``(b, N, D)`` float32 observations of the worlds ``rows`` (every world by default)."""
+        time = _at(self.num_cycles, rows) / max(self.settings.max_cycles, 1)
+        return self.observer.observe(rows, time, _at(self.priority_norm, rows), _at(self.req_norm, rows),
+                                     _at(self.inv_req_s, rows))
 
     # ------------------------------------------------------------------ actions
 
@@ -342,14 +338,13 @@ class SwarmCore:
         """
         s = self.settings
         if active is None or np.count_nonzero(active) == self.b:
-            active, rows = self._all_active, slice(None)
+            active, rows = self._all_active, _EVERY
         else:
             rows = np.flatnonzero(active)
         world = self.world
         ended_before = world.landed.copy() if self._mission_task else None
         if self.controller is None:
             cmd = velocity_commands(actions, s.preset.max_speed_mps)  # inactive rows are ignored
-            self.command[rows] = cmd[rows] / s.preset.max_speed_mps
         else:
             if self._mission_task:
                 self._stay_home(actions, rows)
@@ -361,7 +356,7 @@ class SwarmCore:
             still = active & ~world.all_landed
             if not np.count_nonzero(still):
                 break
-            more_rows = slice(None) if np.count_nonzero(still) == self.b else np.flatnonzero(still)
+            more_rows = _EVERY if np.count_nonzero(still) == self.b else np.flatnonzero(still)
             if self.controller is not None:
                 cmd[more_rows] = self._steer(more_rows)
             t, ind, c = self._world_step(cmd, still, more_rows)
@@ -375,8 +370,8 @@ class SwarmCore:
                 team[rows] += terms.sum(axis=1)
                 if individual is not None:
                     individual[rows] += terms
-        self.num_cycles[rows] += 1
-        self.team_return[rows] += team[rows]
+        _add_at(self.num_cycles, rows, 1)
+        _add_at(self.team_return, rows, _at(team, rows))
         terminated, truncated = episode_end(world.all_landed, self.num_cycles, s.max_cycles)
         if not isinstance(rows, slice):
             terminated &= active
@@ -394,12 +389,12 @@ class SwarmCore:
         world.step(cmd, active)
         self.metrics.update(rows)
         # Only hovering drones land (hovering implies flying).
-        lands = landing(world.departed[rows], world.hovering[rows], world.at_spot[rows]) if world.any_hovering \
-            else None
-        if lands is not None and np.count_nonzero(lands):
-            self._land(rows, lands)
+        if world.any_hovering:
+            lands = landing(_at(world.departed, rows), _at(world.hovering, rows), _at(world.at_spot, rows))
+            if np.count_nonzero(lands):
+                self._land(rows, lands)
         c = world.contacts
-        risk = self.metrics.step_risk_m[rows]
+        risk = _at(self.metrics.step_risk_m, rows)
         if c.any_new:  # contacts started in this step
             new_pair = c.pair_by_drone[rows] - self._pair_seen[rows]
             new_wall = c.wall_by_drone[rows] - self._wall_seen[rows]
@@ -418,7 +413,7 @@ class SwarmCore:
             improvement = before - after
         else:  # nothing sensed: the mismatch is unchanged
             improvement = 0.0
-        team_rows = team_reward(s.reward_weights, improvement, world.step_energy_j[rows],
+        team_rows = team_reward(s.reward_weights, improvement, _at(world.step_energy_j, rows),
                                 risk if self.metrics.any_risk else None, contacts)
         if isinstance(rows, slice):
             team, costs = team_rows, np.array(cost)
@@ -520,9 +515,10 @@ class SwarmCore:
 
     def _commands(self, rows) -> np.ndarray:
         """``(b, N, 2)`` each drone's active command: the commanded velocity / top speed (velocity
-        mode), or the point the controller flies it to, scaled like positions (waypoint mode)."""
+        mode: the world's last command, which is the decision's velocity held for its world steps),
+        or the point the controller flies it to, scaled like positions (waypoint mode)."""
         if self.controller is None:
-            return self.command[rows]
+            return self.world.last_command[rows] / self.settings.preset.max_speed_mps
         return (self.controller.targets(rows) - self.world.arena_centre) / self.world.arena_half
 
     def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
