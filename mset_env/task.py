@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .world import World
+from .world import World, _at
 
 __all__ = ["DEFAULT_REWARD_WEIGHTS", "OWN", "NEIGHBOUR", "ObservationLayout", "observation_bounds",
            "Observer", "mismatch", "unmet_fraction", "team_reward", "team_reward_of_sums", "individual_reward",
@@ -116,9 +116,10 @@ class Observer:
         self._affine[0, 0], self._affine[1, 1] = self._inv_half
         self._affine[2, 2] = self._affine[3, 3] = self._inv_speed
         self._affine[0, 4], self._affine[1, 5] = -self._inv_size
-        self._offset = np.zeros((world.n, 6))
-        self._offset[:, 0:2] = -self._centre_scaled
-        self._offset[:, 4:6] = self._pads_scaled
+        offset = np.zeros((world.n, 6))
+        offset[:, 0:2] = -self._centre_scaled
+        offset[:, 4:6] = self._pads_scaled
+        self._offset = np.broadcast_to(offset, (world.b, world.n, 6)).copy()  # every world's, for whole-array sums
         self._radius = cfg.neighbor_radius_m
         # Relative (x, y, vx, vy) of a neighbour -> observation entries.
         self._neighbour_scale = np.array([1 / self._radius, 1 / self._radius,
@@ -141,23 +142,26 @@ class Observer:
             inv_req_s: ``(b, M)`` 1 / required seconds.
         """
         w, m = self.world, self.m
-        state = w.state[rows]
+        state = _at(w.state, rows)
         nb, n = len(state), w.n
         obs = np.zeros((nb, n, self.dim), np.float32)  # float64 values are rounded once, on writing
         # Entries 0..5 are affine in (x, y, vx, vy): each is one product (the other terms are
         # exact zeros, so the result does not depend on how the product is summed) plus an offset.
         own = state @ self._affine
-        own += self._offset
-        np.minimum(np.maximum(own[..., 2:4], -1.0, out=own[..., 2:4]), 1.0, out=own[..., 2:4])
+        own += _at(self._offset, rows)
+        # Saturates the velocities; positions and vectors to the pad lie within +-1 already (the
+        # drones are inside the walls), so the same bounds leave them as they are.
+        np.maximum(own, -1.0, out=own)
+        np.minimum(own, 1.0, out=own)
         obs[..., 0:6] = own
-        obs[..., 6] = w.battery_fraction[rows]
+        obs[..., 6] = _at(w.battery_fraction, rows)
         obs[..., 7] = time_fraction[:, None]
         obs[..., 8] = priority_norm
-        obs[..., 9] = w.at_spot[rows]
+        obs[..., 9] = _at(w.at_spot, rows)
         if w.any_landed:  # else every entry stays 0
-            obs[..., 10] = w.landed[rows]
+            obs[..., 10] = _at(w.landed, rows)
         obs[..., OWN:OWN + m] = req_norm[:, None, :]
-        obs[..., OWN + m:OWN + 2 * m] = np.minimum(w.sensing_s[rows] * inv_req_s, SENSED_CAP)[:, None, :]
+        obs[..., OWN + m:OWN + 2 * m] = np.minimum(_at(w.sensing_s, rows) * inv_req_s, SENSED_CAP)[:, None, :]
         if self.k and n > 1:
             self._neighbours(rows, state, priority_norm, obs[..., OWN + 2 * m:])
         return obs
