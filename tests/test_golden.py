@@ -70,41 +70,50 @@ def _action(env, rng):
     return int(rng.integers(env.mission.n_cells + 2))
 
 
+class _Digests:
+    """The two digests of a run: the dynamics (observations, rewards, flags, costs) and the infos."""
+
+    def __init__(self) -> None:
+        self.dynamics, self.infos = _Digest(), _Digest()
+
+    def reset(self, obs, info) -> None:
+        self.dynamics.add(obs)
+        self.infos.add(info)
+
+    def step(self, obs, rewards, terms, truncs, info, costs) -> None:
+        self.dynamics.add([obs, rewards, terms, truncs, costs])
+        self.infos.add(info)
+
+    def hexdigests(self) -> dict[str, str]:
+        return {"dynamics": self.dynamics.hexdigest(), "infos": self.infos.hexdigest()}
+
+
 def parallel_hash(kwargs: dict, steps: int) -> dict[str, str]:
     """Seeded random actions for ``steps`` steps, the env reset (unseeded) whenever an episode ends."""
     env = mset_env.parallel_env(**kwargs)
     rng = np.random.default_rng(7)
-    dynamics, infos = _Digest(), _Digest()
-    obs, info = env.reset(seed=123)
-    dynamics.add(obs)
-    infos.add(info)
+    digests = _Digests()
+    digests.reset(*env.reset(seed=123))
     for _ in range(steps):
         if not env.agents:
-            obs, info = env.reset()
-            dynamics.add(obs)
-            infos.add(info)
-        actions = {a: _action(env, rng) for a in env.agents}
-        obs, rewards, terms, truncs, info = env.step(actions)
-        dynamics.add([obs, rewards, terms, truncs, {a: i["cost"] for a, i in info.items()}])
-        infos.add(info)
+            digests.reset(*env.reset())
+        out = env.step({a: _action(env, rng) for a in env.agents})
+        digests.step(*out, {a: i["cost"] for a, i in out[4].items()})
     env.close()
-    return {"dynamics": dynamics.hexdigest(), "infos": infos.hexdigest()}
+    return digests.hexdigests()
 
 
 def vector_hash(kwargs: dict, steps: int) -> dict[str, str]:
     venv = mset_env.vector_env(**kwargs)
     rng = np.random.default_rng(7)
-    dynamics, infos = _Digest(), _Digest()
-    obs, info = venv.reset(seed=123)
-    dynamics.add(obs)
-    infos.add(info)
+    digests = _Digests()
+    digests.reset(*venv.reset(seed=123))
     b, n = venv.num_envs, venv.n_drones
     for _ in range(steps):
-        obs, rewards, terms, truncs, info = venv.step(rng.uniform(-1, 1, (b, n, 2)))
-        dynamics.add([obs, rewards, terms, truncs, info["cost"]])
-        infos.add(info)
+        out = venv.step(rng.uniform(-1, 1, (b, n, 2)))
+        digests.step(*out, out[4]["cost"])
     venv.close()
-    return {"dynamics": dynamics.hexdigest(), "infos": infos.hexdigest()}
+    return digests.hexdigests()
 
 
 def sweep_rows(out: Path) -> list[dict]:
