@@ -112,9 +112,11 @@ class CellIndex:
     are outside it (interiors only), so a point lies in at most one cell (of cells that overlap,
     as missions may by a rounding tolerance, the lowest-numbered).
 
-    The tables are laid out so that a query is a few whole-array calls: a border of empty buckets
-    around the grid catches every point off it (its bucket indices clipped onto the border), and
-    each bucket lists its cells in ascending order, then "no cell" entries (an empty box, never
+    The tables are laid out so that a query is a few whole-array calls. A point's bucket on each
+    axis is the number of bucket edges at or below it (``searchsorted``), so points off the grid
+    fall into a border bucket on either side, and a cell is listed in every bucket from its
+    ``lo``'s to its ``hi``'s by the same count (so every point strictly inside it finds it). Each
+    bucket lists its cells in ascending order, then "no cell" entries (an empty box, never
     entered), then a last entry ``-1`` whose box is the whole plane, so that the first box a point
     is inside names its cell, or -1.
     """
@@ -127,32 +129,33 @@ class CellIndex:
         self.origin = self.lo.min(axis=0)
         extent = self.hi.max(axis=0) - self.origin
         self.shape = np.maximum(np.ceil(extent / self.side).astype(int), 1)
+        # Bucket edges of each axis; bucket index k (0 and shape + 1 are the borders) holds the
+        # points with k edges at or below them.
+        self._edges = [self.origin[a] + self.side * np.arange(self.shape[a] + 1) for a in range(2)]
+        first = [self._edges[a].searchsorted(self.lo[:, a], side="right") for a in range(2)]
+        last = [self._edges[a].searchsorted(self.hi[:, a], side="right") for a in range(2)]
         buckets: dict[tuple[int, int], list[int]] = {}
-        first = np.floor((self.lo - self.origin) / self.side).astype(int)
-        last = np.minimum(np.floor((self.hi - self.origin) / self.side).astype(int), self.shape - 1)
         for c in range(m):
-            for bx in range(first[c, 0], last[c, 0] + 1):
-                for by in range(first[c, 1], last[c, 1] + 1):
+            for bx in range(first[0][c], last[0][c] + 1):
+                for by in range(first[1][c], last[1][c] + 1):
                     buckets.setdefault((bx, by), []).append(c)
         width = max(len(v) for v in buckets.values())
-        # Bucket (bx, by) of the grid is entry (bx + 1, by + 1): row and column 0 and the last ones
-        # are the border. Entry m is "no cell", the last column -1 the catch-all.
-        self._padded = (int(self.shape[0]) + 2, int(self.shape[1]) + 2)
-        table = np.full((*self._padded, width + 1), m, dtype=np.int64)
-        table[..., -1] = -1
+        table = np.full((self.shape[0] + 2, self.shape[1] + 2, width + 1), m, dtype=np.int64)
+        table[..., -1] = -1  # entry m is "no cell", the last column the catch-all
         for (bx, by), cells in buckets.items():
-            table[bx + 1, by + 1, :len(cells)] = cells
-        self.table = table.reshape(-1, width + 1)  # by flat bucket index
+            table[bx, by, :len(cells)] = cells
+        self.table = table
         # Each cell's box as (lo_x, lo_y, -hi_x, -hi_y): a point (x, y, -x, -y) above all four
-        # is inside. Row m is empty (never entered), the last row, of -1, the whole plane.
-        self._box = np.vstack([np.hstack([self.lo, -self.hi]), np.full(4, np.inf), np.full(4, -np.inf)])
+        # is inside. Row m is empty (never entered), the last row, of -1, the whole plane. Each
+        # bucket's boxes are laid out beside its table entries.
+        box = np.vstack([np.hstack([self.lo, -self.hi]), np.full(4, np.inf), np.full(4, -np.inf)])
+        self._bucket_box = box[table]
+        # (x, y) -> (x, y, -x, -y) in one product (each entry one exact product plus exact zeros).
+        self._signs = np.array([[1.0, 0.0, -1.0, 0.0], [0.0, 1.0, 0.0, -1.0]])
 
     def locate(self, pos: np.ndarray) -> np.ndarray:
         """``(N,)`` cell index per point, -1 where the point is in no cell."""
-        b = np.floor((pos - self.origin) / self.side)
-        b += 1.0  # the border's offset (small integers: exact)
-        bucket = np.ravel_multi_index(b.astype(np.intp).T, self._padded, mode="clip")
-        cand = self.table[bucket]  # (N, C)
-        q = np.concatenate((pos, -pos), axis=1)
-        inside = (q[:, None, :] > self._box[cand]).all(axis=2)
-        return cand[np.arange(len(pos)), inside.argmax(axis=1)]
+        bx = self._edges[0].searchsorted(pos[:, 0], side="right")
+        by = self._edges[1].searchsorted(pos[:, 1], side="right")
+        inside = ((pos @ self._signs)[:, None, :] > self._bucket_box[bx, by]).all(axis=2)
+        return self.table[bx, by, inside.argmax(axis=1)]
