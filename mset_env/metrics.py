@@ -187,32 +187,33 @@ class Metrics:
         n = w.n
         if isinstance(rows, slice):  # every world stepped: every pair is theirs
             stepped, local_of = None, None
-            pw, pi, pj, pd = nb.world, nb.i, nb.j, nb.d
+            pw, pi, pj, pd, pk = nb.world, nb.i, nb.j, nb.d, nb.key
             lw = pw
             count = w.b
         else:
             local_of = np.full(w.b, -1)
             local_of[rows] = np.arange(len(rows))
             mine = local_of[nb.world] >= 0
-            pw, pi, pj, pd = nb.world[mine], nb.i[mine], nb.j[mine], nb.d[mine]
+            pw, pi, pj, pd, pk = nb.world[mine], nb.i[mine], nb.j[mine], nb.d[mine], nb.key[mine]
             lw = local_of[pw]
             stepped, count = rows, len(rows)
-        closest = np.full(count, np.inf)
-        if len(pd):
-            np.minimum.at(closest, lw, pd)
+        if count == 1:  # one world: its closest pair is the smallest distance
+            closest = np.minimum.reduce(pd, initial=np.inf, keepdims=True)
+        else:
+            closest = np.full(count, np.inf)
+            if len(pd):
+                np.minimum.at(closest, lw, pd)
         r = pd < cfg.risk_radius_m
-        if np.count_nonzero(r):
+        keys = pk[r]  # sorted, as the pairs are
+        if len(keys):
             risky[lw[r], pi[r]] = True
             risky[lw[r], pj[r]] = True
-        keys = np.sort((pw[r] * n + pi[r]) * n + pj[r])
         new, self._risk_keys = self._entered(self._risk_keys, keys, stepped)
         if len(new):
             world_of, rest = np.divmod(new, n * n)
             a, b = np.divmod(rest, n)
             self._record(world_of, a, b, _has_common_neighbour(world_of, a, b, pw[r], pi[r], pj[r], n))
-        close = pd < cfg.near_miss_m
-        fresh, self._near_keys = self._entered(self._near_keys, np.sort((pw[close] * n + pi[close]) * n + pj[close]),
-                                               stepped)
+        fresh, self._near_keys = self._entered(self._near_keys, pk[pd < cfg.near_miss_m], stepped)
         if len(fresh):
             np.add.at(self.near_misses, fresh // (n * n), 1)
         return closest

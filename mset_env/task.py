@@ -124,6 +124,13 @@ class Observer:
         # Relative (x, y, vx, vy) of a neighbour -> observation entries.
         self._neighbour_scale = np.array([1 / self._radius, 1 / self._radius,
                                           0.5 * self._inv_speed, 0.5 * self._inv_speed])
+        self._range = np.arange(2 * world.b * world.n)
+
+    def _drone_index(self, count: int) -> np.ndarray:
+        """``np.arange(count)``, from one array kept at the largest count asked for."""
+        if len(self._range) < count:
+            self._range = np.arange(max(count, 2 * len(self._range)))
+        return self._range[:count]
 
     def layout(self) -> ObservationLayout:
         w = self.world
@@ -172,24 +179,26 @@ class Observer:
         nb, n, k = out.shape[0], w.n, self.k
         block = out.reshape(nb, n, k, NEIGHBOUR)
         neighbours = w.neighbours
-        if isinstance(rows, slice):  # every world: the pairs' worlds are the rows
-            keep = neighbours.d < self._radius
-            lw = neighbours.world[keep]
+        keep = neighbours.d < self._radius
+        if isinstance(rows, slice):  # every world: the pairs' drones are the rows
+            first, second = neighbours.first, neighbours.second
         else:
             local = np.full(w.b, -1)
             local[rows] = np.arange(nb)
-            keep = (local[neighbours.world] >= 0) & (neighbours.d < self._radius)
-            lw = local[neighbours.world[keep]]
+            lw = local[neighbours.world]
+            keep &= lw >= 0
+            first = lw * n + neighbours.i
+            second = lw * n + neighbours.j
         if not np.count_nonzero(keep):  # nobody has a neighbour in range
             return
-        pi, pj, pd = neighbours.i[keep], neighbours.j[keep], neighbours.d[keep]
-        owner = np.concatenate([lw * n + pi, lw * n + pj])
-        other = np.concatenate([lw * n + pj, lw * n + pi])
-        d = np.concatenate([pd, pd])
-        idx = np.lexsort((other, d, owner))
+        first, second, pd = first[keep], second[keep], neighbours.d[keep]
+        # Each pair once from either drone: sorted by the owner, then the distance, then the other.
+        owner = np.concatenate((first, second))
+        other = np.concatenate((second, first))
+        idx = np.lexsort((other, np.concatenate((pd, pd)), owner))
         owner, other = owner[idx], other[idx]
-        start = np.searchsorted(owner, np.arange(nb * n))
-        rank = np.arange(len(owner)) - start[owner]
+        start = np.searchsorted(owner, self._drone_index(nb * n))
+        rank = self._drone_index(len(owner)) - start[owner]
         use = rank < k
         owner, other, slot = owner[use], other[use], rank[use]
         flat_state = state.reshape(nb * n, 4)
@@ -265,4 +274,7 @@ def individual_reward(weights: dict, cell_gain: np.ndarray, cell_of: np.ndarray,
 def episode_end(all_landed: np.ndarray, cycles: np.ndarray, max_cycles: int) -> tuple[np.ndarray, np.ndarray]:
     """``(terminated, truncated)`` per world: terminated when every drone has landed, truncated
     after ``max_cycles`` decisions otherwise."""
-    return all_landed, ~all_landed & (cycles >= max_cycles)
+    at_limit = cycles >= max_cycles
+    if not np.count_nonzero(at_limit):  # no world at the limit: none truncated
+        return all_landed, at_limit
+    return all_landed, at_limit & ~all_landed

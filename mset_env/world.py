@@ -179,18 +179,36 @@ class _ContactLog:
 class Neighbours:
     """The pairs of flying drones after the last step, in every world: ``(world, i, j, d)`` with
     ``i < j``, sorted by world, ``i`` and ``j``. Swarms of up to ``DENSE_LIMIT`` drones list every
-    flying pair (from their distance matrix, so the closest approach is exact at any distance);
-    larger ones the pairs closer than the search radius (bucketed), so that the pair search does
-    not grow as ``N^2``."""
+    flying pair (from their coordinate differences, so the closest approach is exact at any
+    distance); larger ones the pairs closer than the search radius (bucketed), so that the pair
+    search does not grow as ``N^2``.
 
-    __slots__ = ("world", "i", "j", "d")
+    Each pair also carries its drones' flat indices ``first = world * N + i`` and ``second =
+    world * N + j`` (rows of ``(B * N, ...)`` arrays) and its ``key = first * N + j``, which grows
+    with the sort order, so that a pair is one integer from one step to the next."""
 
-    def __init__(self, world=None, i=None, j=None, d=None) -> None:
+    __slots__ = ("world", "i", "j", "d", "first", "second", "key")
+
+    def __init__(self, world=None, i=None, j=None, d=None, n: int = 1, first=None, second=None, key=None) -> None:
         empty = np.empty(0, np.int64)
         self.world = empty if world is None else world
         self.i = empty if i is None else i
         self.j = empty if j is None else j
         self.d = np.empty(0) if d is None else d
+        if first is None:
+            first = self.world * n + self.i
+            second = first + (self.j - self.i)
+            key = first * n + self.j
+        self.first, self.second, self.key = first, second, key
+
+    def take(self, index: np.ndarray, d: np.ndarray) -> "Neighbours":
+        """The pairs ``index`` of these, with the distances ``d``."""
+        return Neighbours(self.world[index], self.i[index], self.j[index], d, first=self.first[index],
+                          second=self.second[index], key=self.key[index])
+
+    def with_distances(self, d: np.ndarray) -> "Neighbours":
+        """These pairs at the distances ``d``."""
+        return Neighbours(self.world, self.i, self.j, d, first=self.first, second=self.second, key=self.key)
 
     def within(self, radius: float, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pairs ``(i, j, d)`` of world ``b`` with ``i < j`` and ``d < radius``."""
@@ -265,9 +283,11 @@ class World:
         self.contacts = _Contacts(b, n)
         self._noise_rng: list[np.random.Generator | None] = [None] * b
         self._gust_rng: list[np.random.Generator | None] = [None] * b
-        self._noise = np.zeros((b, _NOISE_BLOCK, n, 2))
-        self._noise_at = np.zeros(b, np.int64)
-        self._all = np.arange(b)
+        # World w's block of noise draws is rows w * _NOISE_BLOCK ... of `_noise`; `_noise_row` is
+        # the row each world draws next (one take per step for every world).
+        self._noise = np.zeros((b * _NOISE_BLOCK, n, 2))
+        self._noise_first = np.arange(b) * _NOISE_BLOCK
+        self._noise_row = self._noise_first.copy()
         # (dx^2, dy^2, vx^2, vy^2) -> (dx^2 + dy^2, vx^2 + vy^2), as a matrix product's left factor.
         self._pair_sums = np.array([[1.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
         self.state = np.zeros((b, n, 4))
@@ -302,6 +322,9 @@ class World:
         self.gust = np.zeros((b, 2))
         # Small swarms: every pair i < j of a world (triangle order), their distances computed at once.
         self._all_pairs = np.triu_indices(n, k=1) if n <= DENSE_LIMIT else None
+        if self._all_pairs is not None:  # every world's pairs, in order (their distances filled each step)
+            pi, pj = self._all_pairs
+            self._every_pair = Neighbours(np.repeat(np.arange(b), len(pi)), np.tile(pi, b), np.tile(pj, b), n=n)
         self.neighbours = Neighbours()
 
     # ------------------------------------------------------------------ episodes
@@ -330,7 +353,7 @@ class World:
         if len(np.unique(worlds)) == self.b:
             self._steps_since_full_reset = 0
         self.any_landed = bool(np.count_nonzero(self.landed))
-        self._noise_left = int(_NOISE_BLOCK - self._noise_at.max())
+        self._noise_left = self._noise_block_left()
         self._find_neighbours(worlds)
 
     def _build_space(self, w: int) -> None:
@@ -405,15 +428,23 @@ class World:
     def _refill_noise(self, w: int) -> None:
         cfg = self.config
         if cfg.actuation_noise_mps > 0:
-            self._noise[w] = self._noise_rng[w].normal(0.0, cfg.actuation_noise_mps, (_NOISE_BLOCK, self.n, 2))
-        self._noise_at[w] = 0
+            first = int(self._noise_first[w])
+            self._noise[first:first + _NOISE_BLOCK] = self._noise_rng[w].normal(0.0, cfg.actuation_noise_mps,
+                                                                                (_NOISE_BLOCK, self.n, 2))
+        self._noise_row[w] = self._noise_first[w]
+
+    def _noise_block_left(self) -> int:
+        """Steps until the first world's block of noise draws runs out."""
+        return int(_NOISE_BLOCK - (self._noise_row - self._noise_first).max())
 
     # ------------------------------------------------------------------ queries
 
     @property
     def all_landed(self) -> np.ndarray:
-        """``(B,)``: every drone of the world has landed."""
-        return self.landed.all(axis=1)
+        """``(B,)``: every drone of the world has landed (a new array)."""
+        if not self.any_landed:
+            return np.zeros(self.b, bool)
+        return np.logical_and.reduce(self.landed, axis=1)
 
     @property
     def battery_fraction(self) -> np.ndarray:
@@ -475,8 +506,8 @@ class World:
         if cfg.actuation_noise_mps > 0:
             # No drone holds a commanded velocity exactly; the seeded jitter also keeps perfectly
             # symmetric stand-offs (two discs pushing head-on) from lasting forever.
-            cmd = cmd + self._noise[_at(self._all, rows), _at(self._noise_at, rows)]
-            _add_at(self._noise_at, rows, 1)
+            cmd = cmd + self._noise.take(_at(self._noise_row, rows), axis=0)
+            _add_at(self._noise_row, rows, 1)
         if self.any_landed:
             cmd = cmd * flying[..., None]  # landed drones' control bodies stay still
         out = self._vel_out
@@ -500,16 +531,16 @@ class World:
         if self.any_landed:
             self.was_flying[rows] = flying
         state = (raw[0][None] if len(raw) == 1 else np.stack(raw))[:, self._drone_rows]
-        # Displacement and velocity side by side (a copy: `state` is pymunk's buffer).
-        motion = state.copy()
-        motion[..., :2] -= _at(self.pos, rows)
+        # Displacement and velocity side by side (a new array: `state` is pymunk's buffer).
+        motion = state - _at(self.state, rows)
+        motion[..., 2:] = state[..., 2:]
         self.state[rows] = state  # landed drones sit still: zero velocity and no contacts
         _add_at(self.time_s, rows, cfg.dt_s)
         self._noise_left -= 1
         if self._noise_left <= 0:  # some world has used up its block of actuation noise
-            for w in np.flatnonzero(self._noise_at >= _NOISE_BLOCK).tolist():
+            for w in np.flatnonzero(self._noise_row - self._noise_first >= _NOISE_BLOCK).tolist():
                 self._refill_noise(w)
-            self._noise_left = int(_NOISE_BLOCK - self._noise_at.max())
+            self._noise_left = self._noise_block_left()
 
         pos = state[..., :2]
         disp = motion[..., :2].copy() if self._wind_on else None
@@ -604,39 +635,46 @@ class World:
             return sensing
         world, drone = np.nonzero(sensing)
         m = self.mission.n_cells
-        c = cell[world, drone]
+        c = cell[sensing]  # in the order of nonzero's
         count = np.bincount(world * m + c, minlength=nb * m).reshape(nb, m)
-        self.sensing_s[rows] += count * self._sense_step
-        by_drone = self.sensing_by_drone_s[rows]
+        _add_at(self.sensing_s, rows, count * self._sense_step)
+        by_drone = _at(self.sensing_by_drone_s, rows)  # the array itself for every world, a copy for some
         by_drone[world, drone, c] += self._sense_step
-        self.sensing_by_drone_s[rows] = by_drone
+        if rows is not _EVERY:
+            self.sensing_by_drone_s[rows] = by_drone
         return sensing
 
     def _find_neighbours(self, rows) -> None:
         """:attr:`neighbours` of the worlds ``rows`` after their step (the others' are kept)."""
-        nb = self.neighbours
-        worlds = np.arange(self.b)[rows]
+        nb, n = self.neighbours, self.n
         if self._all_pairs is not None:  # every flying pair, from the pairs' coordinate differences
             pi, pj = self._all_pairs
-            pos = self.pos[worlds]
-            d = np.hypot(pos[:, pi, 0] - pos[:, pj, 0], pos[:, pi, 1] - pos[:, pj, 1])
-            flying = self.flying[worlds]
-            w_idx, p_idx = np.nonzero(flying[:, pi] & flying[:, pj])
-            parts = (worlds[w_idx], pi[p_idx], pj[p_idx], d[w_idx, p_idx])
+            pos = _at(self.pos, rows)
+            diff = pos[:, pi] - pos[:, pj]
+            d = np.hypot(diff[..., 0], diff[..., 1])
+            if rows is _EVERY and not self.any_landed:  # every pair of every world flies
+                new = self._every_pair.with_distances(d.reshape(-1))
+            else:
+                flying = _at(self.flying, rows)
+                both = flying[:, pi] & flying[:, pj]
+                worlds = np.arange(self.b)[rows]
+                index = (worlds[:, None] * len(pi) + np.arange(len(pi)))[both]
+                new = self._every_pair.take(index, d[both])
         else:  # large swarms: a bucketed pair search over the flying drones of every world at once
+            worlds = np.arange(self.b)[rows]
             flying = self.flying[worlds]
             w_idx, d_idx = np.nonzero(flying)
             w_of = worlds[w_idx]
             i, j, d = pairs_within(self.pos[w_of, d_idx], self._query_radius, group=w_of)
-            parts = (w_of[i], d_idx[i], d_idx[j], d)
-        if not isinstance(rows, slice) and len(nb.world):
-            keep_old = ~np.isin(nb.world, worlds)
+            new = Neighbours(w_of[i], d_idx[i], d_idx[j], d, n=n)
+        if rows is not _EVERY and len(nb.world):
+            keep_old = ~np.isin(nb.world, np.arange(self.b)[rows])
             if keep_old.any():
-                parts = tuple(np.concatenate([old[keep_old], new]) for old, new in
-                              zip((nb.world, nb.i, nb.j, nb.d), parts))
-                order = np.lexsort((parts[2], parts[1], parts[0]))
-                parts = tuple(p[order] for p in parts)
-        self.neighbours = Neighbours(*parts)
+                fields = [np.concatenate([getattr(nb, f)[keep_old], getattr(new, f)]) for f in Neighbours.__slots__]
+                order = np.argsort(fields[-1], kind="stable")  # by key: by world, i and j
+                new = Neighbours(*(f[order] for f in fields[:4]), first=fields[4][order],
+                                 second=fields[5][order], key=fields[6][order])
+        self.neighbours = new
 
     def _spot_distance2(self, rows=_EVERY) -> np.ndarray:
         """``(b, N)`` squared distance from each drone of the worlds ``rows`` to the nearest base
@@ -658,7 +696,7 @@ class World:
         else:
             slack = self._spot_slack[rows] - moved
             self._spot_slack[rows] = slack
-        if float(slack.min()) > 0.0:
+        if np.count_nonzero(slack > 0.0) == slack.size:  # every drone still has slack
             return
         d2 = self._spot_distance2(rows)
         r2 = self._landing_r2
