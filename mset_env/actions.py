@@ -64,9 +64,10 @@ class ActionCheck:
     def __init__(self, b: int, n: int, action_mode: str, n_actions: int, label: Callable[[int, int], str]) -> None:
         self.b, self.n, self.action_mode, self.n_actions, self.label = b, n, action_mode, n_actions, label
 
-    def __call__(self, actions, active: np.ndarray) -> np.ndarray:
-        """Validate ``(B, N, 2)`` velocity or ``(B, N)`` waypoint actions of the active worlds;
-        raise ValueError naming the first bad drone. Returns a float64 or int64 array.
+    def __call__(self, actions, active: np.ndarray | None) -> np.ndarray:
+        """Validate ``(B, N, 2)`` velocity or ``(B, N)`` waypoint actions of the active worlds
+        (``active``: a ``(B,)`` mask, None for every world); raise ValueError naming the first bad
+        drone. Returns a float64 or int64 array.
 
         Every adapter's actions come here (nested sequences or arrays of that shape). Actions are
         real numbers of a numeric type: Python or NumPy integers and floats, and bools as the
@@ -82,12 +83,16 @@ class ActionCheck:
         arr = action_array(actions)
         if arr is None or arr.shape != shape or arr.dtype.kind == "O":
             arr = self._explain_actions(actions, arr, shape)
-        rows = active if np.count_nonzero(active) < self.b else slice(None)
+        if active is None:  # every world
+            active = np.ones(self.b, bool)
+            rows = slice(None)
+        else:
+            rows = active if np.count_nonzero(active) < self.b else slice(None)
         if velocity:
             if arr.dtype != np.float64:
                 arr = arr.astype(np.float64)
-            in_range = bool((np.abs(arr[rows]) <= 1.0).all())
-            if not in_range:
+            # The largest magnitude (NaN if there is one) within 1.
+            if not float(np.maximum.reduce(np.abs(arr[rows]), axis=None, initial=0.0)) <= 1.0:
                 bad = ~np.isfinite(arr).all(axis=2) & active[:, None]
                 if bad.any():
                     w, i = np.argwhere(bad)[0]

@@ -44,7 +44,7 @@ def velocity_commands(actions: np.ndarray, max_speed_mps: float) -> np.ndarray:
     """``(..., 2)`` finite actions -> ground velocities in m/s: each entry clipped to ``[-1, 1]``,
     vectors longer than 1 scaled back to length 1, times the top speed. A new array."""
     arr = np.minimum(np.maximum(actions, -1.0), 1.0, dtype=np.float64)
-    norm2 = arr[..., 0] * arr[..., 0] + arr[..., 1] * arr[..., 1]
+    norm2 = np.add.reduce(arr * arr, axis=-1)  # x^2 + y^2
     if np.count_nonzero(norm2 > 1.0):
         arr /= np.sqrt(np.maximum(norm2, 1.0))[..., None]
     arr *= max_speed_mps

@@ -133,7 +133,10 @@ class Metrics:
         every = isinstance(rows, slice) and rows == slice(None)  # the update covers every world
         risky = self._near_wall(w.pos[rows])
         closest = self._pair_update(rows, risky)
-        self.min_separation_m[rows] = np.minimum(self.min_separation_m[rows], closest)
+        if every:
+            np.minimum(self.min_separation_m, closest, out=self.min_separation_m)
+        else:
+            self.min_separation_m[rows] = np.minimum(self.min_separation_m[rows], closest)
         if w.any_landed:
             risky &= w.was_flying[rows]
         self.any_risk = bool(np.count_nonzero(risky))
@@ -155,7 +158,7 @@ class Metrics:
     def _near_wall(self, pos: np.ndarray) -> np.ndarray:
         """``(b, N)``: drones within ``wall_risk_m`` of a wall or obstacle."""
         w = self.world
-        near = (np.abs(pos - w.arena_centre) > self._wall_free).any(axis=-1)
+        near = np.logical_or.reduce(np.abs(pos - w.arena_centre) > self._wall_free, axis=-1)
         if w.obstacle_edges is not None:
             near |= self._near_obstacle(pos).reshape(near.shape)
         return near
@@ -232,7 +235,8 @@ class Metrics:
         elif not len(before):
             new = now
         else:
-            at = np.minimum(np.searchsorted(before, now), len(before) - 1)
+            at = before.searchsorted(now)
+            np.minimum(at, len(before) - 1, out=at)
             new = now[before[at] != now]
         keep = now if kept is None or not len(kept) else np.union1d(kept, now)
         return new, keep
@@ -245,7 +249,7 @@ class Metrics:
         away = pos - anchor
         away *= away
         # Restart the clock of drones that moved on, sense, are at a base or have landed.
-        restart = away[..., 0] + away[..., 1] > self._deadlock_d2
+        restart = np.add.reduce(away, axis=-1) > self._deadlock_d2  # dx^2 + dy^2
         restart |= w.busy[rows]
         np.copyto(anchor, pos, where=restart[..., None])
         still = self._still_steps[rows]
@@ -255,7 +259,7 @@ class Metrics:
         if self._still_bound > self._window_steps:
             self._deadlock_steps[rows] += still > self._window_steps  # the time beyond the window
             if every:
-                self._still_bound = int(still.max(initial=0))
+                self._still_bound = int(np.maximum.reduce(still, axis=None, initial=0))
         if not isinstance(rows, slice):
             self._anchor[rows], self._still_steps[rows] = anchor, still
 

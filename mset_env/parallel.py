@@ -273,7 +273,7 @@ class MsetParallelEnv(ParallelEnv):
         if not self.agents:
             raise RuntimeError("the episode is over; call reset() to start another")
         core = self.core
-        arr = core.check_actions(self._action_rows(actions), core._all_active)
+        arr = core.check_actions(self._action_rows(actions), None)
         rewards, team, costs, terminated, truncated = core.step(arr, per_drone=self.reward_mode != "team")
         agents = self.agents
         done, truncate = bool(terminated[0]), bool(truncated[0])

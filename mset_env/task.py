@@ -198,9 +198,10 @@ class Observer:
         idx = np.lexsort((other, np.concatenate((pd, pd)), owner))
         owner, other = owner[idx], other[idx]
         start = np.searchsorted(owner, self._drone_index(nb * n))
-        rank = self._drone_index(len(owner)) - start[owner]
-        use = rank < k
-        owner, other, slot = owner[use], other[use], rank[use]
+        slot = self._drone_index(len(owner)) - start[owner]  # rank among the owner's neighbours
+        if k < n - 1:  # a drone may have more neighbours than slots: the nearest K fill them
+            use = slot < k
+            owner, other, slot = owner[use], other[use], slot[use]
         flat_state = state.reshape(nb * n, 4)
         flat = block.reshape(nb * n, k, NEIGHBOUR)
         rel = (flat_state[other] - flat_state[owner]) * self._neighbour_scale

@@ -190,11 +190,10 @@ class Neighbours:
     __slots__ = ("world", "i", "j", "d", "first", "second", "key")
 
     def __init__(self, world=None, i=None, j=None, d=None, n: int = 1, first=None, second=None, key=None) -> None:
-        empty = np.empty(0, np.int64)
-        self.world = empty if world is None else world
-        self.i = empty if i is None else i
-        self.j = empty if j is None else j
-        self.d = np.empty(0) if d is None else d
+        if world is None:  # no pairs
+            world = i = j = np.empty(0, np.int64)
+            d = np.empty(0)
+        self.world, self.i, self.j, self.d = world, i, j, d
         if first is None:
             first = self.world * n + self.i
             second = first + (self.j - self.i)
@@ -549,7 +548,8 @@ class World:
         # the speed's (each a sum of two squares and exact zeros: the same as adding the pair).
         norms = self._pair_sums @ motion.reshape(-1, 4).T
         np.sqrt(norms, out=norms)
-        dist, speed = norms.reshape(2, *motion.shape[:2])
+        norms = norms.reshape(2, *motion.shape[:2])
+        dist, speed = norms[0], norms[1]
         hovering = speed <= cfg.hover_speed_mps
         if self.any_landed:
             hovering &= flying
