@@ -4,7 +4,7 @@
 whose contiguous shard holds it, as a :class:`~.batch.Batch` of its own, so each world computes
 exactly what it computes in one process: results are bit-identical for every number of workers.
 Per step the parent checks the actions, writes them into one shared-memory block, wakes every
-worker through its pipe and waits; each worker steps its worlds and writes their observations,
+worker and waits; each worker steps its worlds and writes their observations,
 rewards, costs and flags into its rows of the block, and sends back only the reports (and, under
 SAME_STEP, the last observations) of the worlds whose episode ended.
 
@@ -13,12 +13,18 @@ pair, not ``multiprocessing`` children: nothing of the user's main module runs a
 script needs no ``if __name__ == "__main__"`` guard and notebooks work. A worker that dies makes
 the parent raise :class:`WorkerError` and shut the others down; a worker whose parent dies sees
 its socket close and exits.
+
+A step wakes each worker through an eventfd of its own where the platform has them (Linux). A
+write to a socket wakes its reader as the writer's successor on the writer's core, which holds
+the parent back from waking the next worker for up to a millisecond; an eventfd's wake-up sends
+the worker to an idle core instead. Elsewhere the step goes over the socket like every command.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import select
 import socket
 import subprocess
 import sys
@@ -97,20 +103,41 @@ class _Shared:
 
 
 _BOOT = ("import json, os, sys; sys.path[:0] = json.loads(os.environ['MSET_WORKER_PATH']); "
-         "from mset_env.workers import _main; _main(int(sys.argv[1]))")
+         "from mset_env.workers import _main; _main(int(sys.argv[1]), int(sys.argv[2]))")
+_EVENTFD = hasattr(os, "eventfd")  # a step's wake-up through an eventfd (Linux), else the socket
 
 
-def _main(fd: int) -> None:
-    """A worker process: its first message says what to build, then it serves commands."""
+def _main(fd: int, go: int) -> None:
+    """A worker process: its first message says what to build, then it serves commands (``go``:
+    the eventfd that starts a step, -1 for none)."""
     conn = Connection(fd)
     try:
-        _work(conn, *conn.recv())
+        _work(conn, go, *conn.recv())
     except (EOFError, OSError, KeyboardInterrupt):  # the parent is gone, or stopped us
         pass
 
 
-def _work(conn, settings: EnvSettings, lo: int, hi: int, mode: str, render: bool, name: str, specs: dict) -> None:
-    """A worker's loop: its shard of the worlds as a :class:`Batch`, commands from the socket."""
+def _commands(conn: Connection, go: int):
+    """``(command, args)`` as they come: ``("step", ())`` for each wake-up on ``go``, the others
+    from the socket (a step first when both are ready: it was sent first)."""
+    if go < 0:
+        while True:
+            yield conn.recv()
+    poller = select.poll()
+    poller.register(conn.fileno(), select.POLLIN)
+    poller.register(go, select.POLLIN)
+    while True:
+        ready = {fd for fd, _ in poller.poll()}
+        if go in ready:
+            os.eventfd_read(go)
+            yield "step", ()
+        elif ready:
+            yield conn.recv()  # a command, or EOFError when the parent is gone
+
+
+def _work(conn, go: int, settings: EnvSettings, lo: int, hi: int, mode: str, render: bool, name: str,
+          specs: dict) -> None:
+    """A worker's loop: its shard of the worlds as a :class:`Batch`, commands from the parent."""
     shared = _Shared(specs, name)
     rows = {key: arr[lo:hi] for key, arr in shared.arrays.items()}
     try:
@@ -119,10 +146,11 @@ def _work(conn, settings: EnvSettings, lo: int, hi: int, mode: str, render: bool
         conn.send(("error", exc, traceback.format_exc()))
         shared.close()
         return
+    commands = _commands(conn, go)
     try:
         while True:
             try:
-                command, args = conn.recv()
+                command, args = next(commands)
             except (EOFError, OSError):  # the parent is gone
                 return
             try:
@@ -158,8 +186,8 @@ def _serve(batch: Batch, rows: dict, lo: int, command: str, args: tuple) -> Any:
     raise ValueError(f"unknown worker command {command!r}")
 
 
-def _shut_down(procs: list, conns: list, shared: _Shared) -> None:
-    """Stop the workers (asking first, then terminating), free the shared memory."""
+def _shut_down(procs: list, conns: list, shared: _Shared, go: list) -> None:
+    """Stop the workers (asking first, then terminating), free the shared memory and the eventfds."""
     for conn, proc in zip(conns, procs):
         if proc.poll() is None:
             try:
@@ -174,14 +202,18 @@ def _shut_down(procs: list, conns: list, shared: _Shared) -> None:
             proc.wait()
     for conn in conns:
         conn.close()
+    for fd in go:
+        os.close(fd)
+    go.clear()
     shared.close()
 
 
-def _start_worker(args: tuple) -> tuple[subprocess.Popen, Connection]:
+def _start_worker(args: tuple, go: int) -> tuple[subprocess.Popen, Connection]:
     mine, theirs = socket.socketpair()
     env = {**os.environ, "MSET_WORKER_PATH": json.dumps([p for p in sys.path if isinstance(p, str)])}
+    fds = [theirs.fileno()] + ([go] if go >= 0 else [])
     try:
-        proc = subprocess.Popen([sys.executable, "-c", _BOOT, str(theirs.fileno())], pass_fds=[theirs.fileno()],
+        proc = subprocess.Popen([sys.executable, "-c", _BOOT, str(theirs.fileno()), str(go)], pass_fds=fds,
                                 env=env, stdin=subprocess.DEVNULL)
     finally:
         theirs.close()
@@ -212,10 +244,14 @@ class ShardedBatch:
         self._arrays = self._shared.arrays
         self._procs: list[subprocess.Popen] = []
         self._conns: list[Connection] = []
+        self._go: list[int] = []  # each worker's eventfd that starts a step
         self._closed = False
-        self._finalizer = weakref.finalize(self, _shut_down, self._procs, self._conns, self._shared)
+        self._finalizer = weakref.finalize(self, _shut_down, self._procs, self._conns, self._shared, self._go)
         for lo, hi in self.bounds:
-            proc, conn = _start_worker((settings, lo, hi, autoreset_mode, render, self._shared.shm.name, specs))
+            go = os.eventfd(0, os.EFD_CLOEXEC) if _EVENTFD else -1
+            if go >= 0:
+                self._go.append(go)
+            proc, conn = _start_worker((settings, lo, hi, autoreset_mode, render, self._shared.shm.name, specs), go)
             self._procs.append(proc)
             self._conns.append(conn)
         self._all("ping")
@@ -324,8 +360,13 @@ class ShardedBatch:
         a = self._arrays
         a["actions"][...] = actions
         a["active"][...] = active
+        if self._closed:
+            raise RuntimeError("the vector env is closed")
         for k in range(len(self.bounds)):
-            self._send(k, "step")
+            if self._go:
+                os.eventfd_write(self._go[k], 1)
+            else:
+                self._send(k, "step")
 
     def step_wait(self) -> BatchStep:
         a = self._arrays
