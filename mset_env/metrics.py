@@ -193,6 +193,7 @@ class Metrics:
             pw, pi, pj, pd, pk = nb.world, nb.i, nb.j, nb.d, nb.key
             lw = pw
             count = w.b
+            first, second = nb.first, nb.second  # rows of the (b * N) drones
         else:
             local_of = np.full(w.b, -1)
             local_of[rows] = np.arange(len(rows))
@@ -200,6 +201,8 @@ class Metrics:
             pw, pi, pj, pd, pk = nb.world[mine], nb.i[mine], nb.j[mine], nb.d[mine], nb.key[mine]
             lw = local_of[pw]
             stepped, count = rows, len(rows)
+            first = lw * n + pi
+            second = first + (pj - pi)
         if count == 1:  # one world: its closest pair is the smallest distance
             closest = np.minimum.reduce(pd, initial=np.inf, keepdims=True)
         else:
@@ -209,8 +212,8 @@ class Metrics:
         r = pd < cfg.risk_radius_m
         keys = pk[r]  # sorted, as the pairs are
         if len(keys):
-            risky[lw[r], pi[r]] = True
-            risky[lw[r], pj[r]] = True
+            risky.put(first[r], True)  # by flat index: row * N + drone
+            risky.put(second[r], True)
         new, self._risk_keys = self._entered(self._risk_keys, keys, stepped)
         if len(new):
             world_of, rest = np.divmod(new, n * n)

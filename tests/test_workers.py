@@ -74,6 +74,25 @@ def test_two_workers_give_the_same_bytes_across_an_autoreset(mode):
     _same_bytes(mode, 70, (2,))
 
 
+def test_steps_started_over_the_socket_give_the_same_bytes(monkeypatch):
+    """Where the platform has no eventfd, a step starts over the worker's socket like any command."""
+    from mset_env import workers
+
+    monkeypatch.setattr(workers, "_EVENTFD", False)
+    venv = mset_env.vector_env(n_drones=3, num_envs=12, max_cycles=60, num_workers=2)
+    assert venv.batch._go == []  # nothing but the sockets
+    _same_bytes_as_one_worker(venv, "velocity", 70)
+
+
+def _same_bytes_as_one_worker(venv, mode: str, steps: int) -> None:
+    one = mset_env.vector_env(num_workers=1, n_drones=venv.n_drones, num_envs=venv.num_envs, max_cycles=60)
+    try:
+        assert _run(venv, mode, steps, seed=21) == _run(one, mode, steps, seed=21)
+    finally:
+        venv.close()
+        one.close()
+
+
 @pytest.mark.parametrize("autoreset", [AutoresetMode.SAME_STEP, AutoresetMode.DISABLED], ids=lambda m: m.name)
 def test_the_central_vector_env_with_workers_is_the_in_process_one(autoreset):
     kwargs = dict(num_envs=5, vectorization_mode="vector_entry_point", n_drones=2, max_cycles=15,
