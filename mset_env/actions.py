@@ -63,6 +63,8 @@ class ActionCheck:
 
     def __init__(self, b: int, n: int, action_mode: str, n_actions: int, label: Callable[[int, int], str]) -> None:
         self.b, self.n, self.action_mode, self.n_actions, self.label = b, n, action_mode, n_actions, label
+        self._every = np.ones(b, bool)  # the mask of every world (read only)
+        self._every.flags.writeable = False
 
     def __call__(self, actions, active: np.ndarray | None) -> np.ndarray:
         """Validate ``(B, N, 2)`` velocity or ``(B, N)`` waypoint actions of the active worlds
@@ -84,7 +86,7 @@ class ActionCheck:
         if arr is None or arr.shape != shape or arr.dtype.kind == "O":
             arr = self._explain_actions(actions, arr, shape)
         if active is None:  # every world
-            active = np.ones(self.b, bool)
+            active = self._every
             rows = slice(None)
         else:
             rows = active if np.count_nonzero(active) < self.b else slice(None)

@@ -29,7 +29,7 @@ from .geometry import distance_to_edges
 from .missions import Mission
 from .report import RISK_TYPES, MissionReport, mismatch_pct, mismatch_rss, under_over_pct
 from .spatial import expand_ranges
-from .world import World
+from .world import World, _add_at
 
 __all__ = ["RISK_TYPES", "HEAD_ON_COS", "classify_encounter", "Metrics"]
 
@@ -142,7 +142,7 @@ class Metrics:
         self.any_risk = bool(np.count_nonzero(risky))
         if self.any_risk:
             step_risk = w.step_distance_m[rows] * risky
-            self.risk_distance_m[rows] += step_risk
+            _add_at(self.risk_distance_m, rows, step_risk)
             self.step_risk_m[rows] = step_risk
             self._step_risk_set = True
         elif self._step_risk_set:
@@ -260,7 +260,7 @@ class Metrics:
         np.copyto(still, 0, where=restart)
         self._still_bound += 1
         if self._still_bound > self._window_steps:
-            self._deadlock_steps[rows] += still > self._window_steps  # the time beyond the window
+            _add_at(self._deadlock_steps, rows, still > self._window_steps)  # the time beyond the window
             if every:
                 self._still_bound = int(np.maximum.reduce(still, axis=None, initial=0))
         if not isinstance(rows, slice):

@@ -157,5 +157,5 @@ class CellIndex:
         """``(N,)`` cell index per point, -1 where the point is in no cell."""
         bx = self._edges[0].searchsorted(pos[:, 0], side="right")
         by = self._edges[1].searchsorted(pos[:, 1], side="right")
-        inside = ((pos @ self._signs)[:, None, :] > self._bucket_box[bx, by]).all(axis=2)
+        inside = np.logical_and.reduce((pos @ self._signs)[:, None, :] > self._bucket_box[bx, by], axis=2)
         return self.table[bx, by, inside.argmax(axis=1)]

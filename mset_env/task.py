@@ -197,7 +197,7 @@ class Observer:
         other = np.concatenate((second, first))
         idx = np.lexsort((other, np.concatenate((pd, pd)), owner))
         owner, other = owner[idx], other[idx]
-        start = np.searchsorted(owner, self._drone_index(nb * n))
+        start = owner.searchsorted(self._drone_index(nb * n))
         slot = self._drone_index(len(owner)) - start[owner]  # rank among the owner's neighbours
         if k < n - 1:  # a drone may have more neighbours than slots: the nearest K fill them
             use = slot < k
@@ -240,8 +240,8 @@ def team_reward(weights: dict, improvement: np.ndarray, energy_j: np.ndarray, ri
                 contacts: np.ndarray) -> np.ndarray:
     """``(b,)`` team reward of a step from the mismatch improvement ``(b,)``, the drones' energy
     and risk distance ``(b, N)`` (None: no risk in the step) and the contacts that started ``(b,)``."""
-    return team_reward_of_sums(weights, improvement, energy_j.sum(axis=1),
-                               None if risk_m is None else risk_m.sum(axis=1), contacts)
+    return team_reward_of_sums(weights, improvement, np.add.reduce(energy_j, axis=1),
+                               None if risk_m is None else np.add.reduce(risk_m, axis=1), contacts)
 
 
 def team_reward_of_sums(weights: dict, improvement, energy_j, risk_m, contacts):
