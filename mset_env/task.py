@@ -125,6 +125,13 @@ class Observer:
         self._neighbour_scale = np.array([1 / self._radius, 1 / self._radius,
                                           0.5 * self._inv_speed, 0.5 * self._inv_speed])
         self._range = np.arange(2 * world.b * world.n)
+        self._one = np.ones((2 * world.b * world.n, 1))
+
+    def _ones(self, count: int) -> np.ndarray:
+        """``(count, 1)`` ones (the neighbour flag), from one array kept at the largest count asked for."""
+        if len(self._one) < count:
+            self._one = np.ones((max(count, 2 * len(self._one)), 1))
+        return self._one[:count]
 
     def _drone_index(self, count: int) -> np.ndarray:
         """``np.arange(count)``, from one array kept at the largest count asked for."""
@@ -206,9 +213,8 @@ class Observer:
         flat = block.reshape(nb * n, k, NEIGHBOUR)
         rel = (flat_state[other] - flat_state[owner]) * self._neighbour_scale
         np.minimum(np.maximum(rel, -1.0, out=rel), 1.0, out=rel)  # neighbours are within range
-        flat[owner, slot, 0:4] = rel
-        flat[owner, slot, 4] = priority_norm.reshape(-1)[other]
-        flat[owner, slot, 5] = 1.0
+        # Each slot's six entries in one write: the relative state, the priority, the flag.
+        flat[owner, slot] = np.concatenate((rel, priority_norm.reshape(-1, 1)[other], self._ones(len(owner))), axis=1)
 
 
 def mismatch(sensed_units: np.ndarray, requirements: np.ndarray, req_total: np.ndarray) -> np.ndarray:

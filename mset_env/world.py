@@ -207,7 +207,10 @@ class Neighbours:
 
     def with_distances(self, d: np.ndarray) -> "Neighbours":
         """These pairs at the distances ``d``."""
-        return Neighbours(self.world, self.i, self.j, d, first=self.first, second=self.second, key=self.key)
+        new = object.__new__(Neighbours)
+        new.world, new.i, new.j, new.d = self.world, self.i, self.j, d
+        new.first, new.second, new.key = self.first, self.second, self.key
+        return new
 
     def within(self, radius: float, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pairs ``(i, j, d)`` of world ``b`` with ``i < j`` and ``d < radius``."""
