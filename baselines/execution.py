@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mset_env.controller import approach_speed  # the env's waypoint controller uses the same profile
+from mset_env.sim.controller import approach_speed  # the env's waypoint controller uses the same profile
 
 __all__ = ["Waypoint", "PlanFollower", "waypoints_for_route", "with_cells", "cell_at", "approach_speed"]
 

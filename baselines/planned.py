@@ -17,13 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from ..checks import is_json_number
+from ..sim.checks import is_json_number
 from ..files import atomic_output, read_text, shown
 from ..missions import MAX_COORD_M
 from .epos import solve
 from .execution import PlanFollower, Waypoint, approach_speed, waypoints_for_route, with_cells
 from .plans import cached_plans
-from ..policy import Policy
+from ..policies.policy import Policy
 
 __all__ = ["PlannedPolicy", "EposPolicy", "load_mset_plan_file", "write_mset_plan_file", "MsetPlanError",
            "MAX_PLAN_FILE_BYTES", "MAX_WAIT_S"]

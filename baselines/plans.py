@@ -46,8 +46,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mset_env.energy import CRAZYFLIE_2_1, DronePreset
-from mset_env.geometry import start_positions
+from mset_env.sim.energy import CRAZYFLIE_2_1, DronePreset
+from mset_env.sim.geometry import start_positions
 from mset_env.missions import Mission
 
 __all__ = ["Route", "PlanSet", "generate_plans", "cached_plans", "plan_cache_info", "clear_plan_cache",

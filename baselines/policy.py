@@ -1,10 +1,10 @@
-"""The policy contract and registry, now :mod:`mset_env.policy`. This import path is kept for one
+"""The policy contract and registry, now :mod:`mset_env.policies.policy`. This import path is kept for one
 version: importing it gives that very module."""
 
 from __future__ import annotations
 
 import sys
 
-from .. import policy as _policy
+from ..policies import policy as _policy
 
 sys.modules[__name__] = _policy

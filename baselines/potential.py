@@ -49,7 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mset_env.geometry import distance_to_edges, polygon_edges
+from mset_env.sim.geometry import distance_to_edges, polygon_edges
 
 from .execution import Waypoint, approach_speed
 from .planned import PlannedPolicy

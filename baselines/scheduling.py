@@ -9,7 +9,7 @@ next, through any pass-through points (detours) between them.
 Conflicts, as M-SET finds them (within ``d_min_m``, centre to centre):
 
 - two drones moving at the same time come within ``d_min_m``: ``parallel`` when they fly in
-  opposite directions (:func:`mset_env.metrics.classify_encounter` with the ``"opposing"`` rule),
+  opposite directions (:func:`mset_env.sim.metrics.classify_encounter` with the ``"opposing"`` rule),
   else ``cross``;
 - ``destination_occupied``: a drone arrives at a stop within ``d_min_m`` of a drone hovering there
   (sensing or waiting).
@@ -48,8 +48,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mset_env.energy import CRAZYFLIE_2_1, DronePreset
-from mset_env.metrics import classify_encounter
+from mset_env.sim.energy import CRAZYFLIE_2_1, DronePreset
+from mset_env.sim.metrics import classify_encounter
 
 from .execution import PlanFollower, Waypoint, approach_speed
 from .planned import PlannedPolicy

@@ -1,6 +1,6 @@
 """Replaying missions on Crazyflie drones (installed as ``mset_env.hardware``).
 
-The path from simulation to flight: a :class:`~mset_env.trace.Trace` recorded with
+The path from simulation to flight: a :class:`~mset_env.policies.trace.Trace` recorded with
 ``mset run --record`` -> a :class:`~mset_env.hardware.plan.FlightPlan` (compressed ``go_to`` legs
 or a velocity setpoint stream) -> :func:`~mset_env.hardware.validate.check_plan` against the lab's
 :class:`~mset_env.hardware.validate.Lab` (geofence, altitude band, separation and downwash,
@@ -10,10 +10,10 @@ backend (:class:`~mset_env.hardware.backends.DryRunBackend` by default, or
 :class:`~mset_env.hardware.backends.CflibBackend` for real drones) with line-by-line logs and the
 safety behaviour -> :mod:`~mset_env.hardware.battery` for energy from the voltage logs.
 Only :class:`CflibBackend` needs cflib (the ``hardware`` extra). Traces are recorded by
-:mod:`mset_env.trace`; this package reads them and never imports the environment.
+:mod:`mset_env.policies.trace`; this package reads them and never imports the environment.
 """
 
-from ..trace import Trace, TraceError, load_trace
+from ..policies.trace import Trace, TraceError, load_trace
 from .backends import CflibBackend, DryRunBackend, SimulatedClock, WallClock
 from .battery import compare_with_model, estimate_log, load_vbat_log
 from .flight import FlightRefused, FlightResult, Safety, TelemetryError, fly, schedule

@@ -23,7 +23,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..energy import CRAZYFLIE_2_1, DronePreset
+from ..sim.energy import CRAZYFLIE_2_1, DronePreset
 from .battery import capacity_c, loaded_voltage
 from .plan import smoothstep
 

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..energy import CRAZYFLIE_2_1, DronePreset
+from ..sim.energy import CRAZYFLIE_2_1, DronePreset
 from ..files import parse_decimal, read_bounded
 
 __all__ = ["LIPO_OCV", "MAX_LOG_BYTES", "ocv", "soc_from_ocv", "loaded_voltage", "capacity_c", "VbatLogError",

@@ -1,6 +1,6 @@
 """Flight plans: what each Crazyflie is told to do, and where it is expected to be.
 
-Two kinds, both from a :class:`~mset_env.trace.Trace`:
+Two kinds, both from a :class:`~mset_env.policies.trace.Trace`:
 
 - ``waypoints`` (:func:`plan_waypoints`): each drone's recorded path compressed into high-level
   ``go_to`` legs with durations: a leg grows while the straight, constant-speed line between its
@@ -29,8 +29,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..checks import is_json_number
-from ..trace import MAX_DT_S, MIN_DT_S, Trace
+from ..sim.checks import is_json_number
+from ..policies.trace import MAX_DT_S, MIN_DT_S, Trace
 
 __all__ = ["FLIGHT_PERIOD_S", "Leg", "DronePlan", "FlightPlan", "Trajectory", "plan_waypoints", "plan_setpoints",
            "smoothstep", "on_ticks"]

@@ -67,7 +67,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..energy import CRAZYFLIE_2_1, DronePreset
+from ..sim.energy import CRAZYFLIE_2_1, DronePreset
 from ..files import load_json, shown
 from .plan import FLIGHT_PERIOD_S, FlightPlan, Trajectory, on_ticks, smoothstep
 

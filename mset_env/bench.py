@@ -5,7 +5,7 @@ map's seeded requirements (``mission_seed=map``), flown once by the method with 
 ``seed * 100003 + map``. A run's key holds everything that decides its result:
 ``method|mission|n_drones|map|seed|v2:<digest>``, readable at the front, then (after the key
 format's version) a SHA-256 of the run's fully resolved env settings (every field of the
-:class:`~mset_env.core.EnvSettings` that :func:`~mset_env.core.make_settings` builds, defaults
+:class:`~mset_env.sim.core.EnvSettings` that :func:`~mset_env.sim.core.make_settings` builds, defaults
 included: the world, the drone preset, the reward weights, the resolved ``max_cycles``, the action
 mode...), of the resolved mission's content (a rewritten mission file is another mission) and of the
 policy (its name and class, what it is built with, and the content of the files it is built from: a
@@ -66,8 +66,8 @@ from typing import Callable, Iterable, Iterator, Mapping
 
 import numpy as np
 
-from .checks import is_integer, is_json_number
-from .settings import per_run_names
+from .sim.checks import is_integer, is_json_number
+from .sim.settings import per_run_names
 from .files import (atomic_output, check_replaceable, load_json, open_output, parse_json, read_bounded,
                     remove_temporaries, shown)
 
@@ -106,7 +106,7 @@ class SweepLimits:
 LIMITS = SweepLimits()
 
 # Set by the sweep for each run; an ``env`` setting may not override them.
-_RUN_ARGUMENTS = per_run_names()  # the settings each run sets (mset_env.settings)
+_RUN_ARGUMENTS = per_run_names()  # the settings each run sets (mset_env.sim.settings)
 
 
 class SweepConfigError(ValueError):
@@ -193,8 +193,8 @@ def _same_file(name: str) -> str:
 def _methods(value) -> tuple[str, ...]:
     """Registered policies in lower case (make_policy reads them in any case); a weights-only model
     as its ``.npz`` (its folder and either file name one model); other paths normalised."""
-    from mset_env.policy import POLICIES
-    from mset_env.models import is_model, model_paths
+    from mset_env.policies.policy import POLICIES
+    from mset_env.policies.models import is_model, model_paths
 
     names = _names("methods", value)
     names = tuple(name.lower() if name.lower() in POLICIES
@@ -430,7 +430,7 @@ class Run:
     """One mission flown once, as :func:`plan_runs` plans it. ``max_cycles``, ``action_mode`` and
     ``env`` are what its env is made with (``max_cycles`` None: the mission's time limit);
     ``trust`` lets the method be one whose loading runs code (an entry point, a model that
-    unpickles: see :func:`mset_env.policy.make_policy`); ``model`` is the
+    unpickles: see :func:`mset_env.policies.policy.make_policy`); ``model`` is the
     :func:`model_digest` of a trained model's files; ``digest`` is the digest of everything that
     decides the result (the key's tail, see the module docstring), which :func:`run_one` checks
     before it flies, so that a run whose mission, policy or settings changed since it was planned
@@ -516,7 +516,7 @@ def _resolved_env(mission: str, n_drones: int, map_id: int, max_cycles: int | No
                   env: dict) -> dict:
     """The settings an env of the run would have, every field resolved (defaults included), by the
     function the env itself builds them with, as JSON data (:func:`_plain`)."""
-    from .core import make_settings
+    from .sim.core import make_settings
 
     try:
         settings = make_settings("parallel_env", mission, n_drones, action_mode, max_cycles, mission_seed=map_id,
@@ -597,9 +597,9 @@ def _flown_with(envs: list[dict]) -> dict:
 def method_settings(config: SweepConfig, policy) -> tuple[int | None, str, dict]:
     """``(max_cycles, action_mode, env)`` a method flies the sweep in: the policy's own
     (``policy.flies_in``), with what the sweep sets explicitly taking precedence (see
-    :func:`mset_env.policy.flight_env`). So one sweep flies the paper's methods in velocity
+    :func:`mset_env.policies.policy.flight_env`). So one sweep flies the paper's methods in velocity
     mode and a waypoint model in its own mode, decision period and task."""
-    from mset_env.policy import flight_env
+    from mset_env.policies.policy import flight_env
 
     return flight_env(policy, config.action_mode, config.max_cycles, config.env)
 
@@ -609,8 +609,8 @@ def model_digest(method: str) -> str | None:
     names no file (a registered policy, an entry point). The files are a weights-only model's
     ``.npz`` and ``.json``, a model file (an SB3 zip), or every file of a model folder (an RLlib
     checkpoint), each with its name and size. Raises :class:`RunError` if one cannot be read."""
-    from mset_env.policy import POLICIES
-    from mset_env.models import is_model, model_paths
+    from mset_env.policies.policy import POLICIES
+    from mset_env.policies.models import is_model, model_paths
 
     if method.lower() in POLICIES:
         return None
@@ -637,7 +637,7 @@ def model_digest(method: str) -> str | None:
 
 def _policy(method: str, trust: bool):
     """The one place a sweep makes its policies (the runs and :func:`check_config`)."""
-    from mset_env.policy import make_policy
+    from mset_env.policies.policy import make_policy
 
     return make_policy(method, trust=trust)
 
@@ -657,7 +657,7 @@ def run_one(run: Run) -> dict:
     env settings have changed since it was planned, and a flight whose row is no result (a number
     the tables read that is missing or not finite)."""
     from mset_env.baselines.plans import plan_cache_info
-    from mset_env.rollout import run_episode
+    from mset_env.policies.rollout import run_episode
 
     start = time.perf_counter()
     generated = plan_cache_info()["misses"]
@@ -968,7 +968,7 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
         use_ray: run as Ray tasks, on ``ray_address`` (a cluster) or a local Ray.
         progress: show a progress bar and notes on stderr.
         limit: stop after this many new runs (the rest are left for a rerun).
-        trust: allow methods whose loading runs code (see :func:`mset_env.policy.make_policy`).
+        trust: allow methods whose loading runs code (see :func:`mset_env.policies.policy.make_policy`).
         report: also write ``summary.md`` and the figure of each mission (:func:`write_report`).
 
     Returns the rows of ``config``'s runs. Raises :class:`SweepBusyError` if another sweep holds

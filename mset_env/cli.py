@@ -214,14 +214,14 @@ def _train(args) -> int:
         common["n_drones"] = args.drones[0] if len(args.drones) == 1 else tuple(args.drones)
     try:
         if args.framework == "rllib":
-            from mset_env.train_rllib import RLlibConfig, train
+            from mset_env.train.rllib import RLlibConfig, train
 
             config = RLlibConfig(**common, iterations=args.iterations, train_batch_size=args.train_batch_size,
                                  minibatch_size=max(1, min(250, args.train_batch_size // 4)),
                                  num_env_runners=args.num_env_runners, address=args.address)
             amount = f"{config.iterations} iterations"
         else:
-            from mset_env.train_sb3 import SB3Config, train
+            from mset_env.train.sb3 import SB3Config, train
 
             given = {k: v for k, v in (("timesteps", args.timesteps), ("worlds_per_size", args.worlds_per_size)) if v is not None}
             config = SB3Config(**common, **given, checkpoint_every=args.checkpoint_every, log=args.log)
@@ -239,8 +239,8 @@ def _train(args) -> int:
 
 
 def _export_model(args) -> int:
-    from mset_env.policy import make_policy
-    from mset_env.models import model_paths
+    from mset_env.policies.policy import make_policy
+    from mset_env.policies.models import model_paths
 
     out = args.out / "model" if args.out.is_dir() else args.out
     try:
@@ -252,11 +252,11 @@ def _export_model(args) -> int:
         return 2
     try:
         if hasattr(policy, "model"):  # SB3
-            from mset_env.train_sb3 import export_sb3
+            from mset_env.train.sb3 import export_sb3
 
             path = export_sb3(policy.model, out, policy.trained_with, {"source": str(args.source)})
         elif hasattr(policy, "module"):  # RLlib
-            from mset_env.train_rllib import export_rllib
+            from mset_env.train.rllib import export_rllib
 
             path = export_rllib(policy.module, out, policy.trained_with, {"source": str(args.source)})
         else:
@@ -280,10 +280,10 @@ _RUN_OPTIONS = {"mission": "--mission", "n_drones": "--drones", "mission_seed": 
 
 def _run(args) -> int:
     import mset_env
-    from mset_env.policy import flight_env, make_policy
-    from mset_env.render import save_animation
-    from mset_env.rollout import run_episode
-    from mset_env.trace import TraceRecorder
+    from mset_env.policies.policy import flight_env, make_policy
+    from mset_env.envs.render import save_animation
+    from mset_env.policies.rollout import run_episode
+    from mset_env.policies.trace import TraceRecorder
 
     try:
         for key in dict(args.env or ()):
@@ -516,10 +516,10 @@ def _report_sweep(rows, out: Path, elapsed: float) -> None:
 def _demo(args) -> int:
     import mset_env
     from mset_env import bench
-    from mset_env.policy import make_policy
+    from mset_env.policies.policy import make_policy
     from mset_env.files import remove_temporaries
-    from mset_env.render import save_animation
-    from mset_env.rollout import run_episode
+    from mset_env.envs.render import save_animation
+    from mset_env.policies.rollout import run_episode
 
     code = _sweep_and_report("demo", bench.PRESETS["quick"], args.out, workers=args.workers)
     if code or args.no_animation:

@@ -40,9 +40,9 @@ from typing import Sequence
 
 import numpy as np
 
-from .energy import CRAZYFLIE_2_1
+from .sim.energy import CRAZYFLIE_2_1
 from .files import parse_decimal, read_bounded, read_text
-from .geometry import first_overlap
+from .sim.geometry import first_overlap
 
 __all__ = [
     "MissionError",

@@ -67,8 +67,8 @@ from typing import Callable
 import numpy as np
 
 import mset_env
-from mset_env import spatial
-from mset_env.controller import velocity_commands
+from mset_env.sim import spatial
+from mset_env.sim.controller import velocity_commands
 
 
 def parse_args() -> argparse.Namespace:

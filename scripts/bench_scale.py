@@ -91,7 +91,7 @@ def measure_load(rows: int) -> dict:
 
 
 def measure_start_positions(name: str, n: int) -> dict:
-    from mset_env.geometry import start_positions
+    from mset_env.sim.geometry import start_positions
 
     mission = build_mission(name)
     before = rss_mb()

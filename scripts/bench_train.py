@@ -30,7 +30,7 @@ from functools import partial
 
 import torch
 
-from mset_env.train_sb3 import RECIPE, SB3Config, make_ppo, make_supersuit_vec_env, make_vec_env
+from mset_env.train.sb3 import RECIPE, SB3Config, make_ppo, make_supersuit_vec_env, make_vec_env
 
 TIMESTEPS = 60_000
 REPEATS = 2

@@ -2,7 +2,7 @@
 
     python scripts/train_testbed.py [--out mset-train-testbed] [--timesteps 3000000] [--ship]
 
-Trains :data:`mset_env.train_sb3.RECIPE` (testbed maps of mission seeds 0..999 only, 1 to 4 drones,
+Trains :data:`mset_env.train.sb3.RECIPE` (testbed maps of mission seeds 0..999 only, 1 to 4 drones,
 the whole mission: take off, sense, return and land within the battery) and writes the model
 (``model.npz`` + ``model.json``, weights-only; ``logs/progress.csv``), the learning curve
 (``learning-curve.png``: mean episode return and mission mismatch of the training rollouts against
@@ -83,8 +83,8 @@ def judgement_table(rows: list[dict], methods: list[str], counts) -> str:
 
 def main() -> None:
     from mset_env import bench
-    from mset_env.models import SHIPPED, model_paths
-    from mset_env.train_sb3 import RECIPE, train
+    from mset_env.policies.models import SHIPPED, model_paths
+    from mset_env.train.sb3 import RECIPE, train
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", type=Path, default=Path("mset-train-testbed"))

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from mset_env import bench, files
-from mset_env.policy import RandomPolicy
+from mset_env.policies.policy import RandomPolicy
 from mset_env.cli import main
 
 SMALL = bench.SweepConfig(methods=("epos", "greedy-pf"), drones=(1, 2), maps=(0, 1, 2), seeds=(0,))
@@ -116,7 +116,7 @@ def test_sweeps_in_waypoint_mode_with_env_settings_and_team_return(tmp_path):
     assert all(r["duration_s"] <= 30 * 5 * 0.1 + 1e-9 for r in rows)
     # The team return is the episode's sum of rewards: fly the first run again by hand.
     import mset_env
-    from mset_env.policy import make_policy, run_episode
+    from mset_env.policies.policy import make_policy, run_episode
 
     env = mset_env.parallel_env("testbed", n_drones=2, mission_seed=0, max_cycles=30, action_mode="waypoint",
                                 action_repeat=5)
@@ -452,7 +452,7 @@ def test_a_bad_out_is_a_clear_error_that_keeps_what_is_done(tmp_path, capsys, mo
 def _waypoint_model(stem, seed=0):
     """A weights-only perceptron for the testbed's waypoint env (one layer, seeded random weights)."""
     import mset_env
-    from mset_env.models import save_model
+    from mset_env.policies.models import save_model
 
     env = mset_env.parallel_env("testbed", n_drones=1, action_mode="waypoint")
     obs, act = env.observation_space("drone_0"), env.action_space("drone_0")

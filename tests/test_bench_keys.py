@@ -12,10 +12,11 @@ import re
 
 import pytest
 
-from mset_env import bench, core
-from mset_env.policy import POLICIES, RandomPolicy
+from mset_env import bench
+from mset_env.sim import core
+from mset_env.policies.policy import POLICIES, RandomPolicy
 from mset_env.cli import main
-from mset_env.report import MissionReport
+from mset_env.sim.report import MissionReport
 
 
 def _table(out):

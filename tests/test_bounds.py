@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 import mset_env
-import mset_env.settings
+import mset_env.sim.settings
 from mset_env import CRAZYFLIE_2_1, WorldConfig
-from mset_env.policy import make_policy
-from mset_env.rollout import run_episode
-from mset_env.world import min_substeps, top_speed_mps
+from mset_env.policies.policy import make_policy
+from mset_env.policies.rollout import run_episode
+from mset_env.sim.world import min_substeps, top_speed_mps
 
 
 @pytest.mark.parametrize("kwargs, message", [
@@ -65,7 +65,7 @@ def test_a_default_episode_longer_than_the_bound_says_where_it_comes_from():
     ({"gust_std_mps": 5.0}, 48),
 ])
 def test_too_few_substeps_for_the_settings_are_refused_with_the_number_needed(kwargs, needed):
-    settings = mset_env.core.make_settings("test", **kwargs, substeps=1000)
+    settings = mset_env.sim.core.make_settings("test", **kwargs, substeps=1000)
     assert min_substeps(settings.preset, settings.world) == needed
     with pytest.raises(ValueError, match=rf"^substeps must be at least {needed} with dt_s = .*, got {needed - 1}: "
                                          r"a physics substep may last at most 0\.1 s and move a drone at most 0\.5 "
@@ -92,11 +92,11 @@ def test_the_wind_a_drone_holds_against_is_where_drag_meets_its_acceleration_lim
 def test_the_tables_of_the_settings_are_derived_from_their_declarations():
     from pathlib import Path
 
-    from mset_env.settings import ENV_SETTINGS, WORLD_SETTINGS, markdown_table
+    from mset_env.sim.settings import ENV_SETTINGS, WORLD_SETTINGS, markdown_table
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
     for table in (ENV_SETTINGS, WORLD_SETTINGS):
-        assert markdown_table(table) in readme, "regenerate the README's tables: python -m mset_env.settings"
+        assert markdown_table(table) in readme, "regenerate the README's tables: python -m mset_env.sim.settings"
     doc = "\n".join(line.strip() for line in WorldConfig.__doc__.splitlines())
     assert markdown_table(WORLD_SETTINGS) in doc
     assert "\n".join(line.strip() for line in markdown_table(ENV_SETTINGS).splitlines()) in \
@@ -117,12 +117,12 @@ def _edges(setting):
     return accepted, refused
 
 
-@pytest.mark.parametrize("name", [s.name for s in mset_env.settings.SETTINGS if hasattr(s.check, "low")])
+@pytest.mark.parametrize("name", [s.name for s in mset_env.sim.settings.SETTINGS if hasattr(s.check, "low")])
 def test_every_bounded_setting_takes_its_edges_and_refuses_just_beyond(name):
     """Probed through the env's own constructor check (make_settings), world and env settings alike;
     the substep rule is kept out of the way with enough substeps and a slow drone."""
-    from mset_env.core import make_settings
-    from mset_env.settings import SETTINGS
+    from mset_env.sim.core import make_settings
+    from mset_env.sim.settings import SETTINGS
 
     setting = SETTINGS[name]
     accepted, refused = _edges(setting)

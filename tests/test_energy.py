@@ -9,7 +9,7 @@ import pytest
 
 import mset_env
 from conftest import open_mission
-from mset_env.energy import CRAZYFLIE_2_1, PowerModel
+from mset_env.sim.energy import CRAZYFLIE_2_1, PowerModel
 
 
 def test_crazyflie_hovers_at_about_7_9_watts():

@@ -113,7 +113,7 @@ def test_plan_goal_and_waypoint_files_replace_a_planted_link(tmp_path):
 
 def test_sb3_progress_log_refuses_a_planted_link_and_keeps_sb3s_layout(tmp_path):
     pytest.importorskip("stable_baselines3")
-    from mset_env.train_sb3 import ProgressCSV
+    from mset_env.train.sb3 import ProgressCSV
 
     link = tmp_path / "logs" / "progress.csv"
     target = planted_link(link, tmp_path)

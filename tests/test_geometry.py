@@ -10,9 +10,10 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import mset_env
-from mset_env import Mission, geometry
+from mset_env import Mission
+from mset_env.sim import geometry
 from mset_env.missions import resolve_mission
-from mset_env.spatial import pairs_within
+from mset_env.sim.spatial import pairs_within
 
 RADIUS_M = 0.05  # a Crazyflie
 

@@ -16,11 +16,11 @@ import pytest
 
 import mset_env
 from mset_env import hardware as hw
-from mset_env.policy import make_policy
+from mset_env.policies.policy import make_policy
 from mset_env.cli import main
 from mset_env.hardware.battery import VbatLogError, estimate_energy, estimate_log, load_vbat_log
 from mset_env.hardware.flight import load_telemetry, tracking_error
-from mset_env.trace import record_episode
+from mset_env.policies.trace import record_episode
 
 from conftest import SHARED
 

@@ -1,6 +1,6 @@
 """The package's static import graph: no cycles, counting imports inside functions too.
 
-Every module of the package is parsed (not imported): ``mset_env/*.py``, ``baselines/*.py`` as
+Every module of the package is parsed (not imported): ``mset_env/**/*.py``, ``baselines/*.py`` as
 ``mset_env.baselines.*`` and ``hardware/*.py`` as ``mset_env.hardware.*``. An edge ``a -> b`` is
 an import of our module ``b`` anywhere in ``a`` (``import b``, ``from b import x``, relative
 imports resolved, ``from pkg import b`` for a submodule ``b``). The parent packages that Python
@@ -21,9 +21,10 @@ def _modules() -> dict[str, tuple[Path, bool]]:
     """Module name -> (file, is a package)."""
     out = {}
     for package, folder in FOLDERS.items():
-        for path in sorted(folder.glob("*.py")):
-            is_package = path.stem == "__init__"
-            out[package if is_package else f"{package}.{path.stem}"] = (path, is_package)
+        for path in sorted(folder.rglob("*.py")):
+            parts = [package, *path.relative_to(folder).with_suffix("").parts]
+            is_package = parts[-1] == "__init__"
+            out[".".join(parts[:-1] if is_package else parts)] = (path, is_package)
     return out
 
 
@@ -105,8 +106,8 @@ def test_the_parser_sees_imports_inside_functions_and_relative_ones():
     graph = import_graph()
     assert "mset_env.bench" in graph["mset_env.cli"]  # `from mset_env import bench` inside a function
     assert "mset_env.hardware" in graph["mset_env.cli"]  # `from mset_env import hardware as hw`
-    assert "mset_env.trace" in graph["mset_env.hardware"]  # `from ..trace import ...` in an __init__
-    assert "mset_env.policy" in graph["mset_env.baselines.planned"]  # `from ..policy import Policy`
+    assert "mset_env.policies.trace" in graph["mset_env.hardware"]  # `from ..trace import ...` in an __init__
+    assert "mset_env.policies.policy" in graph["mset_env.baselines.planned"]  # `from ..policy import Policy`
     assert "mset_env" not in graph["mset_env.baselines.planned"]  # parent packages are not edges
 
 
@@ -122,10 +123,10 @@ def test_the_cycle_finder_finds_a_cycle():
 
 
 def test_the_policy_registry_imports_no_method_and_no_training_framework():
-    reached = _closure(import_graph(), "mset_env.policy")
+    reached = _closure(import_graph(), "mset_env.policies.policy")
     for module in ("planned", "potential", "scheduling"):
         assert f"mset_env.baselines.{module}" not in reached
-    assert not reached & {"mset_env.train_sb3", "mset_env.train_rllib", "mset_env.env", "mset_env.central"}
+    assert not reached & {"mset_env.train.sb3", "mset_env.train.rllib", "mset_env.env", "mset_env.envs.central"}
 
 
 # The layer on top: the only modules of the environment package that may import the methods or the
@@ -136,7 +137,7 @@ TOP_LAYER = {"mset_env.cli", "mset_env.bench"}
 def test_the_environment_package_imports_baselines_and_hardware_only_from_the_top_layer():
     graph = import_graph()
     own = [m for m in graph if m.startswith("mset_env.") and not m.startswith(("mset_env.baselines", "mset_env.hardware"))]
-    assert "mset_env.core" in own and "mset_env.policy" in own and "mset_env.train_sb3" in own
+    assert "mset_env.sim.core" in own and "mset_env.policies.policy" in own and "mset_env.train.sb3" in own
     offenders = {m: sorted(d for d in graph[m] if d.startswith(("mset_env.baselines", "mset_env.hardware")))
                  for m in own if m not in TOP_LAYER}
     assert not {m: d for m, d in offenders.items() if d}, offenders
@@ -145,18 +146,49 @@ def test_the_environment_package_imports_baselines_and_hardware_only_from_the_to
 
 
 def test_the_old_policy_path_is_the_same_registry():
-    from mset_env import policy
     from mset_env.baselines import policy as old
+    from mset_env.policies import policy
 
     assert old.make_policy is policy.make_policy and old.POLICIES is policy.POLICIES and old.Policy is policy.Policy
 
 
 def test_the_episode_loop_imports_no_environment():
     graph = import_graph()
-    assert not _closure(graph, "mset_env.rollout") & {"mset_env.env", "mset_env.central", "mset_env"}
-    tree = ast.parse((ROOT / "mset_env" / "rollout.py").read_text(encoding="utf-8"))
+    assert not _closure(graph, "mset_env.policies.rollout") & {"mset_env.env", "mset_env.envs.central", "mset_env"}
+    tree = ast.parse((ROOT / "mset_env" / "policies" / "rollout.py").read_text(encoding="utf-8"))
     third_party = {alias.name.split(".")[0] for node in ast.walk(tree) if isinstance(node, ast.Import)
                    for alias in node.names}
     third_party |= {node.module.split(".")[0] for node in ast.walk(tree)
                     if isinstance(node, ast.ImportFrom) and node.module and not node.level}
     assert not third_party & {"pettingzoo", "gymnasium"}
+
+
+def test_the_flat_module_paths_of_0_1_give_the_moved_modules_with_a_warning():
+    import importlib
+    import sys
+    import warnings
+
+    import mset_env
+
+    for old, new in mset_env._MOVED.items():
+        sys.modules.pop(f"mset_env.{old}", None)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            module = importlib.import_module(f"mset_env.{old}")
+        assert module is importlib.import_module(f"mset_env.{new}"), old
+        assert any(issubclass(w.category, DeprecationWarning) and f"mset_env.{new}" in str(w.message)
+                   for w in caught), old
+    from mset_env.world import World  # a name through the old path
+    assert World is mset_env.World
+
+
+def test_no_module_of_the_package_uses_a_moved_path():
+    import mset_env
+
+    graph_names = set(import_graph())
+    moved = {f"mset_env.{old}" for old in mset_env._MOVED}
+    assert not graph_names & moved  # no file sits at an old path
+    for name, (path, _) in _modules().items():
+        text = path.read_text(encoding="utf-8")
+        for old in moved:
+            assert f"{old} " not in text and f"{old}\n" not in text and f"{old}:" not in text, (name, old)

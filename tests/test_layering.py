@@ -10,25 +10,26 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-CORE = ["world", "metrics", "task", "controller", "geometry", "missions", "energy", "spatial", "report", "core"]
-ENV_MODULES = {"mset_env.parallel", "mset_env.central", "mset_env.vector"}
+CORE = ["sim/world", "sim/metrics", "sim/task", "sim/controller", "sim/geometry", "missions", "sim/energy", "sim/spatial",
+        "sim/report", "sim/core", "sim/settings", "sim/actions", "sim/checks"]
+ENV_MODULES = {"mset_env.envs.parallel", "mset_env.envs.central", "mset_env.envs.vector"}
 HEAVY = ("torch", "ray", "cflib", "stable_baselines3")
 
 
 def test_importing_the_core_epos_and_hardware_loads_no_env_module_nor_rl_library():
-    code = ("import sys, mset_env.world, mset_env.baselines.epos, mset_env.baselines.plans, mset_env.baselines.costs, "
-            "mset_env.hardware, mset_env.metrics, mset_env.missions, mset_env.energy\n"
+    code = ("import sys, mset_env.sim.world, mset_env.baselines.epos, mset_env.baselines.plans, mset_env.baselines.costs, "
+            "mset_env.hardware, mset_env.sim.metrics, mset_env.missions, mset_env.sim.energy\n"
             "print(' '.join(sorted(sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT).stdout
     loaded = set(out.split())
     assert not loaded & ENV_MODULES
     assert not {m for m in loaded if m.split(".")[0] in HEAVY}
-    assert "mset_env.world" in loaded and "mset_env.hardware" in loaded  # the check can see modules
+    assert "mset_env.sim.world" in loaded and "mset_env.hardware" in loaded  # the check can see modules
 
 
 def test_making_an_env_loads_it_on_demand():
-    code = ("import sys, mset_env\nassert 'mset_env.parallel' not in sys.modules\n"
-            "env = mset_env.parallel_env()\nprint('mset_env.parallel' in sys.modules, callable(mset_env.env))")
+    code = ("import sys, mset_env\nassert 'mset_env.envs.parallel' not in sys.modules\n"
+            "env = mset_env.parallel_env()\nprint('mset_env.envs.parallel' in sys.modules, callable(mset_env.env))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT).stdout
     assert out.split() == ["True", "True"]
 
@@ -51,13 +52,15 @@ def test_core_modules_import_neither_pettingzoo_nor_gymnasium(module):
     assert not top & {"pettingzoo", "gymnasium", *HEAVY}, sorted(names)
 
 
-@pytest.mark.parametrize("module", CORE + ["rollout", "trace"])
+@pytest.mark.parametrize("module", CORE + ["policies/rollout", "policies/trace"])
 def test_core_modules_import_no_env_module(module):
     tree = ast.parse((ROOT / "mset_env" / f"{module}.py").read_text(encoding="utf-8"))
+    package = ["mset_env", *module.split("/")[:-1]]
     for node in ast.walk(tree):
         if isinstance(node, ast.ImportFrom):
             target = node.module or ""
-            full = f"mset_env.{target}" if node.level else target
+            base = ".".join(package[:len(package) - node.level + 1])
+            full = (f"{base}.{target}" if target else base) if node.level else target
             names = {f"{full}.{a.name}" for a in node.names} | {full}
             assert not names & ENV_MODULES, f"{module} imports {sorted(names & ENV_MODULES)}"
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import mset_env
-from mset_env import world
-from mset_env.metrics import _has_common_neighbour, classify_encounter
+from mset_env.sim import world
+from mset_env.sim.metrics import _has_common_neighbour, classify_encounter
 
 
 def _fly(n, seed=3, steps=60):

@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 import mset_env
-from mset_env.controller import GIVE_WAY_M, KEEP_OUT_M, give_way, hover_points
-from mset_env.core import mission_time_limit_s
-from mset_env.energy import CRAZYFLIE_2_1
-from mset_env.task import DEFAULT_REWARD_WEIGHTS
-from mset_env.world import WorldConfig
+from mset_env.sim.controller import GIVE_WAY_M, KEEP_OUT_M, give_way, hover_points
+from mset_env.sim.core import mission_time_limit_s
+from mset_env.sim.energy import CRAZYFLIE_2_1
+from mset_env.sim.task import DEFAULT_REWARD_WEIGHTS
+from mset_env.sim.world import WorldConfig
 
 M = 6  # testbed cells
 HOME = M + 1  # "return and land"
@@ -194,7 +194,7 @@ def test_the_safe_controller_keeps_four_drones_sent_to_one_cell_apart():
 # ----------------------------------------------------------------------------- the shipped model
 
 def test_the_shipped_model_loads_without_trust_and_flies_a_testbed_mission_in_mset_run(capsys):
-    from mset_env.policy import make_policy
+    from mset_env.policies.policy import make_policy
     from mset_env.cli import main
 
     policy = make_policy("ppo-testbed")  # weights-only: no trust flag

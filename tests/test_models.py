@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 import mset_env
-from mset_env.policy import UntrustedModelError, make_policy, run_episode
-from mset_env import models
+from mset_env.policies.policy import UntrustedModelError, make_policy, run_episode
+from mset_env.policies import models
 from mset_env.cli import main
-from mset_env.models import ModelError, load_model, save_model
+from mset_env.policies.models import ModelError, load_model, save_model
 
 
 class _Touch:
@@ -91,7 +91,7 @@ def test_an_npz_that_carries_a_pickle_is_refused(tmp_path):
 def test_an_unregistered_entry_point_needs_trust_and_is_not_imported(tmp_path, monkeypatch):
     sentinel = tmp_path / "sentinel"
     (tmp_path / "hostile_policy.py").write_text(f"open({str(sentinel)!r}, 'w').close()\n"
-                                                "from mset_env.policy import RandomPolicy as factory\n")
+                                                "from mset_env.policies.policy import RandomPolicy as factory\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     with pytest.raises(UntrustedModelError, match="'hostile_policy:factory': making this policy imports"):
         make_policy("hostile_policy:factory")
@@ -313,7 +313,7 @@ def test_export_model_names_a_missing_source_and_an_unwritable_output(tmp_path, 
     with pytest.raises(ValueError, match="unknown policy 'teleport'"):
         make_policy("teleport")
     pytest.importorskip("stable_baselines3")
-    from mset_env.train_sb3 import SB3Config, make_ppo, make_vec_env
+    from mset_env.train.sb3 import SB3Config, make_ppo, make_vec_env
 
     venv = make_vec_env(SB3Config(n_drones=(2,), worlds_per_size=1, action_mode="waypoint"))
     source = tmp_path / "source.zip"
@@ -331,7 +331,7 @@ def test_export_model_names_a_missing_source_and_an_unwritable_output(tmp_path, 
 
 def test_an_sb3_model_exports_to_weights_that_act_alike(tmp_path, capsys):
     pytest.importorskip("stable_baselines3")
-    from mset_env.train_sb3 import SB3Config, make_ppo, make_vec_env
+    from mset_env.train.sb3 import SB3Config, make_ppo, make_vec_env
 
     for mode in ("waypoint", "velocity"):
         venv = make_vec_env(SB3Config(n_drones=(2,), worlds_per_size=1, action_mode=mode))

@@ -129,7 +129,8 @@ def test_a_non_editable_install_ships_and_imports_every_module(tmp_path):
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
                     "--target", str(target), str(source)], check=True, cwd=tmp_path)
-    modules = [f"mset_env.{p.stem}" for p in (root / "mset_env").glob("*.py") if p.stem != "__init__"]
+    modules = [".".join(("mset_env", *p.relative_to(root / "mset_env").with_suffix("").parts))
+               for p in (root / "mset_env").rglob("*.py") if p.stem != "__init__"]
     for folder in ("baselines", "hardware"):
         modules += [f"mset_env.{folder}.{p.stem}" for p in (root / folder).glob("*.py") if p.stem != "__init__"]
     assert len(modules) > 40
@@ -137,7 +138,7 @@ def test_a_non_editable_install_ships_and_imports_every_module(tmp_path):
             f"assert mset_env.__file__.startswith({str(target)!r}), mset_env.__file__\n"
             f"for name in {modules!r}:\n"
             "    importlib.import_module(name)\n"
-            "from mset_env.models import model_paths\n"
+            "from mset_env.policies.models import model_paths\n"
             "print(len(sys.modules))\n")
     # -S: no site processing, so the editable install's path hook is not loaded; the third-party
     # libraries come from the venv's site-packages, after the installed copy.

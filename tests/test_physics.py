@@ -296,7 +296,7 @@ def test_wind_blows_a_drone_at_the_wind_speed_less_what_it_holds_against():
     """The fastest a drone flies in wind, which the substep rule is built on: a drone flying
     against a 10 m/s wind is blown back until its acceleration limit balances the drag, at 10 m/s
     less the 3.23 m/s it holds against, and no faster."""
-    from mset_env.world import min_substeps, top_speed_mps
+    from mset_env.sim.world import min_substeps, top_speed_mps
 
     config = WorldConfig(wind_mps=(10.0, 0.0), substeps=1000)
     top = top_speed_mps(mset_env.CRAZYFLIE_2_1, config)

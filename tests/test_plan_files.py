@@ -14,7 +14,7 @@ import mset_env
 from conftest import MSET_REF, open_mission
 from mset_env.baselines.execution import Waypoint, cell_at, with_cells
 from mset_env.baselines.planned import MsetPlanError, load_mset_plan_file, write_mset_plan_file
-from mset_env.policy import make_policy, run_episode
+from mset_env.policies.policy import make_policy, run_episode
 
 PLANNED = ["epos", "epos-ca", "epos-pf"]
 

@@ -13,8 +13,8 @@ import mset_env
 from mset_env.baselines.epos import solve
 from mset_env.baselines.plans import (EXACT_TOUR_MAX_CELLS, PLAN_CACHE_SIZE, cached_plans, clear_plan_cache, exact_tour,
                                       generate_plans, heuristic_tour, plan_cache_info, route_length, tour_order)
-from mset_env.energy import CRAZYFLIE_2_1
-from mset_env.report import mismatch_rss
+from mset_env.sim.energy import CRAZYFLIE_2_1
+from mset_env.sim.report import mismatch_rss
 
 
 @pytest.mark.parametrize("mission, n", [(mset_env.testbed(seed=1), 4), (mset_env.grid(5, 5, "gaussian"), 8),
@@ -285,7 +285,7 @@ def test_the_cache_keeps_the_plan_sets_used_last(empty_cache):
 
 
 def test_methods_flown_on_one_map_share_its_plans(empty_cache):
-    from mset_env.policy import make_policy
+    from mset_env.policies.policy import make_policy
 
     env = mset_env.parallel_env("testbed", n_drones=4, mission_seed=5)
     env.reset(seed=5)

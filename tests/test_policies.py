@@ -10,7 +10,7 @@ from conftest import MSET_REF, open_mission
 from mset_env.baselines.execution import Waypoint
 from mset_env.baselines.planned import MsetPlanError, load_mset_plan_file
 from mset_env.baselines.plans import route_length
-from mset_env.policy import (POLICIES, Policy, RandomPolicy, ScriptedPolicy, make_policy, register_policy,
+from mset_env.policies.policy import (POLICIES, Policy, RandomPolicy, ScriptedPolicy, make_policy, register_policy,
                                        run_episode)
 
 METHODS = ["epos", "epos-ca", "epos-pf", "greedy-pf"]
@@ -372,7 +372,7 @@ def test_potential_field_grid_points_away_from_obstacles_and_to_the_goal():
     assert np.mean(vecs[far, 0] > 0) > 0.6  # elsewhere the goal to the right wins
     env = mset_env.parallel_env("testbed", n_drones=1, render_mode="rgb_array")
     env.reset(seed=0)
-    from mset_env.render import Renderer
+    from mset_env.envs.render import Renderer
 
     frame = Renderer(env.mission).frame(env.world, arrows=[(pts * 0.3, vecs)])
     assert frame.dtype == np.uint8

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import mset_env
-from mset_env.render import Renderer, save_animation
+from mset_env.envs.render import Renderer, save_animation
 
 
 def test_rgb_array_frames():

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import mset_env
-from mset_env.policy import make_policy, run_episode
+from mset_env.policies.policy import make_policy, run_episode
 from mset_env.bench import PRESETS, SweepConfig, SweepConfigError, plan_runs
 from mset_env.missions import MissionError, is_generated, mset_random, resolve_mission
 

@@ -8,9 +8,9 @@ import pytest
 import mset_env
 from conftest import open_mission
 from mset_env.baselines.execution import Waypoint
-from mset_env.policy import make_policy, run_episode
+from mset_env.policies.policy import make_policy, run_episode
 from mset_env.baselines.scheduling import Conflict, find_conflicts, preview, schedule
-from mset_env.metrics import classify_encounter
+from mset_env.sim.metrics import classify_encounter
 
 CF = mset_env.CRAZYFLIE_2_1
 D_MIN = 0.25

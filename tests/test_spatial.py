@@ -6,7 +6,7 @@ import numpy as np
 from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
 
-from mset_env import spatial
+from mset_env.sim import spatial
 
 
 @settings(max_examples=150, deadline=None)

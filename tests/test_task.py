@@ -7,7 +7,7 @@ import pytest
 
 import mset_env
 from conftest import open_mission
-from mset_env.task import Observer
+from mset_env.sim.task import Observer
 
 
 def test_raw_observations_lie_inside_the_space_before_any_clipping(monkeypatch):

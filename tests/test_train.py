@@ -11,10 +11,10 @@ pytest.importorskip("stable_baselines3")
 pytest.importorskip("supersuit")
 
 import mset_env  # noqa: E402
-from mset_env.policy import make_policy, run_episode  # noqa: E402
+from mset_env.policies.policy import make_policy, run_episode  # noqa: E402
 from mset_env.cli import main  # noqa: E402
-from mset_env.core import make_settings  # noqa: E402
-from mset_env.train_sb3 import (DroneSlotVecEnv, SB3Config, make_supersuit_vec_env, make_vec_env,  # noqa: E402
+from mset_env.sim.core import make_settings  # noqa: E402
+from mset_env.train.sb3 import (DroneSlotVecEnv, SB3Config, make_supersuit_vec_env, make_vec_env,  # noqa: E402
                                 train)
 
 SMALL = dict(timesteps=2048, worlds_per_size=2, n_steps=64, batch_size=288, n_epochs=2, max_cycles=200)

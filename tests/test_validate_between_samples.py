@@ -15,11 +15,11 @@ from hypothesis import given, settings, strategies as st
 
 import mset_env
 from mset_env import hardware as hw
-from mset_env.policy import flight_env, make_policy
+from mset_env.policies.policy import flight_env, make_policy
 from mset_env.cli import main
 from mset_env.hardware.validate import AIRBORNE_M, DOWNWASH_HEIGHT_M
-from mset_env.rollout import run_episode
-from mset_env.trace import Trace, TraceRecorder
+from mset_env.policies.rollout import run_episode
+from mset_env.policies.trace import Trace, TraceRecorder
 
 MODES = ["waypoints", "setpoints"]
 URIS = [f"radio://0/80/2M/E7E7E7E7E{i}" for i in range(4)]

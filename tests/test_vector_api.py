@@ -237,8 +237,8 @@ def test_vec_video_recorder_films_the_drone_slot_vec_env(tmp_path):
     pytest.importorskip("moviepy")
     from stable_baselines3.common.vec_env import VecMonitor, VecVideoRecorder
 
-    from mset_env.core import make_settings
-    from mset_env.train_sb3 import DroneSlotVecEnv
+    from mset_env.sim.core import make_settings
+    from mset_env.train.sb3 import DroneSlotVecEnv
 
     slots = DroneSlotVecEnv([make_settings("test", n_drones=n, max_cycles=15) for n in (2, 3)], 2,
                             render_mode="rgb_array")

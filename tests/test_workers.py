@@ -18,7 +18,7 @@ import pytest
 from gymnasium.vector import AutoresetMode
 
 import mset_env
-from mset_env.workers import WorkerError, shard_bounds
+from mset_env.envs.workers import WorkerError, shard_bounds
 
 
 def _alive(pid: int) -> bool:
@@ -76,7 +76,7 @@ def test_two_workers_give_the_same_bytes_across_an_autoreset(mode):
 
 def test_steps_started_over_the_socket_give_the_same_bytes(monkeypatch):
     """Where the platform has no eventfd, a step starts over the worker's socket like any command."""
-    from mset_env import workers
+    from mset_env.envs import workers
 
     monkeypatch.setattr(workers, "_EVENTFD", False)
     venv = mset_env.vector_env(n_drones=3, num_envs=12, max_cycles=60, num_workers=2)
@@ -188,8 +188,8 @@ def test_shards_and_bad_worker_counts():
 
 def test_the_drone_slot_vec_env_with_workers_is_the_in_process_one():
     pytest.importorskip("stable_baselines3")
-    from mset_env.core import make_settings
-    from mset_env.train_sb3 import DroneSlotVecEnv
+    from mset_env.sim.core import make_settings
+    from mset_env.train.sb3 import DroneSlotVecEnv
 
     settings = [make_settings("test", n_drones=n, max_cycles=20) for n in (2, 3)]
     one, two = DroneSlotVecEnv(settings, 3), DroneSlotVecEnv(settings, 3, num_workers=2)

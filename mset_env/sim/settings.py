@@ -1,9 +1,9 @@
 """Every env setting, declared once: its name, default, check, allowed values and meaning.
 
 :data:`ENV_SETTINGS` (the settings of an environment: mission, drones, actions, rewards, task) and
-:data:`WORLD_SETTINGS` (the fields of :class:`~mset_env.world.WorldConfig`: physics, metrics,
+:data:`WORLD_SETTINGS` (the fields of :class:`~mset_env.sim.world.WorldConfig`: physics, metrics,
 wind) are the one place a setting is written. From them come the constructors' checks
-(:func:`~mset_env.core.make_settings`, ``WorldConfig``), their signatures and argument tables,
+(:func:`~mset_env.sim.core.make_settings`, ``WorldConfig``), their signatures and argument tables,
 ``--env KEY=VALUE`` names, the benchmark's per-run arguments (``per_run``), the settings a trained
 model flies in (``flight``) and the README's table (:func:`markdown_table`). Adding a setting is
 one :class:`Setting` here, plus the code that uses it.
@@ -149,7 +149,7 @@ def instance_of(kind: type) -> Check:
 
 def as_given(name: str, value):
     """Checked where it is used (a mission is resolved, reward weights are merged, seed pools are
-    read by their own functions in :mod:`mset_env.core`)."""
+    read by their own functions in :mod:`mset_env.sim.core`)."""
     return value
 
 
@@ -328,7 +328,7 @@ def check_all(table, values: Mapping[str, Any]) -> dict[str, Any]:
     return {s.name: s.check(s.name, values[s.name]) if s.name in values else s.default for s in table}
 
 
-if __name__ == "__main__":  # the README's tables: python -m mset_env.settings
+if __name__ == "__main__":  # the README's tables: python -m mset_env.sim.settings
     print(markdown_table(ENV_SETTINGS))
     print()
     print(markdown_table(WORLD_SETTINGS))

@@ -14,7 +14,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any, Callable, Protocol
 
 if TYPE_CHECKING:
-    from .report import MissionReport
+    from ..sim.report import MissionReport
 
 __all__ = ["run_episode"]
 

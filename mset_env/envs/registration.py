@@ -23,7 +23,7 @@ _FIELD_SUFFIX = {"random": "", "gaussian": "Gaussian", "traffic": "Traffic", "re
 
 def _scenarios() -> dict[str, dict]:
     table = {"Testbed": {"mission": "testbed"},
-             # The whole mission, as the training recipe flies it (see mset_env.train_sb3.RECIPE).
+             # The whole mission, as the training recipe flies it (see mset_env.train.sb3.RECIPE).
              "TestbedMission": {"mission": "testbed", "task": "mission", "action_mode": "waypoint",
                                 "waypoint_control": "safe", "action_repeat": 10}}
     for rows, cols in _GRID_SIZES:
@@ -48,10 +48,10 @@ def register_all() -> None:
     for name, kwargs in SCENARIOS.items():
         pz_id = f"mset/{name}-v{VERSION}"
         if pz_id not in pettingzoo.parallel_registry:
-            pettingzoo.register("parallel", pz_id, entry_point="mset_env.parallel:parallel_env", kwargs=kwargs)
+            pettingzoo.register("parallel", pz_id, entry_point="mset_env.envs.parallel:parallel_env", kwargs=kwargs)
         if pz_id not in pettingzoo.aec_registry:
-            pettingzoo.register("aec", pz_id, entry_point="mset_env.parallel:env", kwargs=kwargs)
+            pettingzoo.register("aec", pz_id, entry_point="mset_env.envs.parallel:env", kwargs=kwargs)
         gym_id = f"mset/{name}Central-v{VERSION}"
         if gym_id not in gymnasium.registry:
-            gymnasium.register(gym_id, entry_point="mset_env.central:MsetCentralEnv",
-                               vector_entry_point="mset_env.central:MsetCentralVectorEnv", kwargs=kwargs)
+            gymnasium.register(gym_id, entry_point="mset_env.envs.central:MsetCentralEnv",
+                               vector_entry_point="mset_env.envs.central:MsetCentralVectorEnv", kwargs=kwargs)

@@ -19,11 +19,11 @@ from gymnasium.vector import AutoresetMode, VectorEnv, VectorRewardWrapper
 from gymnasium.vector.utils import batch_space
 
 from .workers import make_batch
-from .core import make_settings
-from .missions import Mission
+from ..sim.core import make_settings
+from ..missions import Mission
 from .parallel import VERSION_HISTORY, drone_spaces
 from .render import Frames
-from .report import MissionReport
+from ..sim.report import MissionReport
 
 __all__ = ["MsetVectorEnv", "TeamRewards", "vector_env", "autoreset_value", "vector_infos"]
 
@@ -97,7 +97,7 @@ class MsetVectorEnv(VectorEnv):
     `num_workers=P` (default 1: in this process) shards the B worlds over P worker processes (at
     most one per world) that step in parallel on shared memory: the observations, rewards, infos
     and reports are the same bytes for every P. A worker that dies raises
-    `mset_env.workers.WorkerError` in the parent and closes the env; `close()` stops the workers,
+    `mset_env.envs.workers.WorkerError` in the parent and closes the env; `close()` stops the workers,
     and workers whose parent died exit by themselves. Workers are fresh interpreters, so scripts
     need no `if __name__ == "__main__"` guard. It pays from a few hundred worlds (per step each
     worker still pays the core's fixed cost of its NumPy calls).

@@ -46,7 +46,7 @@ import pymunk.batch as pmb
 from .checks import check_count, check_real, show
 from .energy import CRAZYFLIE_2_1, DronePreset, power_table
 from .geometry import polygon_edges, start_positions
-from .missions import Mission
+from ..missions import Mission
 from .settings import MAX_SPEED_MPS, MAX_SUBSTEP_S, MAX_SUBSTEPS, SUBSTEP_RADII, WORLD_SETTINGS, markdown_table
 from .spatial import DENSE_LIMIT, CellIndex, pairs_within
 
@@ -61,7 +61,7 @@ _SLACK_MARGIN_M = 1e-9  # covers the rounding of distances computed in different
 
 
 def _world_config() -> type:
-    """:class:`WorldConfig`, a frozen dataclass with a field per :data:`~mset_env.settings.WORLD_SETTINGS`
+    """:class:`WorldConfig`, a frozen dataclass with a field per :data:`~mset_env.sim.settings.WORLD_SETTINGS`
     entry, each value checked (and kept as the check returns it: Python numbers) when made."""
 
     def __post_init__(self) -> None:
@@ -75,7 +75,7 @@ def _world_config() -> type:
 
     Every value is checked when the config is made, against these bounds (a ``ValueError`` names
     the field and its range); together with the substep rule below they keep every run finite
-    and every drone inside the walls (the table is :data:`mset_env.settings.WORLD_SETTINGS`):
+    and every drone inside the walls (the table is :data:`mset_env.sim.settings.WORLD_SETTINGS`):
 
     """ + markdown_table(WORLD_SETTINGS).replace("\n", "\n    ") + """
 

@@ -36,12 +36,12 @@ from typing import Any
 
 import numpy as np
 
-from .actions import ActionCheck
+from ..sim.actions import ActionCheck
 from .batch import Batch, BatchStep, EpisodeRules, reset_mask, world_seeds
-from .core import EnvSettings, check_observation_size, env_and_drone, state_bounds
-from .report import MissionReport
-from .task import observation_bounds
-from .checks import check_count
+from ..sim.core import EnvSettings, check_observation_size, env_and_drone, state_bounds
+from ..sim.report import MissionReport
+from ..sim.task import observation_bounds
+from ..sim.checks import check_count
 
 __all__ = ["MAX_WORKERS", "ShardedBatch", "WorkerError", "make_batch", "shard_bounds"]
 
@@ -103,7 +103,7 @@ class _Shared:
 
 
 _BOOT = ("import json, os, sys; sys.path[:0] = json.loads(os.environ['MSET_WORKER_PATH']); "
-         "from mset_env.workers import _main; _main(int(sys.argv[1]), int(sys.argv[2]))")
+         "from mset_env.envs.workers import _main; _main(int(sys.argv[1]), int(sys.argv[2]))")
 _EVENTFD = hasattr(os, "eventfd")  # a step's wake-up through an eventfd (Linux), else the socket
 
 

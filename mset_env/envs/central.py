@@ -13,10 +13,10 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .workers import make_batch
-from .core import EnvSettings, SwarmCore, action_array, check_seed, make_settings
+from ..sim.core import EnvSettings, SwarmCore, action_array, check_seed, make_settings
 from .parallel import VERSION_HISTORY, drone_spaces
 from .render import EnvRenderer, Frames
-from .report import MissionReport
+from ..sim.report import MissionReport
 from .vector import RENDER_MODES, autoreset_value, batch_frames, check_render_mode, vector_infos
 
 __all__ = ["MsetCentralEnv", "MsetCentralVectorEnv"]
@@ -127,7 +127,7 @@ class MsetCentralVectorEnv(VectorEnv):
 
     Equals ``SyncVectorEnv`` over ``B`` :class:`MsetCentralEnv` step for step, in each of
     Gymnasium's autoreset modes (``autoreset_mode=``, NEXT_STEP by default; see
-    :class:`~mset_env.vector.MsetVectorEnv` for the three): ``reset(seed=s)`` seeds env ``i`` with
+    :class:`~mset_env.envs.vector.MsetVectorEnv` for the three): ``reset(seed=s)`` seeds env ``i`` with
     ``s + i``; an env that autoresets continues its own generator. Infos follow Gymnasium's vector
     convention (``info["cost"]`` with mask ``info["_cost"]``, the report's numbers for the envs
     whose episode ended, under SAME_STEP in ``info["final_info"]`` beside ``info["final_obs"]``).

@@ -15,9 +15,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .actions import ActionCheck
-from .core import EnvSettings, SwarmCore, check_seed, env_and_drone
-from .report import MissionReport
+from ..sim.actions import ActionCheck
+from ..sim.core import EnvSettings, SwarmCore, check_seed, env_and_drone
+from ..sim.report import MissionReport
 
 __all__ = ["AUTORESET_MODES", "Batch", "BatchStep", "EpisodeRules", "world_seeds", "reset_mask"]
 

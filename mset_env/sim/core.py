@@ -1,9 +1,9 @@
 """The simulation core every environment adapter drives: B worlds with their task, as arrays.
 
-:class:`SwarmCore` composes the :mod:`world <mset_env.world>` (physics), the
-:mod:`metrics <mset_env.metrics>` (risk, encounters, deadlock, the report), the
-:mod:`task <mset_env.task>` (observations, rewards, episode end) and the
-:mod:`controller <mset_env.controller>` (action modes, landing) for ``B`` worlds at once. The
+:class:`SwarmCore` composes the :mod:`world <mset_env.sim.world>` (physics), the
+:mod:`metrics <mset_env.sim.metrics>` (risk, encounters, deadlock, the report), the
+:mod:`task <mset_env.sim.task>` (observations, rewards, episode end) and the
+:mod:`controller <mset_env.sim.controller>` (action modes, landing) for ``B`` worlds at once. The
 PettingZoo env (``B = 1``), the central Gymnasium env and the vector envs are thin adapters over it:
 they translate dicts or vectors into ``(B, N, ...)`` arrays, and decide when worlds reset.
 
@@ -25,7 +25,7 @@ from .actions import ActionCheck, action_array
 from .controller import GIVE_WAY_M, WaypointController, give_way, landing, velocity_commands
 from .energy import DronePreset
 from .metrics import Metrics
-from .missions import Mission, is_generated, resolve_mission
+from ..missions import Mission, is_generated, resolve_mission
 from .report import MissionReport
 from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, SENSED_CAP, Observer, episode_end, flight_end_reward,
                    individual_reward, mismatch, team_reward, unmet_fraction)
@@ -37,11 +37,11 @@ __all__ = ["ACTION_MODES", "TASKS", "WAYPOINT_CONTROLS", "EnvSettings", "make_se
            "SwarmCore", "action_array", "check_seed", "check_observation_size", "env_and_drone", "state_bounds"]
 
 def _env_settings_class() -> type:
-    """:class:`EnvSettings`: a frozen dataclass with a field per :data:`~mset_env.settings.ENV_SETTINGS`
+    """:class:`EnvSettings`: a frozen dataclass with a field per :data:`~mset_env.sim.settings.ENV_SETTINGS`
     entry (``mission`` the resolved :class:`~mset_env.missions.Mission`, ``max_cycles`` resolved,
     ``preset`` with ``max_speed_mps`` applied, ``reward_weights`` merged with the defaults,
     ``mission_seeds`` a tuple), plus ``mission_spec`` (the mission as given) and ``world`` (the
-    :class:`~mset_env.world.WorldConfig`)."""
+    :class:`~mset_env.sim.world.WorldConfig`)."""
     fields_ = [(s.name, Any) for s in ENV_SETTINGS]
     fields_.insert(1, ("mission_spec", Any))
     fields_.append(("world", WorldConfig))
@@ -71,9 +71,9 @@ def make_settings(owner: str, mission: str | Mission = "testbed", n_drones: int 
                   action_mode: str = "velocity", max_cycles: int | None = None, **kwargs: Any) -> EnvSettings:
     """Check every constructor value and build :class:`EnvSettings`.
 
-    The settings, their defaults and bounds are :data:`mset_env.settings.ENV_SETTINGS` (and
-    :data:`~mset_env.settings.WORLD_SETTINGS` for ``**world_config``, the fields of
-    :class:`~mset_env.world.WorldConfig`). Unknown keywords raise Python's own ``TypeError:
+    The settings, their defaults and bounds are :data:`mset_env.sim.settings.ENV_SETTINGS` (and
+    :data:`~mset_env.sim.settings.WORLD_SETTINGS` for ``**world_config``, the fields of
+    :class:`~mset_env.sim.world.WorldConfig`). Unknown keywords raise Python's own ``TypeError:
     <owner>() got an unexpected keyword argument '...'``; bad values a ``ValueError`` naming the
     argument and what it may be. Numbers are Python or NumPy integers and floats (not bools or
     strings). Beyond each setting's own check: ``resample_mission`` needs a generated built-in
@@ -154,7 +154,7 @@ def _seed_pool(seeds) -> tuple[int, ...] | None:
     return pool
 
 
-# The env keywords of the training recipes' task (mset_env.train_sb3.RECIPE, RLlibConfig): the whole
+# The env keywords of the training recipes' task (mset_env.train.sb3.RECIPE, RLlibConfig): the whole
 # mission, waypoints with the safe controller, each drone rewarded for its own part.
 WHOLE_MISSION = {"task": "mission", "waypoint_control": "safe", "reward_mode": "individual"}
 
@@ -442,7 +442,7 @@ class SwarmCore:
 
     def _close_pairs(self, rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(world, i, j)`` (world counted within ``rows``) of the flying pairs ``i < j`` closer
-        than :data:`~mset_env.controller.GIVE_WAY_M`."""
+        than :data:`~mset_env.sim.controller.GIVE_WAY_M`."""
         nb = self.world.neighbours
         worlds = np.arange(self.b)[rows]
         local = np.full(self.b, -1)
@@ -463,7 +463,7 @@ class SwarmCore:
 
     def _mission_terms(self, ended_before: np.ndarray, rows) -> np.ndarray | None:
         """``(b, N)`` the whole-mission task's end-of-flight rewards of the decision (see
-        :func:`~mset_env.task.flight_end_reward`), or None when no drone's flight ended."""
+        :func:`~mset_env.sim.task.flight_end_reward`), or None when no drone's flight ended."""
         world = self.world
         ended = world.landed[rows] & ~ended_before[rows]
         if not np.count_nonzero(ended):

@@ -49,8 +49,8 @@ from typing import Any, Iterable
 import numpy as np
 
 from .policy import Policy, check_trained_model, flight_settings
-from .checks import is_json_number
-from .files import atomic_output, load_json, read_bounded, shown
+from ..sim.checks import is_json_number
+from ..files import atomic_output, load_json, read_bounded, shown
 
 __all__ = ["FORMAT", "VERSION", "ModelError", "PolicyNetwork", "model_paths", "is_model", "load_model",
            "save_model", "space_to_json", "torch_mlp_layers", "check_same_actions", "WeightsPolicy", "load_weights_policy",
@@ -470,7 +470,7 @@ def check_same_actions(network: PolicyNetwork, predict, samples: int = 512, seed
 class WeightsPolicy(Policy):
     """A weights-only model as a policy: the shared network acts for each drone from its own
     observation (greedy actions). Refuses an env whose spaces or decision period differ from the
-    model's (see :func:`mset_env.policy.check_trained_model`)."""
+    model's (see :func:`mset_env.policies.policy.check_trained_model`)."""
 
     name = "model"
 
@@ -502,11 +502,11 @@ def load_weights_policy(path: str, trust: bool = False, **kwargs) -> WeightsPoli
     return WeightsPolicy(path)
 
 
-SHIPPED = Path(__file__).parent / "trained"  # the package's own trained models
+SHIPPED = Path(__file__).parent.parent / "trained"  # the package's own trained models
 
 
 def ppo_testbed() -> WeightsPolicy:
-    """``ppo-testbed``: the SB3 recipe's model (``mset_env.train_sb3.RECIPE``), trained on testbed
+    """``ppo-testbed``: the SB3 recipe's model (``mset_env.train.sb3.RECIPE``), trained on testbed
     maps of mission seeds 0..999 with 1 to 4 drones; it flies the whole mission in waypoint mode
     (its ``flies_in``). Regenerate it with ``python scripts/train_testbed.py``."""
     policy = WeightsPolicy(SHIPPED / "ppo-testbed.npz")

@@ -14,8 +14,8 @@ from typing import Callable, Iterable
 
 import numpy as np
 
-from .files import atomic_output
-from .missions import Mission
+from ..files import atomic_output
+from ..missions import Mission
 
 __all__ = ["Renderer", "EnvRenderer", "BatchRenderer", "Frames", "tile_frames", "save_animation"]
 

@@ -1,7 +1,7 @@
 """The sensing task on top of the world: what each drone observes, what it is rewarded, when the
 episode ends. Functions on ``(B, N, ...)`` arrays (NumPy only), shared by every env adapter.
 
-Observation of a drone (float32, the table of :class:`mset_env.parallel.MsetParallelEnv`). Documented
+Observation of a drone (float32, the table of :class:`mset_env.envs.parallel.MsetParallelEnv`). Documented
 saturations are part of the encoding: velocities (own and relative) beyond the scale are held at
 +-1, the battery fraction at 0 once the usable battery is spent, sensed-so-far at 2 requirements.
 Everything else lies in its bounds by construction (drones stay inside the walls, neighbours are

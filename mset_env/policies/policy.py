@@ -6,7 +6,7 @@ this module imports none of them.
 
 A policy is reset with the environment (it may plan offline with full knowledge of the mission,
 through ``env.unwrapped.mission_start()``, as the paper's planning does) and then maps the live
-agents' observations to actions; :func:`run_episode` (from :mod:`mset_env.rollout`) flies one
+agents' observations to actions; :func:`run_episode` (from :mod:`mset_env.policies.rollout`) flies one
 episode that way::
 
     policy = make_policy("epos-pf")
@@ -30,9 +30,9 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .files import load_json
+from ..files import load_json
 from .rollout import run_episode
-from .settings import flight_names
+from ..sim.settings import flight_names
 
 __all__ = ["Policy", "RandomPolicy", "ScriptedPolicy", "make_policy", "POLICIES", "MODEL_LOADERS",
            "register_policy", "run_episode", "check_trained_model", "training_settings", "flight_settings", "flight_env",
@@ -102,14 +102,14 @@ POLICIES: dict[str, str | Callable[..., Policy]] = {
     "epos-ca": "mset_env.baselines.scheduling:EposCaPolicy",
     "greedy-pf": "mset_env.baselines.potential:GreedyPfPolicy",
     # The training recipe's model, shipped with the package (weights-only: no trust needed).
-    "ppo-testbed": "mset_env.models:ppo_testbed",
+    "ppo-testbed": "mset_env.policies.models:ppo_testbed",
 }
 
 # Loaders of trained-model files, tried in turn: each returns a policy, or None for a file that is
 # not its kind, and takes ``trust``; a loader whose framework is not installed is skipped. The
 # package's own weights-only models come first and need no trust; the others unpickle.
-MODEL_LOADERS: list[str] = ["mset_env.models:load_weights_policy", "mset_env.train_sb3:load_sb3_policy",
-                            "mset_env.train_rllib:load_rllib_policy"]
+MODEL_LOADERS: list[str] = ["mset_env.policies.models:load_weights_policy", "mset_env.train.sb3:load_sb3_policy",
+                            "mset_env.train.rllib:load_rllib_policy"]
 
 
 class UntrustedModelError(ValueError):
@@ -136,7 +136,7 @@ def register_policy(name: str, factory: str | Callable[..., Policy]) -> None:
 def make_policy(spec: str | Policy, trust: bool = False, **kwargs) -> Policy:
     """A policy by name (``epos``, ``epos-ca``, ``epos-pf``, ``greedy-pf``, ``random`` or one given to
     :func:`register_policy`), by the path of a weights-only model (``model.npz`` + ``model.json``,
-    what ``mset train sb3`` writes; see :mod:`mset_env.models`), or, with ``trust=True`` only, by
+    what ``mset train sb3`` writes; see :mod:`mset_env.policies.models`), or, with ``trust=True`` only, by
     entry point ``package.module:factory`` (importing it runs its module) or by a file that
     unpickles when loaded (an SB3 ``.zip``, an RLlib checkpoint folder; their frameworks
     installed). Without ``trust`` those raise :class:`UntrustedModelError` before reading them."""

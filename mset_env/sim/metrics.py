@@ -5,7 +5,7 @@ when another flying drone is within ``risk_radius_m`` (centre to centre) or a wa
 ``wall_risk_m``, to its risk distance. A pair entering the risk radius is one event, classified when
 it starts by :func:`classify_encounter` (``multi`` when a third drone is within the radius of both).
 Pairs entering ``near_miss_m`` are near misses; the smallest distance between flying drones is the
-minimum separation (from the world's pairs, :class:`~mset_env.world.Neighbours`: in swarms above
+minimum separation (from the world's pairs, :class:`~mset_env.sim.world.Neighbours`: in swarms above
 ``spatial.DENSE_LIMIT`` drones, where pairs come from the bucketed search, only pairs within the
 search radius, ``max(risk, near-miss, neighbour radius)``, count: a large swarm whose drones never
 come that close reports none).
@@ -26,7 +26,7 @@ import math
 import numpy as np
 
 from .geometry import distance_to_edges
-from .missions import Mission
+from ..missions import Mission
 from .report import RISK_TYPES, MissionReport, mismatch_pct, mismatch_rss, under_over_pct
 from .spatial import expand_ranges
 from .world import World, _add_at

@@ -12,12 +12,12 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils import parallel_to_aec, wrappers
 
-from .core import ACTION_MODES, EnvSettings, SwarmCore, check_seed, make_settings
-from .missions import Mission
+from ..sim.core import ACTION_MODES, EnvSettings, SwarmCore, check_seed, make_settings
+from ..missions import Mission
 from .render import EnvRenderer
-from .report import MissionReport
-from .settings import ENV_SETTINGS, arguments_line, markdown_table, signature
-from .task import DEFAULT_REWARD_WEIGHTS, ObservationLayout, observation_bounds
+from ..sim.report import MissionReport
+from ..sim.settings import ENV_SETTINGS, arguments_line, markdown_table, signature
+from ..sim.task import DEFAULT_REWARD_WEIGHTS, ObservationLayout, observation_bounds
 
 __all__ = ["MsetParallelEnv", "drone_spaces", "parallel_env", "env", "raw_env", "DEFAULT_REWARD_WEIGHTS", "ACTION_MODES",
            "ObservationLayout", "VERSION_HISTORY"]
@@ -167,7 +167,7 @@ class MsetParallelEnv(ParallelEnv):
     - `waypoint_control`: `"direct"` (default: fly to the cell's centre) or `"safe"`: drone `i`
       hovers at its own point of a cell, and gives way to higher-priority drones within 0.4 m
       (it slides past them, backs away inside 0.25 m, where no drone closes in on another); see
-      `mset_env.controller`.
+      `mset_env.sim.controller`.
     - `mission_seeds`: the pool (a range or a list of seeds) `resample_mission` draws each
       episode's map from, e.g. `range(1000)`, so that maps outside it are never trained on.
     - `preset`: the drone type; `max_speed_mps` (at most 10 m/s) overrides its top speed.
@@ -356,7 +356,7 @@ def parallel_env(mission: str | Mission = "testbed", n_drones: int = 4, action_m
     return MsetParallelEnv(mission, n_drones, action_mode, render_mode, max_cycles, **kwargs)
 
 
-# The signatures show every setting with its default (mset_env.settings declares them).
+# The signatures show every setting with its default (mset_env.sim.settings declares them).
 _RENDER = (inspect.Parameter("render_mode", inspect.Parameter.POSITIONAL_OR_KEYWORD, default=None),)
 MsetParallelEnv.__init__.__signature__ = signature(_RENDER)
 parallel_env.__signature__ = signature(_RENDER).replace(parameters=list(signature(_RENDER).parameters.values())[1:])

@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .checks import is_integer, is_json_number
-from .files import atomic_output, load_json, shown
-from .missions import MAX_CELLS
+from ..sim.checks import is_integer, is_json_number
+from ..files import atomic_output, load_json, shown
+from ..missions import MAX_CELLS
 from .rollout import run_episode
 
 __all__ = ["TRACE_FORMAT", "MIN_DT_S", "MAX_DT_S", "MAX_TRACE_BYTES", "Trace", "TraceError", "TraceRecorder",
@@ -81,7 +81,7 @@ class Trace:
 
 class TraceRecorder:
     """Records an episode world step by world step: pass :meth:`on_step` to
-    :func:`~mset_env.rollout.run_episode`, then call :meth:`finish`. A decision held for several
+    :func:`~mset_env.policies.rollout.run_episode`, then call :meth:`finish`. A decision held for several
     world steps (``action_repeat``) is recorded at every one of them, with its action repeated, so
     a trace has one row per world step whatever the decision period."""
 

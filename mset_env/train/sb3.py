@@ -1,7 +1,7 @@
 """Training with stable-baselines3: PPO with parameter sharing on the native vector env.
 
 Every drone is one SB3 environment, a *slot*, of :class:`DroneSlotVecEnv`: one
-:class:`~mset_env.core.SwarmCore` of ``worlds_per_size`` worlds for each drone count, their slots
+:class:`~mset_env.sim.core.SwarmCore` of ``worlds_per_size`` worlds for each drone count, their slots
 concatenated, so one shared policy acts for all drones of all swarm sizes from each drone's own
 observation. ``seed`` seeds the worlds, so ``PPO(seed=...)`` reproduces a run.
 
@@ -25,14 +25,14 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
-from .core import WHOLE_MISSION, EnvSettings, SwarmCore, check_seed, make_settings, resample_from
-from .files import atomic_output, make_folder, open_output, read_bounded
-from .parallel import drone_spaces
-from .render import tile_frames
-from .settings import recorded_settings
-from .vector import check_render_mode
-from .workers import make_batch
+from ..policies.policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
+from ..sim.core import WHOLE_MISSION, EnvSettings, SwarmCore, check_seed, make_settings, resample_from
+from ..files import atomic_output, make_folder, open_output, read_bounded
+from ..envs.parallel import drone_spaces
+from ..envs.render import tile_frames
+from ..sim.settings import recorded_settings
+from ..envs.vector import check_render_mode
+from ..envs.workers import make_batch
 
 try:
     from stable_baselines3.common.logger import CSVOutputFormat
@@ -123,7 +123,7 @@ def _slot_label(first_slot: int, n_drones: int):
 class DroneSlotVecEnv(VecEnv):
     """Every drone of ``worlds_per_size`` worlds of each swarm size as one SB3 environment (a slot).
 
-    Core ``i`` (``cores[i]``, a :class:`~mset_env.core.SwarmCore`) holds the worlds of
+    Core ``i`` (``cores[i]``, a :class:`~mset_env.sim.core.SwarmCore`) holds the worlds of
     ``settings[i]``. Slots are numbered core by core, world by world, drone by drone: slot
     ``lo_i + w * N_i + d`` is drone ``d`` of world ``w`` of core ``i``, and
     ``num_envs = worlds_per_size * sum(N_i)``.
@@ -155,8 +155,8 @@ class DroneSlotVecEnv(VecEnv):
     by side (``get_images()`` gives them one by one), so SB3's ``VecVideoRecorder`` films training.
 
     Args:
-        settings: one :class:`~mset_env.core.EnvSettings` per swarm size (see
-            :func:`~mset_env.core.make_settings`), with one action mode and one observation size.
+        settings: one :class:`~mset_env.sim.core.EnvSettings` per swarm size (see
+            :func:`~mset_env.sim.core.make_settings`), with one action mode and one observation size.
         worlds_per_size: worlds of each.
         render_mode: None or ``"rgb_array"``.
     """
@@ -389,7 +389,7 @@ def SeededVecEnv(venv):  # noqa: N802 - behaves like a class for its users
 def train(config: SB3Config, out_dir: str | os.PathLike, progress: bool = False, num_workers: int = 1) -> Path:
     """Train PPO (the env's worlds of each swarm size over ``num_workers`` worker processes: the
     same model for every count, only faster where stepping dominates); write the weights-only model (``model.npz`` + ``model.json``, see
-    :mod:`mset_env.models`), the training log (``logs/progress.csv``) and, if asked, SB3
+    :mod:`mset_env.policies.models`), the training log (``logs/progress.csv``) and, if asked, SB3
     checkpoints (``checkpoints/ppo_<timesteps>_steps.zip``). Returns the path of ``model.npz``.
     No file is written through a link planted at its name: the log refuses one, the models and
     checkpoints are written beside their names and renamed over them."""
@@ -512,12 +512,12 @@ def env_settings(config: SB3Config) -> dict:
 def export_sb3(model, stem: str | os.PathLike, env: dict, training: dict | None = None) -> Path:
     """Write an SB3 PPO model as a weights-only model (``<stem>.npz`` holds its policy's whole
     ``state_dict``; the layers name the actor's) and check that it takes the same greedy actions
-    as ``model.predict``. Raises :class:`~mset_env.models.ModelError` for a policy other than an
+    as ``model.predict``. Raises :class:`~mset_env.policies.models.ModelError` for a policy other than an
     MLP actor-critic on flat observations."""
     from stable_baselines3.common.policies import ActorCriticPolicy
     from stable_baselines3.common.torch_layers import FlattenExtractor
 
-    from .models import ModelError, check_same_actions, load_model, save_model, torch_mlp_layers
+    from ..policies.models import ModelError, check_same_actions, load_model, save_model, torch_mlp_layers
 
     policy = model.policy
     if not (isinstance(policy, ActorCriticPolicy) and isinstance(policy.pi_features_extractor, FlattenExtractor)

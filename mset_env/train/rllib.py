@@ -18,10 +18,10 @@ from typing import Any
 
 import numpy as np
 
-from .policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
-from .core import WHOLE_MISSION, resample_from
-from .files import atomic_output, open_output, temporary_name
-from .settings import recorded_settings
+from ..policies.policy import Policy, check_trained_model, flight_settings, require_trust, training_settings
+from ..sim.core import WHOLE_MISSION, resample_from
+from ..files import atomic_output, open_output, temporary_name
+from ..sim.settings import recorded_settings
 
 __all__ = ["RLlibConfig", "train", "export_rllib", "RLlibPolicy", "load_rllib_policy", "ENV_NAME"]
 
@@ -31,7 +31,7 @@ ENV_NAME = "mset_parallel"
 @dataclass
 class RLlibConfig:
     """One RLlib training run. The defaults train the SB3 recipe's task (see
-    :class:`mset_env.train_sb3.SB3Config`): the whole testbed mission, waypoint actions with the
+    :class:`mset_env.train.sb3.SB3Config`): the whole testbed mission, waypoint actions with the
     ``safe`` controller held for 10 world steps, individual rewards, a new map every episode from
     mission seeds 0..999; new API stack, one shared policy, PPO."""
 
@@ -87,7 +87,7 @@ def _shared(agent_id, *args, **kwargs) -> str:
 
 def train(config: RLlibConfig, out_dir: str | os.PathLike) -> Path:
     """Train; write the checkpoint (``checkpoint/``, RLlib's own format), the shared module as a
-    weights-only model (``model.npz`` + ``model.json``, see :mod:`mset_env.models`),
+    weights-only model (``model.npz`` + ``model.json``, see :mod:`mset_env.policies.models`),
     ``progress.csv`` and ``config.json``. Returns the checkpoint's path.
 
     No file is written through a link planted at its name: ``progress.csv`` refuses one
@@ -157,8 +157,8 @@ def _greedy(module, obs: np.ndarray) -> np.ndarray:
 
 def export_rllib(module, stem: str | os.PathLike, env: dict, training: dict | None = None) -> Path:
     """Write an RLlib PPO module (an MLP actor encoder and policy head) as a weights-only model and
-    check it takes the module's greedy actions; :class:`~mset_env.models.ModelError` otherwise."""
-    from .models import ModelError, check_same_actions, load_model, save_model, torch_mlp_layers
+    check it takes the module's greedy actions; :class:`~mset_env.policies.models.ModelError` otherwise."""
+    from ..policies.models import ModelError, check_same_actions, load_model, save_model, torch_mlp_layers
 
     encoder = getattr(module, "encoder", None)
     actor = getattr(encoder, "actor_encoder", encoder)
