@@ -31,6 +31,7 @@ def _comparable(rows):
     return sorted(({k: v for k, v in r.items() if k not in drop} for r in rows), key=lambda r: r["key"])
 
 
+@pytest.mark.slow
 def test_sweep_writes_results_provenance_and_figure(tmp_path):
     rows = bench.sweep(SMALL, tmp_path, workers=1, progress=False)
     assert len(rows) == 2 * 2 * 3
@@ -45,6 +46,7 @@ def test_sweep_writes_results_provenance_and_figure(tmp_path):
     assert "| mission | method | N |" in bench.summary_markdown(rows)
 
 
+@pytest.mark.slow
 def test_a_rerun_skips_finished_runs(tmp_path):
     first = bench.sweep(SMALL, tmp_path, workers=1, progress=False, limit=5)
     assert len(first) == 5

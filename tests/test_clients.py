@@ -10,6 +10,7 @@ import pytest
 import mset_env
 
 
+@pytest.mark.slow
 def test_torchrl_pettingzoo_wrapper_rolls_out_across_episode_ends():
     pz = pytest.importorskip("torchrl.envs.libs.pettingzoo")
     with warnings.catch_warnings():

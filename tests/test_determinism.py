@@ -44,6 +44,7 @@ def assert_same(t1, t2):
         assert s1[1:] == s2[1:]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("action_mode", ["velocity", "waypoint"])
 def test_two_thousand_steps_are_identical_for_the_same_seed(action_mode):
     kwargs = dict(mission="testbed", n_drones=4, action_mode=action_mode, max_cycles=700)

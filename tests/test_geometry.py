@@ -209,6 +209,7 @@ cells = st.integers(2, 40).flatmap(lambda m: st.tuples(
     st.sampled_from([0.25, 0.5, 0.1])))
 
 
+@pytest.mark.slow
 @settings(max_examples=300, deadline=None)
 @given(cells)
 def test_first_overlap_is_the_reference_pair(case):

@@ -378,6 +378,7 @@ def test_potential_field_grid_points_away_from_obstacles_and_to_the_goal():
     assert frame.dtype == np.uint8
 
 
+@pytest.mark.slow
 def test_mset_run_cli(tmp_path, capsys):
     import json
 

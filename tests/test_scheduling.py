@@ -96,6 +96,7 @@ def test_a_wait_is_kept_only_if_it_removes_its_conflict_and_fits_the_battery(sla
         assert _energy_j(result.waypoints[1][1:], starts[1]) <= battery_j[1]
 
 
+@pytest.mark.slow
 def test_scheduled_testbed_flights_fit_a_small_battery():
     env = mset_env.parallel_env("testbed", n_drones=4, mission_seed=4, battery_reserve=0.7)
     policy = make_policy("epos-ca")
@@ -145,6 +146,7 @@ def _schedules(maps):
     return out
 
 
+@pytest.mark.slow
 def test_testbed_schedules_end_well_before_the_iteration_limit():
     schedules = _schedules(range(5))
     assert not any(s.limit_reached for s in schedules)

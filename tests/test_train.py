@@ -26,6 +26,7 @@ def _params(path):
         return [data[name] for name in sorted(data.files)]
 
 
+@pytest.mark.slow
 def test_sb3_trains_and_the_saved_model_flies_in_mset_run(tmp_path, capsys):
     assert main(["train", "sb3", "--drones", "2", "--timesteps", "2048", "--max-cycles", "20",
                  "--out", str(tmp_path / "run")]) == 0
