@@ -386,7 +386,7 @@ class SwarmCore:
         """One world step: (team rewards (B,), individual rewards (B, N) or None, costs (B, N))."""
         world, s = self.world, self.settings
         sensed_before = world.sensing_s[rows].copy() if s.reward_mode == "individual" else None
-        world.step(cmd, active)
+        world.step(cmd, None if rows is _EVERY else active)  # None: every world, without a count
         self.metrics.update(rows)
         # Only hovering drones land (hovering implies flying).
         if world.any_hovering:
