@@ -196,9 +196,12 @@ class Observer:
             keep &= lw >= 0
             first = lw * n + neighbours.i
             second = lw * n + neighbours.j
-        if not np.count_nonzero(keep):  # nobody has a neighbour in range
+        count = np.count_nonzero(keep)
+        if not count:  # nobody has a neighbour in range
             return
-        first, second, pd = first[keep], second[keep], neighbours.d[keep]
+        pd = neighbours.d
+        if count < len(pd):  # (else every pair is in range)
+            first, second, pd = first[keep], second[keep], pd[keep]
         # Each pair once from either drone: sorted by the owner, then the distance, then the other.
         owner = np.concatenate((first, second))
         other = np.concatenate((second, first))
