@@ -26,6 +26,7 @@ These terms go to the drone itself (individual rewards) or are summed into the t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -256,8 +257,15 @@ def team_reward(weights: dict, improvement: np.ndarray, energy_j: np.ndarray, ri
 def team_reward_of_sums(weights: dict, improvement, energy_j, risk_m, contacts):
     """:func:`team_reward` from the swarm's sums: energy ``(b,)``, risk distance ``(b,)`` (None: no
     risk)."""
-    risk = 0.0 if risk_m is None else weights["risk"] * risk_m
-    return weights["mismatch"] * improvement - weights["energy"] * energy_j - risk - weights["contact"] * contacts
+    reward = weights["mismatch"] * improvement - weights["energy"] * energy_j
+    # Subtracting +0.0 leaves every number as it is (-0.0 included), so a term that is a plain
+    # +0.0 is not subtracted: no risk (None), or no contact (the count 0 times a weight >= 0).
+    if risk_m is not None:
+        reward = reward - weights["risk"] * risk_m
+    contact = weights["contact"] * contacts
+    if not (isinstance(contact, float) and contact == 0.0 and math.copysign(1.0, contact) > 0):
+        reward = reward - contact
+    return reward
 
 
 def individual_reward(weights: dict, cell_gain: np.ndarray, cell_of: np.ndarray, energy_j: np.ndarray,
