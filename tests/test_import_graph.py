@@ -10,7 +10,10 @@ imports on the way to ``b`` are not edges: they are imported before ``b`` runs, 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 FOLDERS = {"mset_env": ROOT / "mset_env", "mset_env.baselines": ROOT / "baselines",
@@ -172,6 +175,14 @@ def test_the_flat_module_paths_of_0_1_give_the_moved_modules_with_a_warning():
 
     for old, new in mset_env._MOVED.items():
         sys.modules.pop(f"mset_env.{old}", None)
+        try:
+            importlib.import_module(f"mset_env.{new}")
+        except ImportError as exc:  # a module that needs an extra (train_sb3 on a base install)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                with pytest.raises(ImportError, match=re.escape(str(exc))):
+                    importlib.import_module(f"mset_env.{old}")
+            continue
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             module = importlib.import_module(f"mset_env.{old}")
