@@ -208,3 +208,23 @@ def test_the_drone_slot_vec_env_with_workers_is_the_in_process_one():
     with pytest.raises(RuntimeError, match="worker processes"):
         two.env_method("set_max_cycles", 9)
     two.close()
+
+
+def test_workers_run_blas_on_one_thread_unless_the_user_chose(monkeypatch):
+    from mset_env.envs import workers
+
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    seen = {}
+
+    class Popen:  # records the environment a worker would start with
+        def __init__(self, args, env=None, **kwargs):
+            seen.update(env)
+            raise OSError("not started")
+
+    monkeypatch.setattr(workers.subprocess, "Popen", Popen)
+    with pytest.raises(OSError):
+        workers._start_worker(((),), -1)
+    assert seen["OPENBLAS_NUM_THREADS"] == "1" and seen["MKL_NUM_THREADS"] == "1"
+    assert seen["OMP_NUM_THREADS"] == "3"  # the user's choice stands

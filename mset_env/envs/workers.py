@@ -18,6 +18,11 @@ A step wakes each worker through an eventfd of its own where the platform has th
 write to a socket wakes its reader as the writer's successor on the writer's core, which holds
 the parent back from waking the next worker for up to a millisecond; an eventfd's wake-up sends
 the worker to an idle core instead. Elsewhere the step goes over the socket like every command.
+
+Each worker runs NumPy's BLAS on one thread (``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS`` and
+``MKL_NUM_THREADS`` set to 1 in its environment, unless the user has set them), so that P workers
+are P threads of work on the cores rather than P pools of BLAS threads besides them. A matrix
+product's entries do not depend on how many threads compute them: the numbers are the same.
 """
 
 from __future__ import annotations
@@ -105,6 +110,7 @@ class _Shared:
 _BOOT = ("import json, os, sys; sys.path[:0] = json.loads(os.environ['MSET_WORKER_PATH']); "
          "from mset_env.envs.workers import _main; _main(int(sys.argv[1]), int(sys.argv[2]))")
 _EVENTFD = hasattr(os, "eventfd")  # a step's wake-up through an eventfd (Linux), else the socket
+_ONE_THREAD = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 def _main(fd: int, go: int) -> None:
@@ -211,10 +217,15 @@ def _shut_down(procs: list, conns: list, shared: _Shared, go: list) -> None:
 def _start_worker(args: tuple, go: int) -> tuple[subprocess.Popen, Connection]:
     mine, theirs = socket.socketpair()
     env = {**os.environ, "MSET_WORKER_PATH": json.dumps([p for p in sys.path if isinstance(p, str)])}
+    for var in _ONE_THREAD:  # unless the user chose: one BLAS thread per worker (see the module docstring)
+        env.setdefault(var, "1")
     fds = [theirs.fileno()] + ([go] if go >= 0 else [])
     try:
         proc = subprocess.Popen([sys.executable, "-c", _BOOT, str(theirs.fileno()), str(go)], pass_fds=fds,
                                 env=env, stdin=subprocess.DEVNULL)
+    except BaseException:
+        mine.close()
+        raise
     finally:
         theirs.close()
     conn = Connection(mine.detach())
