@@ -445,10 +445,9 @@ class SwarmCore:
         than :data:`~mset_env.sim.controller.GIVE_WAY_M`."""
         nb = self.world.neighbours
         worlds = np.arange(self.b)[rows]
-        local = np.full(self.b, -1)
-        local[worlds] = np.arange(len(worlds))
-        keep = (local[nb.world] >= 0) & (nb.d < GIVE_WAY_M)
-        return local[nb.world[keep]], nb.i[keep], nb.j[keep]
+        local = nb.local_world(worlds, self.b)
+        keep = (local >= 0) & (nb.d < GIVE_WAY_M)
+        return local[keep], nb.i[keep], nb.j[keep]
 
     def _stay_home(self, actions: np.ndarray, rows) -> None:
         """Whole-mission task, waypoint mode: "return and land" given to a drone still on its pad

@@ -175,11 +175,10 @@ class Metrics:
         """``(k,)`` the distance of the closest flying pair of each of the worlds ``worlds`` now
         (inf for none within the neighbour search)."""
         nb = self.world.neighbours
-        local = np.full(self.world.b, -1)
-        local[worlds] = np.arange(len(worlds))
-        mine = local[nb.world] >= 0
+        local = nb.local_world(worlds, self.world.b)
+        mine = local >= 0
         closest = np.full(len(worlds), np.inf)
-        np.minimum.at(closest, local[nb.world[mine]], nb.d[mine])
+        np.minimum.at(closest, local[mine], nb.d[mine])
         return closest
 
     def _pair_update(self, rows, risky: np.ndarray) -> np.ndarray:
@@ -189,17 +188,16 @@ class Metrics:
         w, cfg, nb = self.world, self.world.config, self.world.neighbours
         n = w.n
         if isinstance(rows, slice):  # every world stepped: every pair is theirs
-            stepped, local_of = None, None
+            stepped = None
             pw, pi, pj, pd, pk = nb.world, nb.i, nb.j, nb.d, nb.key
             lw = pw
             count = w.b
             first, second = nb.first, nb.second  # rows of the (b * N) drones
         else:
-            local_of = np.full(w.b, -1)
-            local_of[rows] = np.arange(len(rows))
-            mine = local_of[nb.world] >= 0
+            local = nb.local_world(rows, w.b)
+            mine = local >= 0
             pw, pi, pj, pd, pk = nb.world[mine], nb.i[mine], nb.j[mine], nb.d[mine], nb.key[mine]
-            lw = local_of[pw]
+            lw = local[mine]
             stepped, count = rows, len(rows)
             first = lw * n + pi
             second = first + (pj - pi)

@@ -99,6 +99,23 @@ class ObservationLayout:
         }
 
 
+class _Grown:
+    """The first ``count`` rows of one array ``make(length)``, made again (twice as long) when a
+    count outgrows it: an array of the same values each step without making it each step."""
+
+    def __init__(self, make, length: int) -> None:
+        self.make, self.arr = make, make(length)
+
+    def __call__(self, count: int) -> np.ndarray:
+        if len(self.arr) < count:
+            self.arr = self.make(max(count, 2 * len(self.arr)))
+        return self.arr[:count]
+
+
+def _ones_column(length: int) -> np.ndarray:
+    return np.ones((length, 1))
+
+
 class Observer:
     """Encodes the observations of the drones of a :class:`World` (see the module docstring)."""
 
@@ -125,20 +142,9 @@ class Observer:
         # Relative (x, y, vx, vy) of a neighbour -> observation entries.
         self._neighbour_scale = np.array([1 / self._radius, 1 / self._radius,
                                           0.5 * self._inv_speed, 0.5 * self._inv_speed])
-        self._range = np.arange(2 * world.b * world.n)
-        self._one = np.ones((2 * world.b * world.n, 1))
-
-    def _ones(self, count: int) -> np.ndarray:
-        """``(count, 1)`` ones (the neighbour flag), from one array kept at the largest count asked for."""
-        if len(self._one) < count:
-            self._one = np.ones((max(count, 2 * len(self._one)), 1))
-        return self._one[:count]
-
-    def _drone_index(self, count: int) -> np.ndarray:
-        """``np.arange(count)``, from one array kept at the largest count asked for."""
-        if len(self._range) < count:
-            self._range = np.arange(max(count, 2 * len(self._range)))
-        return self._range[:count]
+        # np.arange(count) and (count, 1) ones (the neighbour flag), made once for the counts asked.
+        self._drone_index = _Grown(np.arange, 2 * world.b * world.n)
+        self._ones = _Grown(_ones_column, 2 * world.b * world.n)
 
     def layout(self) -> ObservationLayout:
         w = self.world
@@ -191,9 +197,7 @@ class Observer:
         if isinstance(rows, slice):  # every world: the pairs' drones are the rows
             first, second = neighbours.first, neighbours.second
         else:
-            local = np.full(w.b, -1)
-            local[rows] = np.arange(nb)
-            lw = local[neighbours.world]
+            lw = neighbours.local_world(rows, w.b)
             keep &= lw >= 0
             first = lw * n + neighbours.i
             second = lw * n + neighbours.j

@@ -189,28 +189,44 @@ class Neighbours:
 
     __slots__ = ("world", "i", "j", "d", "first", "second", "key")
 
-    def __init__(self, world=None, i=None, j=None, d=None, n: int = 1, first=None, second=None, key=None) -> None:
-        if world is None:  # no pairs
+    def __init__(self, world=None, i=None, j=None, d=None, n: int | None = None) -> None:
+        """The pairs ``(world, i, j, d)`` of worlds of ``n`` drones (none without arguments)."""
+        if world is None:
             world = i = j = np.empty(0, np.int64)
-            d = np.empty(0)
-        self.world, self.i, self.j, self.d = world, i, j, d
-        if first is None:
-            first = self.world * n + self.i
-            second = first + (self.j - self.i)
-            key = first * n + self.j
-        self.first, self.second, self.key = first, second, key
+            d, n = np.empty(0), 1
+        first = world * n + i
+        self._set(world, i, j, d, first, first + (j - i), first * n + j)
 
-    def take(self, index: np.ndarray, d: np.ndarray) -> "Neighbours":
-        """The pairs ``index`` of these, with the distances ``d``."""
-        return Neighbours(self.world[index], self.i[index], self.j[index], d, first=self.first[index],
-                          second=self.second[index], key=self.key[index])
+    def _set(self, world, i, j, d, first, second, key) -> "Neighbours":
+        self.world, self.i, self.j, self.d = world, i, j, d
+        self.first, self.second, self.key = first, second, key
+        return self
+
+    def _fields(self) -> tuple[np.ndarray, ...]:
+        return self.world, self.i, self.j, self.d, self.first, self.second, self.key
+
+    def take(self, index: np.ndarray, d: np.ndarray | None = None) -> "Neighbours":
+        """The pairs ``index`` of these (at the distances ``d``, default their own)."""
+        fields = [f[index] for f in self._fields()]
+        if d is not None:
+            fields[3] = d
+        return object.__new__(Neighbours)._set(*fields)
 
     def with_distances(self, d: np.ndarray) -> "Neighbours":
         """These pairs at the distances ``d``."""
-        new = object.__new__(Neighbours)
-        new.world, new.i, new.j, new.d = self.world, self.i, self.j, d
-        new.first, new.second, new.key = self.first, self.second, self.key
-        return new
+        return object.__new__(Neighbours)._set(self.world, self.i, self.j, d, self.first, self.second, self.key)
+
+    def joined(self, other: "Neighbours") -> "Neighbours":
+        """These pairs and ``other`` (of other worlds) in one list, sorted by key."""
+        fields = [np.concatenate((a, b)) for a, b in zip(self._fields(), other._fields())]
+        return object.__new__(Neighbours)._set(*fields).take(np.argsort(fields[6], kind="stable"))
+
+    def local_world(self, rows, b: int) -> np.ndarray:
+        """Each pair's world as its position in ``rows`` (an index array of the ``b`` worlds), -1
+        for the pairs of the other worlds."""
+        local = np.full(b, -1)
+        local[rows] = np.arange(len(rows))
+        return local[self.world]
 
     def within(self, radius: float, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pairs ``(i, j, d)`` of world ``b`` with ``i < j`` and ``d < radius``."""
@@ -326,7 +342,8 @@ class World:
         self._all_pairs = np.triu_indices(n, k=1) if n <= DENSE_LIMIT else None
         if self._all_pairs is not None:  # every world's pairs, in order (their distances filled each step)
             pi, pj = self._all_pairs
-            self._every_pair = Neighbours(np.repeat(np.arange(b), len(pi)), np.tile(pi, b), np.tile(pj, b), n=n)
+            self._every_pair = Neighbours(np.repeat(np.arange(b), len(pi)), np.tile(pi, b), np.tile(pj, b),
+                                          np.zeros(b * len(pi)), n=n)
         self.neighbours = Neighbours()
 
     # ------------------------------------------------------------------ episodes
@@ -670,13 +687,10 @@ class World:
             w_of = worlds[w_idx]
             i, j, d = pairs_within(self.pos[w_of, d_idx], self._query_radius, group=w_of)
             new = Neighbours(w_of[i], d_idx[i], d_idx[j], d, n=n)
-        if rows is not _EVERY and len(nb.world):
-            keep_old = ~np.isin(nb.world, np.arange(self.b)[rows])
+        if rows is not _EVERY and len(nb.world):  # (`worlds` is set on every path that gets here)
+            keep_old = ~np.isin(nb.world, worlds)
             if keep_old.any():
-                fields = [np.concatenate([getattr(nb, f)[keep_old], getattr(new, f)]) for f in Neighbours.__slots__]
-                order = np.argsort(fields[-1], kind="stable")  # by key: by world, i and j
-                new = Neighbours(*(f[order] for f in fields[:4]), first=fields[4][order],
-                                 second=fields[5][order], key=fields[6][order])
+                new = nb.take(keep_old).joined(new)
         self.neighbours = new
 
     def _spot_distance2(self, rows=_EVERY) -> np.ndarray:
