@@ -31,7 +31,11 @@ What is measured (SPEC section 8):
 
 Method: every environment gets pre-sampled random actions (a pool of joint actions reused in turn),
 so only the environments' own work is timed. Each configuration is warmed up, then given a fixed
-number of steps chosen so that one timing takes about ``TARGET_S``. Repeats are interleaved (repeat
+number of steps chosen so that one timing takes about ``TARGET_S``. After the warm-ups every object is
+frozen out of the garbage collector's reach (``gc.freeze``: otherwise a collection during one timing
+walks the objects of all the configurations alive beside it), and each timing starts after
+``PAUSE_S`` idle, so that the thread pools of the configuration before (XLA's, torch's) have stopped
+spinning. Repeats are interleaved (repeat
 k runs every configuration once) so that a drift in machine load hits all of them alike, and each
 figure is the median over the repeats. An mset single env whose episode ends is reset inside the
 timed loop; the vector env resets its worlds by itself; VMAS does not reset by itself and is left
@@ -91,6 +95,7 @@ VECTOR_DRONES = 4  # drones per world in the vector env, agents in VMAS navigati
 POOL = 64  # pre-sampled joint actions, reused in turn
 TARGET_S = 0.5  # duration of one timing
 QUICK_TARGET_S = 0.1
+PAUSE_S = 0.2  # idle before each timing: the thread pools of the one before (XLA's, torch's) stop spinning
 MEMORY_BATCH = 1024
 MEMORY_STEPS = 100
 NEIGHBOUR_SIZES = (256, 1024, 4096, 16384)
@@ -445,8 +450,13 @@ def main() -> None:
 
     for case in cases.values():
         case.warm_up(target_s)
+    # Every configuration's objects live side by side (thousands of pymunk spaces): frozen, the
+    # garbage collector does not walk them all again in the timings of the others.
+    gc.collect()
+    gc.freeze()
     for _ in range(repeats):
         for case in cases.values():
+            time.sleep(PAUSE_S)
             case.measure()
 
     def median(kind: str, size: int) -> float:
