@@ -51,6 +51,7 @@ import csv
 import dataclasses
 import errno
 import hashlib
+import itertools
 import json
 import math
 import os
@@ -430,7 +431,9 @@ class Run:
     """One mission flown once, as :func:`plan_runs` plans it. ``max_cycles``, ``action_mode`` and
     ``env`` are what its env is made with (``max_cycles`` None: the mission's time limit);
     ``trust`` lets the method be one whose loading runs code (an entry point, a model that
-    unpickles: see :func:`mset_env.policies.policy.make_policy`); ``model`` is the
+    unpickles: see :func:`mset_env.policies.policy.make_policy`); ``insist`` lets a trained model
+    fly outside its training range (drone counts, mission family) with a warning instead of
+    refusing; ``model`` is the
     :func:`model_digest` of a trained model's files; ``digest`` is the digest of everything that
     decides the result (the key's tail, see the module docstring), which :func:`run_one` checks
     before it flies, so that a run whose mission, policy or settings changed since it was planned
@@ -447,6 +450,7 @@ class Run:
     trust: bool = field(default=False, compare=False)
     model: str | None = field(default=None, compare=False)
     digest: str = field(default="", compare=False)
+    insist: bool = field(default=False, compare=False)
 
     @property
     def key(self) -> str:
@@ -467,19 +471,19 @@ def _key(run: Run, digest: str) -> str:
     return f"{run.name}|{KEY_FORMAT}:{digest}"
 
 
-def plan_runs(config: SweepConfig, trust: bool = False) -> list[Run]:
+def plan_runs(config: SweepConfig, trust: bool = False, insist: bool = False) -> list[Run]:
     """Every run of ``config``, each key once (the configuration lists each value once), keyed by
     everything that decides its result (see the module docstring). Builds each method's policy and
     each run's env settings, and reads the trained models' and the missions' files for their
     digests; :class:`RunError` if one cannot be read or an env cannot be built."""
-    return _plan(config, trust)[0]
+    return _plan(config, trust, insist)[0]
 
 
-def _plan(config: SweepConfig, trust: bool) -> tuple[list[Run], dict]:
+def _plan(config: SweepConfig, trust: bool, insist: bool = False) -> tuple[list[Run], dict]:
     """The runs of ``config`` and what each method flies with (for the provenance): per method, its
     policy's identity and, per mission, the env settings of its runs (:func:`_flown_with`)."""
     models = {m: model_digest(m) for m in config.methods}
-    policies = {m: _policy(m, trust) for m in config.methods}
+    policies = {m: _policy(m, trust, insist) for m in config.methods}
     identities = {m: _policy_identity(m, policies[m], models[m]) for m in config.methods}
     identity_texts = {m: _text(identities[m]) for m in config.methods}
     flights = {m: method_settings(config, policies[m]) for m in config.methods}
@@ -497,8 +501,8 @@ def _plan(config: SweepConfig, trust: bool) -> tuple[list[Run], dict]:
                         plain = _resolved_env(mission, n, k, max_cycles, action_mode, env)
                         envs[spec] = plain, _text(plain)
                     digest = _digest(envs[spec][1], identity_texts[m])
-                    runs += [Run(m, mission, n, k, s, max_cycles, action_mode, env, trust, models[m], digest)
-                             for s in config.seeds]
+                    runs += [Run(m, mission, n, k, s, max_cycles, action_mode, env, trust, models[m], digest,
+                                 insist) for s in config.seeds]
     by_flight: dict[tuple, list[dict]] = {}
     for (flight, mission, _, _), (plain, _) in envs.items():
         by_flight.setdefault((flight, mission), []).append(plain)
@@ -635,11 +639,13 @@ def model_digest(method: str) -> str | None:
     return digest.hexdigest()[:16]
 
 
-def _policy(method: str, trust: bool):
+def _policy(method: str, trust: bool, insist: bool = False):
     """The one place a sweep makes its policies (the runs and :func:`check_config`)."""
     from mset_env.policies.policy import make_policy
 
-    return make_policy(method, trust=trust)
+    policy = make_policy(method, trust=trust)
+    policy.insist = insist
+    return policy
 
 
 def _sweep_env(mission: str, n_drones: int, mission_seed: int | None, max_cycles: int | None,
@@ -665,7 +671,7 @@ def run_one(run: Run) -> dict:
     if model != run.model:
         raise RuntimeError(f"the model {run.method} has changed since the sweep was planned; run the sweep "
                            f"again to fly the new one")
-    policy = _policy(run.method, run.trust)
+    policy = _policy(run.method, run.trust, run.insist)
     identity = _policy_identity(run.method, policy, model)  # before reset, which adds the episode's state
     env = _sweep_env(run.mission, run.n_drones, run.map, run.max_cycles, run.action_mode, run.env)
     settings = env.unwrapped.settings
@@ -698,15 +704,16 @@ def _run_named(run: Run) -> dict:
         raise RunError(f"run {run.name} failed: {type(exc).__name__}: {exc}") from exc
 
 
-def check_config(config: SweepConfig, trust: bool = False) -> None:
+def check_config(config: SweepConfig, trust: bool = False, insist: bool = False) -> None:
     """Raise ``ValueError`` before any run starts if a method is unknown or cannot fly the sweep's
-    env (e.g. a trained model whose observation or action space differs)."""
+    env (e.g. a trained model whose observation or action space differs, or, unless ``insist``,
+    a drone count or mission outside its training range)."""
     for mission in config.missions:
         if not config.drones_of(mission) or not config.maps_of(mission):
             continue  # not flown in this sweep (per_mission)
-        n = min(config.drones_of(mission))
-        for method in config.methods:
-            policy = _policy(method, trust)
+        for n, method in itertools.product(sorted({min(config.drones_of(mission)), max(config.drones_of(mission))}),
+                                           config.methods):
+            policy = _policy(method, trust, insist)
             max_cycles, action_mode, env_settings = method_settings(config, policy)
             try:
                 env = _sweep_env(mission, n, config.maps_of(mission)[0], max_cycles, action_mode, env_settings)
@@ -960,7 +967,7 @@ class _Progress:
 
 def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | None = None, use_ray: bool = False,
           ray_address: str | None = None, progress: bool = True, limit: int | None = None, trust: bool = False,
-          report: bool = False) -> list[dict]:
+          report: bool = False, insist: bool = False) -> list[dict]:
     """Run every run of ``config`` not yet in ``out_dir/runs.jsonl``; write the results.
 
     Args:
@@ -969,6 +976,7 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
         progress: show a progress bar and notes on stderr.
         limit: stop after this many new runs (the rest are left for a rerun).
         trust: allow methods whose loading runs code (see :func:`mset_env.policies.policy.make_policy`).
+        insist: let trained models fly outside their training range, with a warning.
         report: also write ``summary.md`` and the figure of each mission (:func:`write_report`).
 
     Returns the rows of ``config``'s runs. Raises :class:`SweepBusyError` if another sweep holds
@@ -995,7 +1003,7 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
             raise OutputError(f"{out / 'runs.jsonl'}: cannot open the finished runs: {exc.strerror or exc}; "
                               f"the file is unchanged") from None
         with contextlib.closing(store):
-            runs, flown = _plan(config, trust)
+            runs, flown = _plan(config, trust, insist)
             missing = [r for r in runs if r.key not in store.rows]
             todo = missing if limit is None else missing[:limit]
             bar = _Progress(len(runs), len(runs) - len(missing)) if progress else None
@@ -1279,11 +1287,94 @@ def figure_path(out_dir: str | os.PathLike, mission: str) -> Path:
     return Path(out_dir) / f"figure-{re.sub(r'[^A-Za-z0-9_.-]+', '_', mission)}.png"
 
 
+# ------------------------------------------------------------- several training seeds of one recipe
+
+_SEED_MODEL = re.compile(r"^(?P<group>.+)[/\\]seed-(?P<seed>\d+)[/\\]model(\.npz)?$")
+_INTERVALS = [("mismatch_pct", "mismatch %", "{:.1f}"), ("risk_ratio", "risk ratio", "{:.4f}"),
+              ("risk_events_total", "missions with risk events", "{:.0%}"), ("contacts", "contacts", "{:.2f}"),
+              ("completed", "completed", "{:.0%}")]
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def seed_models(method: str) -> list[str]:
+    """The models of a folder of training seeds (``<folder>/seed-<s>/model.npz``, what
+    ``mset train sb3 --seeds`` writes), by seed; ``[method]`` for anything else."""
+    folder = Path(method)
+    if not folder.is_dir():
+        return [method]
+    found = sorted((int(p.parent.name[5:]), str(p)) for p in folder.glob("seed-*/model.npz")
+                   if p.parent.name[5:].isdigit() and p.with_suffix(".json").is_file())
+    return [path for _, path in found] or [method]
+
+
+def seed_group(method: str) -> tuple[str, int] | None:
+    """``(folder, seed)`` of a method that is one seed's model of such a folder, else None."""
+    match = _SEED_MODEL.match(method)
+    return (match.group("group"), int(match.group("seed"))) if match else None
+
+
+def _value(row: dict, key: str) -> float:
+    if key == "risk_events_total":
+        return float(row[key] > 0)
+    return float(row[key])
+
+
+def seed_interval(values_by_seed: list[np.ndarray], resamples: int = BOOTSTRAP_RESAMPLES,
+                  seed: int = 0) -> tuple[float, float, float]:
+    """The mean over every (training seed, map) run and its 95 % interval by a two-level bootstrap
+    (seeds drawn with replacement, then maps within each drawn seed; percentiles 2.5 and 97.5),
+    seeded, so the same runs give the same interval."""
+    rng = np.random.default_rng(seed)
+    mean = float(np.mean(np.concatenate(values_by_seed)))
+    means = np.empty(resamples)
+    for r in range(resamples):
+        drawn = rng.integers(0, len(values_by_seed), len(values_by_seed))
+        means[r] = np.mean(np.concatenate([v[rng.integers(0, len(v), len(v))] for v in
+                                           (values_by_seed[d] for d in drawn)]))
+    low, high = np.percentile(means, [2.5, 97.5])
+    return mean, float(low), float(high)
+
+
+def interval_rows(rows: Iterable[dict]) -> list[list[str]]:
+    """Per (mission, folder of seeds, N): seeds, runs and, for the mismatch, the risk ratio, the
+    share of missions with a risk event, contacts and completion, the mean with its 95 % interval
+    across training seeds and maps (:func:`seed_interval`). Only methods that are seed models."""
+    groups: dict[tuple, dict[int, list[dict]]] = {}
+    for r in rows:
+        found = seed_group(r["method"])
+        if found:
+            groups.setdefault((r["mission"], found[0], int(r["n_drones"])), {}).setdefault(found[1], []).append(r)
+    table = []
+    for (mission, folder, n), by_seed in sorted(groups.items()):
+        seeds = sorted(by_seed)
+        line = [mission, folder, str(n), str(len(seeds)), str(sum(len(v) for v in by_seed.values()))]
+        for key, _, fmt in _INTERVALS:
+            mean, low, high = seed_interval([np.array([_value(r, key) for r in by_seed[s]]) for s in seeds])
+            line.append(f"{fmt.format(mean)} [{fmt.format(low)}, {fmt.format(high)}]")
+        table.append(line)
+    return table
+
+
+def interval_markdown(rows) -> str:
+    """:func:`interval_rows` as a markdown table ("" when no method is a seed model)."""
+    table = interval_rows(rows)
+    if not table:
+        return ""
+    header = ["mission", "models", "N", "seeds", "runs"] + [label for _, label, _ in _INTERVALS]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in table])
+
+
 def write_report(rows: list[dict], out_dir: str | os.PathLike) -> list[Path]:
-    """Write ``summary.md`` (the medians table) and the figure of each mission into ``out_dir``,
-    each atomically; return the figures' paths."""
+    """Write ``summary.md`` (the medians table and, for folders of training seeds, the means with
+    their 95 % intervals) and the figure of each mission into ``out_dir``, each atomically;
+    return the figures' paths."""
     out = Path(out_dir)
+    seeds = interval_markdown(rows)
+    text = summary_markdown(rows) + "\n"
+    if seeds:
+        text += "\nMeans with 95 % intervals across training seeds and maps:\n\n" + seeds + "\n"
     with atomic_output(out / "summary.md") as tmp:
-        tmp.write_text(summary_markdown(rows) + "\n", encoding="utf-8")
+        tmp.write_text(text, encoding="utf-8")
     return [plot_figure(rows, figure_path(out, mission), mission=mission)
             for mission in sorted({r["mission"] for r in rows})]

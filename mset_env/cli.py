@@ -25,6 +25,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _positive_real(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"{text} must be a finite number > 0")
+    return value
+
+
 def _key_value(text: str) -> tuple[str, object]:
     key, sep, value = text.partition("=")
     if not sep or not key.isidentifier():
@@ -54,7 +64,8 @@ def _training_env_args(parser: argparse.ArgumentParser) -> None:
                         help="drones per env; sb3 takes several counts to train one policy on all of them")
     parser.add_argument("--action-mode", choices=["waypoint", "velocity"], default="waypoint")
     parser.add_argument("--max-cycles", type=_positive_int, default=None,
-                        help="decisions per episode (the recipe: 60)")
+                        help="decisions per episode (default: the task's own; the recipe's whole mission "
+                             "ends when the battery's hover time has passed: 420 decisions)")
     parser.add_argument("--action-repeat", type=_positive_int, default=None,
                         help="world steps each decision is held for (the recipe: 10, one decision per second)")
 
@@ -72,9 +83,12 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="paper (testbed, N 1-4, 40 maps, the four methods), quick, large")
     bench.add_argument("--config", type=Path, default=None, help="a JSON file of sweep settings")
     bench.add_argument("--methods", nargs="+", default=None,
-                       help="methods (epos epos-ca epos-pf greedy-pf random, a model path, module:factory)")
+                       help="methods (epos epos-ca epos-pf greedy-pf random, a model path, a folder of "
+                            "training seeds <folder>/seed-<s>/model.npz, module:factory)")
     bench.add_argument("--trust-model", action="store_true",
                        help="allow methods whose loading can run code (SB3 zip, RLlib checkpoint, module:factory)")
+    bench.add_argument("--insist", action="store_true",
+                       help="let trained models fly drone counts or missions outside their training range (warned)")
     bench.add_argument("--drones", type=int, nargs="+", default=None, help="drone counts (1..256)")
     bench.add_argument("--maps", default=None,
                        help="seeded maps: a count (40: maps 0-39), a range (1000-1039) or a list (3,7,9)")
@@ -104,6 +118,8 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="epos, epos-ca, epos-pf, greedy-pf, random, module:factory or a model path")
     run.add_argument("--trust-model", action="store_true",
                      help="allow a policy whose loading can run code (SB3 zip, RLlib checkpoint, module:factory)")
+    run.add_argument("--insist", action="store_true",
+                     help="let a trained model fly a drone count or mission outside its training range (warned)")
     run.add_argument("--seed", type=int, default=0, help="episode and planning seed")
     run.add_argument("--max-cycles", type=_positive_int, default=None,
                      help="episode length in steps (default: the mission's time limit)")
@@ -122,10 +138,29 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="worlds per swarm size in the training vector env (default: the recipe's)")
     sb3.add_argument("--workers", type=_positive_int, default=1,
                      help="worker processes stepping each swarm size's worlds (the same model for every count)")
-    sb3.add_argument("--seed", type=int, default=0)
-    sb3.add_argument("--checkpoint-every", type=int, default=0, help="timesteps between checkpoints (0: none)")
-    sb3.add_argument("--log", choices=["csv", "tensorboard"], default="csv")
-    sb3.add_argument("--out", type=Path, default=Path("mset-train"))
+    sb3.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    sb3.add_argument("--seeds", type=int, nargs="+", default=None,
+                     help="train one model per seed, each in <out>/seed-<s> (instead of --seed)")
+    sb3.add_argument("--cost-budget", type=_positive_real, default=None,
+                     help="PPO-Lagrangian: keep the mean episode cost per drone (infos['cost']) at most this "
+                          "(default: no constraint)")
+    sb3.add_argument("--lagrangian-lr", type=_positive_real, default=None,
+                     help="the Lagrange multiplier's dual-ascent step, relative to the budget (default 1.0)")
+    sb3.add_argument("--reward-weight", type=_key_value, nargs="+", default=None, metavar="NAME=VALUE",
+                     help="reward weights over the defaults, e.g. risk=5 (names: mismatch, energy, risk, contact, "
+                          "land, stranded, unmet)")
+    sb3.add_argument("--env", type=_key_value, nargs="+", default=None, metavar="KEY=VALUE",
+                     help="more env arguments over the recipe's (task, waypoint_control, reward_mode, ...)")
+    sb3.add_argument("--checkpoint-every", type=int, default=0,
+                     help="timesteps between checkpoints (0: none); each flies like a final model")
+    sb3.add_argument("--resume", action="store_true",
+                     help="continue from the latest checkpoint in --out (needs --checkpoint-every)")
+    sb3.add_argument("--eval-every", type=int, default=0,
+                     help="timesteps between held-out evaluations (maps outside the training pool; 0: none)")
+    sb3.add_argument("--log", choices=["csv", "tensorboard"], default="csv",
+                     help="csv (logs/progress.csv), or tensorboard besides it")
+    sb3.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sb3.add_argument("--out", type=Path, default=Path("mset-train"), help="output folder (default ./mset-train)")
     rl = tsub.add_parser("rllib", help="RLlib multi-agent PPO with a shared policy (local or a Ray cluster)")
     _training_env_args(rl)
     rl.add_argument("--iterations", type=_positive_int, default=50)
@@ -221,13 +256,27 @@ def _train(args) -> int:
                                  num_env_runners=args.num_env_runners, address=args.address)
             amount = f"{config.iterations} iterations"
         else:
-            from mset_env.train.sb3 import SB3Config, train
+            from mset_env.train.sb3 import RECIPE, SB3Config, train, train_seeds
 
-            given = {k: v for k, v in (("timesteps", args.timesteps), ("worlds_per_size", args.worlds_per_size)) if v is not None}
-            config = SB3Config(**common, **given, checkpoint_every=args.checkpoint_every, log=args.log)
+            given = {k: v for k, v in (("timesteps", args.timesteps), ("worlds_per_size", args.worlds_per_size),
+                                       ("cost_budget", args.cost_budget), ("lagrangian_lr", args.lagrangian_lr))
+                     if v is not None}
+            env_kwargs = {**RECIPE.env_kwargs, **dict(args.env or ())}
+            if args.reward_weight:
+                env_kwargs["reward_weights"] = {**env_kwargs.get("reward_weights", {}), **dict(args.reward_weight)}
+            config = SB3Config(**common, **given, env_kwargs=env_kwargs, checkpoint_every=args.checkpoint_every,
+                               eval_every=args.eval_every, log=args.log)
             amount = f"{config.timesteps} timesteps"
         start = time.perf_counter()
-        path = train(config, args.out, num_workers=args.workers) if args.framework == "sb3" else train(config, args.out)
+        if args.framework == "rllib":
+            path = train(config, args.out)
+        elif args.seeds:
+            paths = train_seeds(config, args.seeds, args.out, progress=not args.no_progress, num_workers=args.workers,
+                                resume=args.resume)
+            amount = f"{len(paths)} seeds x {config.timesteps} timesteps"
+            path = ", ".join(str(p) for p in paths)
+        else:
+            path = train(config, args.out, progress=not args.no_progress, num_workers=args.workers, resume=args.resume)
     except (ImportError, ValueError) as exc:
         print(f"mset train: {exc}", file=sys.stderr)
         return 2
@@ -291,6 +340,7 @@ def _run(args) -> int:
                 raise ValueError(f"--env {key}=... is set by {_RUN_OPTIONS[key]}; use that option")
         kwargs = {"plans": str(args.plans)} if args.plans else {}
         policy = make_policy(args.policy, trust=args.trust_model, **kwargs)
+        policy.insist = args.insist
         # A trained model flies in its own mode, decision period and task unless told otherwise.
         max_cycles, action_mode, env_kwargs = flight_env(policy, args.action_mode, args.max_cycles,
                                                          dict(args.env or ()))
@@ -453,7 +503,7 @@ def _bench_config(args):
     Python caller's."""
     from dataclasses import asdict
 
-    from mset_env.bench import PRESETS, SweepConfig, check_settings, read_config_file
+    from mset_env.bench import PRESETS, SweepConfig, check_settings, read_config_file, seed_models
 
     settings = asdict(PRESETS[args.preset])
     if args.config is not None:
@@ -461,6 +511,8 @@ def _bench_config(args):
     options = {"methods": args.methods, "drones": args.drones, "maps": args.maps, "seeds": args.seeds,
                "missions": args.missions, "action_mode": args.action_mode, "max_cycles": args.max_cycles}
     options = {k: v for k, v in options.items() if v is not None}
+    if "methods" in options:  # a folder of training seeds flies each seed's model
+        options["methods"] = [m for method in options["methods"] for m in seed_models(method)]
     if args.env:
         options["env"] = {**settings["env"], **dict(args.env)}
     settings.update(check_settings(options))
@@ -477,12 +529,12 @@ def _bench(args) -> int:
         if not args.out:  # Path("") would be the working directory
             raise ValueError("--out is an empty path; name the sweep's folder")
         config = _bench_config(args)
-        bench.check_config(config, trust=args.trust_model)  # unknown methods and mismatched models fail first
+        bench.check_config(config, trust=args.trust_model, insist=args.insist)  # unknown methods, mismatched models
     except (ValueError, TypeError) as exc:
         print(f"mset bench: {exc}", file=sys.stderr)
         return 2
     return _sweep_and_report("bench", config, Path(args.out), workers=args.workers, use_ray=args.ray,
-                             ray_address=args.address, trust=args.trust_model)
+                             ray_address=args.address, trust=args.trust_model, insist=args.insist)
 
 
 def _sweep_and_report(command: str, config, out: Path, **options) -> int:
@@ -508,6 +560,9 @@ def _report_sweep(rows, out: Path, elapsed: float) -> None:
     from mset_env import bench
 
     print(bench.summary_text(rows))
+    seeds = bench.interval_markdown(rows)
+    if seeds:
+        print("\nMeans with 95 % intervals across training seeds and maps:\n" + seeds)
     for mission in sorted({r["mission"] for r in rows}):
         print(f"figure in {bench.figure_path(out, mission)}")
     print(f"{len(rows)} runs in {out} ({elapsed:.1f} s this time)")

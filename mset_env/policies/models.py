@@ -482,7 +482,7 @@ class WeightsPolicy(Policy):
     def reset(self, env, seed: int | None = None) -> None:
         self.env = env.unwrapped
         check_trained_model(self.env, self.network.observation_space, self.network.action_space,
-                            self.network.env, self.path)
+                            self.network.env, self.path, self.insist)
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, Any]:
         agents = list(observations)

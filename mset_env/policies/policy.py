@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import importlib
 import os
+import re
+import warnings
 from pathlib import Path
 from typing import Any, Callable
 
@@ -36,7 +38,7 @@ from ..sim.settings import flight_names
 
 __all__ = ["Policy", "RandomPolicy", "ScriptedPolicy", "make_policy", "POLICIES", "MODEL_LOADERS",
            "register_policy", "run_episode", "check_trained_model", "training_settings", "flight_settings", "flight_env",
-           "UntrustedModelError",
+           "UntrustedModelError", "OutsideTrainingWarning", "check_training_range", "mission_family",
            "require_trust"]
 
 
@@ -49,6 +51,7 @@ class Policy:
 
     name = "policy"
     flies_in: dict = {}
+    insist: bool = False  # a trained model flies outside its training range (with a warning) instead of refusing
 
     def reset(self, env, seed: int | None = None) -> None:
         """Prepare for an episode of ``env`` (just reset), seeded."""
@@ -228,10 +231,47 @@ def flight_env(policy, action_mode: str | None = None, max_cycles: int | None = 
             {**flight, **(env or {})})
 
 
-def check_trained_model(env, observation_space, action_space, settings: dict, label) -> None:
+class OutsideTrainingWarning(UserWarning):
+    """A trained model flies an env outside its training range because it was told to insist."""
+
+
+def mission_family(name: str) -> str:
+    """The family of a mission by its name: ``testbed-s1003`` (a seeded map) is a ``testbed``."""
+    return re.sub(r"-s\d+$", "", str(name))
+
+
+def check_training_range(env, settings: dict, label, insist: bool = False) -> None:
+    """Refuse (``ValueError``, naming the range) an env whose drone count lies outside the counts
+    a model was trained with, or whose mission is of another family than the ones it was trained
+    on (its training ``settings``: ``n_drones``, ``mission``); with ``insist`` warn
+    (:class:`OutsideTrainingWarning`) and let it fly."""
+    problems = []
+    counts = settings.get("n_drones")
+    counts = [counts] if isinstance(counts, int) else list(counts or ())
+    if counts and all(isinstance(c, int) for c in counts) and not min(counts) <= env.n_drones <= max(counts):
+        trained = f"{min(counts)}" if min(counts) == max(counts) else f"{min(counts)}-{max(counts)}"
+        problems.append(f"it was trained with {trained} drones, this env has {env.n_drones}")
+    missions = settings.get("mission")
+    missions = [missions] if isinstance(missions, str) else list(missions or ())
+    families = {mission_family(Path(m).stem if m.lower().endswith(".csv") else m) for m in missions
+                if isinstance(m, str)}
+    flown = mission_family(env.mission.name)
+    if families and flown not in families:
+        problems.append(f"it was trained on {' and '.join(sorted(map(repr, families)))} missions, this env flies "
+                        f"{flown!r}")
+    if not problems:
+        return
+    text = f"{label}: outside the model's training range: {'; '.join(problems)}"
+    if not insist:
+        raise ValueError(f"{text} (insist=True, or --insist, flies it anyway)")
+    warnings.warn(f"{text}; flown anyway (insist)", OutsideTrainingWarning, stacklevel=3)
+
+
+def check_trained_model(env, observation_space, action_space, settings: dict, label, insist: bool = False) -> None:
     """Refuse an env a trained model cannot fly: another observation shape, another action space
     (type, size, start, shape or bounds), or another decision period than the one in its training
-    ``settings`` (whose ``action_repeat``, when given, must be a whole number >= 1)."""
+    ``settings`` (whose ``action_repeat``, when given, must be a whole number >= 1); and, unless
+    ``insist``, one outside its training range (:func:`check_training_range`)."""
     agent = env.possible_agents[0]
     shape = env.observation_space(agent).shape
     if shape != observation_space.shape:
@@ -241,6 +281,7 @@ def check_trained_model(env, observation_space, action_space, settings: dict, la
     if act != action_space:  # Gymnasium compares the type, size, start, shape, dtype and bounds
         raise ValueError(f"{label}: the model acts in {action_space}, the environment expects {act} "
                          f"(action mode {env.action_mode!r})")
+    check_training_range(env, settings, label, insist)
     repeat = settings.get("action_repeat")
     if repeat is None:
         return

@@ -197,7 +197,7 @@ class RLlibPolicy(Policy):
     def reset(self, env, seed: int | None = None) -> None:
         self.env = env.unwrapped
         check_trained_model(self.env, self.module.observation_space, self.module.action_space, self.trained_with,
-                            self.path)
+                            self.path, self.insist)
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, Any]:
         agents = list(observations)

@@ -13,13 +13,14 @@ observation. ``seed`` seeds the worlds, so ``PPO(seed=...)`` reproduces a run.
 
 from __future__ import annotations
 
+import csv
 import functools
 import io
 import os
 import re
 import time
 import zipfile
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -31,19 +32,23 @@ from ..files import atomic_output, make_folder, open_output, read_bounded
 from ..envs.parallel import drone_spaces
 from ..envs.render import tile_frames
 from ..sim.settings import recorded_settings
+from .callbacks import (EVAL_SEEDS, JUDGED_SEEDS, checkpoints, held_out_evaluation, latest_checkpoint,
+                        mission_logger, progress_bar, write_settings)
+from .constraint import Lagrangian
 from ..envs.vector import check_render_mode
 from ..envs.workers import make_batch
 
 try:
     from stable_baselines3.common.logger import CSVOutputFormat
-    from stable_baselines3.common.vec_env import VecEnv, VecMonitor
+    from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor
 except ImportError as exc:
     raise ImportError("training needs the rl extra: pip install 'mset-env[rl]'") from exc
 
 __all__ = ["SB3Config", "RECIPE", "DroneSlotVecEnv", "make_vec_env", "make_supersuit_vec_env", "SeededVecEnv",
            "make_ppo", "train", "export_sb3", "env_settings", "SB3Policy", "load_sb3_policy", "MAX_SB3_BYTES",
-           "ProgressCSV"]
+           "ProgressCSV", "EpisodeCosts", "train_seeds", "check_training_pool"]
 
+EVAL_WORLDS = 10  # worlds of each drone count in the held-out evaluation
 MAX_SB3_BYTES = 2**30
 """Largest SB3 model file read, in bytes (the recipe's PPO, optimizer state included, takes 0.2 MB)."""
 
@@ -85,6 +90,14 @@ class SB3Config:
     checkpoint_every: int = 0
     log: str = "csv"  # "csv" or "tensorboard"
     torch_threads: int = 1  # a small MLP gains nothing from more; one leaves the other cores free
+    eval_every: int = 0  # timesteps between held-out evaluations (0: none)
+    cost_budget: float | None = None  # PPO-Lagrangian: E[episode cost per drone] <= this (None: no constraint)
+    lagrangian_lr: float = 1.0  # the multiplier's dual-ascent step, relative to the budget
+    lagrange_init: float = 0.0  # the multiplier at the start
+
+    def drone_counts(self) -> tuple[int, ...]:
+        """The drone counts trained on, checked."""
+        return _drone_counts(self)
 
     def env_kwargs_all(self) -> dict:
         """Every env keyword of the run beyond mission, drones, action mode and decision period
@@ -135,8 +148,9 @@ class DroneSlotVecEnv(VecEnv):
     | Dones        | bool ``(num_envs,)``: the slot's world ended its episode in this step              |
 
     When a world's episode ends, the info of its first drone's slot also holds ``"mission"``:
-    ``{"mismatch_pct": ..., "completed": ...}`` (its mismatch, and whether every drone landed at a
-    base), which :func:`train` logs as ``rollout/mismatch_pct`` and ``rollout/completed``.
+    ``{"mismatch_pct": ..., "completed": ..., "risk_ratio": ..., "contacts": ..., "risk_events": ...}``
+    (its mismatch, whether every drone landed at a base, its risk ratio, contacts and risk events), which :func:`train` logs as
+    ``rollout/mismatch_pct``, ``rollout/completed``, ``rollout/risk_ratio`` and ``rollout/contacts``.
 
     A world's episode ends when every drone has landed (terminated) or after ``max_cycles``
     decisions (truncated). Then, in the same step (SB3's convention), each of its slots is done, its
@@ -251,15 +265,17 @@ class DroneSlotVecEnv(VecEnv):
                 ended_slots.append((ks, step.final_obs.reshape(-1, dim),
                                     np.repeat(step.truncated[worlds] & ~step.terminated[worlds], n)))
                 for w, report in step.reports.items():
-                    mission_ends.append((slots.start + w * n, report.mismatch_pct, all(report.landed_at_base)))
+                    mission_ends.append((slots.start + w * n, report))
         infos: list[dict[str, Any]] = [{"cost": c} for c in costs.tolist()]
         for ks, last, time_limit in ended_slots:
             dones[ks] = True
             for k, o_k, t in zip(ks.tolist(), last, time_limit.tolist()):
                 infos[k]["terminal_observation"] = o_k
                 infos[k]["TimeLimit.truncated"] = t
-        for k, pct, home in mission_ends:  # once per world, in its first drone's slot
-            infos[k]["mission"] = {"mismatch_pct": pct, "completed": home}
+        for k, report in mission_ends:  # once per world, in its first drone's slot
+            infos[k]["mission"] = {"mismatch_pct": report.mismatch_pct, "completed": all(report.landed_at_base),
+                                   "risk_ratio": report.risk_ratio, "contacts": report.contacts,
+                                   "risk_events": report.risk_events_total}
         return obs, rewards, dones, infos
 
     def close(self) -> None:
@@ -386,23 +402,55 @@ def SeededVecEnv(venv):  # noqa: N802 - behaves like a class for its users
     return _seeded_wrapper_class()(venv)
 
 
-def train(config: SB3Config, out_dir: str | os.PathLike, progress: bool = False, num_workers: int = 1) -> Path:
+def train(config: SB3Config, out_dir: str | os.PathLike, progress: bool = False, num_workers: int = 1,
+          resume: bool = False) -> Path:
     """Train PPO (the env's worlds of each swarm size over ``num_workers`` worker processes: the
-    same model for every count, only faster where stepping dominates); write the weights-only model (``model.npz`` + ``model.json``, see
-    :mod:`mset_env.policies.models`), the training log (``logs/progress.csv``) and, if asked, SB3
-    checkpoints (``checkpoints/ppo_<timesteps>_steps.zip``). Returns the path of ``model.npz``.
-    No file is written through a link planted at its name: the log refuses one, the models and
-    checkpoints are written beside their names and renamed over them."""
+    same model for every count, only faster where stepping dominates); write the weights-only
+    model (``model.npz`` + ``model.json``, see :mod:`mset_env.policies.models`), the training log
+    (``logs/progress.csv``, and tensorboard's files with ``log="tensorboard"``) and, every
+    ``checkpoint_every`` timesteps, a checkpoint (``checkpoints/ppo_<timesteps>_steps``: the SB3
+    zip with ``checkpoints/config.json``, and a weights-only model; see
+    :mod:`mset_env.train.callbacks`). Returns the path of ``model.npz``.
+
+    ``progress`` shows timesteps with rate and ETA on stderr. ``resume`` continues from the newest
+    checkpoint in ``out_dir`` (its weights, optimiser state, timesteps and Lagrange multiplier; the
+    worlds start new episodes, so a resumed run is not the uninterrupted one bit for bit), up to
+    ``config.timesteps`` in all. No file is written through a link planted at its name: the log
+    refuses one, the models and checkpoints are written beside their names and renamed over them."""
     import torch
 
+    check_training_pool(config)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     threads = torch.get_num_threads()
     torch.set_num_threads(config.torch_threads)
     try:
-        return _train(config, out, num_workers)
+        return _train(config, out, num_workers, progress, resume)
     finally:
         torch.set_num_threads(threads)
+
+
+def train_seeds(config: SB3Config, seeds: Sequence[int], out_dir: str | os.PathLike, **kwargs) -> list[Path]:
+    """:func:`train` once per training seed, each in ``out_dir/seed-<s>``; returns the models' paths."""
+    checked = [check_seed(s) for s in seeds]
+    if not checked or any(s is None for s in checked) or len(set(checked)) != len(checked):
+        raise ValueError(f"seeds must be distinct integers >= 0, got {list(seeds)!r}")
+    return [train(replace(config, seed=s), Path(out_dir) / f"seed-{s}", **kwargs) for s in checked]
+
+
+def check_training_pool(config: SB3Config) -> None:
+    """Refuse a training pool of maps that includes the judged mission seeds (1000-1999) or the
+    held-out evaluation's (2000-2009)."""
+    if config.mission_seeds is not None:
+        lo, hi = config.mission_seeds
+        pool = range(lo, hi)
+    else:
+        pool = range(0) if config.mission_seed is None else range(config.mission_seed, config.mission_seed + 1)
+    for kept, why in ((JUDGED_SEEDS, "judging (mset bench --maps 1000-1039)"),
+                      (EVAL_SEEDS, "the held-out evaluation during training")):
+        if pool and max(pool.start, kept.start) < min(pool.stop, kept.stop):
+            raise ValueError(f"the training maps (mission seeds {pool.start}..{pool.stop - 1}) overlap the seeds "
+                             f"{kept.start}..{kept.stop - 1} kept for {why}")
 
 
 def make_ppo(config: SB3Config, env: VecEnv):
@@ -414,26 +462,55 @@ def make_ppo(config: SB3Config, env: VecEnv):
                ent_coef=config.ent_coef, seed=config.seed, verbose=0, device="cpu")
 
 
-def _train(config: SB3Config, out: Path, num_workers: int = 1) -> Path:
+def _train(config: SB3Config, out: Path, num_workers: int, progress: bool, resume: bool) -> Path:
+    from stable_baselines3 import PPO
     from stable_baselines3.common.logger import Logger, make_output_format
 
-    env = make_vec_env(config, num_workers)
-    model = make_ppo(config, env)
-    logs = make_folder(out / "logs")  # never a link planted in the output folder
-    formats = [ProgressCSV(logs / "progress.csv")]
-    if config.log == "tensorboard":
-        formats.append(make_output_format("tensorboard", str(logs)))
-    model.set_logger(Logger(str(logs), formats))
-    callbacks = [_mission_logger()]
-    if config.checkpoint_every:
-        every = max(1, config.checkpoint_every // env.num_envs)
-        callbacks.append(_checkpoints(every, make_folder(out / "checkpoints")))
-    start = time.perf_counter()
-    model.learn(total_timesteps=config.timesteps, callback=callbacks, progress_bar=False)
-    training = {**asdict(config), "train_seconds": round(time.perf_counter() - start, 2)}
-    path = export_sb3(model, out / "model", env_settings(config), training)
-    env.close()
-    return path
+    folder = out / "checkpoints"
+    start_from = latest_checkpoint(folder) if resume else None
+    if resume and start_from is None:
+        raise ValueError(f"{folder}: no checkpoint to resume from (train with checkpoint_every > 0)")
+    lam = config.lagrange_init if start_from is None else start_from[1].get("lagrange_multiplier", config.lagrange_init)
+    constraint = None if config.cost_budget is None else Lagrangian(config.cost_budget, config.lagrangian_lr, lam)
+    env = EpisodeCosts(make_vec_env(config, num_workers), constraint)
+    try:
+        if start_from is None:
+            model = make_ppo(config, env)
+        else:
+            model = PPO.load(start_from[0], env=env, device="cpu")
+        logs = make_folder(out / "logs")  # never a link planted in the output folder
+        formats = [ProgressCSV(logs / "progress.csv", keep=start_from is not None)]
+        if config.log == "tensorboard":
+            try:
+                formats.append(make_output_format("tensorboard", str(logs)))
+            except AssertionError:  # SB3 asserts that tensorboard imports
+                raise ImportError("--log tensorboard needs tensorboard: pip install 'mset-env[rl]'") from None
+        model.set_logger(Logger(str(logs), formats))
+        settings, record = env_settings(config), asdict(config)
+        state = (lambda: {}) if constraint is None else constraint.state
+        callbacks = [mission_logger(env)]
+        if config.eval_every:
+            held_out = replace(config, mission_seeds=(EVAL_SEEDS.start, EVAL_SEEDS.stop), mission_seed=None)
+            callbacks.append(held_out_evaluation(max(1, config.eval_every // env.num_envs),
+                                                 lambda: DroneSlotVecEnv(_settings(held_out), EVAL_WORLDS)))
+        if config.checkpoint_every:
+            make_folder(folder)
+            write_settings(folder, record)
+            callbacks.append(checkpoints(max(1, config.checkpoint_every // env.num_envs), folder,
+                                         lambda m, stem, extra: export_sb3(m, stem, settings, {**record, **extra}),
+                                         state))
+        if progress:
+            callbacks.append(progress_bar(config.timesteps))
+        done = 0 if start_from is None else model.num_timesteps
+        start = time.perf_counter()
+        model.learn(total_timesteps=max(0, config.timesteps - done), callback=callbacks, progress_bar=False,
+                    reset_num_timesteps=start_from is None)
+        training = {**record, "train_seconds": round(time.perf_counter() - start, 2), **state()}
+        if start_from is not None:
+            training["resumed_from"] = start_from[0].name
+        return export_sb3(model, out / "model", settings, training)
+    finally:
+        env.close()
 
 
 class ProgressCSV(CSVOutputFormat):
@@ -442,12 +519,18 @@ class ProgressCSV(CSVOutputFormat):
     its header when a new key appears, reading it back; here it rewrites a copy in memory, and the
     file gets the new lines, or all of them after a new key."""
 
-    def __init__(self, path: str | os.PathLike) -> None:
+    def __init__(self, path: str | os.PathLike, keep: bool = False) -> None:
         self.keys: list[str] = []
         self.separator, self.quotechar = ",", '"'
         self.file = io.StringIO()
-        self._disk = open_output(path, "w", encoding="utf-8")
-        self._written = 0
+        old = ""
+        if keep and os.path.isfile(path):  # a resumed run continues the log
+            old = read_bounded(Path(path), 2**30).decode("utf-8")
+            if old:
+                self.keys = next(csv.reader([old.splitlines()[0]]))
+                self.file.write(old)
+        self._disk = open_output(path, "a" if old else "w", encoding="utf-8")
+        self._written = len(old)
 
     def write(self, key_values, key_excluded, step: int = 0) -> None:
         keys = len(self.keys)
@@ -467,41 +550,35 @@ class ProgressCSV(CSVOutputFormat):
         self.file.close()
 
 
-def _checkpoints(every: int, folder: Path):
-    """A callback that saves the model every ``every`` calls as ``ppo_<timesteps>_steps.zip`` in
-    ``folder``, as SB3's ``CheckpointCallback`` names them, each written beside its name and
-    renamed over it (SB3's own save would write through a link planted at the name)."""
-    from stable_baselines3.common.callbacks import BaseCallback
+class EpisodeCosts(VecEnvWrapper):
+    """Each slot's episode cost (the sum of its infos' ``"cost"``), kept in ``ended_costs`` when its
+    episode ends; given a :class:`~mset_env.train.constraint.Lagrangian`, the rewards are
+    penalised, ``r - lambda * cost`` (PPO-Lagrangian), and the ended episodes' costs go to it. Wrap
+    it around the ``VecMonitor``, so the logged returns stay the env's own."""
 
-    class Checkpoints(BaseCallback):
-        def _on_step(self) -> bool:
-            if self.n_calls % every == 0:
-                with atomic_output(folder / f"ppo_{self.num_timesteps}_steps.zip") as tmp:
-                    self.model.save(tmp)  # the temporary name keeps the .zip SB3 would add
-            return True
+    def __init__(self, venv: VecEnv, constraint: Lagrangian | None = None) -> None:
+        super().__init__(venv)
+        self.constraint = constraint
+        self._running = np.zeros(self.num_envs)
+        self.ended_costs: list[float] = []
 
-    return Checkpoints()
+    def reset(self) -> np.ndarray:
+        self._running[:] = 0.0
+        return self.venv.reset()
 
-
-def _mission_logger():
-    """A callback that logs the mean mismatch and completion of the missions that ended in each
-    rollout (``rollout/mismatch_pct``, ``rollout/completed``; from the infos' ``"mission"``)."""
-    from stable_baselines3.common.callbacks import BaseCallback
-
-    class MissionLogger(BaseCallback):
-        def _on_rollout_start(self) -> None:
-            self.ends: list[dict] = []
-
-        def _on_step(self) -> bool:
-            self.ends.extend(info["mission"] for info in self.locals["infos"] if "mission" in info)
-            return True
-
-        def _on_rollout_end(self) -> None:
-            if self.ends:
-                self.logger.record("rollout/mismatch_pct", float(np.mean([e["mismatch_pct"] for e in self.ends])))
-                self.logger.record("rollout/completed", float(np.mean([e["completed"] for e in self.ends])))
-
-    return MissionLogger()
+    def step_wait(self):
+        obs, rewards, dones, infos = self.venv.step_wait()
+        costs = np.fromiter((info["cost"] for info in infos), np.float64, len(infos))
+        self._running += costs
+        if dones.any():
+            ended = self._running[dones]
+            self.ended_costs.extend(ended.tolist())
+            if self.constraint is not None:
+                self.constraint.record(ended)
+            self._running[dones] = 0.0
+        if self.constraint is not None and self.constraint.value:
+            rewards = (rewards - self.constraint.value * costs).astype(np.float32)
+        return obs, rewards, dones, infos
 
 
 def env_settings(config: SB3Config) -> dict:
@@ -556,7 +633,7 @@ class SB3Policy(Policy):
     def reset(self, env, seed: int | None = None) -> None:
         self.env = env.unwrapped
         check_trained_model(self.env, self.model.observation_space, self.model.action_space, self.trained_with,
-                            self.path)
+                            self.path, self.insist)
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, Any]:
         agents = list(observations)
