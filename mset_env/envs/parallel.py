@@ -17,7 +17,7 @@ from ..missions import Mission
 from .render import EnvRenderer
 from ..sim.report import MissionReport
 from ..sim.settings import ENV_SETTINGS, arguments_line, markdown_table, signature
-from ..sim.task import DEFAULT_REWARD_WEIGHTS, ObservationLayout, observation_bounds
+from ..sim.task import DEFAULT_REWARD_WEIGHTS, ObservationLayout, settings_bounds, waypoint_actions
 
 __all__ = ["MsetParallelEnv", "drone_spaces", "parallel_env", "env", "raw_env", "DEFAULT_REWARD_WEIGHTS", "ACTION_MODES",
            "ObservationLayout", "VERSION_HISTORY"]
@@ -49,11 +49,11 @@ VERSION_HISTORY = """\
 
 def drone_spaces(settings: EnvSettings) -> tuple[spaces.Box, spaces.Space]:
     """One drone's observation and action spaces under ``settings`` (every adapter's)."""
-    low, high = observation_bounds(settings.mission.n_cells, settings.n_neighbors)
+    low, high = settings_bounds(settings)
     if settings.action_mode == "velocity":
         action: spaces.Space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
     else:
-        action = spaces.Discrete(settings.mission.n_cells + 2)  # hover, the M cells, home
+        action = spaces.Discrete(waypoint_actions(settings))  # hover, the M cells (or observed slots), home
     return spaces.Box(low, high, dtype=np.float32), action
 
 
@@ -65,9 +65,9 @@ class MsetParallelEnv(ParallelEnv):
     | Actions            | continuous (`velocity`) or discrete (`waypoint`)                           |
     | Parallel API       | yes                                                                        |
     | Agents             | `agents = ["drone_0", ..., "drone_{N-1}"]`                                 |
-    | Action shape       | `velocity`: (2,); `waypoint`: Discrete(M + 2)                              |
+    | Action shape       | `velocity`: (2,); `waypoint`: Discrete(M + 2) (`observation="local"`: Discrete(C + 2)) |
     | Action values      | `velocity`: [-1, 1]; `waypoint`: {0, ..., M + 1}                           |
-    | Observation shape  | (11 + 2 M + 6 K,)                                                          |
+    | Observation shape  | (11 + 2 M + 6 K,); `observation="local"`: (11 + 7 C + 6 K,), for any mission and N |
     | Observation values | see the table below; every entry has finite bounds                         |
     | State shape        | (1 + 9 N + 2 M,)                                                           |
 
@@ -86,6 +86,10 @@ class MsetParallelEnv(ParallelEnv):
     - `waypoint`: Discrete(M + 2) with a built-in controller. `0` = hover where you are; `k` in 1..M =
       fly to the centre of cell `k - 1` and hover there (sensing it); `M + 1` = return to your start
       pad. The command holds until another is given; the controller decelerates to stop at the target.
+      With `observation="local"` the waypoints name the drone's observed cells instead:
+      Discrete(C + 2), `k` in 1..C = the cell in slot `k - 1` of the drone's last observation (a
+      slot that shows no cell, when the mission has fewer than C cells, is "hover"), `C + 1` = home;
+      so a model's actions, like its observations, do not depend on the mission's size.
     - Landing, in both modes: a drone lands when it hovers (speed <= `hover_speed_mps`) within
       `landing_radius_m` of a base or its own start pad after having left it (moved more than twice
       that radius away). A drone that never left its pad does not land.
@@ -116,6 +120,16 @@ class MsetParallelEnv(ParallelEnv):
     | 11 .. 10+M       | requirement per cell / largest requirement                 | 0   | 1   |
     | 11+M .. 10+2M    | sensed so far / requirement per cell (saturated at 2)      | 0   | 2   |
     | then K blocks of 6 | nearest other flying drones within `neighbor_radius_m`: relative position / radius (2), relative velocity / (2 x top speed) (2, saturated at +-1): each -1 to 1; priority (1), present (1): each 0 to 1; absent neighbours are zeros | -1 | 1 |
+
+    The size-free observation (`observation="local"`, `C = n_cells_observed`, 9 by default) keeps
+    entries 0..10 and the K neighbour blocks and replaces the per-cell entries by C blocks of 7, the
+    drone's C nearest cells, nearest first (ties by cell number): the cell's centre relative to the
+    drone / arena size (2, -1 to 1), its half-size / the arena's half-size (2, 0 to 1), its
+    requirement left, `max(r - s, 0)` / largest requirement (0 to 1), sensed so far / requirement
+    (0 to 2), present (0 to 1); slots beyond the mission's cells are zeros. Its shape is the same
+    for every mission and swarm size, so one model flies any of them (the priority rank / N and the
+    neighbour blocks are the drone's view of the others; `ObservationLayout.decode` reads both
+    encodings back).
 
     ## Rewards
     A shared team reward by default (`reward_mode="team"`): every drone gets

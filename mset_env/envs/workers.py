@@ -45,7 +45,7 @@ from ..sim.actions import ActionCheck
 from .batch import Batch, BatchStep, EpisodeRules, reset_mask, world_seeds
 from ..sim.core import EnvSettings, check_observation_size, env_and_drone, state_bounds
 from ..sim.report import MissionReport
-from ..sim.task import observation_bounds
+from ..sim.task import settings_bounds, waypoint_actions
 from ..sim.checks import check_count
 
 __all__ = ["MAX_WORKERS", "ShardedBatch", "WorkerError", "make_batch", "shard_bounds"]
@@ -73,7 +73,7 @@ def shard_bounds(num_envs: int, num_workers: int) -> list[tuple[int, int]]:
 
 def _specs(settings: EnvSettings, b: int) -> dict[str, tuple[tuple[int, ...], str]]:
     n = settings.n_drones
-    dim = observation_bounds(settings.mission.n_cells, settings.n_neighbors)[0].shape[0]
+    dim = settings_bounds(settings)[0].shape[0]
     actions = ((b, n, 2), "f8") if settings.action_mode == "velocity" else ((b, n), "i8")
     specs = {"obs": ((b, n, dim), "f4"), "actions": actions, "rewards": ((b, n), "f8"), "team": ((b,), "f8"),
              "costs": ((b, n), "f8")}
@@ -245,7 +245,7 @@ class ShardedBatch:
         self.settings, self.num_envs, self.n = settings, b, settings.n_drones
         self.agents = [f"drone_{i}" for i in range(self.n)]
         self.autoreset_mode = autoreset_mode
-        self.check_actions = ActionCheck(b, self.n, settings.action_mode, settings.mission.n_cells + 2, label)
+        self.check_actions = ActionCheck(b, self.n, settings.action_mode, waypoint_actions(settings), label)
         self.bounds = shard_bounds(b, min(check_count("num_workers", num_workers, 1), b))
         self._owner = np.repeat(np.arange(len(self.bounds)), [hi - lo for lo, hi in self.bounds])
         self._started = np.zeros(b, bool)

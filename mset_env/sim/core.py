@@ -27,7 +27,8 @@ from .energy import DronePreset
 from .metrics import Metrics
 from ..missions import Mission, is_generated, resolve_mission
 from .report import MissionReport
-from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, SENSED_CAP, Observer, episode_end, flight_end_reward,
+from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, SENSED_CAP, Observer, cell_block, cells_observed,
+                   episode_end, flight_end_reward, waypoint_actions,
                    individual_reward, mismatch, team_reward, unmet_fraction)
 from .checks import check_count, is_integer, is_real, show
 from .settings import ACTION_MODES, ENV_SETTINGS, MAX_CYCLES, TASKS, WAYPOINT_CONTROLS, WORLD_SETTINGS, check_all
@@ -194,7 +195,7 @@ def state_bounds(settings: EnvSettings) -> tuple[np.ndarray, np.ndarray]:
 def check_observation_size(b: int, settings: EnvSettings) -> None:
     """Refuse ``b`` worlds whose observations would exceed :data:`MAX_OBSERVATION_VALUES`."""
     n, m = settings.n_drones, settings.mission.n_cells
-    values = b * n * (OWN + 2 * m + NEIGHBOUR * settings.n_neighbors)
+    values = b * n * (OWN + cell_block(m, cells_observed(settings)) + NEIGHBOUR * settings.n_neighbors)
     if values > MAX_OBSERVATION_VALUES:
         raise ValueError(f"{b} world(s) x {n} drones x {m} cells make {values} observation values "
                          f"per step, more than {MAX_OBSERVATION_VALUES} (2 GB): use fewer worlds, drones or cells")
@@ -217,10 +218,10 @@ class SwarmCore:
         check_observation_size(b, s)
         self.agents = [f"drone_{i}" for i in range(n)]
         self.label = label or _drone_name
-        self.check_actions = ActionCheck(b, n, s.action_mode, s.mission.n_cells + 2, self.label)
+        self.check_actions = ActionCheck(b, n, s.action_mode, waypoint_actions(s), self.label)
         self.world = World(s.mission, n, b, s.preset, s.world)
         self.metrics = Metrics(self.world)
-        self.observer = Observer(self.world, s.n_neighbors)
+        self.observer = Observer(self.world, s.n_neighbors, cells_observed(s))
         self.controller = None
         if s.action_mode == "waypoint":
             bounds = s.mission.cell_bounds() if s.waypoint_control == "safe" else None
@@ -229,7 +230,8 @@ class SwarmCore:
         self._mission_task = s.task == "mission"
         self._give_way = s.action_mode == "waypoint" and s.waypoint_control == "safe" and n > 1
         m = s.mission.n_cells
-        self.n_actions = m + 2  # waypoint actions: hover, the M cells, home
+        self.n_actions = m + 2  # the controller's waypoints: hover, the M cells, home
+        self._local_waypoints = s.action_mode == "waypoint" and s.observation == "local"
         self.missions = [s.mission] * b
         self.requirements = np.zeros((b, m))
         self.req_norm = np.zeros((b, m))
@@ -346,6 +348,9 @@ class SwarmCore:
         if self.controller is None:
             cmd = velocity_commands(actions, s.preset.max_speed_mps)  # inactive rows are ignored
         else:
+            if self._local_waypoints:  # a slot of the drone's observation -> the mission's cell
+                actions = actions.copy()
+                actions[rows] = self.observer.waypoints(actions[rows], rows)
             if self._mission_task:
                 self._stay_home(actions, rows)
             self.controller.set(actions[rows], world.pos[rows], rows)

@@ -24,7 +24,7 @@ from typing import Any, Callable
 from .checks import check_count, check_real, is_real, show
 from .energy import CRAZYFLIE_2_1, DronePreset
 
-__all__ = ["ACTION_MODES", "REWARD_MODES", "TASKS", "WAYPOINT_CONTROLS", "Setting", "ENV_SETTINGS", "WORLD_SETTINGS",
+__all__ = ["ACTION_MODES", "REWARD_MODES", "TASKS", "WAYPOINT_CONTROLS", "OBSERVATIONS", "Setting", "ENV_SETTINGS", "WORLD_SETTINGS",
            "SETTINGS", "count", "real", "choice", "flag", "optional", "check_all", "per_run_names", "flight_names", "recorded_settings",
            "signature", "arguments_line", "markdown_table"]
 
@@ -34,9 +34,11 @@ ACTION_MODES = ("velocity", "waypoint")
 REWARD_MODES = ("team", "individual")
 TASKS = ("sensing", "mission")
 WAYPOINT_CONTROLS = ("direct", "safe")
+OBSERVATIONS = ("cells", "local")
 
 MAX_DRONES = 100_000  # drones of one world
 MAX_NEIGHBORS = 64  # neighbours in an observation
+MAX_CELLS_OBSERVED = 256  # nearest cells in a size-free observation
 MAX_ACTION_REPEAT = 100_000
 MAX_CYCLES = 10**9  # decisions of an episode
 MAX_SUBSTEPS = 1000  # physics substeps per control step (cost grows with them)
@@ -174,6 +176,11 @@ def _env_settings() -> tuple[Setting, ...]:
                 "(0, 10] m/s", "overrides the preset's top speed", shown_default="the preset's"),
         Setting("n_neighbors", 4, count(0, MAX_NEIGHBORS), "integer 0..64", "nearby drones each drone observes",
                 flight="keyword"),
+        Setting("observation", "cells", choice(*OBSERVATIONS), "`cells` or `local`",
+                "every cell of the mission, or the `n_cells_observed` nearest (size-free: any mission, any N)",
+                flight="keyword"),
+        Setting("n_cells_observed", 9, count(1, MAX_CELLS_OBSERVED), "integer 1..256",
+                "nearest cells a drone observes with `observation=\"local\"`", flight="keyword"),
         Setting("reward_mode", "team", choice(*REWARD_MODES), "`team` or `individual`",
                 "one shared reward, or each drone's share of it"),
         Setting("reward_weights", None, as_given, "names of `DEFAULT_REWARD_WEIGHTS` to numbers in [-10^6, 10^6]",

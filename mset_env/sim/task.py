@@ -33,7 +33,8 @@ import numpy as np
 
 from .world import World, _at
 
-__all__ = ["DEFAULT_REWARD_WEIGHTS", "OWN", "NEIGHBOUR", "ObservationLayout", "observation_bounds",
+__all__ = ["DEFAULT_REWARD_WEIGHTS", "OWN", "NEIGHBOUR", "CELL", "ObservationLayout", "observation_bounds",
+           "settings_bounds", "cells_observed", "cell_block", "waypoint_actions",
            "Observer", "mismatch", "unmet_fraction", "team_reward", "team_reward_of_sums", "individual_reward",
            "flight_end_reward",
            "episode_end"]
@@ -43,20 +44,50 @@ DEFAULT_REWARD_WEIGHTS = {"mismatch": 10.0, "energy": 1e-3, "risk": 1.0, "contac
                           "land": 1.0, "stranded": 5.0, "unmet": 5.0}
 OWN = 11  # own-state entries before the per-cell blocks
 NEIGHBOUR = 6  # entries per neighbour
+CELL = 7  # entries per observed cell in the size-free observation
 SENSED_CAP = 2.0  # sensed-so-far saturates at twice the requirement
 
 
-def observation_bounds(n_cells: int, n_neighbors: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(low, high)`` float32 bounds of one drone's observation."""
-    dim = OWN + 2 * n_cells + NEIGHBOUR * n_neighbors
+def cells_observed(settings) -> int | None:
+    """The cell slots of a size-free observation (``observation="local"``), None for the per-cell one."""
+    return settings.n_cells_observed if settings.observation == "local" else None
+
+
+def cell_block(n_cells: int, local_cells: int | None) -> int:
+    """Entries of the cells' part of an observation."""
+    return 2 * n_cells if local_cells is None else CELL * local_cells
+
+
+def waypoint_actions(settings) -> int:
+    """How many waypoint actions a drone has: hover, one per cell (per observed cell slot in the
+    size-free observation), home."""
+    local = cells_observed(settings)
+    return (settings.mission.n_cells if local is None else local) + 2
+
+
+def observation_bounds(n_cells: int, n_neighbors: int, local_cells: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(low, high)`` float32 bounds of one drone's observation (``local_cells``: the slots of the
+    size-free observation, None for the per-cell one)."""
+    cells = cell_block(n_cells, local_cells)
+    dim = OWN + cells + NEIGHBOUR * n_neighbors
     low = np.zeros(dim, np.float32)
     high = np.ones(dim, np.float32)
     low[0:6] = -1
-    high[OWN + n_cells:OWN + 2 * n_cells] = SENSED_CAP
-    nb = OWN + 2 * n_cells
+    if local_cells is None:
+        high[OWN + n_cells:OWN + 2 * n_cells] = SENSED_CAP
+    else:
+        for c in range(local_cells):
+            low[OWN + CELL * c: OWN + CELL * c + 2] = -1  # the cell's centre relative to the drone
+            high[OWN + CELL * c + 5] = SENSED_CAP
+    nb = OWN + cells
     for k in range(n_neighbors):
         low[nb + NEIGHBOUR * k: nb + NEIGHBOUR * k + 4] = -1
     return low, high
+
+
+def settings_bounds(settings) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`observation_bounds` of an env's settings."""
+    return observation_bounds(settings.mission.n_cells, settings.n_neighbors, cells_observed(settings))
 
 
 @dataclass(frozen=True)
@@ -71,17 +102,22 @@ class ObservationLayout:
     n_neighbors: int
     neighbor_radius_m: float
     n_drones: int
+    cells_observed: int | None = None  # the size-free observation's cell slots (None: one block per cell)
 
     def decode(self, obs: np.ndarray) -> dict[str, np.ndarray]:
         """``obs`` of shape ``(D,)`` or ``(..., D)`` -> position and velocity (m, m/s), vector to the
         pad (m), battery, time fraction, priority rank (1..N), at-base and landed flags,
         requirement (normalised), sensed fraction per cell, and neighbours: relative position
-        (m), relative velocity (m/s), priority rank and presence (each ``(..., K)``)."""
+        (m), relative velocity (m/s), priority rank and presence (each ``(..., K)``). The size-free
+        observation has, instead of the per-cell entries, each observed cell's centre relative to
+        the drone (m), half-size (m), requirement left (normalised), sensed fraction and presence
+        (``cell_position``, ``cell_half_size``, ``cell_left``, ``cell_sensed``, ``cell_present``)."""
         obs = np.asarray(obs, dtype=np.float64)
         centre, half = np.asarray(self.centre), np.asarray(self.half)
         m, k = self.n_cells, self.n_neighbors
-        nb = obs[..., OWN + 2 * m:].reshape(*obs.shape[:-1], k, NEIGHBOUR)
-        return {
+        cells = cell_block(m, self.cells_observed)
+        nb = obs[..., OWN + cells:].reshape(*obs.shape[:-1], k, NEIGHBOUR)
+        own = {
             "position": obs[..., 0:2] * half + centre,
             "velocity": obs[..., 2:4] * self.max_speed_mps,
             "to_pad": obs[..., 4:6] * 2 * half,
@@ -90,13 +126,22 @@ class ObservationLayout:
             "priority": obs[..., 8] * self.n_drones,
             "at_base": obs[..., 9] > 0.5,
             "landed": obs[..., 10] > 0.5,
-            "requirement": obs[..., OWN:OWN + m],
-            "sensed": obs[..., OWN + m:OWN + 2 * m],
             "neighbor_position": nb[..., 0:2] * self.neighbor_radius_m,
             "neighbor_velocity": nb[..., 2:4] * 2 * self.max_speed_mps,
             "neighbor_priority": nb[..., 4] * self.n_drones,
             "neighbor_present": nb[..., 5] > 0.5,
         }
+        if self.cells_observed is None:
+            own["requirement"] = obs[..., OWN:OWN + m]
+            own["sensed"] = obs[..., OWN + m:OWN + 2 * m]
+            return own
+        block = obs[..., OWN:OWN + cells].reshape(*obs.shape[:-1], self.cells_observed, CELL)
+        own["cell_position"] = block[..., 0:2] * 2 * half
+        own["cell_half_size"] = block[..., 2:4] * half
+        own["cell_left"] = block[..., 4]
+        own["cell_sensed"] = block[..., 5]
+        own["cell_present"] = block[..., 6] > 0.5
+        return own
 
 
 class _Grown:
@@ -119,11 +164,20 @@ def _ones_column(length: int) -> np.ndarray:
 class Observer:
     """Encodes the observations of the drones of a :class:`World` (see the module docstring)."""
 
-    def __init__(self, world: World, n_neighbors: int) -> None:
+    def __init__(self, world: World, n_neighbors: int, local_cells: int | None = None) -> None:
         self.world = world
         self.k = int(n_neighbors)
         self.m = world.mission.n_cells
-        self.dim = OWN + 2 * self.m + NEIGHBOUR * self.k
+        self.local = local_cells
+        self.dim = OWN + cell_block(self.m, local_cells) + NEIGHBOUR * self.k
+        if local_cells is not None:
+            # The size-free observation: each drone's nearest cells, and which cell each slot is
+            # (-1: no cell), as last observed, so that a waypoint action can name a slot.
+            mission = world.mission
+            self._cell_centres = mission.cell_centres
+            self._cell_half = (mission.cell_sizes / 2) / world.arena_half  # (M, 2) in [0, 1]
+            self._slots_shown = min(local_cells, self.m)
+            self.slots = np.full((world.b, world.n, local_cells), -1, np.int64)
         p, cfg = world.preset, world.config
         self._inv_half = 1.0 / world.arena_half
         self._centre_scaled = world.arena_centre * self._inv_half
@@ -150,7 +204,7 @@ class Observer:
         w = self.world
         return ObservationLayout(centre=tuple(w.arena_centre.tolist()), half=tuple(w.arena_half.tolist()),
                                  max_speed_mps=w.preset.max_speed_mps, n_cells=self.m, n_neighbors=self.k,
-                                 neighbor_radius_m=self._radius, n_drones=w.n)
+                                 neighbor_radius_m=self._radius, n_drones=w.n, cells_observed=self.local)
 
     def observe(self, rows, time_fraction: np.ndarray, priority_norm: np.ndarray, req_norm: np.ndarray,
                 inv_req_s: np.ndarray) -> np.ndarray:
@@ -181,11 +235,51 @@ class Observer:
         obs[..., 9] = _at(w.at_spot, rows)
         if w.any_landed:  # else every entry stays 0
             obs[..., 10] = _at(w.landed, rows)
-        obs[..., OWN:OWN + m] = req_norm[:, None, :]
-        obs[..., OWN + m:OWN + 2 * m] = np.minimum(_at(w.sensing_s, rows) * inv_req_s, SENSED_CAP)[:, None, :]
+        sensed = np.minimum(_at(w.sensing_s, rows) * inv_req_s, SENSED_CAP)
+        if self.local is None:
+            obs[..., OWN:OWN + m] = req_norm[:, None, :]
+            obs[..., OWN + m:OWN + 2 * m] = sensed[:, None, :]
+        else:
+            self._nearest_cells(rows, state, req_norm, sensed, obs[..., OWN:OWN + CELL * self.local])
         if self.k and n > 1:
-            self._neighbours(rows, state, priority_norm, obs[..., OWN + 2 * m:])
+            self._neighbours(rows, state, priority_norm, obs[..., OWN + cell_block(m, self.local):])
         return obs
+
+    def _nearest_cells(self, rows, state: np.ndarray, req_norm: np.ndarray, sensed: np.ndarray,
+                       out: np.ndarray) -> None:
+        """Fill ``out`` (``(b, N, C K_c)``) with each drone's nearest cells, nearest first (ties by
+        cell index): centre relative to the drone (over the arena's size), half-size (over the
+        arena's half-size), requirement left (``req_norm * max(1 - sensed, 0)``: the unsensed
+        requirement over the largest), sensed fraction, 1; and record which cell each slot shows."""
+        nb, n = state.shape[0], state.shape[1]
+        kc = self._slots_shown
+        rel = self._cell_centres[None, None, :, :] - state[:, :, None, 0:2]  # (b, N, M, 2)
+        order = np.argsort(np.add.reduce(rel * rel, axis=-1), axis=-1, kind="stable")[..., :kc]
+        block = out.reshape(nb, n, self.local, CELL)
+        block[..., :kc, 0:2] = np.take_along_axis(rel, order[..., None], axis=2) * self._inv_size
+        block[..., :kc, 2:4] = self._cell_half[order]
+        left = req_norm * np.maximum(1.0 - sensed, 0.0)  # (b, M)
+        block[..., :kc, 4] = np.take_along_axis(np.broadcast_to(left[:, None, :], order.shape[:2] + left.shape[1:]),
+                                                order, axis=2)
+        block[..., :kc, 5] = np.take_along_axis(np.broadcast_to(sensed[:, None, :], order.shape[:2] + sensed.shape[1:]),
+                                                order, axis=2)
+        block[..., :kc, 6] = 1.0
+        slots = self.slots[rows] if not isinstance(rows, slice) else self.slots
+        slots[..., :kc] = order
+        if not isinstance(rows, slice):
+            self.slots[rows] = slots
+
+    def waypoints(self, actions: np.ndarray, rows) -> np.ndarray:
+        """Size-free waypoint actions (``0`` hover, ``k`` in ``1..K_c`` the cell in slot ``k - 1`` of
+        the drone's last observation, ``K_c + 1`` home) of the worlds ``rows`` as the mission's
+        (``0``, cell ``c`` as ``c + 1``, home ``M + 1``); a slot that shows no cell (fewer cells
+        than slots) is "hover"."""
+        kc = self.local
+        slots = _at(self.slots, rows)
+        picked = np.take_along_axis(slots, np.clip(actions - 1, 0, kc - 1)[..., None], axis=-1)[..., 0]
+        out = np.where((actions >= 1) & (actions <= kc) & (picked >= 0), picked + 1, 0)
+        out[actions == kc + 1] = self.m + 1
+        return out
 
     def _neighbours(self, rows, state: np.ndarray, priority_norm: np.ndarray, out: np.ndarray) -> None:
         """Fill ``out`` (``(b, N, 6K)``) with the K nearest flying neighbours of each drone."""

@@ -44,7 +44,7 @@ try:
 except ImportError as exc:
     raise ImportError("training needs the rl extra: pip install 'mset-env[rl]'") from exc
 
-__all__ = ["SB3Config", "RECIPE", "DroneSlotVecEnv", "make_vec_env", "make_supersuit_vec_env", "SeededVecEnv",
+__all__ = ["SB3Config", "RECIPE", "SAFE_RECIPE", "DroneSlotVecEnv", "make_vec_env", "make_supersuit_vec_env", "SeededVecEnv",
            "make_ppo", "train", "export_sb3", "env_settings", "SB3Policy", "load_sb3_policy", "MAX_SB3_BYTES",
            "ProgressCSV", "EpisodeCosts", "train_seeds", "check_training_pool"]
 
@@ -106,6 +106,13 @@ class SB3Config:
 
 
 RECIPE = SB3Config()
+
+SAFE_RECIPE = replace(RECIPE, timesteps=4_000_000, cost_budget=0.005, lagrangian_lr=2.0,
+                      env_kwargs=dict(RECIPE.env_kwargs))
+"""The safe testbed recipe: :data:`RECIPE` trained as PPO-Lagrangian, the mean episode cost per
+drone (risk distance below D_min plus contacts) kept at most 0.005 by a multiplier that moves by at
+most 2 per update, for 4,000,000 timesteps (``mset train sb3 --cost-budget 0.005 --lagrangian-lr 2
+--timesteps 4000000``; the shipped ``ppo-testbed-safe``)."""
 
 
 def _drone_counts(config: SB3Config) -> tuple[int, ...]:

@@ -1,0 +1,118 @@
+"""Train the safe testbed recipe with several seeds, then judge the seeds beside the paper's methods.
+
+    python scripts/train_safe.py [--out mset-train-safe] [--seeds 0 1 2] [--parallel 2] [--ship]
+
+Trains :data:`mset_env.train.sb3.SAFE_RECIPE` (the testbed recipe as PPO-Lagrangian: the mean
+episode cost per drone kept at most 0.005) once per seed, into ``<out>/seed-<s>`` (``--parallel P``
+trains P seeds at a time, one process each; each run is the same whichever way it is scheduled),
+then flies EPOS-PF and every seed's model with 1 to 4 drones on the maps ``--maps`` (default
+1000-1039, never trained on) into ``<out>/bench`` and prints, per N, the means with 95 % intervals
+across seeds and maps (``mset bench``'s two-level bootstrap), EPOS-PF's means beside them, and
+whether each bar of the safe recipe holds: every seed completes every mission with no contact; the
+mean risk ratio at most 0.002 with risk events in at most 10 % of missions; the mean mismatch at most
+0.8x EPOS-PF's. ``--ship`` copies seed 0's model into the package as ``ppo-testbed-safe``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def train_one(out: Path, seed: int, timesteps: int) -> None:
+    from mset_env.train.sb3 import SAFE_RECIPE, train
+
+    train(dataclasses.replace(SAFE_RECIPE, seed=seed, timesteps=timesteps), out / f"seed-{seed}")
+
+
+def gates(rows: list[dict], seeds: list[int], counts, folder: str) -> list[str]:
+    """The bars of the safe recipe, each line ``ok``/``MISSED`` with its numbers."""
+    lines = []
+    for n in counts:
+        ours = [r for r in rows if r["method"].startswith(folder) and int(r["n_drones"]) == n]
+        planner = [r for r in rows if r["method"] == "epos-pf" and int(r["n_drones"]) == n]
+        clean = all(r["completed"] and r["contacts"] == 0 for r in ours)
+        risk = float(np.mean([r["risk_ratio"] for r in ours]))
+        events = float(np.mean([r["risk_events_total"] > 0 for r in ours]))
+        mismatch = float(np.mean([r["mismatch_pct"] for r in ours]))
+        theirs = float(np.mean([r["mismatch_pct"] for r in planner]))
+        for ok, text in ((clean, f"every mission completed with 0 contacts ({len(ours)} missions)"),
+                         (risk <= 0.002, f"mean risk ratio {risk:.4f} <= 0.002 (EPOS-PF "
+                                         f"{np.mean([r['risk_ratio'] for r in planner]):.4f})"),
+                         (events <= 0.10, f"missions with risk events {events:.1%} <= 10%"),
+                         (mismatch <= 0.8 * theirs, f"mean mismatch {mismatch:.1f} <= 0.8 x EPOS-PF's {theirs:.1f}")):
+            lines.append(f"N = {n}: {'ok' if ok else 'MISSED'}: {text}")
+    return lines
+
+
+def main() -> None:
+    from mset_env import bench
+    from mset_env.policies.models import SHIPPED, model_paths
+    from mset_env.train.sb3 import SAFE_RECIPE
+
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("mset-train-safe"))
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--timesteps", type=int, default=SAFE_RECIPE.timesteps)
+    parser.add_argument("--parallel", type=int, default=1, help="seeds trained at a time (one process each)")
+    parser.add_argument("--maps", default="1000-1039", help="the judged maps (mission seeds; never trained on)")
+    parser.add_argument("--workers", type=int, default=None, help="processes of the judgement (default: all cores)")
+    parser.add_argument("--judge-only", action="store_true", help="skip training: judge the seeds in --out")
+    parser.add_argument("--ship", action="store_true", help="copy seed 0's model into the package as ppo-testbed-safe")
+    parser.add_argument("--train-one", type=int, default=None, help=argparse.SUPPRESS)  # a child process
+    args = parser.parse_args()
+    if args.train_one is not None:
+        train_one(args.out, args.train_one, args.timesteps)
+        return
+
+    if not args.judge_only:
+        start = time.perf_counter()
+        pending = list(args.seeds)
+        running: list[tuple[int, subprocess.Popen, float]] = []
+        while pending or running:
+            while pending and len(running) < max(1, args.parallel):
+                seed = pending.pop(0)
+                cmd = [sys.executable, __file__, "--out", str(args.out), "--timesteps", str(args.timesteps),
+                       "--train-one", str(seed)]
+                running.append((seed, subprocess.Popen(cmd), time.perf_counter()))
+            seed, proc, began = running.pop(0)
+            if proc.wait() != 0:
+                raise SystemExit(f"training seed {seed} failed (exit code {proc.returncode})")
+            print(f"seed {seed}: {(time.perf_counter() - began) / 60:.1f} min")
+        print(f"trained {len(args.seeds)} seeds in {(time.perf_counter() - start) / 60:.1f} min")
+    if args.ship:
+        model = args.out / "seed-0" / "model.npz"
+        for source, target in zip(model_paths(model), model_paths(SHIPPED / "ppo-testbed-safe.npz")):
+            shutil.copyfile(source, target)
+        print(f"shipped seed 0 as ppo-testbed-safe in {SHIPPED}")
+
+    counts = tuple(SAFE_RECIPE.n_drones)
+    models = [str(args.out / f"seed-{s}" / "model.npz") for s in args.seeds]
+    sweep = bench.SweepConfig(methods=("epos-pf", *models), drones=counts, maps=bench.parse_maps(args.maps),
+                              missions=(SAFE_RECIPE.mission,))
+    bench.check_config(sweep)
+    start = time.perf_counter()
+    rows = bench.sweep(sweep, args.out / "bench", workers=args.workers, report=True)
+    print(f"judged {len(rows)} runs in {(time.perf_counter() - start) / 60:.1f} min -> {args.out / 'bench'}")
+    table = bench.interval_markdown(rows)
+    planner = "\n".join(f"EPOS-PF N = {n}: mismatch {np.mean([r['mismatch_pct'] for r in rs]):.1f} %, risk ratio "
+                        f"{np.mean([r['risk_ratio'] for r in rs]):.4f}, risk events in "
+                        f"{np.mean([r['risk_events_total'] > 0 for r in rs]):.0%} of missions"
+                        for n in counts for rs in [[r for r in rows if r['method'] == 'epos-pf'
+                                                    and int(r['n_drones']) == n]])
+    checks = gates(rows, args.seeds, counts, str(args.out))
+    (args.out / "judgement.md").write_text(table + "\n\n" + planner + "\n\n" + "\n".join(checks) + "\n")
+    print(table, planner, *checks, sep="\n")
+    print(json.dumps({"maps": args.maps, "seeds": args.seeds, "timesteps": args.timesteps}))
+
+
+if __name__ == "__main__":
+    main()
