@@ -35,6 +35,25 @@ def _positive_real(text: str) -> float:
     return value
 
 
+def _mission_counts(text: str) -> tuple[str, tuple[int, ...]]:
+    """``MISSION:COUNTS``, the counts a range ``1-4`` or a list ``2,4,8``."""
+    mission, sep, counts = text.rpartition(":")
+    if not sep or not mission:
+        raise argparse.ArgumentTypeError(f"{text!r} is not MISSION:COUNTS (e.g. testbed:1-4, mset-random3x3:4,8,16)")
+    try:
+        if "-" in counts:
+            lo, hi = (int(x) for x in counts.split("-", 1))
+            values = tuple(range(lo, hi + 1))
+        else:
+            values = tuple(int(x) for x in counts.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: the drone counts {counts!r} are not a range (1-4) or a list "
+                                         f"(2,4,8)") from None
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: drone counts must be >= 1")
+    return mission, values
+
+
 def _key_value(text: str) -> tuple[str, object]:
     key, sep, value = text.partition("=")
     if not sep or not key.isidentifier():
@@ -138,6 +157,9 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="worlds per swarm size in the training vector env (default: the recipe's)")
     sb3.add_argument("--workers", type=_positive_int, default=1,
                      help="worker processes stepping each swarm size's worlds (the same model for every count)")
+    sb3.add_argument("--train-on", type=_mission_counts, nargs="+", default=None, metavar="MISSION:COUNTS",
+                     help="several missions, each with its drone counts, for one policy (e.g. testbed:1-4 "
+                          "mset-random3x3:4,8,16; needs --env observation=local when their cells differ)")
     sb3.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
     sb3.add_argument("--seeds", type=int, nargs="+", default=None,
                      help="train one model per seed, each in <out>/seed-<s> (instead of --seed)")
@@ -264,6 +286,8 @@ def _train(args) -> int:
             env_kwargs = {**RECIPE.env_kwargs, **dict(args.env or ())}
             if args.reward_weight:
                 env_kwargs["reward_weights"] = {**env_kwargs.get("reward_weights", {}), **dict(args.reward_weight)}
+            if args.train_on:
+                given["missions"] = tuple(args.train_on)
             config = SB3Config(**common, **given, env_kwargs=env_kwargs, checkpoint_every=args.checkpoint_every,
                                eval_every=args.eval_every, log=args.log)
             amount = f"{config.timesteps} timesteps"

@@ -229,3 +229,31 @@ def test_a_folder_of_seeds_names_each_seed_model(tmp_path):
     assert bench.seed_models(str(tmp_path)) == [str(tmp_path / f"seed-{s}" / "model.npz") for s in (0, 2, 10)]
     assert bench.seed_models("epos-pf") == ["epos-pf"]
     assert bench.seed_group(str(tmp_path / "seed-2" / "model.npz")) == (str(tmp_path), 2)
+
+
+def test_one_policy_trains_on_several_missions_in_the_size_free_observation(tmp_path, capsys):
+    local = {**SB3Config().env_kwargs, "observation": "local"}
+    config = SB3Config(missions=(("testbed", (1, 2)), ("mset-random3x3", (3,))), worlds_per_size=1, max_cycles=6,
+                       env_kwargs=local, timesteps=300)
+    assert config.pairs() == [("testbed", (1, 2)), ("mset-random3x3", (3,))] and config.drone_counts() == (1, 2, 3)
+    venv = make_vec_env(config)
+    assert venv.num_envs == 1 + 2 + 3 and venv.reset().shape == (6, 11 + 7 * 9 + 6 * 4)
+    venv.close()
+    with pytest.raises(ValueError, match="must share the action space.*observation='local'"):
+        make_vec_env(SB3Config(missions=(("testbed", (1,)), ("grid3x3", (1,))), worlds_per_size=1))
+    with pytest.raises(ValueError, match="each of missions must be"):
+        SB3Config(missions=("testbed",)).pairs()
+    assert main(["train", "sb3", "--train-on", "testbed:1-2", "mset-random3x3:3", "--env", "observation=local",
+                 "--timesteps", "300", "--worlds-per-size", "1", "--max-cycles", "6", "--no-progress",
+                 "--out", str(tmp_path / "m")]) == 0
+    meta = json.loads((tmp_path / "m" / "model.json").read_text())
+    assert meta["env"]["mission"] == ["testbed", "mset-random3x3"] and meta["env"]["n_drones"] == [1, 2, 3]
+    capsys.readouterr()
+    model = str(tmp_path / "m" / "model.npz")
+    for mission, n in (("mset-random3x3", 3), ("testbed", 1)):  # one model, two sizes of map
+        assert main(["run", "--policy", model, "--mission", mission, "--drones", str(n), "--max-cycles", "2"]) == 0
+    assert main(["run", "--policy", model, "--mission", "mset-random4x4", "--drones", "2", "--max-cycles", "2"]) == 2
+    assert "trained on 'mset-random3x3' and 'testbed' missions" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # not MISSION:COUNTS
+        main(["train", "sb3", "--train-on", "testbed", "--out", str(tmp_path / "x")])
+    assert "is not MISSION:COUNTS" in capsys.readouterr().err

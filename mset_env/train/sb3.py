@@ -71,6 +71,9 @@ class SB3Config:
 
     mission: str = "testbed"
     n_drones: int | tuple[int, ...] = (1, 2, 3, 4)  # several counts: one policy trained on all of them
+    # Several missions, each with its drone counts: ((mission, (n, ...)), ...), one policy for all
+    # (they need one observation and action space: observation="local"); None: mission x n_drones.
+    missions: tuple | None = None
     action_mode: str = "waypoint"
     max_cycles: int | None = None  # None: the task's default (the whole mission: the battery's hover time)
     action_repeat: int = 10
@@ -96,8 +99,21 @@ class SB3Config:
     lagrange_init: float = 0.0  # the multiplier at the start
 
     def drone_counts(self) -> tuple[int, ...]:
-        """The drone counts trained on, checked."""
-        return _drone_counts(self)
+        """The drone counts trained on (of every mission), checked."""
+        return tuple(sorted({n for _, counts in self.pairs() for n in counts}))
+
+    def pairs(self) -> list[tuple[str, tuple[int, ...]]]:
+        """``(mission, drone counts)`` of each mission trained on, checked."""
+        if self.missions is None:
+            return [(self.mission, _drone_counts(self.n_drones))]
+        if isinstance(self.missions, (str, bytes)) or not self.missions:
+            raise ValueError(f"missions must be a non-empty list of (mission, drone counts), got {self.missions!r}")
+        out = []
+        for item in self.missions:
+            if not (isinstance(item, (tuple, list)) and len(item) == 2 and isinstance(item[0], str)):
+                raise ValueError(f"each of missions must be (mission name, drone counts), got {item!r}")
+            out.append((item[0], _drone_counts(item[1])))
+        return out
 
     def env_kwargs_all(self) -> dict:
         """Every env keyword of the run beyond mission, drones, action mode and decision period
@@ -115,10 +131,10 @@ most 2 per update, for 4,000,000 timesteps (``mset train sb3 --cost-budget 0.005
 --timesteps 4000000``; the shipped ``ppo-testbed-safe``)."""
 
 
-def _drone_counts(config: SB3Config) -> tuple[int, ...]:
-    counts = (config.n_drones,) if isinstance(config.n_drones, int) else tuple(config.n_drones)
-    if not counts or any(not isinstance(n, int) or n < 1 for n in counts):
-        raise ValueError(f"n_drones must be a positive integer or a list of them, got {config.n_drones!r}")
+def _drone_counts(n_drones) -> tuple[int, ...]:
+    counts = (n_drones,) if isinstance(n_drones, int) else tuple(n_drones)
+    if not counts or any(isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in counts):
+        raise ValueError(f"n_drones must be a positive integer or a list of them, got {n_drones!r}")
     return counts
 
 
@@ -190,13 +206,16 @@ class DroneSlotVecEnv(VecEnv):
             raise ValueError(f"worlds_per_size must be an integer >= 1, got {worlds_per_size!r}")
         first = settings[0]
         for s in settings[1:]:
-            if s.action_mode != first.action_mode or s.mission.n_cells != first.mission.n_cells:
+            (obs_a, act_a), (obs_b, act_b) = drone_spaces(first), drone_spaces(s)
+            if act_a != act_b:
                 raise ValueError("the swarm sizes of one DroneSlotVecEnv must share the action space: got "
-                                 f"{first.action_mode!r} with {first.mission.n_cells} cells and "
-                                 f"{s.action_mode!r} with {s.mission.n_cells} cells")
-            if s.n_neighbors != first.n_neighbors:
-                raise ValueError("the swarm sizes of one DroneSlotVecEnv must share the observation size: got "
-                                 f"n_neighbors {first.n_neighbors} and {s.n_neighbors}")
+                                 f"{act_a} ({first.action_mode!r}, {first.mission.n_cells} cells) and "
+                                 f"{act_b} ({s.action_mode!r}, {s.mission.n_cells} cells); observation='local' "
+                                 f"makes it one for every mission")
+            if obs_a != obs_b:
+                raise ValueError("the swarm sizes of one DroneSlotVecEnv must share the observation space: got "
+                                 f"{obs_a.shape} ({first.mission.n_cells} cells, n_neighbors {first.n_neighbors}) "
+                                 f"and {obs_b.shape} ({s.mission.n_cells} cells, n_neighbors {s.n_neighbors})")
         self._render_mode = check_render_mode(render_mode)
         # SB3's convention is Gymnasium's SAME_STEP: an ended world starts its next episode at once.
         self.batches = []
@@ -335,10 +354,10 @@ class DroneSlotVecEnv(VecEnv):
 
 
 def _settings(config: SB3Config) -> list[EnvSettings]:
-    return [make_settings("SB3Config.env_kwargs", config.mission, n, config.action_mode, config.max_cycles,
+    return [make_settings("SB3Config.env_kwargs", mission, n, config.action_mode, config.max_cycles,
                           mission_seed=config.mission_seed, action_repeat=config.action_repeat,
                           **config.env_kwargs_all())
-            for n in _drone_counts(config)]
+            for mission, counts in config.pairs() for n in counts]
 
 
 def make_vec_env(config: SB3Config, num_workers: int = 1) -> VecMonitor:
@@ -361,17 +380,17 @@ def make_supersuit_vec_env(config: SB3Config) -> VecMonitor:
 
     import mset_env
 
-    def constructor(n: int):
+    def constructor(mission: str, n: int):
         def make():
-            par = mset_env.parallel_env(config.mission, n_drones=n, action_mode=config.action_mode,
+            par = mset_env.parallel_env(mission, n_drones=n, action_mode=config.action_mode,
                                         max_cycles=config.max_cycles, mission_seed=config.mission_seed,
                                         action_repeat=config.action_repeat, **config.env_kwargs_all())
             return ss.pettingzoo_env_to_vec_env_v1(par)
 
         return make
 
-    counts = _drone_counts(config)
-    vec = ConcatVecEnv([constructor(n) for _ in range(config.n_envs) for n in counts])
+    vec = ConcatVecEnv([constructor(mission, n) for _ in range(config.n_envs) for mission, counts in config.pairs()
+                        for n in counts])
     return VecMonitor(SeededVecEnv(SB3VecEnvWrapper(vec)))
 
 
@@ -589,8 +608,13 @@ class EpisodeCosts(VecEnvWrapper):
 
 
 def env_settings(config: SB3Config) -> dict:
-    """The env settings a model trained with ``config`` flies in (``model.json``'s ``env``)."""
-    return recorded_settings(config)
+    """The env settings a model trained with ``config`` flies in (``model.json``'s ``env``); with
+    several missions, ``mission`` lists them and ``n_drones`` every count trained on."""
+    out = recorded_settings(config)
+    if config.missions is not None:
+        out["mission"] = [mission for mission, _ in config.pairs()]
+        out["n_drones"] = list(config.drone_counts())
+    return out
 
 
 def export_sb3(model, stem: str | os.PathLike, env: dict, training: dict | None = None) -> Path:
