@@ -257,3 +257,18 @@ def test_one_policy_trains_on_several_missions_in_the_size_free_observation(tmp_
     with pytest.raises(SystemExit):  # not MISSION:COUNTS
         main(["train", "sb3", "--train-on", "testbed", "--out", str(tmp_path / "x")])
     assert "is not MISSION:COUNTS" in capsys.readouterr().err
+
+
+def test_the_shipped_safe_model_is_weights_only_and_flies_the_whole_mission():
+    from mset_env.policies.policy import make_policy, run_episode
+
+    import mset_env
+
+    policy = make_policy("ppo-testbed-safe")  # no trust flag: weights-only
+    training = policy.network.meta["training"]
+    assert training["cost_budget"] == 0.002 and training["timesteps"] == 4_000_000 and training["seed"] == 0
+    assert policy.flies_in["action_mode"] == "waypoint" and policy.flies_in["task"] == "mission"
+    env = mset_env.parallel_env("testbed", n_drones=2, mission_seed=1001, action_mode="waypoint", action_repeat=10,
+                                task="mission", waypoint_control="safe", reward_mode="individual")
+    report = run_episode(env, policy, seed=1001)
+    assert report.completed and report.contacts == 0

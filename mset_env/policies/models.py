@@ -54,7 +54,7 @@ from ..files import atomic_output, load_json, read_bounded, shown
 
 __all__ = ["FORMAT", "VERSION", "ModelError", "PolicyNetwork", "model_paths", "is_model", "load_model",
            "save_model", "space_to_json", "torch_mlp_layers", "check_same_actions", "WeightsPolicy", "load_weights_policy",
-           "ppo_testbed", "SHIPPED"]
+           "ppo_testbed", "ppo_testbed_safe", "shipped_model", "SHIPPED"]
 
 FORMAT = "mset-env-policy"
 VERSION = 1
@@ -505,10 +505,22 @@ def load_weights_policy(path: str, trust: bool = False, **kwargs) -> WeightsPoli
 SHIPPED = Path(__file__).parent.parent / "trained"  # the package's own trained models
 
 
+def shipped_model(name: str) -> WeightsPolicy:
+    """The package's trained model ``name`` (``mset_env/trained/<name>.npz`` + ``.json``) as a policy."""
+    policy = WeightsPolicy(SHIPPED / f"{name}.npz")
+    policy.name = name
+    return policy
+
+
 def ppo_testbed() -> WeightsPolicy:
     """``ppo-testbed``: the SB3 recipe's model (``mset_env.train.sb3.RECIPE``), trained on testbed
     maps of mission seeds 0..999 with 1 to 4 drones; it flies the whole mission in waypoint mode
     (its ``flies_in``). Regenerate it with ``python scripts/train_testbed.py``."""
-    policy = WeightsPolicy(SHIPPED / "ppo-testbed.npz")
-    policy.name = "ppo-testbed"
-    return policy
+    return shipped_model("ppo-testbed")
+
+
+def ppo_testbed_safe() -> WeightsPolicy:
+    """``ppo-testbed-safe``: the safe recipe's model (``mset_env.train.sb3.SAFE_RECIPE``: PPO-Lagrangian,
+    seed 0), on the same maps and drone counts as ``ppo-testbed``. Regenerate it with
+    ``python scripts/train_safe.py --ship``."""
+    return shipped_model("ppo-testbed-safe")

@@ -106,6 +106,8 @@ POLICIES: dict[str, str | Callable[..., Policy]] = {
     "greedy-pf": "mset_env.baselines.potential:GreedyPfPolicy",
     # The training recipe's model, shipped with the package (weights-only: no trust needed).
     "ppo-testbed": "mset_env.policies.models:ppo_testbed",
+    # The safe recipe's (PPO-Lagrangian), seed 0.
+    "ppo-testbed-safe": "mset_env.policies.models:ppo_testbed_safe",
 }
 
 # Loaders of trained-model files, tried in turn: each returns a policy, or None for a file that is
