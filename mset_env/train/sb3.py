@@ -131,14 +131,14 @@ most 2 per update, for 4,000,000 timesteps (``mset train sb3 --cost-budget 0.002
 --timesteps 4000000``; the shipped ``ppo-testbed-safe``). The budget is a mean over every drone of
 every swarm size, so the 4-drone swarms, which meet most often, run above it."""
 
-SWARM_RECIPE = replace(SAFE_RECIPE, timesteps=12_000_000, cost_budget=0.005, worlds_per_size=2,
+SWARM_RECIPE = replace(SAFE_RECIPE, timesteps=4_000_000, cost_budget=0.005, worlds_per_size=2,
                        missions=(("testbed", (1, 2, 3, 4)), ("mset-random2x3", (2, 4, 8)),
                                  ("mset-random3x3", (4, 8, 16)), ("mset-random4x4", (4, 8, 16))),
                        env_kwargs={**RECIPE.env_kwargs, "observation": "local"})
 """The swarm-scale recipe: one policy for the testbed with 1-4 drones and M-SET's random maps of
 2x3, 3x3 and 4x4 cells with up to 16 drones, in the size-free observation (the 9 nearest cells, the
 4 nearest drones), as PPO-Lagrangian with a budget of 0.005 per drone and episode, 2 worlds of each
-(mission, drone count), 12,000,000 timesteps."""
+(mission, drone count), 4,000,000 timesteps."""
 
 
 def _drone_counts(n_drones) -> tuple[int, ...]:
