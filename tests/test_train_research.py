@@ -272,3 +272,16 @@ def test_the_shipped_safe_model_is_weights_only_and_flies_the_whole_mission():
                                 task="mission", waypoint_control="safe", reward_mode="individual")
     report = run_episode(env, policy, seed=1001)
     assert report.completed and report.contacts == 0
+
+
+def test_mset_bench_refuses_a_model_outside_its_range_before_any_run_and_insists_when_told(tmp_path, capsys):
+    from mset_env.policies.policy import OutsideTrainingWarning
+
+    args = ["bench", "--methods", "ppo-testbed", "--drones", "5", "--maps", "1000-1000", "--max-cycles", "2",
+            "--workers", "1"]
+    assert main([*args, "--out", str(tmp_path / "a")]) == 2
+    assert "trained with 1-4 drones, this env has 5" in capsys.readouterr().err
+    assert not (tmp_path / "a" / "runs.jsonl").exists()
+    with pytest.warns(OutsideTrainingWarning):
+        assert main([*args, "--insist", "--out", str(tmp_path / "b")]) == 0
+    assert (tmp_path / "b" / "runs.jsonl").read_text().count("\n") == 1
