@@ -285,3 +285,22 @@ def test_mset_bench_refuses_a_model_outside_its_range_before_any_run_and_insists
     with pytest.warns(OutsideTrainingWarning):
         assert main([*args, "--insist", "--out", str(tmp_path / "b")]) == 0
     assert (tmp_path / "b" / "runs.jsonl").read_text().count("\n") == 1
+
+
+def test_the_shipped_swarm_model_flies_every_trained_map_size_with_one_network():
+    from mset_env.policies.policy import make_policy, run_episode
+
+    import mset_env
+
+    policy = make_policy("ppo-swarm")
+    assert policy.flies_in["observation"] == "local"
+    assert policy.network.env["mission"] == ["testbed", "mset-random2x3", "mset-random3x3", "mset-random4x4"]
+    for mission, n in (("testbed", 2), ("mset-random4x4", 16)):
+        env = mset_env.parallel_env(mission, n_drones=n, mission_seed=1002, action_mode="waypoint",
+                                    action_repeat=10, task="mission", waypoint_control="safe",
+                                    reward_mode="individual", observation="local")
+        report = run_episode(env, policy, seed=1002)
+        assert report.completed and report.contacts == 0, mission
+    with pytest.raises(ValueError, match="outside the model's training range"):
+        policy.reset(mset_env.parallel_env("grid5x5", n_drones=4, action_mode="waypoint", action_repeat=10,
+                                           task="mission", waypoint_control="safe", observation="local"))

@@ -54,7 +54,7 @@ from ..files import atomic_output, load_json, read_bounded, shown
 
 __all__ = ["FORMAT", "VERSION", "ModelError", "PolicyNetwork", "model_paths", "is_model", "load_model",
            "save_model", "space_to_json", "torch_mlp_layers", "check_same_actions", "WeightsPolicy", "load_weights_policy",
-           "ppo_testbed", "ppo_testbed_safe", "shipped_model", "SHIPPED"]
+           "ppo_testbed", "ppo_testbed_safe", "ppo_swarm", "shipped_model", "SHIPPED"]
 
 FORMAT = "mset-env-policy"
 VERSION = 1
@@ -524,3 +524,11 @@ def ppo_testbed_safe() -> WeightsPolicy:
     seed 0), on the same maps and drone counts as ``ppo-testbed``. Regenerate it with
     ``python scripts/train_safe.py --ship``."""
     return shipped_model("ppo-testbed-safe")
+
+
+def ppo_swarm() -> WeightsPolicy:
+    """``ppo-swarm``: the swarm-scale recipe's model (``mset_env.train.sb3.SWARM_RECIPE``, seed 0):
+    the size-free observation, trained on the testbed with 1-4 drones and M-SET's random maps of
+    2x3, 3x3 and 4x4 cells with up to 16. Regenerate it with
+    ``python scripts/train_safe.py --recipe swarm --seeds 0 --ship``."""
+    return shipped_model("ppo-swarm")

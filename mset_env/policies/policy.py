@@ -108,6 +108,8 @@ POLICIES: dict[str, str | Callable[..., Policy]] = {
     "ppo-testbed": "mset_env.policies.models:ppo_testbed",
     # The safe recipe's (PPO-Lagrangian), seed 0.
     "ppo-testbed-safe": "mset_env.policies.models:ppo_testbed_safe",
+    # The swarm-scale recipe's (size-free observation: any mission, up to 16 drones), seed 0.
+    "ppo-swarm": "mset_env.policies.models:ppo_swarm",
 }
 
 # Loaders of trained-model files, tried in turn: each returns a policy, or None for a file that is
