@@ -304,6 +304,9 @@ def _train(args) -> int:
     except (ImportError, ValueError) as exc:
         print(f"mset train: {exc}", file=sys.stderr)
         return 2
+    except TypeError as exc:  # an --env keyword the env does not take
+        print(f"mset train: --env: {exc}", file=sys.stderr)
+        return 2
     except OSError as exc:  # an output that cannot be written, or a link planted at its name
         print(f"mset train: cannot write {exc.filename or args.out}: {exc.strerror or exc}", file=sys.stderr)
         return 2

@@ -304,3 +304,14 @@ def test_the_shipped_swarm_model_flies_every_trained_map_size_with_one_network()
     with pytest.raises(ValueError, match="outside the model's training range"):
         policy.reset(mset_env.parallel_env("grid5x5", n_drones=4, action_mode="waypoint", action_repeat=10,
                                            task="mission", waypoint_control="safe", observation="local"))
+
+
+def test_bad_training_options_are_one_line_naming_them(tmp_path, capsys):
+    assert main(["train", "sb3", "--env", "bogus=1", "--timesteps", "10", "--out", str(tmp_path / "a")]) == 2
+    assert "unexpected keyword argument 'bogus'" in capsys.readouterr().err
+    assert main(["train", "sb3", "--reward-weight", "riskk=1", "--timesteps", "10", "--out", str(tmp_path / "b")]) == 2
+    assert "unknown reward weight 'riskk'" in capsys.readouterr().err
+    for bad in (["--cost-budget", "-1"], ["--cost-budget", "nan"], ["--train-on", "testbed:0-2"]):
+        with pytest.raises(SystemExit):
+            main(["train", "sb3", *bad, "--out", str(tmp_path / "c")])
+        assert "error: argument" in capsys.readouterr().err
