@@ -94,3 +94,20 @@ def test_bad_observation_settings_are_refused_naming_them():
         mset_env.parallel_env(observation="global")
     with pytest.raises(ValueError, match="n_cells_observed"):
         mset_env.parallel_env(observation="local", n_cells_observed=0)
+
+
+@pytest.mark.parametrize("observation", ["cells", "local"])
+def test_sensed_so_far_saturates_at_the_cap_in_observations_and_state(observation):
+    """Over-sensing stays visible up to ``sensed_cap`` requirements (2 by default)."""
+    for cap in (2.0, 10.0):
+        env = mset_env.parallel_env("testbed", n_drones=1, observation=observation, sensed_cap=cap)
+        obs, _ = env.reset(seed=0)
+        core = env.unwrapped.core
+        core.world.sensing_s[0] = core.missions[0].required_s * 7.0  # 7 requirements sensed in every cell
+        o = core.observe()[0, 0]
+        seen = env.unwrapped.observation_layout().decode(o)
+        sensed = seen["sensed"] if observation == "cells" else seen["cell_sensed"][:6]
+        assert np.allclose(sensed, min(7.0, cap))
+        assert env.observation_space("drone_0").contains(o)
+        state = env.state()
+        assert np.allclose(state[-6:], min(7.0, cap)) and env.state_space.contains(state)

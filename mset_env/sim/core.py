@@ -27,7 +27,7 @@ from .energy import DronePreset
 from .metrics import Metrics
 from ..missions import Mission, is_generated, resolve_mission
 from .report import MissionReport
-from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, SENSED_CAP, Observer, cell_block, cells_observed,
+from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, Observer, cell_block, cells_observed,
                    episode_end, flight_end_reward, waypoint_actions,
                    individual_reward, mismatch, team_reward, unmet_fraction)
 from .checks import check_count, is_integer, is_real, show
@@ -188,7 +188,7 @@ def state_bounds(settings: EnvSettings) -> tuple[np.ndarray, np.ndarray]:
     """The bounds of :meth:`SwarmCore.state` under ``settings``."""
     n, m = settings.n_drones, settings.mission.n_cells
     low = np.concatenate([[0.0], np.tile([-1, -1, -1, -1, 0, 0, 0, -1, -1], n), np.zeros(2 * m)])
-    high = np.concatenate([[1.0], np.ones(9 * n), np.ones(m), np.full(m, SENSED_CAP)])
+    high = np.concatenate([[1.0], np.ones(9 * n), np.ones(m), np.full(m, settings.sensed_cap)])
     return low.astype(np.float32), high.astype(np.float32)
 
 
@@ -221,7 +221,7 @@ class SwarmCore:
         self.check_actions = ActionCheck(b, n, s.action_mode, waypoint_actions(s), self.label)
         self.world = World(s.mission, n, b, s.preset, s.world)
         self.metrics = Metrics(self.world)
-        self.observer = Observer(self.world, s.n_neighbors, cells_observed(s))
+        self.observer = Observer(self.world, s.n_neighbors, cells_observed(s), s.sensed_cap)
         self.controller = None
         if s.action_mode == "waypoint":
             bounds = s.mission.cell_bounds() if s.waypoint_control == "safe" else None
@@ -511,7 +511,7 @@ class SwarmCore:
             self.priority_norm[rows][..., None],
             self._commands(rows),
         ], axis=-1)
-        sensed = np.minimum(w.sensing_s[rows] * self.inv_req_s[rows], SENSED_CAP)
+        sensed = np.minimum(w.sensing_s[rows] * self.inv_req_s[rows], s.sensed_cap)
         t = np.minimum(self.num_cycles[rows] / max(s.max_cycles, 1), 1.0)
         out = np.concatenate([t[:, None], np.clip(per, -1, 1).reshape(len(t), -1), self.req_norm[rows], sensed],
                              axis=1).astype(np.float32)

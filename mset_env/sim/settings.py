@@ -181,6 +181,8 @@ def _env_settings() -> tuple[Setting, ...]:
                 flight="keyword"),
         Setting("n_cells_observed", 9, count(1, MAX_CELLS_OBSERVED), "integer 1..256",
                 "nearest cells a drone observes with `observation=\"local\"`", flight="keyword"),
+        Setting("sensed_cap", 2.0, real(1.0, 1000.0), "[1, 1000]",
+                "sensed-so-far / requirement saturates here, in observations and the state", flight="keyword"),
         Setting("reward_mode", "team", choice(*REWARD_MODES), "`team` or `individual`",
                 "one shared reward, or each drone's share of it"),
         Setting("reward_weights", None, as_given, "names of `DEFAULT_REWARD_WEIGHTS` to numbers in [-10^6, 10^6]",

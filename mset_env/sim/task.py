@@ -65,20 +65,21 @@ def waypoint_actions(settings) -> int:
     return (settings.mission.n_cells if local is None else local) + 2
 
 
-def observation_bounds(n_cells: int, n_neighbors: int, local_cells: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def observation_bounds(n_cells: int, n_neighbors: int, local_cells: int | None = None,
+                       sensed_cap: float = SENSED_CAP) -> tuple[np.ndarray, np.ndarray]:
     """``(low, high)`` float32 bounds of one drone's observation (``local_cells``: the slots of the
-    size-free observation, None for the per-cell one)."""
+    size-free observation, None for the per-cell one; ``sensed_cap``: where sensed-so-far saturates)."""
     cells = cell_block(n_cells, local_cells)
     dim = OWN + cells + NEIGHBOUR * n_neighbors
     low = np.zeros(dim, np.float32)
     high = np.ones(dim, np.float32)
     low[0:6] = -1
     if local_cells is None:
-        high[OWN + n_cells:OWN + 2 * n_cells] = SENSED_CAP
+        high[OWN + n_cells:OWN + 2 * n_cells] = sensed_cap
     else:
         for c in range(local_cells):
             low[OWN + CELL * c: OWN + CELL * c + 2] = -1  # the cell's centre relative to the drone
-            high[OWN + CELL * c + 5] = SENSED_CAP
+            high[OWN + CELL * c + 5] = sensed_cap
     nb = OWN + cells
     for k in range(n_neighbors):
         low[nb + NEIGHBOUR * k: nb + NEIGHBOUR * k + 4] = -1
@@ -87,7 +88,8 @@ def observation_bounds(n_cells: int, n_neighbors: int, local_cells: int | None =
 
 def settings_bounds(settings) -> tuple[np.ndarray, np.ndarray]:
     """:func:`observation_bounds` of an env's settings."""
-    return observation_bounds(settings.mission.n_cells, settings.n_neighbors, cells_observed(settings))
+    return observation_bounds(settings.mission.n_cells, settings.n_neighbors, cells_observed(settings),
+                              settings.sensed_cap)
 
 
 @dataclass(frozen=True)
@@ -164,8 +166,10 @@ def _ones_column(length: int) -> np.ndarray:
 class Observer:
     """Encodes the observations of the drones of a :class:`World` (see the module docstring)."""
 
-    def __init__(self, world: World, n_neighbors: int, local_cells: int | None = None) -> None:
+    def __init__(self, world: World, n_neighbors: int, local_cells: int | None = None,
+                 sensed_cap: float = SENSED_CAP) -> None:
         self.world = world
+        self.sensed_cap = sensed_cap
         self.k = int(n_neighbors)
         self.m = world.mission.n_cells
         self.local = local_cells
@@ -235,7 +239,7 @@ class Observer:
         obs[..., 9] = _at(w.at_spot, rows)
         if w.any_landed:  # else every entry stays 0
             obs[..., 10] = _at(w.landed, rows)
-        sensed = np.minimum(_at(w.sensing_s, rows) * inv_req_s, SENSED_CAP)
+        sensed = np.minimum(_at(w.sensing_s, rows) * inv_req_s, self.sensed_cap)
         if self.local is None:
             obs[..., OWN:OWN + m] = req_norm[:, None, :]
             obs[..., OWN + m:OWN + 2 * m] = sensed[:, None, :]
