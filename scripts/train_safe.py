@@ -66,7 +66,7 @@ def swarm_gates(rows: list[dict], folder: str) -> list[str]:
                        f"{np.mean([r['risk_ratio'] for r in planner]):.4f})"))]
 
 
-def gates(rows: list[dict], seeds: list[int], counts, folder: str) -> list[str]:
+def gates(rows: list[dict], counts, folder: str) -> list[str]:
     """The bars of the safe recipe, each line ``ok``/``MISSED`` with its numbers."""
     lines = []
     for n in counts:
@@ -151,7 +151,7 @@ def main() -> None:
                         f"{np.mean([r['risk_events_total'] > 0 for r in rs]):.0%} of missions"
                         for n in counts for rs in [[r for r in rows if r['method'] == 'epos-pf'
                                                     and int(r['n_drones']) == n]])
-    checks = gates(rows, args.seeds, counts, str(args.out)) if args.recipe == "safe" else \
+    checks = gates(rows, counts, str(args.out)) if args.recipe == "safe" else \
         swarm_gates(rows, str(args.out))
     (args.out / "judgement.md").write_text(table + "\n\n" + planner + "\n\n" + "\n".join(checks) + "\n")
     print(table, planner, *checks, sep="\n")

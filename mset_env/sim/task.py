@@ -268,10 +268,7 @@ class Observer:
         block[..., :kc, 5] = np.take_along_axis(np.broadcast_to(sensed[:, None, :], order.shape[:2] + sensed.shape[1:]),
                                                 order, axis=2)
         block[..., :kc, 6] = 1.0
-        slots = self.slots[rows] if not isinstance(rows, slice) else self.slots
-        slots[..., :kc] = order
-        if not isinstance(rows, slice):
-            self.slots[rows] = slots
+        self.slots[rows, :, :kc] = order
 
     def waypoints(self, actions: np.ndarray, rows) -> np.ndarray:
         """Size-free waypoint actions (``0`` hover, ``k`` in ``1..K_c`` the cell in slot ``k - 1`` of
