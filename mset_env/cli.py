@@ -35,6 +35,27 @@ def _positive_real(text: str) -> float:
     return value
 
 
+def _worlds(text: str) -> int | tuple[int, int]:
+    """``W`` (worlds of every drone count) or ``N:W`` (worlds of N drones)."""
+    n, sep, w = text.rpartition(":")
+    if not sep:
+        return _positive_int(text)
+    try:
+        return _positive_int(n), _positive_int(w)
+    except argparse.ArgumentTypeError as err:
+        raise argparse.ArgumentTypeError(f"{text!r} is not W or N:W ({err})") from None
+
+
+def _worlds_per_size(values: list) -> int | dict[int, int]:
+    pairs = [v for v in values if isinstance(v, tuple)]
+    if not pairs and len(values) == 1:
+        return values[0]
+    if len(pairs) != len(values):
+        raise SystemExit("mset train: error: --worlds-per-size takes one number W or pairs N:W "
+                         f"(e.g. 1:48 2:16), not both: {' '.join(map(str, values))}")
+    return dict(pairs)
+
+
 def _mission_counts(text: str) -> tuple[str, tuple[int, ...]]:
     """``MISSION:COUNTS``, the counts a range ``1-4`` or a list ``2,4,8``."""
     mission, sep, counts = text.rpartition(":")
@@ -153,8 +174,9 @@ def _build_parser() -> argparse.ArgumentParser:
     sb3 = tsub.add_parser("sb3", help="PPO with parameter sharing (stable-baselines3 on the native vector env)")
     _training_env_args(sb3)
     sb3.add_argument("--timesteps", type=_positive_int, default=None, help="default: the recipe's")
-    sb3.add_argument("--worlds-per-size", type=_positive_int, default=None,
-                     help="worlds per swarm size in the training vector env (default: the recipe's)")
+    sb3.add_argument("--worlds-per-size", type=_worlds, nargs="+", default=None, metavar="W|N:W",
+                     help="worlds per swarm size in the training vector env: W of every drone count, or "
+                          "N:W for each drone count N (default: the recipe's)")
     sb3.add_argument("--workers", type=_positive_int, default=1,
                      help="worker processes stepping each swarm size's worlds (the same model for every count)")
     sb3.add_argument("--train-on", type=_mission_counts, nargs="+", default=None, metavar="MISSION:COUNTS",
@@ -280,7 +302,8 @@ def _train(args) -> int:
         else:
             from mset_env.train.sb3 import RECIPE, SB3Config, train, train_seeds
 
-            given = {k: v for k, v in (("timesteps", args.timesteps), ("worlds_per_size", args.worlds_per_size),
+            worlds = args.worlds_per_size and _worlds_per_size(args.worlds_per_size)
+            given = {k: v for k, v in (("timesteps", args.timesteps), ("worlds_per_size", worlds),
                                        ("cost_budget", args.cost_budget), ("lagrangian_lr", args.lagrangian_lr))
                      if v is not None}
             env_kwargs = {**RECIPE.env_kwargs, **dict(args.env or ())}

@@ -315,3 +315,21 @@ def test_bad_training_options_are_one_line_naming_them(tmp_path, capsys):
         with pytest.raises(SystemExit):
             main(["train", "sb3", *bad, "--out", str(tmp_path / "c")])
         assert "error: argument" in capsys.readouterr().err
+
+
+def test_each_drone_count_can_have_its_own_number_of_worlds(tmp_path):
+    venv = make_vec_env(SB3Config(n_drones=(1, 2), worlds_per_size={1: 3, 2: 1}, max_cycles=4))
+    assert venv.num_envs == 3 * 1 + 1 * 2 and venv.venv.slots == [slice(0, 3), slice(3, 5)]
+    venv.close()
+    with pytest.raises(ValueError, match="no number of worlds for 2 drones"):
+        make_vec_env(SB3Config(n_drones=(1, 2), worlds_per_size={1: 3}))
+    with pytest.raises(ValueError, match="worlds_per_size must be an integer >= 1 or a mapping"):
+        make_vec_env(SB3Config(n_drones=(1, 2), worlds_per_size={1: 0, 2: 1}))
+    assert main(["train", "sb3", "--drones", "1", "2", "--worlds-per-size", "1:2", "2:1", "--timesteps", "64",
+                 "--max-cycles", "4", "--no-progress", "--out", str(tmp_path / "w")]) == 0
+    record = json.loads((tmp_path / "w" / "model.json").read_text())
+    assert record["training"]["worlds_per_size"] == {"1": 2, "2": 1}
+    for bad in (["1:2", "3"], ["1:x"], ["0"]):
+        with pytest.raises(SystemExit):
+            main(["train", "sb3", "--worlds-per-size", *bad, "--out", str(tmp_path / "bad")])
+    assert not (tmp_path / "bad").exists()

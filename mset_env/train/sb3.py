@@ -81,7 +81,9 @@ class SB3Config:
     mission_seeds: tuple[int, int] | None = (0, 1000)  # a new map per episode from range(lo, hi); None: fixed map
     env_kwargs: dict = field(default_factory=lambda: dict(WHOLE_MISSION))
     timesteps: int = 2_000_000
-    worlds_per_size: int = 16  # worlds of each drone count: more train no faster (scripts/bench_train.py)
+    # Worlds of each drone count (more train no faster: scripts/bench_train.py), or a mapping of each
+    # drone count to its own number of worlds ({1: 48, 2: 16, ...}: more decisions of one size).
+    worlds_per_size: int | dict = 16
     n_envs: int = 1  # PettingZoo env copies per drone count, for make_supersuit_vec_env only
     seed: int = 0
     learning_rate: float = 3e-4
@@ -97,6 +99,18 @@ class SB3Config:
     cost_budget: float | None = None  # PPO-Lagrangian: E[episode cost per drone] <= this (None: no constraint)
     lagrangian_lr: float = 1.0  # the multiplier's dual-ascent step, relative to the budget
     lagrange_init: float = 0.0  # the multiplier at the start
+
+    def worlds_of(self, n_drones: int) -> int:
+        """The number of worlds of ``n_drones`` drones in the training vector env, checked."""
+        given = self.worlds_per_size
+        worlds = given.get(n_drones) if isinstance(given, dict) else given
+        if isinstance(given, dict) and worlds is None:
+            raise ValueError(f"worlds_per_size gives no number of worlds for {n_drones} drones "
+                             f"(it has {sorted(given)}); give every drone count trained on")
+        if isinstance(worlds, bool) or not isinstance(worlds, (int, np.integer)) or worlds < 1:
+            raise ValueError(f"worlds_per_size must be an integer >= 1 or a mapping of drone counts to them, "
+                             f"got {given!r}")
+        return int(worlds)
 
     def drone_counts(self) -> tuple[int, ...]:
         """The drone counts trained on (of every mission), checked."""
@@ -124,12 +138,14 @@ class SB3Config:
 RECIPE = SB3Config()
 
 SAFE_RECIPE = replace(RECIPE, timesteps=4_000_000, cost_budget=0.002, lagrangian_lr=2.0,
-                      env_kwargs=dict(RECIPE.env_kwargs))
+                      worlds_per_size={1: 48, 2: 16, 3: 16, 4: 16}, env_kwargs=dict(RECIPE.env_kwargs))
 """The safe testbed recipe: :data:`RECIPE` trained as PPO-Lagrangian, the mean episode cost per
 drone (risk distance below D_min plus contacts) kept at most 0.002 by a multiplier that moves by at
-most 2 per update, for 4,000,000 timesteps (``mset train sb3 --cost-budget 0.002 --lagrangian-lr 2
---timesteps 4000000``; the shipped ``ppo-testbed-safe``). The budget is a mean over every drone of
-every swarm size, so the 4-drone swarms, which meet most often, run above it."""
+most 2 per update, for 4,000,000 timesteps, with 48 one-drone worlds beside 16 of each other size
+(a quarter of the decisions fly alone, not a tenth; ``mset train sb3 --cost-budget 0.002
+--lagrangian-lr 2 --timesteps 4000000 --worlds-per-size 1:48 2:16 3:16 4:16``; the shipped
+``ppo-testbed-safe``). The budget is a mean over every drone of every swarm size, so the 4-drone
+swarms, which meet most often, run above it."""
 
 SWARM_RECIPE = replace(SAFE_RECIPE, timesteps=4_000_000, cost_budget=0.005, worlds_per_size=2,
                        missions=(("testbed", (1, 2, 3, 4)), ("mset-random2x3", (2, 4, 8)),
@@ -172,7 +188,7 @@ class DroneSlotVecEnv(VecEnv):
     Core ``i`` (``cores[i]``, a :class:`~mset_env.sim.core.SwarmCore`) holds the worlds of
     ``settings[i]``. Slots are numbered core by core, world by world, drone by drone: slot
     ``lo_i + w * N_i + d`` is drone ``d`` of world ``w`` of core ``i``, and
-    ``num_envs = worlds_per_size * sum(N_i)``.
+    ``num_envs = sum(W_i * N_i)`` for ``W_i`` worlds of core ``i``.
 
     | Observations | float32 ``(num_envs, D)``: each drone's parallel-env observation (D is alike for all N) |
     |--------------|---------------------------------------------------------------------------------------|
@@ -204,16 +220,20 @@ class DroneSlotVecEnv(VecEnv):
     Args:
         settings: one :class:`~mset_env.sim.core.EnvSettings` per swarm size (see
             :func:`~mset_env.sim.core.make_settings`), with one action mode and one observation size.
-        worlds_per_size: worlds of each.
+        worlds_per_size: worlds of each, or one number per settings.
         render_mode: None or ``"rgb_array"``.
     """
 
-    def __init__(self, settings: Sequence[EnvSettings], worlds_per_size: int, render_mode: str | None = None,
-                 num_workers: int = 1) -> None:
+    def __init__(self, settings: Sequence[EnvSettings], worlds_per_size: int | Sequence[int],
+                 render_mode: str | None = None, num_workers: int = 1) -> None:
         if not settings:
             raise ValueError("DroneSlotVecEnv needs the settings of at least one swarm size")
-        if not (isinstance(worlds_per_size, (int, np.integer)) and worlds_per_size >= 1):
-            raise ValueError(f"worlds_per_size must be an integer >= 1, got {worlds_per_size!r}")
+        worlds = [worlds_per_size] * len(settings) if isinstance(worlds_per_size, (int, np.integer)) \
+            else list(worlds_per_size)
+        if len(worlds) != len(settings) or not all(
+                isinstance(w, (int, np.integer)) and not isinstance(w, bool) and w >= 1 for w in worlds):
+            raise ValueError(f"worlds_per_size must be an integer >= 1 or one per swarm size "
+                             f"({len(settings)}), got {worlds_per_size!r}")
         first = settings[0]
         for s in settings[1:]:
             (obs_a, act_a), (obs_b, act_b) = drone_spaces(first), drone_spaces(s)
@@ -231,8 +251,8 @@ class DroneSlotVecEnv(VecEnv):
         self.batches = []
         self.slots: list[slice] = []
         lo = 0
-        for s in settings:
-            batch = make_batch(s, int(worlds_per_size), "SameStep", render_mode is not None, num_workers,
+        for s, w in zip(settings, worlds):
+            batch = make_batch(s, int(w), "SameStep", render_mode is not None, num_workers,
                                label=_slot_label(lo, s.n_drones))
             self.batches.append(batch)
             self.slots.append(slice(lo, lo + batch.num_envs * batch.n))
@@ -375,7 +395,9 @@ def make_vec_env(config: SB3Config, num_workers: int = 1) -> VecMonitor:
     count in ``n_drones``, one slot per drone (:class:`DroneSlotVecEnv`; each count's worlds over
     ``num_workers`` worker processes, the same numbers for every count of workers), with episode
     returns and lengths in the log (``VecMonitor``)."""
-    return VecMonitor(DroneSlotVecEnv(_settings(config), config.worlds_per_size, num_workers=num_workers))
+    settings = _settings(config)
+    return VecMonitor(DroneSlotVecEnv(settings, [config.worlds_of(s.n_drones) for s in settings],
+                                      num_workers=num_workers))
 
 
 def make_supersuit_vec_env(config: SB3Config) -> VecMonitor:
