@@ -213,6 +213,14 @@ def _build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
     rl.add_argument("--seed", type=int, default=0)
     rl.add_argument("--out", type=Path, default=Path("mset-train-rllib"))
+    bm = tsub.add_parser("benchmarl", help="BenchMARL's MAPPO, IPPO, QMIX, MASAC, ... on an mset task "
+                                           "(the benchmarl extra, in its own environment)",
+                         description="The arguments are BenchMARL's Hydra overrides, e.g. algorithm=mappo "
+                                     "task=mset/testbed experiment.max_n_frames=1000000 seed=1. Tasks: "
+                                     "mset/testbed, mset/swarm. Defaults over BenchMARL's: task=mset/testbed, "
+                                     "experiment.loggers=[csv], experiment.prefer_continuous_actions=false "
+                                     "(waypoint actions).")
+    bm.add_argument("overrides", nargs=argparse.REMAINDER, metavar="KEY=VALUE")
     epos = sub.add_parser("epos", help="run I-EPOS on a Java EPOS configuration (drop-in replacement)")
     epos.add_argument("conf", type=Path, nargs="?", default=Path("conf") / "epos.properties",
                       help="an epos.properties file (default: conf/epos.properties); datasets/<dataset>/ "
@@ -281,7 +289,28 @@ def _ids(args) -> int:
     return 0
 
 
+def _train_benchmarl(overrides: list[str]) -> int:
+    bad = [o for o in overrides if "=" not in o]
+    if bad:
+        print(f"mset train benchmarl: {' '.join(bad)}: arguments are Hydra overrides KEY=VALUE "
+              f"(e.g. algorithm=mappo task=mset/testbed)", file=sys.stderr)
+        return 2
+    try:
+        from mset_env.train.benchmarl_task import main as benchmarl_main
+    except ImportError as exc:
+        print(f"mset train benchmarl: {exc}; install the benchmarl extra in its own environment "
+              f"(README, \"Training with BenchMARL\")", file=sys.stderr)
+        return 2
+    try:
+        benchmarl_main(overrides)
+    except SystemExit as exc:  # Hydra reports a bad override and exits
+        return exc.code if isinstance(exc.code, int) else 2
+    return 0
+
+
 def _train(args) -> int:
+    if args.framework == "benchmarl":
+        return _train_benchmarl(args.overrides)
     if args.framework == "rllib" and args.drones and len(args.drones) > 1:
         print("mset train rllib: --drones takes one count", file=sys.stderr)
         return 2

@@ -26,7 +26,7 @@ import numpy as np
 from ..files import atomic_output
 
 __all__ = ["mission_logger", "progress_bar", "checkpoints", "held_out_evaluation", "latest_checkpoint",
-           "EVAL_SEEDS", "JUDGED_SEEDS"]
+           "EVAL_SEEDS", "JUDGED_SEEDS", "check_pool"]
 
 JUDGED_SEEDS = range(1000, 2000)
 """Mission seeds kept for judging (``mset bench --maps 1000-1039``): never in a training pool."""
@@ -34,6 +34,21 @@ EVAL_SEEDS = range(2000, 2010)
 """The held-out maps of the evaluation during training: outside the training pool and the judged maps."""
 MISSION_KEYS = ("mismatch_pct", "completed", "risk_ratio", "contacts")
 _CHECKPOINT = re.compile(r"ppo_(\d+)_steps\.zip")
+
+
+def check_pool(mission_seeds: tuple[int, int] | None, mission_seed: int | None = None) -> None:
+    """Refuse training maps (``mission_seeds = (lo, hi)``, or the one ``mission_seed``) that include
+    the judged mission seeds (:data:`JUDGED_SEEDS`) or the held-out evaluation's (:data:`EVAL_SEEDS`)."""
+    if mission_seeds is not None:
+        lo, hi = mission_seeds
+        pool = range(lo, hi)
+    else:
+        pool = range(0) if mission_seed is None else range(mission_seed, mission_seed + 1)
+    for kept, why in ((JUDGED_SEEDS, "judging (mset bench --maps 1000-1039)"),
+                      (EVAL_SEEDS, "the held-out evaluation during training")):
+        if pool and max(pool.start, kept.start) < min(pool.stop, kept.stop):
+            raise ValueError(f"the training maps (mission seeds {pool.start}..{pool.stop - 1}) overlap the seeds "
+                             f"{kept.start}..{kept.stop - 1} kept for {why}")
 
 
 def _base():

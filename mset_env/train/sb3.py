@@ -32,7 +32,7 @@ from ..files import atomic_output, make_folder, open_output, read_bounded
 from ..envs.parallel import drone_spaces
 from ..envs.render import tile_frames
 from ..sim.settings import recorded_settings
-from .callbacks import (EVAL_SEEDS, JUDGED_SEEDS, checkpoints, held_out_evaluation, latest_checkpoint,
+from .callbacks import (EVAL_SEEDS, JUDGED_SEEDS, check_pool, checkpoints, held_out_evaluation, latest_checkpoint,
                         mission_logger, progress_bar, write_settings)
 from .constraint import Lagrangian
 from ..envs.vector import check_render_mode
@@ -499,16 +499,7 @@ def train_seeds(config: SB3Config, seeds: Sequence[int], out_dir: str | os.PathL
 def check_training_pool(config: SB3Config) -> None:
     """Refuse a training pool of maps that includes the judged mission seeds (1000-1999) or the
     held-out evaluation's (2000-2009)."""
-    if config.mission_seeds is not None:
-        lo, hi = config.mission_seeds
-        pool = range(lo, hi)
-    else:
-        pool = range(0) if config.mission_seed is None else range(config.mission_seed, config.mission_seed + 1)
-    for kept, why in ((JUDGED_SEEDS, "judging (mset bench --maps 1000-1039)"),
-                      (EVAL_SEEDS, "the held-out evaluation during training")):
-        if pool and max(pool.start, kept.start) < min(pool.stop, kept.stop):
-            raise ValueError(f"the training maps (mission seeds {pool.start}..{pool.stop - 1}) overlap the seeds "
-                             f"{kept.start}..{kept.stop - 1} kept for {why}")
+    check_pool(config.mission_seeds, config.mission_seed)
 
 
 def make_ppo(config: SB3Config, env: VecEnv):

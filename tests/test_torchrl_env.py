@@ -1,0 +1,53 @@
+"""The native vector env as a batched TorchRL env (skipped without TorchRL)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("torchrl")
+
+from torchrl.envs.utils import check_env_specs  # noqa: E402
+
+import mset_env  # noqa: E402
+from mset_env.train.torchrl_env import MsetTorchEnv  # noqa: E402
+
+
+def test_the_torchrl_env_is_the_vector_env_world_by_world():
+    kwargs = dict(action_mode="waypoint", max_cycles=6, task="mission", resample_mission=True, mission_seeds=(0, 1000))
+    env = MsetTorchEnv("testbed", 2, 3, seed=5, **kwargs)
+    check_env_specs(env)
+    assert env.group_map == {"drone": ["drone_0", "drone_1"]} and env.batch_size == (3,)
+    env.set_seed(5)
+    torch.manual_seed(0)
+    td = env.rollout(14, break_when_any_done=False)
+    # the same actions on the vector env (autoreset DISABLED, reset of the ended worlds, as TorchRL does)
+    venv = mset_env.vector_env("testbed", 2, 3, autoreset_mode="disabled", **kwargs)
+    obs, _ = venv.reset(seed=5)
+    assert np.array_equal(td["drone", "observation"][:, 0].numpy(), obs)
+    for t in range(14):
+        obs, rewards, term, trunc, infos = venv.step(td["drone", "action"][:, t].numpy())
+        assert np.array_equal(td["next", "drone", "reward"][:, t, :, 0].numpy(), rewards.astype(np.float32))
+        assert np.array_equal(td["next", "done"][:, t, 0].numpy(), term | trunc)
+        assert np.array_equal(td["next", "state"][:, t].numpy(), venv.state())
+        ended = term | trunc
+        if ended.any():
+            report = infos["report"]
+            assert np.allclose(td["next", "mission", "mismatch_pct"][:, t].numpy()[ended], report["mismatch_pct"][ended])
+            assert np.all(td["next", "mission", "mismatch_pct"][:, t].numpy()[~ended] == 0)
+            venv.reset(options={"reset_mask": ended})
+    assert td["next", "done"].sum() == 6  # every world ended twice (6 decisions each)
+    with pytest.raises(ValueError, match="autoreset_mode is not an argument"):
+        MsetTorchEnv("testbed", 2, 1, autoreset_mode="same_step")
+    env.close()
+
+
+def test_velocity_actions_and_a_bad_action_name_the_problem():
+    env = MsetTorchEnv("testbed", 3, 2, action_mode="velocity", max_cycles=4, seed=0)
+    check_env_specs(env)
+    td = env.reset()
+    td["drone", "action"] = torch.full((2, 3, 2), float("nan"))
+    with pytest.raises(ValueError, match="env 0, drone_0"):
+        env.step(td)
+    env.close()
