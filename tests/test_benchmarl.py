@@ -74,6 +74,8 @@ def test_mappo_and_ippo_train_a_few_iterations_on_the_testbed(algorithm, tmp_pat
     critic_keys = experiment.algorithm.get_critic("drone").in_keys
     # MAPPO's critic is centralised on the swarm's state; IPPO's sees each drone's own observation
     assert critic_keys == (["state"] if algorithm is MappoConfig else [("drone", "observation")])
+    # landed drones are masked to one action (their decisions carry no gradient)
+    assert experiment.action_mask_spec["drone", "action_mask"].shape == (4, 8)
     experiment.run()
     assert experiment.n_iters_performed == 2 and experiment.total_frames == 240
     for name in ("mset_mismatch_pct", "mset_risk_ratio", "eval_reward_episode_reward_mean",

@@ -51,3 +51,32 @@ def test_velocity_actions_and_a_bad_action_name_the_problem():
     with pytest.raises(ValueError, match="env 0, drone_0"):
         env.step(td)
     env.close()
+
+
+def test_a_landed_drone_has_one_action_and_its_actions_change_nothing():
+    kwargs = dict(action_mode="waypoint", max_cycles=200, task="mission", waypoint_control="safe")
+    env = MsetTorchEnv("testbed", 3, 4, seed=1, **kwargs)
+    torch.manual_seed(1)
+    td = env.rollout(150, break_when_any_done=False)
+    mask = td["next", "drone", "action_mask"]
+    landed = ~mask[..., 1]
+    assert landed.any() and (~landed).any()
+    assert mask[landed].sum(-1).eq(1).all() and mask[landed][:, 0].all() and mask[~landed].all()
+    # the same actions but random ones for the drones that had landed: the same flights
+    actions = td["drone", "action"].numpy()
+    before = td["drone", "action_mask"].numpy()[..., 1]  # the mask the action was chosen under
+    other = np.where(before, actions, np.random.default_rng(0).integers(0, mask.shape[-1], actions.shape))
+    assert (other != actions).any()
+    for acts in (actions, other):
+        venv = mset_env.vector_env("testbed", 3, 4, autoreset_mode="disabled", **kwargs)
+        venv.reset(seed=1)
+        rewards = []
+        for t in range(150):
+            _, r, term, trunc, _ = venv.step(acts[:, t])
+            rewards.append(r)
+            if (term | trunc).any():
+                venv.reset(options={"reset_mask": term | trunc})
+        if acts is actions:
+            first = (venv.state(), rewards)
+    assert np.array_equal(first[0], venv.state()) and np.array_equal(np.array(first[1]), np.array(rewards))
+    env.close()

@@ -23,6 +23,8 @@ __all__ = ["MsetParallelEnv", "drone_spaces", "parallel_env", "env", "raw_env", 
            "ObservationLayout", "VERSION_HISTORY"]
 
 VERSION_HISTORY = """\
+- v2, later: in waypoint mode the state's command of a drone whose flight has ended is its own
+  position (it was the point its ignored actions named). Trajectories and rewards are unchanged.
 - v2: no NaN in any info: `min_separation_m` counts from the start (the drones hover there), so
   reset infos carry it, and it is absent where it is undefined (one drone; it was NaN); the native vector env's report numbers
   moved from `infos["episode"]` (left to Gymnasium's `RecordEpisodeStatistics`) to

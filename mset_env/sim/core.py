@@ -34,7 +34,7 @@ from .checks import check_count, is_integer, is_real, show
 from .settings import ACTION_MODES, ENV_SETTINGS, MAX_CYCLES, TASKS, WAYPOINT_CONTROLS, WORLD_SETTINGS, check_all
 from .world import _EVERY, World, WorldConfig, _add_at, _at, check_physics
 
-__all__ = ["ACTION_MODES", "TASKS", "WAYPOINT_CONTROLS", "EnvSettings", "make_settings", "mission_time_limit_s", "resample_from",
+__all__ = ["STATE_DRONE", "state_landed", "ACTION_MODES", "TASKS", "WAYPOINT_CONTROLS", "EnvSettings", "make_settings", "mission_time_limit_s", "resample_from",
            "SwarmCore", "action_array", "check_seed", "check_observation_size", "env_and_drone", "state_bounds"]
 
 def _env_settings_class() -> type:
@@ -184,11 +184,22 @@ def env_and_drone(world: int, drone: int) -> str:
     return f"env {world}, drone_{drone}"
 
 
+STATE_DRONE = ("x", "y", "vx", "vy", "battery", "landed", "priority", "command_x", "command_y")
+"""The entries of each drone's block in :meth:`SwarmCore.state` (after the time, before the cells)."""
+
+
+def state_landed(state: np.ndarray, n_drones: int) -> np.ndarray:
+    """``(..., N)`` bool: the drones whose flight has ended (landed, or down with an empty battery)
+    in states ``(..., 1 + 9 N + 2 M)`` of :meth:`SwarmCore.state`."""
+    k = len(STATE_DRONE)
+    return state[..., 1 + STATE_DRONE.index("landed"):1 + k * n_drones:k] > 0.5
+
+
 def state_bounds(settings: EnvSettings) -> tuple[np.ndarray, np.ndarray]:
     """The bounds of :meth:`SwarmCore.state` under ``settings``."""
-    n, m = settings.n_drones, settings.mission.n_cells
+    n, m, k = settings.n_drones, settings.mission.n_cells, len(STATE_DRONE)
     low = np.concatenate([[0.0], np.tile([-1, -1, -1, -1, 0, 0, 0, -1, -1], n), np.zeros(2 * m)])
-    high = np.concatenate([[1.0], np.ones(9 * n), np.ones(m), np.full(m, settings.sensed_cap)])
+    high = np.concatenate([[1.0], np.ones(k * n), np.ones(m), np.full(m, settings.sensed_cap)])
     return low.astype(np.float32), high.astype(np.float32)
 
 
@@ -520,10 +531,13 @@ class SwarmCore:
     def _commands(self, rows) -> np.ndarray:
         """``(b, N, 2)`` each drone's active command: the commanded velocity / top speed (velocity
         mode: the world's last command, which is the decision's velocity held for its world steps),
-        or the point the controller flies it to, scaled like positions (waypoint mode)."""
+        or the point the controller flies it to, scaled like positions (waypoint mode; a drone whose
+        flight has ended flies nowhere: its own position, whatever it is commanded)."""
         if self.controller is None:
             return self.world.last_command[rows] / self.settings.preset.max_speed_mps
-        return (self.controller.targets(rows) - self.world.arena_centre) / self.world.arena_half
+        w = self.world
+        target = np.where(w.landed[rows][..., None], w.pos[rows], self.controller.targets(rows))
+        return (target - w.arena_centre) / w.arena_half
 
     def state_bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return state_bounds(self.settings)

@@ -135,7 +135,10 @@ class MsetTaskClass(TaskClass):
         return env.full_action_spec_unbatched
 
     def action_mask_spec(self, env):
-        return None
+        """Waypoint actions: each drone's mask (a landed drone has one action; see :class:`MsetTorchEnv`)."""
+        if (GROUP, "action_mask") not in env.full_observation_spec_unbatched.keys(True):
+            return None
+        return self._group(env, "action_mask")
 
     @staticmethod
     def env_name() -> str:

@@ -13,10 +13,13 @@ B worlds of one :class:`~mset_env.envs.vector.MsetVectorEnv` (autoreset DISABLED
 | ``("drone", "action")``           | (B, N) int64 / (B, N, 2) float32 | waypoint index / velocity in [-1, 1]     |
 | ``("drone", "reward")``           | (B, N, 1) float32     | each drone's reward (team or individual)            |
 | ``("drone", "info", "cost")``     | (B, N) float32        | each drone's safety cost of the step                |
+| ``("drone", "action_mask")``      | (B, N, M + 2) bool    | waypoint actions only: every action for a flying drone, action 0 alone for one whose flight has ended (its actions are ignored) |
 | ``"state"``                       | (B, S) float32        | the swarm's global state (``MsetParallelEnv.state``) |
 | ``"done"``, ``"terminated"``, ``"truncated"`` | (B, 1) bool | the world's episode ended (every drone landed / ``max_cycles``) |
 | ``("mission", name)``             | (B,) float32          | the ended episode's report number (``mismatch_pct``, ``risk_ratio``, ``contacts``, ``completed``), 0 while it runs |
 
+The action mask makes a landed drone's decisions carry no gradient for algorithms that read it
+(BenchMARL's discrete ones do): with one allowed action, its log-probability and entropy are 0.
 The dynamics, rewards and episode ends are the vector env's, world by world; TorchRL resets the
 worlds that ended (``"_reset"``), each continuing its own generator. ``set_seed(s)`` seeds world
 ``i`` with ``s + i`` at the next full reset. Tensors live on the CPU (``device`` moves them); the
@@ -32,6 +35,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
+
+from ..sim.core import state_landed
 
 __all__ = ["MsetTorchEnv", "GROUP", "MISSION_KEYS"]
 
@@ -82,6 +87,7 @@ class MsetTorchEnv(EnvBase):
             action = Bounded(-1.0, 1.0, shape=(b, n, 2), dtype=torch.float32)
         else:
             action = Categorical(drone.n, shape=shape_bn, dtype=torch.int64)
+            self.observation_spec[GROUP, "action_mask"] = Categorical(2, shape=(b, n, drone.n), dtype=torch.bool)
         self.action_spec = Composite({GROUP: Composite({"action": action}, shape=shape_bn)}, shape=(b,))
         self.reward_spec = Composite({GROUP: Composite({"reward": Unbounded((b, n, 1), dtype=torch.float32)},
                                                        shape=shape_bn)}, shape=(b,))
@@ -102,7 +108,12 @@ class MsetTorchEnv(EnvBase):
                            batch_size=(b, n))
         if reward is not None:
             drone["reward"] = torch.as_tensor(reward, dtype=torch.float32).unsqueeze(-1)
-        return TensorDict({GROUP: drone, "state": torch.from_numpy(self.venv.state()),
+        state = self.venv.state()
+        if self.venv.action_mode != "velocity":
+            mask = np.ones((b, n, self.venv.drone_action_space.n), bool)
+            mask[state_landed(state, n), 1:] = False
+            drone["action_mask"] = torch.from_numpy(mask)
+        return TensorDict({GROUP: drone, "state": torch.from_numpy(state),
                            "mission": TensorDict(mission, batch_size=(b,))}, batch_size=self.batch_size)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
