@@ -1,11 +1,12 @@
 """MAPPO against IPPO with BenchMARL on an mset task: speed and what a short run learns.
 
     python scripts/bench_benchmarl.py [--task testbed] [--frames 300000] [--algorithms mappo ippo]
-                                      [--seeds 0] [--worlds 60] [--out bench-benchmarl]
+                                      [--seeds 0] [--worlds 60] [--epochs 45] [--out bench-benchmarl]
 
 Needs the benchmarl extra (its own environment; README, "Training with BenchMARL"). Each
 (algorithm, seed) trains BenchMARL's algorithm with its own yaml defaults (MLP 256x256 actor and
-critic, 45 minibatch passes of 400 per iteration, lr 5e-5) on ``--worlds`` worlds of the task's
+critic, 6,000 frames per iteration, ``--epochs`` passes over them (BenchMARL's default 45) in
+minibatches of 400, lr 5e-5) on ``--worlds`` worlds of the task's
 batched TorchRL env, for ``--frames`` frames (one frame is one world's decision: N drone
 decisions), waypoint actions, one torch thread, no evaluation rollouts. It prints, per run, the
 wall time (and its collection and update parts), frames and drone decisions per second
@@ -39,7 +40,7 @@ def tenths(values: list[float]) -> tuple[float, float]:
     return statistics.fmean(values[:k]), statistics.fmean(values[-k:])
 
 
-def run(algorithm: str, task_name: str, frames: int, seed: int, worlds: int, out: Path) -> dict:
+def run(algorithm: str, task_name: str, frames: int, seed: int, worlds: int, epochs: int, out: Path) -> dict:
     import torch
     from benchmarl.algorithms import IppoConfig, MappoConfig
     from benchmarl.experiment import Experiment, ExperimentConfig
@@ -51,11 +52,12 @@ def run(algorithm: str, task_name: str, frames: int, seed: int, worlds: int, out
     config = ExperimentConfig.get_from_yaml()
     config.max_n_frames = frames
     config.on_policy_n_envs_per_worker = worlds
+    config.on_policy_n_minibatch_iters = epochs
     config.evaluation = False
     config.render = False
     config.loggers = ["csv"]
     config.prefer_continuous_actions = False
-    folder = out / f"{algorithm}-{task_name}-seed{seed}"
+    folder = out / f"{algorithm}-{task_name}-seed{seed}-epochs{epochs}"
     folder.mkdir(parents=True, exist_ok=True)
     config.save_folder = str(folder)
     task = getattr(MsetTask, task_name.upper()).get_from_yaml()
@@ -85,9 +87,11 @@ def main() -> None:
     parser.add_argument("--algorithms", nargs="+", default=["mappo", "ippo"], choices=["mappo", "ippo"])
     parser.add_argument("--seeds", type=int, nargs="+", default=[0])
     parser.add_argument("--worlds", type=int, default=60, help="worlds of the training env (default 60)")
+    parser.add_argument("--epochs", type=int, default=45, help="passes over each iteration's frames (default 45)")
     parser.add_argument("--out", type=Path, default=Path("bench-benchmarl"))
     args = parser.parse_args()
-    rows = [run(a, args.task, args.frames, s, args.worlds, args.out) for s in args.seeds for a in args.algorithms]
+    rows = [run(a, args.task, args.frames, s, args.worlds, args.epochs, args.out)
+            for s in args.seeds for a in args.algorithms]
     print("| algorithm | seed | minutes (collection + updates) | frames/s | drone decisions/s "
           "| mismatch % first -> last tenth | risk ratio | completed |")
     print("|---|---|---|---|---|---|---|---|")
