@@ -18,6 +18,9 @@ Definitions (population statistics throughout, as in the Java tool):
 - ``XCORR``: minus the zero-lag cross-correlation coefficient,
   ``-sum((x - mean x)(g - mean g)) / (d std(g) std(x) + 1e-10)``.
 - ``SQR``: squared distance to the goal, ``sum((x - g)^2)``.
+- ``MIS``: M-SET's "sensing mission mismatch", ``log10(sum((x - g)^2))`` (``-inf`` on the goal
+  itself). Monotone in ``SQR``, so I-EPOS selects the same plans with either; the logged global
+  costs differ.
 """
 
 from __future__ import annotations
@@ -28,10 +31,10 @@ import numpy as np
 
 __all__ = ["GLOBAL_COSTS", "SCALINGS", "LOCAL_COSTS", "GlobalCost", "local_costs", "scale"]
 
-GLOBAL_COSTS = ("VAR", "RSS", "RMSE", "XCORR", "SQR")
+GLOBAL_COSTS = ("VAR", "RSS", "RMSE", "XCORR", "SQR", "MIS")
 SCALINGS = ("STD", "UNIT-LENGTH", "MIN-MAX")
 LOCAL_COSTS = ("INDEX", "DISC", "PREF")
-_NEEDS_GOAL = {"RSS", "RMSE", "XCORR", "SQR"}
+_NEEDS_GOAL = {"RSS", "RMSE", "XCORR", "SQR", "MIS"}
 _JAVA_MIN_VALUE = 5e-324  # Double.MIN_VALUE, the Java tool's starting point for max()
 
 
@@ -42,6 +45,11 @@ def _sum(x: np.ndarray, exact: bool) -> np.ndarray:
     for i in range(x.shape[-1]):
         total += x[..., i]
     return total
+
+
+def _log10(x: np.ndarray) -> np.ndarray:
+    with np.errstate(divide="ignore"):  # log10(0) = -inf: a response on the goal
+        return np.log10(x)
 
 
 def _mean(x, exact):
@@ -77,7 +85,7 @@ class GlobalCost:
     """A global cost function with its goal.
 
     Args:
-        name: one of ``VAR``, ``RSS``, ``RMSE``, ``XCORR``, ``SQR``.
+        name: one of ``VAR``, ``RSS``, ``RMSE``, ``XCORR``, ``SQR``, ``MIS``.
         goal: ``(d,)`` target signal (needed by all but ``VAR``).
         scaling: the ``RSS`` scaling of both signals.
         exact: Java arithmetic order (see the module docstring).
@@ -161,8 +169,9 @@ class GlobalCost:
             return var
         w = self._weights
         w_sum, w_norm2 = float(w.sum()), float(w @ w)
-        if self.name == "SQR":
-            return norm2 - 2.0 * dot + w_norm2
+        if self.name in ("SQR", "MIS"):
+            sq = norm2 - 2.0 * dot + w_norm2
+            return sq if self.name == "SQR" else _log10(np.maximum(sq, 0.0))
         std = np.sqrt(var)
         centred_dot = dot - d * mean * self._goal_mean  # sum((x - mean x)(g - mean g))
         if self.name == "XCORR":
@@ -188,9 +197,10 @@ class GlobalCost:
         if self.name == "RSS":
             diff = scale(x, self.scaling, exact) - self._goal_scaled
             return _sum(diff * diff, exact)
-        if self.name == "SQR":
+        if self.name in ("SQR", "MIS"):
             diff = x - self.goal
-            return _sum(diff * diff, exact)
+            sq = _sum(diff * diff, exact)
+            return sq if self.name == "SQR" else _log10(sq)
         mean = _mean(x, exact)
         std = np.sqrt(_variance(x, exact))
         if self.name == "RMSE":

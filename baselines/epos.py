@@ -113,7 +113,7 @@ def solve(plans, target=None, *, local_costs=None, iterations: int = 40, childre
 
     Args:
         plans: ``(N, P, d)`` possible plans.
-        target: ``(d,)`` goal signal for ``RSS``, ``RMSE``, ``XCORR`` and ``SQR``.
+        target: ``(d,)`` goal signal for ``RSS``, ``RMSE``, ``XCORR``, ``SQR`` and ``MIS``.
         local_costs: ``(N, P)`` local cost of each plan (overrides ``local_cost``/``scores``).
         iterations: learning iterations (iteration 0 is the greedy pass).
         children: tree fan-out k.

@@ -99,7 +99,7 @@ def _instance(seed, n=7, p=4, d=5):
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(0, 10**6), st.sampled_from(["var", "rss", "rmse", "xcorr", "sqr"]),
+@given(st.integers(0, 10**6), st.sampled_from(["var", "rss", "rmse", "xcorr", "sqr", "mis"]),
        st.sampled_from(["unit-length", "std", "min-max"]), st.integers(1, 4), st.booleans())
 @pytest.mark.slow
 def test_root_cost_never_increases_and_response_is_the_sum(seed, cost, scaling, k, java):
@@ -115,6 +115,42 @@ def test_root_cost_never_increases_and_response_is_the_sum(seed, cost, scaling, 
             assert r.global_cost[s, t] == pytest.approx(float(GlobalCost(
                 cost.upper(), target, scaling.upper(), goal_scaling="STD" if java else None)(picked[None])[0]),
                 rel=1e-7, abs=1e-9)
+
+
+MSET_EXAMPLE = SHARED / "reference" / "mset" / "epos_output_example"
+
+
+def test_mis_is_msets_sensing_mismatch_and_selects_as_sqr():
+    goal, response = [5.0, 9.0, 4.0, 5.0, 4.0, 8.0], np.array([[2.0, 8.0, 0.0, 2.0, 0.0, 2.0]])
+    for exact in (True, False):  # M-SET's logged cost of this response: log10(87)
+        mis = GlobalCost("MIS", goal, exact=exact)
+        assert mis(response)[0] == 1.9395192526186185
+        assert mis(np.array([goal]))[0] == -np.inf  # on the goal
+        cands = np.random.default_rng(0).integers(0, 6, (3, 5, 6)).astype(float)
+        np.testing.assert_allclose(mis.of_sums(response.repeat(3, 0), cands),
+                                   mis(response[:, None] + cands), rtol=1e-12)
+    for seed in range(4):
+        plans, target = _instance(seed, n=6)
+        for java in (True, False):
+            a = solve(plans, target, cost="mis", iterations=10, seed=seed, java_compat=java)
+            b = solve(plans, target, cost="sqr", iterations=10, seed=seed, java_compat=java)
+            assert np.array_equal(a.selections, b.selections)
+            np.testing.assert_allclose(a.global_cost, np.log10(b.global_cost), rtol=1e-12)
+
+
+@pytest.mark.skipif(not MSET_EXAMPLE.is_dir(), reason="../shared/reference/mset is absent")
+def test_mis_gives_msets_logged_global_costs():
+    rows = list(csv.DictReader((MSET_EXAMPLE / "global-response.csv").open()))
+    goal = [float(v) for k, v in rows[0].items() if k.startswith("dim-")]  # the Run -1 row is the goal
+    config = (MSET_EXAMPLE / "used_conf.txt").read_text()
+    assert "Sensing Mission Mismatch" in config and "goal signal = " + ",".join(map(str, goal)) in config
+    costs = {int(r["Iteration"]): float(r["Run-0"]) for r in csv.DictReader((MSET_EXAMPLE / "global-cost.csv").open())}
+    responses = {int(r["Iteration"]): [float(v) for k, v in r.items() if k.startswith("dim-")]
+                 for r in rows[1:] if r["Run"] == "0"}
+    assert len(costs) == len(responses) == 32
+    mis = GlobalCost("MIS", goal, exact=True)
+    for it, response in responses.items():
+        assert mis(np.array([response]))[0] == costs[it]
 
 
 def _greedy(plans, cost, tree: Tree):

@@ -333,3 +333,12 @@ def test_each_drone_count_can_have_its_own_number_of_worlds(tmp_path):
         with pytest.raises(SystemExit):
             main(["train", "sb3", "--worlds-per-size", *bad, "--out", str(tmp_path / "bad")])
     assert not (tmp_path / "bad").exists()
+
+
+def test_mset_train_benchmarl_without_benchmarl_says_how_to_install_it(capsys):
+    import importlib.util
+
+    if importlib.util.find_spec("benchmarl") is not None:
+        pytest.skip("benchmarl is installed here (tests/test_benchmarl.py covers it)")
+    assert main(["train", "benchmarl", "algorithm=mappo"]) == 2
+    assert "install the benchmarl extra in its own environment" in capsys.readouterr().err
