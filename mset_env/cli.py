@@ -264,8 +264,10 @@ def _build_parser() -> argparse.ArgumentParser:
     energy = sub.add_parser("energy", help="energy per drone from a pm.vbat log, against the power model")
     energy.add_argument("log", type=Path, help="M-SET's executor log or a telemetry.csv of `mset fly`")
     energy.add_argument("--json", action="store_true")
-    export = sub.add_parser("export-model", help="write a trusted SB3 zip or RLlib checkpoint as a weights-only model")
-    export.add_argument("source", type=Path, help="an SB3 model .zip or an RLlib checkpoint folder")
+    export = sub.add_parser("export-model", help="write a trusted SB3 zip, RLlib checkpoint or BenchMARL "
+                                                 "checkpoint as a weights-only model")
+    export.add_argument("source", type=Path, help="an SB3 model .zip, an RLlib checkpoint folder, or a BenchMARL "
+                                                  "checkpoint_*.pt (an mset task, waypoint actions)")
     export.add_argument("out", type=Path, help="the new model's stem: OUT.npz and OUT.json (or a folder)")
     export.add_argument("--trust-model", action="store_true", required=True,
                         help="required: reading the source unpickles it, which can run code")
@@ -371,6 +373,16 @@ def _export_model(args) -> int:
     from mset_env.policies.models import model_paths
 
     out = args.out / "model" if args.out.is_dir() else args.out
+    if args.source.suffix == ".pt" and args.source.is_file():  # a BenchMARL checkpoint
+        try:
+            from mset_env.train.benchmarl_task import export_checkpoint
+
+            path = export_checkpoint(args.source, out)
+        except (ImportError, ValueError) as exc:
+            print(f"mset export-model: {exc}", file=sys.stderr)
+            return 2
+        print(f"weights-only model in {path} and {model_paths(path)[1]}")
+        return 0
     try:
         if not args.source.exists():
             raise ValueError(f"{args.source}: no such file or folder")

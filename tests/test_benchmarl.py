@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import csv
 import importlib
+import json
 import pkgutil
 import subprocess
 import sys
@@ -81,7 +82,17 @@ def test_mappo_and_ippo_train_a_few_iterations_on_the_testbed(algorithm, tmp_pat
     for name in ("mset_mismatch_pct", "mset_risk_ratio", "eval_reward_episode_reward_mean",
                  "collection_drone_info_cost"):
         assert scalars(tmp_path, name), name
-    assert list(tmp_path.rglob("checkpoint_*.pt"))
+    (checkpoint,) = tmp_path.rglob("checkpoint_*.pt")
+    # the trained actor flies in mset run and mset bench as a weights-only model, in its own settings
+    model = tmp_path / "exported"
+    assert main(["export-model", str(checkpoint), str(model), "--trust-model"]) == 0
+    meta = json.loads((tmp_path / "exported.json").read_text())
+    assert meta["framework"] == "benchmarl" and meta["algorithm"] == algorithm.__name__[:-6].upper()
+    assert meta["env"]["n_drones"] == [4] and meta["env"]["max_cycles"] == 30 and meta["training"]["frames"] == 240
+    assert main(["run", "--policy", f"{model}.npz", "--drones", "4", "--mission-seed", "1000"]) == 0
+    assert main(["run", "--policy", f"{model}.npz", "--drones", "2"]) == 2  # outside its training range
+    assert main(["bench", "--methods", f"{model}.npz", "--drones", "4", "--maps", "1000-1001",
+                 "--out", str(tmp_path / "bench")]) == 0
 
 
 def test_the_same_seed_trains_the_same_mappo(tmp_path):

@@ -45,7 +45,8 @@ from benchmarl.utils import _read_yaml_config
 from .callbacks import check_pool
 from .torchrl_env import GROUP, MISSION_KEYS
 
-__all__ = ["MsetTask", "MsetTaskClass", "CONF", "DEFAULTS", "register", "main"]
+__all__ = ["MsetTask", "MsetTaskClass", "CONF", "DEFAULTS", "register", "main", "export_benchmarl",
+           "export_checkpoint"]
 
 CONF = Path(__file__).with_name("benchmarl_conf")
 """The Hydra config folder of the tasks (``task/mset/<name>.yaml``)."""
@@ -168,6 +169,71 @@ class MsetTask(Task):
     def get_from_yaml(self, path: str | None = None) -> MsetTaskClass:
         """The task with the config of its yaml in :data:`CONF` (or the yaml at ``path``)."""
         return self.get_task(_read_yaml_config(str(path or CONF / "task" / "mset" / f"{self.name.lower()}.yaml")))
+
+
+def export_benchmarl(experiment, stem, training: dict | None = None):
+    """Write the shared actor of a BenchMARL experiment on an mset task (waypoint actions) as a
+    weights-only model that ``mset run`` and ``mset bench`` fly, and check that it takes the
+    actor's greedy actions. Returns the ``.npz`` path. Raises
+    :class:`~mset_env.policies.models.ModelError` for an actor this format does not describe (one
+    network per drone, a centralised actor, velocity actions, anything but an MLP)."""
+    import numpy as np
+    import torch
+    from torchrl.modules import MultiAgentMLP
+
+    from mset_env.envs.parallel import parallel_env
+    from mset_env.policies.models import ModelError, check_same_actions, load_model, save_model, torch_mlp_layers
+
+    task = experiment.task
+    if not isinstance(task, MsetTaskClass):
+        raise ValueError(f"the experiment's task is {task!r}, not an mset task")
+    if experiment.continuous_actions:
+        raise ModelError("only waypoint (discrete) actors export as weights-only models; this one flies velocities")
+    actors = [m for m in experiment.policy.modules() if isinstance(m, MultiAgentMLP)]
+    if len(actors) != 1 or not actors[0].share_params or actors[0].centralized:
+        raise ModelError("only one MLP actor shared by every drone, on each drone's own observation, exports "
+                         "as a weights-only model (experiment.share_policy_params=true, the mlp model)")
+    actor = actors[0]
+    layers = torch_mlp_layers([("actor", actor._empty_net)])
+    arrays = {"actor." + ".".join(key): value.detach().cpu().numpy()
+              for key, value in actor.params.items(True, True)}
+    c = task.config
+    probe = parallel_env(**task.env_kwargs(False))
+    agent = probe.possible_agents[0]
+    env = {"mission": c["mission"], "n_drones": [c["n_drones"]], "action_mode": "waypoint",
+           "max_cycles": c["max_cycles"], "mission_seed": None, "action_repeat": c["action_repeat"],
+           "mission_seeds": None if c["mission_seeds"] is None else list(c["mission_seeds"]), "env_kwargs": c["env"]}
+    record = {"seed": experiment.seed, "frames": experiment.total_frames, "iterations": experiment.n_iters_performed,
+              **(training or {})}
+    path = save_model(stem, layers, arrays, probe.observation_space(agent), probe.action_space(agent), env,
+                      "benchmarl", type(experiment.algorithm).__name__.upper(), record)
+    probe.close()
+
+    def greedy(obs: np.ndarray) -> np.ndarray:  # the actor itself, a whole swarm of drones per row
+        n = actor.n_agents
+        rows = -(-len(obs) // n)
+        padded = np.zeros((rows * n, obs.shape[1]), np.float32)
+        padded[:len(obs)] = obs
+        with torch.no_grad():
+            logits = actor(torch.from_numpy(padded).reshape(rows, n, -1))
+        return logits.argmax(-1).reshape(-1)[:len(obs)].numpy()
+
+    check_same_actions(load_model(path), greedy)
+    return path
+
+
+def export_checkpoint(checkpoint, stem):
+    """:func:`export_benchmarl` of a BenchMARL checkpoint (``<experiment>/checkpoints/checkpoint_*.pt``,
+    with ``config.pkl`` beside ``checkpoints``). Unpickles both: trusted files only."""
+    from benchmarl.experiment import Experiment
+
+    checkpoint = Path(checkpoint)
+    if not (checkpoint.parent.parent / "config.pkl").is_file():
+        raise ValueError(f"{checkpoint}: not a BenchMARL checkpoint (no config.pkl in {checkpoint.parent.parent})")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        experiment = Experiment.reload_from_file(str(checkpoint))
+    return export_benchmarl(experiment, stem, {"source": str(checkpoint)})
 
 
 def register() -> None:
