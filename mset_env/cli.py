@@ -381,6 +381,13 @@ def _export_model(args) -> int:
         except (ImportError, ValueError) as exc:
             print(f"mset export-model: {exc}", file=sys.stderr)
             return 2
+        except OSError as exc:
+            print(f"mset export-model: {exc.filename or args.source}: {exc.strerror or exc}", file=sys.stderr)
+            return 2
+        except Exception as exc:  # noqa: BLE001 - unpickling a damaged checkpoint can raise anything
+            print(f"mset export-model: {args.source}: cannot load the BenchMARL checkpoint "
+                  f"({type(exc).__name__}: {exc})", file=sys.stderr)
+            return 2
         print(f"weights-only model in {path} and {model_paths(path)[1]}")
         return 0
     try:

@@ -14,6 +14,10 @@ wall time (and its collection and update parts), frames and drone decisions per 
 mismatch, risk ratio and completion of the episodes that ended in the first and the last tenth
 of the run (BenchMARL's ``mset/...`` logs), then the mean per algorithm.
 
+Each run's actor is exported as ``<out>/<algorithm>-<task>-seed<s>-epochs<e>/model.npz``, a
+weights-only model to judge on held-out maps (``mset bench --methods <model> epos-pf --drones 4
+--maps 1000-1039``).
+
 MAPPO's critic sees the swarm's ``state()`` (every drone, every cell, each drone's command); IPPO's
 each drone's own observation. Both act from the drone's own observation.
 """
@@ -57,6 +61,7 @@ def run(algorithm: str, task_name: str, frames: int, seed: int, worlds: int, epo
     config.render = False
     config.loggers = ["csv"]
     config.prefer_continuous_actions = False
+    config.checkpoint_at_end = True
     folder = out / f"{algorithm}-{task_name}-seed{seed}-epochs{epochs}"
     folder.mkdir(parents=True, exist_ok=True)
     config.save_folder = str(folder)
@@ -69,6 +74,10 @@ def run(algorithm: str, task_name: str, frames: int, seed: int, worlds: int, epo
         start = time.perf_counter()
         experiment.run()
     seconds = time.perf_counter() - start
+    from mset_env.train.benchmarl_task import export_benchmarl
+
+    model = export_benchmarl(experiment, folder / "model")  # for mset bench to judge on held-out maps
+    print(f"{algorithm} seed {seed}: weights-only model in {model}")
     n = task.config["n_drones"]
     row = {"algorithm": algorithm, "seed": seed, "seconds": seconds, "frames": experiment.total_frames,
            "frames_per_s": experiment.total_frames / seconds, "decisions_per_s": experiment.total_frames * n / seconds}

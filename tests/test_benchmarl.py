@@ -65,8 +65,17 @@ def test_the_task_config_is_checked():
         MsetTask.TESTBED.get_task({**good, "mission_seeds": [900, 1100]})
     with pytest.raises(ValueError, match="mission_seeds must be \\[lo, hi\\]"):
         MsetTask.TESTBED.get_task({**good, "mission_seeds": [5]})
-    with pytest.raises(ValueError, match="unknown setting|unexpected keyword|n_drones"):
-        MsetTask.TESTBED.get_task({**good, "n_drones": 0}).get_env_fun(2, False, 0, "cpu")
+    with pytest.raises(ValueError, match="n_drones must be an integer >= 1, got 0"):
+        MsetTask.TESTBED.get_task({**good, "n_drones": 0})
+    with pytest.raises(ValueError, match="max_cycles must be an integer >= 1, got None"):
+        MsetTask.TESTBED.get_task({**good, "max_cycles": None})
+    with pytest.raises(ValueError, match="unknown keys \\['drones'\\] and no \\['n_drones'\\]"):
+        MsetTask.TESTBED.get_task({**{k: v for k, v in good.items() if k != "n_drones"}, "drones": 3})
+    for env in ({"mission_seed": 1005}, {"resample_mission": True, "mission_seeds": [1000, 1040]}, {"max_cycles": 5}):
+        with pytest.raises(ValueError, match="env may not set"):
+            MsetTask.TESTBED.get_task({**good, "env": {**good["env"], **env}})
+    with pytest.raises(TypeError, match="unexpected keyword argument 'bogus'"):
+        MsetTask.TESTBED.get_task({**good, "env": {"bogus": 1}}).get_env_fun(2, False, 0, "cpu")
 
 
 @pytest.mark.parametrize("algorithm", [MappoConfig, IppoConfig], ids=["mappo", "ippo"])
@@ -112,16 +121,30 @@ def test_mset_train_benchmarl_runs_hydra_and_names_bad_input(tmp_path, monkeypat
     assert main(["train", "benchmarl", "ippo"]) == 2
     assert "arguments are Hydra overrides KEY=VALUE" in capsys.readouterr().err
     assert main(["train", "benchmarl", "algorithm=mappo", "task=mset/nowhere"]) != 0
+    assert main(["export-model", str(tmp_path / "checkpoint_1.pt"), str(tmp_path / "m"), "--trust-model"]) == 2
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "checkpoint_1.pt").write_bytes(b"not a checkpoint")
+    assert main(["export-model", str(tmp_path / "checkpoints" / "checkpoint_1.pt"), str(tmp_path / "m"),
+                 "--trust-model"]) == 2
+    assert "not a BenchMARL checkpoint (no config.pkl" in capsys.readouterr().err
+    (tmp_path / "config.pkl").write_bytes(b"damaged")
+    assert main(["export-model", str(tmp_path / "checkpoints" / "checkpoint_1.pt"), str(tmp_path / "m"),
+                 "--trust-model"]) == 2
+    assert "cannot load the BenchMARL checkpoint" in capsys.readouterr().err
 
 
-def _plugin_visible() -> bool:
-    plugins = importlib.import_module("hydra_plugins")
-    return any(m.name == "mset_env_benchmarl" for m in pkgutil.iter_modules(plugins.__path__))
+def _plugin_visible(cwd: Path) -> bool:
+    """Whether Hydra, started in ``cwd`` (as benchmarl.run below is), lists mset-env's plugin."""
+    probe = "import hydra_plugins, pkgutil; print('mset_env_benchmarl' in " \
+            "[m.name for m in pkgutil.iter_modules(hydra_plugins.__path__)])"
+    out = subprocess.run([sys.executable, "-c", probe], cwd=cwd, capture_output=True, text=True, timeout=60)
+    return out.stdout.strip() == "True"
 
 
-@pytest.mark.skipif(not _plugin_visible(), reason="Hydra cannot list plugins of an editable install; install "
-                                                  "non-editable (or editable_mode=compat), as CI does")
 def test_benchmarl_run_itself_finds_the_mset_tasks(tmp_path):
+    if not _plugin_visible(tmp_path):
+        pytest.skip("Hydra cannot list the plugins of an editable install; install non-editable "
+                    "(or editable_mode=compat), as CI does")
     out = subprocess.run([sys.executable, "-m", "benchmarl.run", "algorithm=mappo", "task=mset/testbed",
                           *TINY_OVERRIDES], cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-3000:]

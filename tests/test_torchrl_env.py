@@ -28,7 +28,9 @@ def test_the_torchrl_env_is_the_vector_env_world_by_world():
     assert np.array_equal(td["drone", "observation"][:, 0].numpy(), obs)
     for t in range(14):
         obs, rewards, term, trunc, infos = venv.step(td["drone", "action"][:, t].numpy())
+        assert np.array_equal(td["next", "drone", "observation"][:, t].numpy(), obs)
         assert np.array_equal(td["next", "drone", "reward"][:, t, :, 0].numpy(), rewards.astype(np.float32))
+        assert np.array_equal(td["next", "drone", "info", "cost"][:, t].numpy(), infos["cost"].astype(np.float32))
         assert np.array_equal(td["next", "done"][:, t, 0].numpy(), term | trunc)
         assert np.array_equal(td["next", "state"][:, t].numpy(), venv.state())
         ended = term | trunc
@@ -37,6 +39,8 @@ def test_the_torchrl_env_is_the_vector_env_world_by_world():
             assert np.allclose(td["next", "mission", "mismatch_pct"][:, t].numpy()[ended], report["mismatch_pct"][ended])
             assert np.all(td["next", "mission", "mismatch_pct"][:, t].numpy()[~ended] == 0)
             venv.reset(options={"reset_mask": ended})
+        if t + 1 < 14:  # the next step starts from the reset worlds' first observations
+            assert np.array_equal(td["drone", "observation"][:, t + 1].numpy(), venv.batch.observe())
     assert td["next", "done"].sum() == 6  # every world ended twice (6 decisions each)
     with pytest.raises(ValueError, match="autoreset_mode is not an argument"):
         MsetTorchEnv("testbed", 2, 1, autoreset_mode="same_step")
@@ -79,4 +83,23 @@ def test_a_landed_drone_has_one_action_and_its_actions_change_nothing():
         if acts is actions:
             first = (venv.state(), rewards)
     assert np.array_equal(first[0], venv.state()) and np.array_equal(np.array(first[1]), np.array(rewards))
+    env.close()
+
+
+
+def test_a_seed_reaches_each_world_at_its_next_reset_full_or_partial():
+    kwargs = dict(action_mode="waypoint", max_cycles=50, task="mission", resample_mission=True,
+                  mission_seeds=(0, 1000))
+    env = MsetTorchEnv("testbed", 2, 3, seed=0, **kwargs)
+    td = env.reset()
+    env.set_seed(7)
+    partial = td.clone()
+    partial["_reset"] = torch.tensor([[True], [False], [False]])
+    after = env.reset(partial)
+    fresh = mset_env.vector_env("testbed", 2, 3, autoreset_mode="disabled", **kwargs)
+    first, _ = fresh.reset(seed=[7, 1, 2])  # world 0 takes seed 7 + 0; worlds 1 and 2 keep seeds 1 and 2
+    assert np.array_equal(after["drone", "observation"].numpy(), first)
+    full = env.reset()  # worlds 1 and 2 still have the seed pending; world 0 continues its generator
+    expected, _ = fresh.reset(seed=[None, 8, 9])
+    assert np.array_equal(full["drone", "observation"][1:].numpy(), expected[1:])
     env.close()

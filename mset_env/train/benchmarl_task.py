@@ -55,23 +55,35 @@ KEYS = {"mission", "n_drones", "max_cycles", "action_repeat", "mission_seeds", "
 _NO_DATACLASS = "TaskConfig python dataclass not found"
 
 
+# Keywords the task config sets at its top level (its env mapping may not repeat them).
+RESERVED = {"mission", "n_drones", "action_mode", "max_cycles", "action_repeat", "mission_seed", "mission_seeds",
+            "resample_mission", "render_mode"}
+
+
 def _checked(name: str, config: dict[str, Any] | None) -> dict[str, Any]:
     config = dict(config or {})
-    unknown, missing = set(config) - KEYS, KEYS - set(config) - {"env"}
+    label = f"the mset/{name.lower()} task config"
+    unknown, missing = sorted(set(config) - KEYS), sorted(KEYS - set(config) - {"env"})
     if unknown or missing:
-        raise ValueError(f"the mset/{name.lower()} task config "
-                         + (f"has unknown keys {sorted(unknown)}" if unknown else f"lacks {sorted(missing)}")
-                         + f" (keys: {sorted(KEYS)})")
+        problems = ([f"unknown keys {unknown}"] if unknown else []) + ([f"no {missing}"] if missing else [])
+        raise ValueError(f"{label} has {' and '.join(problems)} (keys: {sorted(KEYS)})")
+    for key in ("n_drones", "max_cycles", "action_repeat"):
+        if type(config[key]) is not int or config[key] < 1:
+            raise ValueError(f"{label}: {key} must be an integer >= 1, got {config[key]!r}")
     seeds = config["mission_seeds"]
     if seeds is not None:
-        if not (isinstance(seeds, (list, tuple)) and len(seeds) == 2 and all(isinstance(s, int) for s in seeds)
+        if not (isinstance(seeds, (list, tuple)) and len(seeds) == 2 and all(type(s) is int for s in seeds)
                 and seeds[0] < seeds[1]):
-            raise ValueError(f"mission_seeds must be [lo, hi] with lo < hi or null, got {seeds!r}")
+            raise ValueError(f"{label}: mission_seeds must be [lo, hi] with lo < hi or null, got {seeds!r}")
         config["mission_seeds"] = tuple(seeds)
     check_pool(config["mission_seeds"])
     env = config.get("env") or {}
     if not isinstance(env, dict):
-        raise ValueError(f"the task's env must be a mapping of parallel_env keywords, got {env!r}")
+        raise ValueError(f"{label}: env must be a mapping of parallel_env keywords, got {env!r}")
+    repeated = sorted(RESERVED & set(env))
+    if repeated:
+        raise ValueError(f"{label}: env may not set {repeated}; the task sets "
+                         f"{', '.join(sorted(KEYS - {'env'}))} at its top level (mission_seeds is the map pool)")
     config["env"] = dict(env)
     return config
 
@@ -230,10 +242,16 @@ def export_checkpoint(checkpoint, stem):
     checkpoint = Path(checkpoint)
     if not (checkpoint.parent.parent / "config.pkl").is_file():
         raise ValueError(f"{checkpoint}: not a BenchMARL checkpoint (no config.pkl in {checkpoint.parent.parent})")
-    with warnings.catch_warnings():
+    import tempfile
+
+    # Rebuilt on the CPU, with no logger and its output in a scratch folder: exporting writes
+    # nothing beside the training run and starts no logging run.
+    with tempfile.TemporaryDirectory() as scratch, warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        experiment = Experiment.reload_from_file(str(checkpoint))
-    return export_benchmarl(experiment, stem, {"source": str(checkpoint)})
+        patch = {"loggers": [], "save_folder": scratch, "sampling_device": "cpu", "train_device": "cpu",
+                 "buffer_device": "cpu", "restore_map_location": "cpu", "render": False, "create_json": False}
+        experiment = Experiment.reload_from_file(str(checkpoint), experiment_patch=patch)
+        return export_benchmarl(experiment, stem, {"source": str(checkpoint)})
 
 
 def register() -> None:
@@ -243,9 +261,10 @@ def register() -> None:
 
 
 DEFAULTS = {"task": "mset/testbed", "experiment.loggers": "[csv]", "experiment.prefer_continuous_actions": "false",
-            "hydra.searchpath": f"[file://{CONF}]"}
+            "experiment.checkpoint_at_end": "true", "hydra.searchpath": f"[file://{CONF}]"}
 """The overrides :func:`main` adds unless given: the testbed task, the CSV logger (BenchMARL's
-default adds wandb), waypoint actions for algorithms that take either kind, the tasks' yaml."""
+default adds wandb), waypoint actions for algorithms that take either kind, a checkpoint at the
+end (for ``mset export-model``), the tasks' yaml."""
 
 
 def main(argv: list[str] | None = None) -> None:

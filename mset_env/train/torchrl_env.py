@@ -21,8 +21,8 @@ B worlds of one :class:`~mset_env.envs.vector.MsetVectorEnv` (autoreset DISABLED
 The action mask makes a landed drone's decisions carry no gradient for algorithms that read it
 (BenchMARL's discrete ones do): with one allowed action, its log-probability and entropy are 0.
 The dynamics, rewards and episode ends are the vector env's, world by world; TorchRL resets the
-worlds that ended (``"_reset"``), each continuing its own generator. ``set_seed(s)`` seeds world
-``i`` with ``s + i`` at the next full reset. Tensors live on the CPU (``device`` moves them); the
+worlds that ended (``"_reset"``), each continuing its own generator. ``set_seed(s)`` (or
+``seed=s``) seeds world ``i`` with ``s + i`` at its next reset, full or partial. Tensors live on the CPU (``device`` moves them); the
 worlds are NumPy, so a GPU backend would replace the vector env behind this adapter, not it.
 """
 
@@ -61,6 +61,7 @@ class MsetTorchEnv(EnvBase):
         self.n_drones = self.venv.n_drones
         self.agents = list(self.venv.agents)
         self._seed = seed
+        self._pending = np.ones(self.venv.num_envs, bool)  # worlds whose next reset takes the seed
         self._started = False
         self._make_specs()
 
@@ -119,11 +120,13 @@ class MsetTorchEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         b, n = self.venv.num_envs, self.n_drones
         mask = None if tensordict is None else tensordict.get("_reset", None)
-        if mask is None or not self._started:
-            self.venv.reset(seed=self._seed if not self._started else None)
-            self._started = True
-        else:
-            self.venv.reset(options={"reset_mask": mask.reshape(b).cpu().numpy()})
+        mask = np.ones(b, bool) if mask is None or not self._started else mask.reshape(b).cpu().numpy()
+        # world i's first reset after set_seed(s) takes the seed s + i; the others continue their generators
+        seeds = [self._seed + i if self._seed is not None and self._pending[i] and mask[i] else None
+                 for i in range(b)]
+        self.venv.reset(seed=seeds, options={"reset_mask": mask})
+        self._pending &= ~mask
+        self._started = True
         out = self._observation(self.venv.batch.observe(), np.zeros((b, n)), None)
         flags = torch.zeros((b, 1), dtype=torch.bool)
         out.update({"done": flags, "terminated": flags.clone(), "truncated": flags.clone()})
@@ -140,7 +143,7 @@ class MsetTorchEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         self._seed = seed
-        self._started = False
+        self._pending[:] = True
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         self.venv.close()
