@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import importlib.util
 import os
 import pickle
 import subprocess
@@ -124,7 +125,7 @@ def test_a_non_editable_install_ships_and_imports_every_module(tmp_path):
     source.mkdir()
     for name in ("pyproject.toml", "README.md"):
         shutil.copy2(root / name, source / name)
-    for folder in ("mset_env", "baselines", "hardware"):
+    for folder in ("mset_env", "baselines", "hardware", "hydra_plugins"):
         shutil.copytree(root / folder, source / folder, ignore=shutil.ignore_patterns("__pycache__"))
     target = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--no-build-isolation",
@@ -134,6 +135,9 @@ def test_a_non_editable_install_ships_and_imports_every_module(tmp_path):
     for folder in ("baselines", "hardware"):
         modules += [f"mset_env.{folder}.{p.stem}" for p in (root / folder).glob("*.py") if p.stem != "__init__"]
     assert len(modules) > 40
+    # modules of an extra that this environment lacks (BenchMARL has its own CI environment)
+    optional = {"mset_env.train.benchmarl_task": "benchmarl", "mset_env.train.torchrl_env": "torchrl"}
+    modules = [m for m in modules if m not in optional or importlib.util.find_spec(optional[m]) is not None]
     code = ("import importlib, sys, mset_env\n"
             f"assert mset_env.__file__.startswith({str(target)!r}), mset_env.__file__\n"
             f"for name in {modules!r}:\n"
@@ -147,3 +151,6 @@ def test_a_non_editable_install_ships_and_imports_every_module(tmp_path):
     out = subprocess.run([sys.executable, "-S", "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert list((target / "mset_env" / "trained").glob("*.npz")), "the shipped model is missing"
+    assert (target / "hydra_plugins" / "mset_env_benchmarl" / "__init__.py").is_file()
+    tasks = sorted(p.name for p in (target / "mset_env" / "train" / "benchmarl_conf" / "task" / "mset").glob("*.yaml"))
+    assert tasks == ["swarm.yaml", "testbed.yaml"]
