@@ -124,20 +124,21 @@ class MsetTorchEnv(EnvBase):
         # world i's first reset after set_seed(s) takes the seed s + i; the others continue their generators
         seeds = [self._seed + i if self._seed is not None and self._pending[i] and mask[i] else None
                  for i in range(b)]
-        self.venv.reset(seed=seeds, options={"reset_mask": mask})
+        obs, _ = self.venv.reset(seed=seeds, options={"reset_mask": mask})
         self._pending &= ~mask
         self._started = True
-        out = self._observation(self.venv.batch.observe(), np.zeros((b, n)), None)
-        flags = torch.zeros((b, 1), dtype=torch.bool)
-        out.update({"done": flags, "terminated": flags.clone(), "truncated": flags.clone()})
-        return out.to(self.device)
+        ended = np.zeros(b, bool)
+        return self._ended(self._observation(obs, np.zeros((b, n)), None), ended, ended)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get((GROUP, "action")).cpu().numpy()
         obs, rewards, terminated, truncated, infos = self.venv.step(action)
+        return self._ended(self._observation(obs, infos["cost"], infos.get("report"), rewards), terminated, truncated)
+
+    def _ended(self, out: TensorDict, terminated: np.ndarray, truncated: np.ndarray) -> TensorDict:
+        """``out`` with each world's done, terminated and truncated flags ``(B, 1)``, on the device."""
         terminated = torch.as_tensor(terminated).reshape(-1, 1)
         truncated = torch.as_tensor(truncated).reshape(-1, 1)
-        out = self._observation(obs, infos["cost"], infos.get("report"), rewards)
         out.update({"done": terminated | truncated, "terminated": terminated, "truncated": truncated})
         return out.to(self.device)
 
