@@ -34,9 +34,9 @@ destination-occupied one delays the arriving flight until ``time_delay`` after t
 leaves. M-SET's constants at the commit of its results (06bfca0) change the drone whose flight
 started first; its head changes the other one (``yields``).
 
-**PF** (:func:`mset_potential_fields`, M-SET's ``Potential_Fields_Collision_Avoidance``): when any
-two drones come within ``min_distance`` at a common time step, every drone is re-flown once on a
-grid of ``resolution = 1 / (max(min(min_distance, distance_step), 0.3) / 2)`` cells per metre:
+**PF** (:func:`mset_potential_fields`, M-SET's ``Potential_Fields_Collision_Avoidance``): every
+drone is re-flown once (M-SET means to do so only when two drones come within ``min_distance``,
+but its check is true either way) on a grid of ``resolution = 1 / (max(min(min_distance, distance_step), 0.3) / 2)`` cells per metre:
 each step a drone follows the unit attraction to its next stop plus, within
 ``max(2 min_distance, 3 cells)`` of each other drone, a repulsion (magnitude at most 2), plus
 Gaussian noise of standard deviation 0.1 (seeded here, M-SET's is not), moving one distance step;
@@ -375,47 +375,17 @@ def mset_schedule(stops: list[list[list]], c: MsetConstants = PAPER_ERA) -> tupl
 
 # ------------------------------------------------------------------ PF: M-SET's grid potential field
 
-def _positions(flights: list[list[_Flight]], stops: list[list[list]], c: MsetConstants) -> np.ndarray:
-    """Every drone's position at each common time step ``(N, T, 2)`` (M-SET's discretisation:
-    a drone waits where it is between flights and before its first one)."""
-    moving = [f for mine in flights for f in mine]
-    if not moving:
-        return np.asarray([[p[0][0]] for p in stops], dtype=np.float64)
-    begin = min(mine[0].start_s for mine in flights if mine)
-    end = max(mine[-1].finish_s for mine in flights if mine)
-    n_steps = int(math.ceil((end - begin) / c.time_step_s)) + 1
-    out = np.empty((len(flights), n_steps, 2))
-    for i, mine in enumerate(flights):
-        track = np.full((n_steps, 2), np.nan)
-        for f in mine:
-            k0 = max(0, int((f.start_s - begin) / c.time_step_s))
-            k1 = min(n_steps, k0 + len(f.path))
-            free = np.isnan(track[k0:k1, 0])
-            track[k0:k1][free] = f.path[: k1 - k0][free]
-        first = np.asarray(stops[i][0][0], dtype=np.float64)
-        last = first
-        for k in range(n_steps):
-            if np.isnan(track[k, 0]):
-                track[k] = last
-            last = track[k]
-        out[i] = track
-    return out
-
-
-def mset_potential_fields(stops: list[list[list]], c: MsetConstants = PAPER_ERA, *, seed: int = 0,
+def mset_potential_fields(stops: list[list[list]], c: MsetConstants = PAPER_ERA, *, seed=0,
                           max_steps: int = 600) -> tuple[list[list[list]], dict]:
     """M-SET's potential-field avoidance on planned stops (see the module docstring): returns the
-    new stops and ``{"applied", "steps", "finished"}``. Plans without a close encounter are
-    returned unchanged, as M-SET does."""
+    new stops and ``{"steps", "finished"}``. Every plan is re-flown, as M-SET's code does (its
+    check for a close encounter returns a non-empty tuple either way), one drone's too. ``seed`` seeds the noise: an integer (NumPy's default
+    generator), or a ``numpy.random.Generator`` or ``RandomState`` to draw from (M-SET draws from
+    NumPy's global ``RandomState``: ``RandomState(s)`` replays M-SET's run after ``np.random.seed(s)``)."""
     plans = [[[list(xy), float(w)] for xy, w in p] for p in stops]
     flights = [flights_of(p, c) for p in plans]
-    tracks = _positions(flights, plans, c)
-    n = len(plans)
-    gaps = np.sqrt(((tracks[:, None] - tracks[None, :]) ** 2).sum(axis=-1))
-    gaps[np.arange(n), np.arange(n)] = np.inf
-    if n < 2 or not np.any(gaps < c.min_distance_m):
-        return plans, {"applied": False, "steps": 0, "finished": n}
-    return _PotentialField(plans, flights, c, np.random.default_rng(seed), max_steps).run()
+    rng = seed if isinstance(seed, (np.random.Generator, np.random.RandomState)) else np.random.default_rng(seed)
+    return _PotentialField(plans, flights, c, rng, max_steps).run()
 
 
 def _pattern_round(x: float) -> float:
@@ -521,7 +491,7 @@ class _PotentialField:
                     continue
                 self.move(i)
         return [self.stops(i) for i in range(len(self.plans))], {
-            "applied": True, "steps": steps, "finished": sum(self.finished)}
+            "steps": steps, "finished": sum(self.finished)}
 
     def stops(self, i: int) -> list[list]:
         """A drone's grid track as stops: each position with the time spent there."""

@@ -939,9 +939,14 @@ def _kept(store: _RunStore) -> str:
 
 
 class _Progress:
+    """A bar redrawn in place on a terminal; elsewhere (a log, a pipe) a plain line per tenth done."""
+
     def __init__(self, total: int, already: int, stream=None) -> None:
         # sys.stderr now, not when the module was imported (it may have been replaced since)
         self.total, self.done, self.stream = total, already, stream or sys.stderr
+        isatty = getattr(self.stream, "isatty", None)
+        self.terminal = bool(isatty and isatty())
+        self.tenths = -1
         self.start = time.perf_counter()
         self.show()
 
@@ -950,15 +955,22 @@ class _Progress:
         self.show()
 
     def interrupted(self) -> None:
-        if self.done < self.total:  # end the bar's line before the error's
+        if self.terminal and self.done < self.total:  # end the bar's line before the error's
             self.stream.write("\n")
 
     def show(self) -> None:
         if not self.total:
             return
         frac = self.done / self.total
-        bar = "#" * int(30 * frac)
         elapsed = time.perf_counter() - self.start
+        if not self.terminal:
+            tenths = int(10 * frac)
+            if tenths > self.tenths:
+                self.tenths = tenths
+                self.stream.write(f"{self.done}/{self.total} runs, {elapsed:.0f} s\n")
+                self.stream.flush()
+            return
+        bar = "#" * int(30 * frac)
         self.stream.write(f"\r[{bar:<30}] {self.done}/{self.total} runs, {elapsed:.0f} s")
         if self.done >= self.total:
             self.stream.write("\n")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -119,8 +120,10 @@ def _build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--workers", type=_positive_int, default=None, help="processes (default: all cores)")
     demo.add_argument("--no-animation", action="store_true", help="skip the GIF")
     bench = sub.add_parser("bench", help="the paper's evaluation: methods x drones x maps x seeds")
-    bench.add_argument("--preset", choices=sorted(_presets()), default="paper",
-                       help="paper (testbed, N 1-4, 40 maps, the four methods), quick, large")
+    bench.add_argument("--preset", choices=sorted([*_presets(), "mset-results"]), default="paper",
+                       help="paper (testbed, N 1-4, 40 maps, the four methods), quick, large, scale, or "
+                            "mset-results (M-SET's committed tables rebuilt at plan level: 2x3 and 3x3 maps, "
+                            "N 1-16, none / CA / PF, no physics flown)")
     bench.add_argument("--config", type=Path, default=None, help="a JSON file of sweep settings")
     bench.add_argument("--methods", nargs="+", default=None,
                        help="methods (epos epos-ca epos-pf greedy-pf random, a model path, a folder of "
@@ -141,8 +144,9 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="episode length in steps (default: the mission's time limit)")
     bench.add_argument("--env", type=_key_value, nargs="+", default=None, metavar="KEY=VALUE",
                        help="more env arguments, e.g. action_repeat=10 reward_mode=individual")
-    bench.add_argument("--out", default="mset-bench",
-                       help="the sweep's folder (one sweep at a time; a rerun resumes)")
+    bench.add_argument("--out", default=None,
+                       help="the sweep's folder (one sweep at a time; a rerun resumes; default ./mset-bench, "
+                            "./mset-results for --preset mset-results)")
     bench.add_argument("--workers", type=_positive_int, default=None, help="local processes (default: all cores)")
     bench.add_argument("--ray", action="store_true", help="run the sweep as Ray tasks")
     bench.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
@@ -623,6 +627,10 @@ def _bench_config(args):
 def _bench(args) -> int:
     from mset_env import bench
 
+    if args.preset == "mset-results":
+        return _mset_results(args)
+    if args.out is None:
+        args.out = "mset-bench"
     try:
         if not args.out:  # Path("") would be the working directory
             raise ValueError("--out is an empty path; name the sweep's folder")
@@ -633,6 +641,55 @@ def _bench(args) -> int:
         return 2
     return _sweep_and_report("bench", config, Path(args.out), workers=args.workers, use_ray=args.ray,
                              ray_address=args.address, trust=args.trust_model, insist=args.insist)
+
+
+_MSET_RESULTS_OPTIONS = ("maps", "drones", "out", "workers")
+
+
+def _mset_results(args) -> int:
+    """``mset bench --preset mset-results``: M-SET's pipeline at plan level (no physics), its table
+    beside M-SET's committed means."""
+    from mset_env import bench, mset_results
+
+    refused = [f"--{name.replace('_', '-')}" for name in ("config", "methods", "seeds", "missions", "action_mode",
+                                                           "max_cycles", "env", "address")
+               if getattr(args, name) is not None]
+    refused += [f"--{name.replace('_', '-')}" for name in ("trust_model", "insist", "ray") if getattr(args, name)]
+    try:
+        if refused:
+            raise ValueError(f"--preset mset-results runs M-SET's own methods at plan level on its random maps; "
+                             f"it takes only --maps, --drones, --out and --workers, not {', '.join(refused)}")
+        if args.out == "":
+            raise ValueError("--out is an empty path; name the sweep's folder")
+        settings = {}
+        if args.maps is not None:
+            settings["maps"] = bench.parse_maps(args.maps)
+        if args.drones is not None:
+            settings["drones"] = tuple(args.drones)
+        config = mset_results.MsetResultsConfig(**settings)
+    except (ValueError, TypeError) as exc:
+        print(f"mset bench: {exc}", file=sys.stderr)
+        return 2
+    out = Path("mset-results" if args.out is None else args.out)
+    cases = len(config.cases())
+    print(f"mset-results: {cases} maps x drone counts ({len(config.sizes)} sizes, N {', '.join(map(str, config.drones))}, "
+          f"{len(config.maps)} maps), each with none / CA / PF at plan level ({config.constants.describe()}); "
+          f"about {max(1, round(cases * 0.3 / (args.workers or os.cpu_count() or 1) / 60))} min "
+          f"(0.3 s per map and drone count on one core of this project's benchmark machine)", file=sys.stderr)
+    start = time.perf_counter()
+    try:
+        rows = mset_results.run(config, out, workers=args.workers)
+    except RuntimeError as exc:
+        print(f"mset bench: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"mset bench: interrupted; the finished maps are kept in {out / 'runs.jsonl'} (rerun to resume)",
+              file=sys.stderr)
+        return 130
+    print(mset_results.main_text(rows))
+    print(f"table in {out / 'mset-results.md'}, figure in {out / 'mset-results.png'}")
+    print(f"{len(rows)} rows in {out} ({time.perf_counter() - start:.1f} s this time)")
+    return 0
 
 
 def _sweep_and_report(command: str, config, out: Path, **options) -> int:

@@ -14,8 +14,9 @@ records the selected plan as M-SET's flight stops (``[[x, y], wait]``, its ``Inp
 For two and four drones (M-SET's EPOS jar is not run: the selection is the package's
 ``mset_selection``), M-SET's own code turns the selected plans into stops and scores them: its
 offline collision statistics, its sensing mismatch, and its scheduling avoidance (the stops after
-it and their statistics), with its constants set to those of its committed results (0.25 m,
-0.25 s, 1 m/s; ``PAPER_ERA``).
+it and their statistics) and its potential fields (the stops after them, their noise from
+``numpy.random.seed(map_seed)``, and their statistics), with its constants set to those of its
+committed results (0.25 m, 0.25 s, 1 m/s; ``PAPER_ERA``).
 
 networkx breaks ties in its greedy tour by a set's iteration order, which depends on string
 hashing, so the script runs M-SET's code with ``PYTHONHASHSEED=0`` (re-running itself when the
@@ -92,8 +93,10 @@ def _read_plans(folder: Path, n_drones: int) -> list[list[dict]]:
 
 def _msets_scoring():
     """M-SET's conversion, scoring and scheduling of selected plans, at PAPER_ERA's constants."""
+    import contextlib
     import copy
     import importlib
+    import io
 
     import numpy as np
 
@@ -108,7 +111,7 @@ def _msets_scoring():
     # M-SET's modules copy the constants with `from ... import *` (and into default arguments) when
     # imported: set them in Swarm_Constants first, then import the rest, then set them there too
     for name in ("Swarm_Constants", "Flight", "Drone", "Basic_Collision_Avoidance", "Offline_Collision_Stats",
-                 "Swarm_Control"):
+                 "Potential_Fields_Collision_Avoidance", "Swarm_Control"):
         module = importlib.import_module(f"cdca.src.{name}")
         for key, value in constants.items():
             if hasattr(module, key):
@@ -117,6 +120,7 @@ def _msets_scoring():
     assert Basic_Collision_Avoidance.get_orthogonal_point.__defaults__ == (constants["PARALLEL_CA_ORTH_DIST"],), \
         "M-SET's Basic_Collision_Avoidance was imported before its constants were set"
     from cdca.src.Input_Parser import Input_Parser
+    from cdca.src.Potential_Fields_Collision_Avoidance import Potential_Fields_Collision_Avoidance
     from cdca.src.Swarm_Control import Swarm_Control
     from experiments.MeasureSensing import MeasureSensing
 
@@ -133,12 +137,16 @@ def _msets_scoring():
         plain = Swarm_Control(copy.deepcopy(stops), Basic_Collision_Avoidance())
         scheduled = Swarm_Control(copy.deepcopy(stops), Basic_Collision_Avoidance())
         scheduled.detect_potential_collisions()
+        fields = Swarm_Control(copy.deepcopy(stops), Potential_Fields_Collision_Avoidance())
+        np.random.seed(map_seed)  # M-SET's potential fields draw their noise from NumPy's global generator
+        with contextlib.redirect_stdout(io.StringIO()):
+            fields.detect_potential_collisions()
         return {"selected": chosen, "stops": stops,
                 "stats": plain.get_offline_collision_stats(), "mismatch_pct": sensing.measure_sensing(stops),
                 "ca_stops": scheduled.plans, "ca_stats": scheduled.get_offline_collision_stats(),
-                "ca_mismatch_pct": sensing.measure_sensing(scheduled.plans)}
+                "ca_mismatch_pct": sensing.measure_sensing(scheduled.plans),
+                "pf_noise_seed": map_seed, "pf_stops": fields.plans, "pf_stats": fields.get_offline_collision_stats()}
 
-    del np
     return score
 
 

@@ -99,8 +99,9 @@ def test_the_default_tie_break_gives_msets_waits_and_costs_and_the_same_tours_up
 
 
 def test_msets_scoring_and_scheduling_of_the_selected_plans_are_reproduced():
-    """M-SET's own offline statistics, sensing mismatch and scheduling (its code at PAPER_ERA's
-    constants) on the stops of the selected plans."""
+    """M-SET's own offline statistics, sensing mismatch, scheduling and potential fields (its code
+    at PAPER_ERA's constants; the fields' noise from the same NumPy RandomState) on the stops of the
+    selected plans."""
     golden = _golden()
     assert golden["constants"] == {"speed_mps": PAPER_ERA.speed_mps, "time_step_s": PAPER_ERA.time_step_s,
                                    "min_distance_m": PAPER_ERA.min_distance_m, "ca_limit": PAPER_ERA.ca_limit}
@@ -118,6 +119,9 @@ def test_msets_scoring_and_scheduling_of_the_selected_plans_are_reproduced():
         _same_stats(planned_stats(scheduled), case["ca_stats"])
         assert planned_mismatch_pct(mission, scheduled) == case["ca_mismatch_pct"]
         assert report["iterations"] >= (case["stats"]["number_of_collisions"] > 0)
+        fields, _ = mset_potential_fields(stops, seed=np.random.RandomState(case["pf_noise_seed"]))
+        assert fields == case["pf_stops"], (case["rows"], case["cols"], case["map_seed"], case["n_drones"])
+        _same_stats(planned_stats(fields), case["pf_stats"])
 
 
 def _same_stats(ours: dict, theirs: dict) -> None:
@@ -255,19 +259,20 @@ def test_zero_length_detours_are_msets_head_defect_only_when_asked():
     assert buggy[0][1][0] == pytest.approx([0.0, 0.0])  # M-SET's head: a detour to where it is
 
 
-def test_potential_fields_change_only_plans_that_meet_and_are_seeded():
-    apart = [[[[0.0, 0.0], 1], [[1.0, 0.0], 3], [[0.0, 0.0], 1]], [[[0.0, 5.0], 1], [[1.0, 5.0], 3], [[0.0, 5.0], 1]]]
-    same, report = mset_potential_fields(apart)
-    assert same == apart and not report["applied"]
+def test_potential_fields_keep_the_waits_and_are_seeded():
     meet = [[[[0.0, 0.0], 1], [[2.0, 0.0], 3], [[0.0, 0.0], 1]], [[[2.0, 0.1], 1], [[0.0, 0.1], 3], [[2.0, 0.1], 1]]]
     a, ra = mset_potential_fields(meet, seed=1)
     b, _ = mset_potential_fields(meet, seed=1)
-    assert a == b and ra["applied"] and ra["finished"] == 2
+    c, _ = mset_potential_fields(meet, seed=2)
+    assert a == b and a != c and ra["finished"] == 2
     for plan, original in zip(a, meet):
         assert plan[0][0] == original[0][0] and plan[-1][0] == original[-1][0]
         goal = original[1][0]
         assert sum(w for xy, w in plan if math.dist(xy, goal) < 0.01) == pytest.approx(3.0)  # the wait is kept
-    assert planned_stats(a)["collisions"] <= planned_stats(meet)["collisions"]
+        assert all(math.dist(p[0], q[0]) <= PAPER_ERA.distance_step_m + 1e-3 for p, q in zip(plan[:-1], plan[1:]))
+    assert planned_stats(a)["collisions"] < planned_stats(meet)["collisions"]
+    alone, _ = mset_potential_fields(meet[:1], seed=1)  # one drone is re-flown too, as M-SET does
+    assert len(alone[0]) > len(meet[0])
 
 
 def test_planned_mismatch_counts_waits_at_cell_centres_only():
