@@ -320,7 +320,7 @@ def planned_mismatch_pct(mission: Mission, stops: list[list[list]]) -> float:
             if wait > 0:
                 near = (np.abs(x - centres[:, 0]) < SENSE_TOLERANCE) & (np.abs(y - centres[:, 1]) < SENSE_TOLERANCE)
                 sensed[near] += wait
-    required = np.asarray(mission.requirements, dtype=np.float64)
+    required = np.asarray(mission.required_s, dtype=np.float64)
     total = float(required.sum())
     if total <= 0:
         return 0.0

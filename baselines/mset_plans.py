@@ -224,7 +224,8 @@ def generate_mset_plans(mission: Mission, n_drones: int, *, n_plans: int = MSET_
                         path_mode: str = "normal", tie_break: str = "order", base_ids=None) -> PlanSet:
     """M-SET's candidate plans for ``n_drones`` drones (see the module docstring).
 
-    The requirements are read as M-SET reads a mission's values: hover seconds per cell. Returns
+    The requirements are read as M-SET reads a mission's values, as hover seconds per cell
+    (``mission.required_s``). Returns
     a :class:`~mset_env.baselines.plans.PlanSet` whose ``plans`` are whole hover seconds per cell,
     ``costs`` the budgets in joules (M-SET's cost is ``costs / power.battery_j``), ``routes`` each
     plan's tour (every covered cell, also those whose hover truncates to 0 s, as M-SET lists them)
@@ -251,7 +252,7 @@ def generate_mset_plans(mission: Mission, n_drones: int, *, n_plans: int = MSET_
         raise ValueError(f"base_ids: {len(base_ids)} ids for {len(mission.bases)} bases")
     rng = random.Random(seed)
     covered = coverage(mission, height)
-    values = [float(v) for v in mission.requirements]
+    values = [float(v) for v in mission.required_s]
     centres = [tuple(map(float, c)) for c in mission.cell_centres]
     bases = np.asarray(mission.bases, dtype=np.float64)
     hover_w, flight_w, speed = power.hover_w, power.flight_w, power.ground_speed_mps

@@ -22,10 +22,12 @@ from ..files import atomic_output, read_text, shown
 from ..missions import MAX_COORD_M
 from .epos import solve
 from .execution import PlanFollower, Waypoint, approach_speed, waypoints_for_route, with_cells
+from .mset_flights import PAPER_ERA, MsetConstants, planned_mismatch_pct, planned_stats
+from .mset_plans import MSET_ITERATIONS, MSET_PLANS, generate_mset_plans, mset_selection
 from .plans import cached_plans
 from ..policies.policy import Policy
 
-__all__ = ["PlannedPolicy", "EposPolicy", "load_mset_plan_file", "write_mset_plan_file", "MsetPlanError",
+__all__ = ["PlannedPolicy", "EposPolicy", "PLAN_GENERATORS", "load_mset_plan_file", "write_mset_plan_file", "MsetPlanError",
            "MAX_PLAN_FILE_BYTES", "MAX_WAIT_S"]
 
 
@@ -154,34 +156,54 @@ def _outside(plans: list[list[Waypoint]], arena) -> tuple[int, int, tuple[float,
     return None
 
 
+PLAN_GENERATORS = ("weighted", "mset")
+"""Plan generators of :class:`PlannedPolicy`: ``weighted`` (the package's: requirement-weighted
+random cell subsets, :mod:`~mset_env.baselines.plans`) and ``mset`` (M-SET's own,
+:mod:`~mset_env.baselines.mset_plans`)."""
+
+
 class PlannedPolicy(Policy):
     """Plans at reset, then flies each drone's waypoints with :meth:`velocity`.
 
     Args:
-        n_plans: possible plans per drone.
-        iterations: I-EPOS iterations.
-        plans: fly these instead of planning: a path of an M-SET plan file, or per drone a list of
-            :class:`Waypoint` (without the start; the final one should be the pad). A file's timed
-            hovers inside a cell of the mission become that cell's waypoints, flown as planned
-            ones (a given list is flown as it is, its cells as set). Waypoints outside the arena are refused at
-            :meth:`reset`, naming the file, the drone, the waypoint and its coordinates.
-        max_cells: most cells in one generated plan.
+        n_plans: possible plans per drone (default: 16 for the ``weighted`` generator, M-SET's 8
+            for ``mset``).
+        iterations: I-EPOS iterations (default: 40, M-SET's 32 for ``mset``).
+        plans: how the plans are made: ``"weighted"`` (the default: the package's generator, then
+            I-EPOS with RSS on unit-length signals) or ``"mset"`` (M-SET's generator, then M-SET's
+            selection: plan 0 for one drone, else I-EPOS with its MIS cost); or fly given plans
+            instead of planning: a path of an M-SET plan file (write ``./mset`` for a file of that
+            name), or per drone a list of :class:`Waypoint` (without the start; the final one
+            should be the pad). A file's timed hovers inside a cell of the mission become that
+            cell's waypoints, flown as planned ones (a given list is flown as it is, its cells as
+            set). Waypoints outside the arena are refused at :meth:`reset`, naming the file, the
+            drone, the waypoint and its coordinates.
+        max_cells: most cells in one plan of the ``weighted`` generator.
 
     After :meth:`reset`, ``plan_waypoints`` holds per drone the waypoints planned (or given),
     before the method's own changes (:meth:`prepare`), such as
     :func:`write_mset_plan_file` writes and ``plans=`` flies again; ``waypoints`` what is flown.
 
-    Generated plans come from the process-local plan cache
+    The ``weighted`` generator's plans come from the process-local plan cache
     (:func:`~mset_env.baselines.plans.cached_plans`): the methods flown on one map with one seed
     in one process generate its plans once.
+
+    :meth:`planned_view` scores what was planned the way M-SET scores it (SPEC section 5.3, the
+    planned view), beside the flown report.
     """
 
     name = "planned"
     selection = "epos"
 
-    def __init__(self, n_plans: int = 16, iterations: int = 40, plans=None, max_cells: int | None = None) -> None:
-        self.n_plans, self.iterations, self.max_cells = n_plans, iterations, max_cells
-        self.given = plans
+    def __init__(self, n_plans: int | None = None, iterations: int | None = None, plans=None,
+                 max_cells: int | None = None) -> None:
+        generator = plans if isinstance(plans, str) and plans in PLAN_GENERATORS else None
+        self.generator = generator or "weighted"
+        self.given = None if generator else plans
+        mset = self.generator == "mset"
+        self.n_plans = (MSET_PLANS if mset else 16) if n_plans is None else n_plans
+        self.iterations = (MSET_ITERATIONS if mset else 40) if iterations is None else iterations
+        self.max_cells = max_cells
 
     # -------------------------------------------------------------- planning
 
@@ -213,6 +235,8 @@ class PlannedPolicy(Policy):
         n = len(self.agents)
         if self.given is not None:
             return self._given_waypoints(n)
+        if self.generator == "mset":
+            return self._mset_waypoints(n)
         plan_set = cached_plans(self.mission, n, n_plans=self.n_plans, max_cells=self.max_cells,
                                 preset=self.preset, starts=self.start["start_positions"],
                                 battery_reserve=self.config.battery_reserve, seed=self.seed)
@@ -225,6 +249,41 @@ class PlannedPolicy(Policy):
         self.plan_set, self.chosen = plan_set, chosen
         return [waypoints_for_route(self.mission, r.cells, r.hover_s, self.start["start_positions"][i])
                 for i, r in enumerate(plan_set.routes[k][c] for k, c in enumerate(chosen))]
+
+    def _mset_waypoints(self, n: int) -> list[list[Waypoint]]:
+        """M-SET's plans and selection; each drone flies its route's cells with a hover (M-SET's
+        drones skip a cell whose hover truncates to 0 s)."""
+        plan_set = generate_mset_plans(self.mission, n, n_plans=self.n_plans, seed=self.seed)
+        if self.selection == "greedy":
+            chosen = np.argmin(plan_set.costs, axis=1)
+        else:
+            chosen = mset_selection(plan_set, self.mission.required_s, iterations=self.iterations)
+        self.plan_set, self.chosen = plan_set, chosen
+        starts = self.start["start_positions"]
+        out = []
+        for i, k in enumerate(chosen):
+            route = plan_set.routes[i][int(k)]
+            kept = [(c, h) for c, h in zip(route.cells, route.hover_s) if h > 0]
+            out.append(waypoints_for_route(self.mission, [c for c, _ in kept], [h for _, h in kept], starts[i]))
+        return out
+
+    def planned_stops(self) -> list[list[list]]:
+        """What is flown (after :meth:`prepare`), as M-SET's stops: the start, then each
+        waypoint with its hover time."""
+        starts = self.start["start_positions"]
+        return [[[list(map(float, starts[i])), 0.0]] + [[list(wp.xy), float(wp.hover_s)] for wp in plan]
+                for i, plan in enumerate(self.waypoints)]
+
+    def planned_view(self, constants: MsetConstants = PAPER_ERA) -> dict[str, float]:
+        """M-SET's scores of :meth:`planned_stops` (its planned view, at ``constants``): mismatch
+        on waits at cell centres, its risk of collision, collisions and their types on the planned
+        straight paths; keys ``planned_*``."""
+        stops = self.planned_stops()
+        stats = planned_stats(stops, constants)
+        return {"planned_mismatch_pct": planned_mismatch_pct(self.mission, stops), "planned_risk": stats["risk"],
+                "planned_collisions": stats["collisions"], "planned_cross": stats["cross"],
+                "planned_parallel": stats["parallel"], "planned_destination_occupied": stats["destination_occupied"],
+                "planned_hover_s": stats["hover_s"], "planned_distance_m": stats["flight_distance_m"]}
 
     def _given_waypoints(self, n: int) -> list[list[Waypoint]]:
         """The given plans, checked against the mission; a file's timed hovers get their cells."""

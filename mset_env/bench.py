@@ -81,7 +81,7 @@ __all__ = ["SweepConfig", "SweepLimits", "LIMITS", "PRESETS", "Run", "RunError",
            "OutputError", "SweepBusyError", "parse_maps", "check_settings", "read_config_file", "model_digest",
            "plan_runs", "run_one", "check_config", "sweep",
            "load_results", "summary_rows", "summary_text", "summary_markdown", "plot_figure",
-           "figure_path", "write_report"]
+           "figure_path", "write_report", "VIEWS", "planned_markdown"]
 
 METHODS = ("epos", "epos-ca", "epos-pf", "greedy-pf")
 ACTION_MODES = ("velocity", "waypoint")
@@ -682,6 +682,7 @@ def run_one(run: Run) -> dict:
                            "was planned; run the sweep again to fly them as they are now")
     report = run_episode(env, policy, seed=run.episode_seed)
     env.close()
+    planned = policy.planned_view()  # M-SET's plan-level scores, for the methods that plan
     row = {"key": _key(run, digest), "method": run.method, "mission": run.mission, "n_drones": run.n_drones,
            "map": run.map, "seed": run.seed, "action_mode": run.action_mode, "max_cycles": settings.max_cycles,
            **({"model_digest": run.model} if run.model is not None else {}),
@@ -691,6 +692,7 @@ def run_one(run: Run) -> dict:
     flat = report.to_dict()
     flat.pop("n_drones", None)
     row.update({f"report_{k}" if k in row else k: v for k, v in flat.items()})
+    row.update(planned)
     problem = _row_problem(row)
     if problem:
         raise RuntimeError(f"the flight gave {problem}, which is no result")
@@ -740,7 +742,8 @@ _MAX_PID_BYTES = 64  # the lock holder's pid and a newline, with room to spare
 def _written_names(config: SweepConfig) -> list[str]:
     """The names a sweep of ``config`` writes in its folder (with :func:`write_report`): only their
     temporary files, left by a process killed while writing them, are ever deleted."""
-    return ["runs.jsonl", *_RESULTS, *(figure_path(".", mission).name for mission in config.missions)]
+    return ["runs.jsonl", *_RESULTS, *(figure_path(".", mission, view).name for mission in config.missions
+                                       for view in VIEWS)]
 
 
 def _prepare_folder(out: Path) -> None:
@@ -1240,21 +1243,68 @@ def summary_markdown(rows) -> str:
     return "\n".join(lines)
 
 
-def plot_figure(rows: Iterable[dict], path: str | os.PathLike, mission: str | None = None) -> Path:
-    """The paper's four panels versus N: total energy, risk of collisions, collision types (for
-    the largest N), sensing mismatch; medians with the interquartile range."""
+_PLANNED = [("planned_mismatch_pct", "mismatch %", "{:.1f}"), ("planned_risk", "risk", "{:.3f}"),
+            ("planned_collisions", "collisions", "{:.2f}"), ("planned_cross", "cross", "{:.2f}"),
+            ("planned_parallel", "parallel", "{:.2f}"), ("planned_destination_occupied", "dest. occupied", "{:.2f}"),
+            ("planned_distance_m", "distance (m)", "{:.2f}"), ("planned_hover_s", "hover (s)", "{:.1f}")]
+
+
+def planned_markdown(rows) -> str:
+    """The planned view (M-SET's scores of the plans, :meth:`Policy.planned_view`): means per
+    (mission, method, N) over the runs of methods that plan; "" when no run has it."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        if r.get("planned_mismatch_pct") is not None:
+            groups.setdefault((r["mission"], r["method"], int(r["n_drones"])), []).append(r)
+    if not groups:
+        return ""
+    header = ["mission", "method", "N", "runs"] + [label for _, label, _ in _PLANNED]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    order = lambda g: (g[0][0], g[0][2], METHODS.index(g[0][1]) if g[0][1] in METHODS else 99, g[0][1])  # noqa: E731
+    for (mission, method, n), rs in sorted(groups.items(), key=order):
+        cells = [fmt.format(np.mean([float(r[key]) for r in rs])) for key, _, fmt in _PLANNED]
+        lines.append("| " + " | ".join([mission, method, str(n), str(len(rs)), *cells]) + " |")
+    return "\n".join(lines)
+
+
+# The figure's panels per view: three curves versus N, then the collision types at the largest N.
+_VIEWS = {
+    "flown": {"curves": [("energy_j", "total energy (J)"), ("risk_ratio", "risk of collisions"),
+                         ("mismatch_rss", "sensing mismatch (RSS)")],
+              "kinds": [("risk_events_cross", "cross"), ("risk_events_parallel", "parallel"),
+                        ("risk_events_destination_occupied", "dest. occupied"), ("risk_events_multi", "multi")],
+              "bars": "risk events per mission", "title": "mset-env benchmark"},
+    "planned": {"curves": [("planned_distance_m", "planned flight distance (m)"),
+                           ("planned_risk", "risk of collision (M-SET, planned)"),
+                           ("planned_mismatch_pct", "sensing mismatch % (M-SET, planned)")],
+                "kinds": [("planned_cross", "cross"), ("planned_parallel", "parallel"),
+                          ("planned_destination_occupied", "dest. occupied")],
+                "bars": "collisions per mission (planned)", "title": "mset-env benchmark, planned view (M-SET's scores)"},
+}
+VIEWS = tuple(_VIEWS)
+
+
+def plot_figure(rows: Iterable[dict], path: str | os.PathLike, mission: str | None = None,
+                view: str = "flown") -> Path:
+    """The paper's four panels versus N, medians with the interquartile range. ``view="flown"``:
+    total energy, risk of collisions, collision types (for the largest N), sensing mismatch, from
+    the flown report; ``view="planned"``: M-SET's scores of the plans (flight distance, risk of
+    collision, collision types, sensing mismatch %), for the runs of methods that plan."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    rows = [r for r in rows if mission is None or r["mission"] == mission]
+    if view not in _VIEWS:
+        raise ValueError(f"view must be one of {', '.join(_VIEWS)}, got {view!r}")
+    spec = _VIEWS[view]
+    rows = [r for r in rows if (mission is None or r["mission"] == mission)
+            and (view == "flown" or r.get(spec["curves"][-1][0]) is not None)]
     methods = [m for m in METHODS if any(r["method"] == m for r in rows)] + sorted(
         {r["method"] for r in rows} - set(METHODS))
     ns = sorted({int(r["n_drones"]) for r in rows})
     fig, axes = plt.subplots(2, 2, figsize=(10, 7.5))
-    panels = [(axes[0, 0], "energy_j", "total energy (J)"), (axes[0, 1], "risk_ratio", "risk of collisions"),
-              (axes[1, 1], "mismatch_rss", "sensing mismatch (RSS)")]
+    panels = [(ax, key, label) for ax, (key, label) in zip((axes[0, 0], axes[0, 1], axes[1, 1]), spec["curves"])]
     for ax, key, label in panels:
         for method in methods:
             med, lo, hi = [], [], []
@@ -1271,18 +1321,18 @@ def plot_figure(rows: Iterable[dict], path: str | os.PathLike, mission: str | No
         ax.grid(alpha=0.3)
     axes[0, 0].legend()
     ax = axes[1, 0]
-    kinds = ["cross", "parallel", "destination_occupied", "multi"]
-    n_top = ns[-1]
+    kinds = spec["kinds"]
+    n_top = ns[-1] if ns else 0
     width = 0.8 / max(len(methods), 1)
     for k, method in enumerate(methods):
         rs = [r for r in rows if r["method"] == method and int(r["n_drones"]) == n_top]
-        means = [np.mean([float(r[f"risk_events_{kind}"]) for r in rs]) if rs else 0 for kind in kinds]
+        means = [np.mean([float(r[key]) for r in rs]) if rs else 0 for key, _ in kinds]
         ax.bar(np.arange(len(kinds)) + k * width, means, width, label=method)
     ax.set_xticks(np.arange(len(kinds)) + width * (len(methods) - 1) / 2)
-    ax.set_xticklabels(["cross", "parallel", "dest. occupied", "multi"])
-    ax.set_ylabel(f"risk events per mission (N = {n_top})")
+    ax.set_xticklabels([label for _, label in kinds])
+    ax.set_ylabel(f"{spec['bars']} (N = {n_top})")
     ax.grid(alpha=0.3, axis="y")
-    fig.suptitle(f"mset-env benchmark{' - ' + mission if mission else ''}: medians, shaded 25-75 %")
+    fig.suptitle(f"{spec['title']}{' - ' + mission if mission else ''}: medians, shaded 25-75 %")
     fig.tight_layout()
     path = Path(path)
     try:
@@ -1293,10 +1343,11 @@ def plot_figure(rows: Iterable[dict], path: str | os.PathLike, mission: str | No
     return path
 
 
-def figure_path(out_dir: str | os.PathLike, mission: str) -> Path:
-    """Where :func:`write_report` puts the figure of ``mission`` (a mission file's path becomes a
-    plain file name)."""
-    return Path(out_dir) / f"figure-{re.sub(r'[^A-Za-z0-9_.-]+', '_', mission)}.png"
+def figure_path(out_dir: str | os.PathLike, mission: str, view: str = "flown") -> Path:
+    """Where :func:`write_report` puts the figure of ``mission`` in ``view`` (a mission file's path
+    becomes a plain file name; the planned view's name ends in ``-planned``)."""
+    suffix = "" if view == "flown" else f"-{view}"
+    return Path(out_dir) / f"figure-{re.sub(r'[^A-Za-z0-9_.-]+', '_', mission)}{suffix}.png"
 
 
 # ------------------------------------------------------------- several training seeds of one recipe
@@ -1384,9 +1435,16 @@ def write_report(rows: list[dict], out_dir: str | os.PathLike) -> list[Path]:
     out = Path(out_dir)
     seeds = interval_markdown(rows)
     text = summary_markdown(rows) + "\n"
+    planned = planned_markdown(rows)
+    if planned:
+        text += "\nPlanned view (M-SET's scores of the plans, means):\n\n" + planned + "\n"
     if seeds:
         text += "\nMeans with 95 % intervals across training seeds and maps:\n\n" + seeds + "\n"
     with atomic_output(out / "summary.md") as tmp:
         tmp.write_text(text, encoding="utf-8")
-    return [plot_figure(rows, figure_path(out, mission), mission=mission)
-            for mission in sorted({r["mission"] for r in rows})]
+    missions = sorted({r["mission"] for r in rows})
+    figures = [plot_figure(rows, figure_path(out, mission), mission=mission) for mission in missions]
+    figures += [plot_figure(rows, figure_path(out, mission, "planned"), mission=mission, view="planned")
+                for mission in missions
+                if any(r["mission"] == mission and r.get("planned_mismatch_pct") is not None for r in rows)]
+    return figures

@@ -715,11 +715,16 @@ def _report_sweep(rows, out: Path, elapsed: float) -> None:
     from mset_env import bench
 
     print(bench.summary_text(rows))
+    planned = bench.planned_markdown(rows)
+    if planned:
+        print("\nPlanned view (M-SET's scores of the plans, means):\n" + planned)
     seeds = bench.interval_markdown(rows)
     if seeds:
         print("\nMeans with 95 % intervals across training seeds and maps:\n" + seeds)
     for mission in sorted({r["mission"] for r in rows}):
         print(f"figure in {bench.figure_path(out, mission)}")
+        if any(r["mission"] == mission and r.get("planned_mismatch_pct") is not None for r in rows):
+            print(f"planned-view figure in {bench.figure_path(out, mission, 'planned')}")
     print(f"{len(rows)} runs in {out} ({elapsed:.1f} s this time)")
 
 

@@ -92,7 +92,7 @@ def run_case(size: str, n_drones: int, map_id: int, constants: MsetConstants = P
     rows, _, cols = size.partition("x")
     mission = mset_random(int(rows), int(cols), seed=map_id)
     plan_set = generate_mset_plans(mission, n_drones, seed=map_id)
-    stops = mset_stops(mission, plan_set, mset_selection(plan_set, mission.requirements))
+    stops = mset_stops(mission, plan_set, mset_selection(plan_set, mission.required_s))
     scheduled, ca = mset_schedule(stops, constants)
     fields, pf = mset_potential_fields(stops, constants, seed=map_id)
     out = []

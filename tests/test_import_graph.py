@@ -134,7 +134,7 @@ def test_the_policy_registry_imports_no_method_and_no_training_framework():
 
 # The layer on top: the only modules of the environment package that may import the methods or the
 # hardware adapter (the policy registry reaches them through string entry points).
-TOP_LAYER = {"mset_env.cli", "mset_env.bench"}
+TOP_LAYER = {"mset_env.cli", "mset_env.bench", "mset_env.mset_results"}  # the CLI and the two benchmarks
 
 
 def test_the_environment_package_imports_baselines_and_hardware_only_from_the_top_layer():

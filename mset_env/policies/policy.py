@@ -60,6 +60,11 @@ class Policy:
         """Actions for every agent in ``observations``."""
         raise NotImplementedError
 
+    def planned_view(self) -> dict[str, float]:
+        """M-SET's plan-level scores of what the policy planned for the last episode (the planned
+        view, SPEC section 5.3), keys ``planned_*``; empty for a policy that does not plan."""
+        return {}
+
     def close(self) -> None:
         """Free resources."""
 
@@ -104,6 +109,10 @@ POLICIES: dict[str, str | Callable[..., Policy]] = {
     "epos-pf": "mset_env.baselines.potential:EposPfPolicy",
     "epos-ca": "mset_env.baselines.scheduling:EposCaPolicy",
     "greedy-pf": "mset_env.baselines.potential:GreedyPfPolicy",
+    # M-SET's methods as M-SET ran them: its plans and selection, its avoidance on the plans.
+    "mset-epos": "mset_env.baselines.mset_methods:MsetEposPolicy",
+    "mset-epos-ca": "mset_env.baselines.mset_methods:MsetEposCaPolicy",
+    "mset-epos-pf": "mset_env.baselines.mset_methods:MsetEposPfPolicy",
     # The training recipe's model, shipped with the package (weights-only: no trust needed).
     "ppo-testbed": "mset_env.policies.models:ppo_testbed",
     # The safe recipe's (PPO-Lagrangian), seed 0.
