@@ -677,19 +677,28 @@ def _mset_results(args) -> int:
           f"about {max(1, round(cases * 0.3 / (args.workers or os.cpu_count() or 1) / 60))} min "
           f"(0.3 s per map and drone count on one core of this project's benchmark machine)", file=sys.stderr)
     start = time.perf_counter()
-    try:
-        rows = mset_results.run(config, out, workers=args.workers)
-    except RuntimeError as exc:
-        print(f"mset bench: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"mset bench: interrupted; the finished maps are kept in {out / 'runs.jsonl'} (rerun to resume)",
-              file=sys.stderr)
-        return 130
+    rows, code = _kept_on_interrupt("bench", out, "maps", lambda: mset_results.run(config, out, workers=args.workers))
+    if code:
+        return code
     print(mset_results.main_text(rows))
     print(f"table in {out / 'mset-results.md'}, figure in {out / 'mset-results.png'}")
     print(f"{len(rows)} rows in {out} ({time.perf_counter() - start:.1f} s this time)")
     return 0
+
+
+def _kept_on_interrupt(command: str, out: Path, what: str, sweep):
+    """``(sweep(), 0)``, or ``(None, status)`` after one line on stderr: 2 for a busy or unwritable
+    folder, an I/O error or a failing run (a ``RuntimeError``), 130 when interrupted (the finished
+    ``what`` are kept in the folder's ``runs.jsonl``)."""
+    try:
+        return sweep(), 0
+    except RuntimeError as exc:  # OutputError, SweepBusyError, RunError, a missing Ray
+        print(f"mset {command}: {exc}", file=sys.stderr)
+        return None, 2
+    except KeyboardInterrupt:
+        print(f"mset {command}: interrupted; the finished {what} are kept in {out / 'runs.jsonl'} (rerun to resume)",
+              file=sys.stderr)
+        return None, 130
 
 
 def _sweep_and_report(command: str, config, out: Path, **options) -> int:
@@ -698,15 +707,9 @@ def _sweep_and_report(command: str, config, out: Path, **options) -> int:
     from mset_env import bench
 
     start = time.perf_counter()
-    try:
-        rows = bench.sweep(config, out, report=True, **options)
-    except RuntimeError as exc:  # OutputError, SweepBusyError, RunError, a missing Ray
-        print(f"mset {command}: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"mset {command}: interrupted; the finished runs are kept in {out / 'runs.jsonl'} (rerun to resume)",
-              file=sys.stderr)
-        return 130
+    rows, code = _kept_on_interrupt(command, out, "runs", lambda: bench.sweep(config, out, report=True, **options))
+    if code:
+        return code
     _report_sweep(rows, out, time.perf_counter() - start)
     return 0
 
