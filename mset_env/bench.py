@@ -950,6 +950,7 @@ class _Progress:
         isatty = getattr(self.stream, "isatty", None)
         self.terminal = bool(isatty and isatty())
         self.tenths = -1
+        self.already = already
         self.start = time.perf_counter()
         self.show()
 
@@ -966,15 +967,19 @@ class _Progress:
             return
         frac = self.done / self.total
         elapsed = time.perf_counter() - self.start
+        ran = self.done - self.already
+        pace = f", {ran / elapsed:.2f} runs/s, {(self.total - self.done) * elapsed / ran:.0f} s left" \
+            if ran and elapsed > 0 and self.done < self.total else ""
+        line = f"{self.done}/{self.total} runs, {elapsed:.0f} s{pace}"
         if not self.terminal:
             tenths = int(10 * frac)
             if tenths > self.tenths:
                 self.tenths = tenths
-                self.stream.write(f"{self.done}/{self.total} runs, {elapsed:.0f} s\n")
+                self.stream.write(line + "\n")
                 self.stream.flush()
             return
         bar = "#" * int(30 * frac)
-        self.stream.write(f"\r[{bar:<30}] {self.done}/{self.total} runs, {elapsed:.0f} s")
+        self.stream.write(f"\r[{bar:<30}] {line}\033[K")
         if self.done >= self.total:
             self.stream.write("\n")
         self.stream.flush()

@@ -11,6 +11,13 @@ from pathlib import Path
 from typing import Sequence
 
 from .files import parse_json, shown
+from .sim.checks import did_you_mean
+
+
+def _version() -> str:
+    from mset_env import __version__
+
+    return __version__
 
 
 __all__ = ["main"]
@@ -76,6 +83,19 @@ def _mission_counts(text: str) -> tuple[str, tuple[int, ...]]:
     return mission, values
 
 
+def _env_options(args) -> dict:
+    """The ``--env`` settings as a dict; a key that names no env setting is a ``ValueError`` (with
+    a suggestion when it is close to one)."""
+    from mset_env.sim.settings import SETTINGS
+
+    env = dict(args.env or ())
+    for key in env:
+        if key not in SETTINGS.names():
+            raise ValueError(f"--env {key}=...: {key!r} is no env setting{did_you_mean(key, SETTINGS.names())} "
+                             f"(README, 'Settings and their bounds')")
+    return env
+
+
 def _key_value(text: str) -> tuple[str, object]:
     key, sep, value = text.partition("=")
     if not sep or not key.isidentifier():
@@ -113,6 +133,7 @@ def _training_env_args(parser: argparse.ArgumentParser) -> None:
 
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mset", description="M-SET drone-swarm sensing environments")
+    parser.add_argument("--version", action="version", version=f"mset-env {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="quick benchmark on the embedded testbed: table, figure, animation")
     demo.add_argument("--out", type=_out_folder, default=Path("mset-demo"),
@@ -341,7 +362,7 @@ def _train(args) -> int:
             given = {k: v for k, v in (("timesteps", args.timesteps), ("worlds_per_size", worlds),
                                        ("cost_budget", args.cost_budget), ("lagrangian_lr", args.lagrangian_lr))
                      if v is not None}
-            env_kwargs = {**RECIPE.env_kwargs, **dict(args.env or ())}
+            env_kwargs = {**RECIPE.env_kwargs, **_env_options(args)}
             if args.reward_weight:
                 env_kwargs["reward_weights"] = {**env_kwargs.get("reward_weights", {}), **dict(args.reward_weight)}
             if args.train_on:
@@ -437,7 +458,7 @@ def _run(args) -> int:
     from mset_env.policies.trace import TraceRecorder
 
     try:
-        for key in dict(args.env or ()):
+        for key in _env_options(args):
             if key in _RUN_OPTIONS:
                 raise ValueError(f"--env {key}=... is set by {_RUN_OPTIONS[key]}; use that option")
         kwargs = {"plans": str(args.plans)} if args.plans else {}
@@ -445,7 +466,7 @@ def _run(args) -> int:
         policy.insist = args.insist
         # A trained model flies in its own mode, decision period and task unless told otherwise.
         max_cycles, action_mode, env_kwargs = flight_env(policy, args.action_mode, args.max_cycles,
-                                                         dict(args.env or ()))
+                                                         _env_options(args))
         env = mset_env.parallel_env(args.mission, n_drones=args.drones, mission_seed=args.mission_seed,
                                     action_mode=action_mode, max_cycles=max_cycles,
                                     render_mode="rgb_array" if args.render else None, **env_kwargs)
@@ -616,7 +637,7 @@ def _bench_config(args):
     if "methods" in options:  # a folder of training seeds flies each seed's model
         options["methods"] = [m for method in options["methods"] for m in seed_models(method)]
     if args.env:
-        options["env"] = {**settings["env"], **dict(args.env)}
+        options["env"] = {**settings["env"], **_env_options(args)}
     settings.update(check_settings(options))
     try:
         return SweepConfig.from_dict(settings)

@@ -42,6 +42,7 @@ import numpy as np
 
 from .sim.energy import CRAZYFLIE_2_1
 from .files import parse_decimal, read_bounded, read_text
+from .sim.checks import did_you_mean
 from .sim.geometry import first_overlap
 
 __all__ = [
@@ -834,6 +835,7 @@ def resolve_mission(mission: "str | os.PathLike | Mission", seed: int | None = N
         text = os.fspath(mission)
         if os.path.exists(text):
             return load_mset_csv(text)
-        raise MissionError(f"unknown mission {text!r}: not a built-in name (testbed, "
+        hint = did_you_mean(text, ("testbed", "grid5x5", "mset-random3x3", *(f"grid5x5-{k}" for k in GRID_FIELDS)))
+        raise MissionError(f"unknown mission {text!r}{hint}: not a built-in name (testbed, "
                            f"grid<R>x<C>[-{'|'.join(GRID_FIELDS)}], mset-random<R>x<C>) and no such file")
     raise MissionError(f"mission must be a name, a path or a Mission, got {type(mission).__name__}")

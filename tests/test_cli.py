@@ -63,3 +63,42 @@ def test_env_values_naming_a_key_twice_or_a_setting_of_an_option_are_refused(cap
     assert exit_.value.code == 2 and "the value of reward_weights names a key twice" in capsys.readouterr().err
     assert main(["run", "--env", "n_drones=3"]) == 2
     assert capsys.readouterr().err == "mset run: --env n_drones=... is set by --drones; use that option\n"
+
+
+def test_version(capsys):
+    import mset_env
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"mset-env {mset_env.__version__}"
+
+
+@pytest.mark.parametrize("argv, hint", [
+    (["run", "--policy", "epos-fp", "--max-cycles", "1"], "did you mean 'epos-pf'?"),
+    (["run", "--mission", "testbd", "--max-cycles", "1"], "did you mean 'testbed'?"),
+    (["bench", "--methods", "gredy-pf", "--maps", "0-1"], "did you mean 'greedy-pf'?"),
+])
+def test_a_mistyped_name_gets_a_suggestion(argv, hint, capsys, tmp_path):
+    assert main(argv + (["--out", str(tmp_path / "b")] if argv[0] == "bench" else [])) == 2
+    assert hint in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command", [["run"], ["bench", "--maps", "0-1"], ["train", "sb3", "--timesteps", "10"]])
+def test_a_mistyped_env_setting_is_one_line_with_a_suggestion(command, capsys, tmp_path):
+    out = ["--out", str(tmp_path / "o")] if command[0] != "run" else []
+    assert main([*command, *out, "--env", "reward_mod=individual"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "'reward_mod' is no env setting (did you mean 'reward_mode'?)" in err
+    assert len(err.splitlines()) == 1 and "TypeError" not in err
+
+
+def test_progress_off_a_terminal_is_plain_lines_with_rate_and_time_left(tmp_path):
+    cmd = [sys.executable, "-m", "mset_env.cli", "bench", "--preset", "mset-results", "--maps", "0-4",
+           "--drones", "2", "--out", str(tmp_path / "r"), "--workers", "1"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    lines = [line for line in out.stderr.splitlines() if " runs, " in line]
+    assert "\r" not in out.stderr and lines[0].startswith("0/10 runs") and lines[-1].startswith("10/10 runs")
+    assert any("runs/s" in line and "s left" in line for line in lines)
+    assert len(lines) <= 11  # one line per tenth at most

@@ -308,9 +308,9 @@ def test_the_shipped_swarm_model_flies_every_trained_map_size_with_one_network()
 
 def test_bad_training_options_are_one_line_naming_them(tmp_path, capsys):
     assert main(["train", "sb3", "--env", "bogus=1", "--timesteps", "10", "--out", str(tmp_path / "a")]) == 2
-    assert "unexpected keyword argument 'bogus'" in capsys.readouterr().err
+    assert "'bogus' is no env setting" in capsys.readouterr().err
     assert main(["train", "sb3", "--reward-weight", "riskk=1", "--timesteps", "10", "--out", str(tmp_path / "b")]) == 2
-    assert "unknown reward weight 'riskk'" in capsys.readouterr().err
+    assert "unknown reward weight 'riskk' (did you mean 'risk'?)" in capsys.readouterr().err
     for bad in (["--cost-budget", "-1"], ["--cost-budget", "nan"], ["--train-on", "testbed:0-2"]):
         with pytest.raises(SystemExit):
             main(["train", "sb3", *bad, "--out", str(tmp_path / "c")])

@@ -34,6 +34,7 @@ import numpy as np
 
 from ..files import load_json
 from .rollout import run_episode
+from ..sim.checks import did_you_mean
 from ..sim.settings import flight_names
 
 __all__ = ["Policy", "RandomPolicy", "ScriptedPolicy", "make_policy", "POLICIES", "MODEL_LOADERS",
@@ -187,8 +188,9 @@ def make_policy(spec: str | Policy, trust: bool = False, **kwargs) -> Policy:
                          f"checkpoint a folder)")
     if any(sep in text for sep in (os.sep, os.altsep) if sep) or Path(text).suffix in (".npz", ".json", ".zip"):
         raise ValueError(f"{text}: no such file or folder (the path of a trained model was expected)")
-    raise ValueError(f"unknown policy {spec!r}; choose one of {', '.join(sorted(POLICIES))}, the path of a "
-                     f"trained model, or (trusted) an entry point 'module:factory'")
+    raise ValueError(f"unknown policy {spec!r}{did_you_mean(text, POLICIES)}; choose one of "
+                     f"{', '.join(sorted(POLICIES))}, the path of a trained model, or (trusted) an entry point "
+                     f"'module:factory'")
 
 
 def _entry_point(text: str) -> Callable[..., Any]:

@@ -3,11 +3,12 @@ an error message shows a value."""
 
 from __future__ import annotations
 
+import difflib
 import math
 
 import numpy as np
 
-__all__ = ["is_real", "is_integer", "is_json_number", "show", "check_count", "check_real"]
+__all__ = ["is_real", "is_integer", "is_json_number", "show", "check_count", "check_real", "did_you_mean"]
 
 
 def is_real(value) -> bool:
@@ -75,3 +76,12 @@ def check_real(name: str, value, low: float, high: float, unit: str = "", low_op
         kind = "a positive number" if low > 0 or low_open else "a finite number >= 0" if low == 0 else "a finite number"
     interval = f"{'(' if low_open else '['}{show(low)}, {show(high)}]{' ' + unit if unit else ''}"
     raise ValueError(f"{name} must be {kind} in {interval}, got {show(value)}")
+
+
+def did_you_mean(name, choices) -> str:
+    """``" (did you mean 'x'?)"`` for the closest of ``choices`` to a mistyped ``name`` (case
+    ignored), or ``""`` when none is close."""
+    names = [str(c) for c in choices]
+    lowered = {n.lower(): n for n in names}
+    close = difflib.get_close_matches(str(name).lower(), list(lowered), n=1, cutoff=0.6)
+    return f" (did you mean {lowered[close[0]]!r}?)" if close else ""

@@ -30,7 +30,7 @@ from .report import MissionReport
 from .task import (DEFAULT_REWARD_WEIGHTS, NEIGHBOUR, OWN, Observer, cell_block, cells_observed,
                    episode_end, flight_end_reward, waypoint_actions,
                    individual_reward, mismatch, team_reward, unmet_fraction)
-from .checks import check_count, is_integer, is_real, show
+from .checks import check_count, did_you_mean, is_integer, is_real, show
 from .settings import ACTION_MODES, ENV_SETTINGS, MAX_CYCLES, TASKS, WAYPOINT_CONTROLS, WORLD_SETTINGS, check_all
 from .world import _EVERY, World, WorldConfig, _add_at, _at, check_physics
 
@@ -126,7 +126,8 @@ def _reward_weights(given) -> dict[str, float]:
                          f"{', '.join(sorted(DEFAULT_REWARD_WEIGHTS))}), got {show(given)}")
     for name, value in given.items():
         if name not in DEFAULT_REWARD_WEIGHTS:
-            raise ValueError(f"unknown reward weight {show(name)}; known: {sorted(DEFAULT_REWARD_WEIGHTS)}")
+            raise ValueError(f"unknown reward weight {show(name)}{did_you_mean(name, DEFAULT_REWARD_WEIGHTS)}; "
+                             f"known: {sorted(DEFAULT_REWARD_WEIGHTS)}")
         if not (is_real(value) and abs(value) <= MAX_REWARD_WEIGHT):  # also refuses NaN
             raise ValueError(f"reward_weights[{name!r}] must be a finite number in [{show(-MAX_REWARD_WEIGHT)}, "
                              f"{show(MAX_REWARD_WEIGHT)}], got {show(value)}")
