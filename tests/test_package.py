@@ -123,7 +123,7 @@ def test_a_non_editable_install_ships_and_imports_every_module(tmp_path):
     root = Path(__file__).resolve().parents[1]
     source = tmp_path / "source"  # a copy: the build writes its build/ folder beside the sources
     source.mkdir()
-    for name in ("pyproject.toml", "README.md"):
+    for name in ("pyproject.toml", "README.md", "LICENSE"):
         shutil.copy2(root / name, source / name)
     for folder in ("mset_env", "baselines", "hardware", "hydra_plugins"):
         shutil.copytree(root / folder, source / folder, ignore=shutil.ignore_patterns("__pycache__"))
@@ -143,6 +143,8 @@ def test_a_non_editable_install_ships_and_imports_every_module(tmp_path):
             f"for name in {modules!r}:\n"
             "    importlib.import_module(name)\n"
             "from mset_env.policies.models import model_paths\n"
+            "from mset_env.mset_results import committed_means\n"
+            "assert committed_means()['tables']['2x3']['rows']\n"
             "print(len(sys.modules))\n")
     # -S: no site processing, so the editable install's path hook is not loaded; the third-party
     # libraries come from the venv's site-packages, after the installed copy.
@@ -151,6 +153,8 @@ def test_a_non_editable_install_ships_and_imports_every_module(tmp_path):
     out = subprocess.run([sys.executable, "-S", "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert list((target / "mset_env" / "trained").glob("*.npz")), "the shipped model is missing"
+    assert (target / "mset_env" / "py.typed").is_file()
+    assert list(target.glob("mset_env-*.dist-info/licenses/LICENSE"))
     assert (target / "hydra_plugins" / "mset_env_benchmarl" / "__init__.py").is_file()
     tasks = sorted(p.name for p in (target / "mset_env" / "train" / "benchmarl_conf" / "task" / "mset").glob("*.yaml"))
     assert tasks == ["swarm.yaml", "testbed.yaml"]
