@@ -191,7 +191,11 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--env", type=_key_value, nargs="+", default=None, metavar="KEY=VALUE",
                      help="more env arguments, e.g. action_repeat=10 (trained models need their training env)")
     run.add_argument("--plans", type=Path, default=None, help="fly an M-SET waypoint plan file instead of planning")
-    run.add_argument("--render", type=Path, default=None, help="write an animation (.gif or .mp4)")
+    run.add_argument("--render", type=Path, default=None,
+                     help="write an animation (.gif, or .mp4 with imageio-ffmpeg), with a heads-up display")
+    run.add_argument("--render-speed", type=_positive_real, default=None, metavar="X",
+                     help="simulated seconds per second of playback (default 2: a frame at most every 0.1 s of "
+                          "the mission, whatever the decision period)")
     run.add_argument("--record", type=Path, default=None, help="write the episode trace as JSON")
     run.add_argument("--json", action="store_true", help="print the report as JSON")
     train = sub.add_parser("train", help="train RL agents on the environment")
@@ -453,7 +457,7 @@ _RUN_OPTIONS = {"mission": "--mission", "n_drones": "--drones", "mission_seed": 
 def _run(args) -> int:
     import mset_env
     from mset_env.policies.policy import flight_env, make_policy
-    from mset_env.envs.render import save_animation
+    from mset_env.envs.render import PLAYBACK_SPEED, Recording
     from mset_env.policies.rollout import run_episode
     from mset_env.policies.trace import TraceRecorder
 
@@ -471,16 +475,17 @@ def _run(args) -> int:
                                     action_mode=action_mode, max_cycles=max_cycles,
                                     render_mode="rgb_array" if args.render else None, **env_kwargs)
         recorder = TraceRecorder(env) if args.record else None
+        env.unwrapped.render_label = str(args.policy)
+        recording = Recording(args.render_speed or PLAYBACK_SPEED) if args.render else None
     except (ValueError, TypeError) as exc:
         print(f"mset run: {exc}", file=sys.stderr)
         return 2
-    frames = []
 
     def on_step(env, actions) -> None:
         if recorder is not None:
             recorder.on_step(env, actions)
-        if args.render and env.unwrapped.num_cycles % 5 == 0:
-            frames.append(env.render())
+        if recording is not None:
+            recording.add(env.render(), env.unwrapped.world.time_s)
 
     try:
         report = run_episode(env, policy, seed=args.seed, on_step=on_step)
@@ -497,16 +502,17 @@ def _run(args) -> int:
     try:  # each written beside its name and renamed over it: a link planted there is replaced
         if trace is not None:
             trace.save(args.record)
-        if args.render:
-            save_animation(frames, args.render, fps=20)
+        if recording is not None:
+            recording.save(args.render)
     except OSError as exc:
         print(f"mset run: cannot write {exc.filename or 'the output'}: {exc.strerror or exc}", file=sys.stderr)
         return 2
     except (ValueError, ImportError) as exc:  # an animation format that cannot be written
         print(f"mset run: {exc}", file=sys.stderr)
         return 2
-    if args.render:
-        print(f"animation in {args.render}")
+    if recording is not None:
+        print(f"animation in {args.render} ({len(recording.frames)} frames, {recording.playback_s:.1f} s of playback "
+              f"at {recording.speed:g}x)")
     if args.record:
         print(f"trace in {args.record}")
     return 0
@@ -757,21 +763,22 @@ def _demo(args) -> int:
     from mset_env import bench
     from mset_env.policies.policy import make_policy
     from mset_env.files import remove_temporaries
-    from mset_env.envs.render import save_animation
+    from mset_env.envs.render import Recording
     from mset_env.policies.rollout import run_episode
 
     code = _sweep_and_report("demo", bench.PRESETS["quick"], args.out, workers=args.workers)
     if code or args.no_animation:
         return code
     env = mset_env.parallel_env("testbed", n_drones=4, mission_seed=1, render_mode="rgb_array")
-    frames = []
+    env.unwrapped.render_label = "epos-pf"
+    recording = Recording()
     run_episode(env, make_policy("epos-pf"), seed=1,
-                on_step=lambda e, _: frames.append(e.render()) if e.unwrapped.num_cycles % 5 == 0 else None)
+                on_step=lambda e, _: recording.add(e.render(), e.unwrapped.world.time_s))
     env.close()
     path = args.out / "epos-pf.gif"
     remove_temporaries(args.out, [path.name])  # left by a demo killed while writing its animation
     try:
-        save_animation(frames, path, fps=20)
+        recording.save(path)
     except OSError as exc:
         print(f"mset demo: cannot write {path}: {exc.strerror or exc}", file=sys.stderr)
         return 2

@@ -82,3 +82,63 @@ def test_render_without_mode_warns_and_returns_none():
 def test_bad_render_mode():
     with pytest.raises(ValueError, match="render_mode"):
         mset_env.parallel_env(render_mode="ascii")
+
+
+def test_frames_carry_a_heads_up_display_with_the_label_and_every_drone():
+    from mset_env.envs.render import Hud, Renderer
+
+    env = mset_env.parallel_env("testbed", n_drones=6, render_mode="rgb_array")
+    env.reset(seed=0)
+    renderer = Renderer(env.unwrapped.mission)
+    plain = renderer.frame(env.unwrapped.world)
+    labelled = renderer.frame(env.unwrapped.world, hud=Hud("epos-pf", 3))
+    assert labelled.shape[0] == plain.shape[0] + renderer.hud_height(6) and renderer.hud_height(6) > renderer.hud_height(4)
+    np.testing.assert_array_equal(labelled[:plain.shape[0]], plain)
+    unlabelled = renderer.frame(env.unwrapped.world, hud=Hud())
+    assert not np.array_equal(labelled, unlabelled)  # the label and the risk events are written
+    env.unwrapped.render_label = "mine"
+    frame = env.render()
+    assert frame.shape == labelled.shape and len(np.unique(frame[plain.shape[0]:].reshape(-1, 3), axis=0)) > 6
+    env.close()
+
+
+def test_recordings_are_timed_by_simulated_time(tmp_path):
+    from PIL import Image
+
+    from mset_env.envs.render import Recording
+
+    rec = Recording(speed=2.0, fps=20)  # a frame at most every 0.1 s of the mission
+    frame = np.zeros((4, 4, 3), np.uint8)
+    for k in range(50):  # decisions every 0.05 s: every other one is kept
+        rec.add(frame + k, 0.05 * k)
+    assert len(rec.frames) == 25 and rec.durations_s() == pytest.approx([0.05] * 25)
+    slow = Recording(speed=2.0)
+    for k in range(10):  # decisions every second: each kept, shown for half a second
+        slow.add(frame, float(k))
+    assert len(slow.frames) == 10 and slow.durations_s()[:9] == pytest.approx([0.5] * 9)
+    path = slow.save(tmp_path / "a.gif")
+    with Image.open(path) as gif:
+        total = 0
+        for i in range(gif.n_frames):
+            gif.seek(i)
+            total += gif.info["duration"]
+    assert total == pytest.approx(1000 * slow.playback_s, abs=30)
+    with pytest.raises(ValueError, match="playback speed"):
+        Recording(speed=0)
+
+
+@pytest.mark.parametrize("policy", ["ppo-testbed", "epos-pf"])
+def test_mset_run_renders_at_least_ten_seconds_of_playback(policy, tmp_path):
+    from PIL import Image
+
+    from mset_env.cli import main
+
+    path = tmp_path / f"{policy}.gif"
+    assert main(["run", "--policy", policy, "--render", str(path)]) == 0
+    with Image.open(path) as gif:
+        total_ms = 0
+        for i in range(gif.n_frames):
+            gif.seek(i)
+            total_ms += gif.info["duration"]
+        assert gif.size[1] > 450  # the map and its heads-up display
+    assert total_ms >= 10_000

@@ -14,7 +14,7 @@ from pettingzoo.utils import parallel_to_aec, wrappers
 
 from ..sim.core import ACTION_MODES, EnvSettings, SwarmCore, check_seed, make_settings
 from ..missions import Mission
-from .render import EnvRenderer
+from .render import EnvRenderer, Hud
 from ..sim.report import MissionReport
 from ..sim.settings import ENV_SETTINGS, arguments_line, markdown_table, signature
 from ..sim.task import DEFAULT_REWARD_WEIGHTS, ObservationLayout, settings_bounds, waypoint_actions
@@ -229,6 +229,7 @@ class MsetParallelEnv(ParallelEnv):
         self.action_spaces = {a: act_space for a in self.possible_agents}
         self.state_space = spaces.Box(*self.core.state_bounds(), dtype=np.float32)
         self._renderer = EnvRenderer(render_mode, self.metadata["render_fps"])
+        self.render_label = ""  # what flies, shown in the frames' heads-up display (e.g. the method)
 
     # ------------------------------------------------------------------ settings, read-only
 
@@ -360,6 +361,7 @@ class MsetParallelEnv(ParallelEnv):
             return None
         if not self.core.started[0]:
             raise RuntimeError("call reset() before render()")
+        self._renderer.hud = Hud(self.render_label, int(self.core.metrics.risk_events[0].sum()))
         return self._renderer.render(self.world, self.mission, self.core.priorities[0])
 
     def close(self) -> None:

@@ -3,13 +3,17 @@
 Frames show the cells (shade = requirement, green fill from the bottom = sensing progress, capped
 at the cell's top; over-sensed cells get a red frame), the bases, each drone with its risk radius
 (red when another drone is inside it), recent trails, and optionally potential-field arrows.
+Below the map a heads-up display (:class:`Hud`) gives the mission and the method, the simulated
+time, the mismatch and risk events so far, and each drone's battery and state, with the colour
+legend of the map.
 """
 
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable, Iterable
 
 import numpy as np
@@ -17,7 +21,8 @@ import numpy as np
 from ..files import atomic_output
 from ..missions import Mission
 
-__all__ = ["Renderer", "EnvRenderer", "BatchRenderer", "Frames", "tile_frames", "save_animation"]
+__all__ = ["Renderer", "EnvRenderer", "BatchRenderer", "Frames", "tile_frames", "save_animation", "Hud", "Recording",
+           "PLAYBACK_FPS", "PLAYBACK_SPEED"]
 
 _BACKGROUND = np.array([245, 245, 240], np.uint8)
 _WALL = np.array([60, 60, 60], np.uint8)
@@ -34,6 +39,32 @@ _PALETTE = np.array([
     [31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189],
     [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207],
 ], np.uint8)
+
+
+@dataclass(frozen=True)
+class Hud:
+    """What the heads-up display shows beside the world's own state: the label (the method, or
+    what flies) and the risk events so far (``None``: not shown)."""
+
+    label: str = ""
+    risk_events: int | None = None
+
+
+_HUD_LINE_PX = 16
+_HUD_DRONES_PER_ROW = 4
+_HUD_TEXT = (30, 30, 30)
+
+
+def _font(size: int):
+    from PIL import ImageFont
+
+    return ImageFont.load_default(size=size)
+
+
+def _drone_state(world, i: int) -> str:
+    if world.landed[i]:
+        return "landed" if not world.depleted[i] else "battery out"
+    return "sensing" if world.cell_of[i] >= 0 and world.hovering[i] else ("hovering" if world.hovering[i] else "flying")
 
 
 class Renderer:
@@ -107,14 +138,52 @@ class Renderer:
 
     def frame(self, world, trails: Sequence[Sequence[tuple[float, float]]] = (),
               priorities: np.ndarray | None = None,
-              arrows: Iterable[tuple[np.ndarray, np.ndarray]] = ()) -> np.ndarray:
+              arrows: Iterable[tuple[np.ndarray, np.ndarray]] = (), hud: Hud | None = None) -> np.ndarray:
         """An ``(H, W, 3)`` uint8 frame of the world's current state.
 
         Args:
             trails: per drone, recent ``(x, y)`` positions.
             arrows: optional ``(points (K, 2), vectors (K, 2))`` pairs, e.g. a potential-field grid;
                 vectors are drawn as short segments scaled to 0.05 m per unit.
+            hud: with a :class:`Hud`, the heads-up display is drawn below the map (the frame is
+                :meth:`hud_height` pixels taller).
         """
+        img = self._map(world, trails, arrows)
+        return img if hud is None else np.concatenate([img, self._hud(world, hud)], axis=0)
+
+    def hud_height(self, n_drones: int) -> int:
+        """The heads-up display's height in pixels for ``n_drones`` drones."""
+        return _HUD_LINE_PX * (2 + -(-n_drones // _HUD_DRONES_PER_ROW)) + 8
+
+    def _hud(self, world, hud: Hud) -> np.ndarray:
+        from PIL import Image, ImageDraw
+
+        n = world.n
+        panel = Image.new("RGB", (self.width, self.hud_height(n)), tuple(int(v) for v in _BACKGROUND))
+        draw = ImageDraw.Draw(panel)
+        font = _font(12)
+        m = self.mission
+        sensed = world.sensing_s / m.seconds_per_unit
+        total = float(m.requirements.sum())
+        mismatch = float(np.abs(sensed - m.requirements).sum()) / total * 100 if total > 0 else 0.0
+        title = f"{m.name}" + (f"  |  {hud.label}" if hud.label else "")
+        facts = f"t = {world.time_s:6.1f} s   mismatch {mismatch:5.1f} %"
+        if hud.risk_events is not None:
+            facts += f"   risk events {hud.risk_events}"
+        draw.text((6, 4), title, fill=_HUD_TEXT, font=font)
+        draw.text((6, 4 + _HUD_LINE_PX), facts + "   (red ring: a drone within D_min)", fill=_HUD_TEXT, font=font)
+        battery = world.battery_fraction
+        column = self.width // _HUD_DRONES_PER_ROW
+        for i in range(n):
+            row, col = divmod(i, _HUD_DRONES_PER_ROW)
+            x, y = 6 + col * column, 4 + (2 + row) * _HUD_LINE_PX
+            colour = tuple(int(v) for v in _PALETTE[i % len(_PALETTE)])
+            draw.rectangle((x, y + 2, x + 9, y + 11), fill=colour)
+            draw.text((x + 14, y), f"{i}: {battery[i] * 100:3.0f} % {_drone_state(world, i)}", fill=_HUD_TEXT,
+                      font=font)
+        return np.asarray(panel, np.uint8)
+
+    def _map(self, world, trails, arrows) -> np.ndarray:
         img = self._background.copy()
         m = self.mission
         bounds = m.cell_bounds()
@@ -166,7 +235,7 @@ class Renderer:
         if self._window is None:
             pygame.init()
             pygame.display.init()
-            self._window = pygame.display.set_mode((self.width, self.height))
+            self._window = pygame.display.set_mode((frame.shape[1], frame.shape[0]))  # the map and its display
             pygame.display.set_caption(f"mset-env: {self.mission.name}")
             self._clock = pygame.time.Clock()
         pygame.event.pump()
@@ -193,6 +262,7 @@ class EnvRenderer:
         self.render_mode, self.fps = render_mode, fps
         self.trails: list[list[tuple[float, float]]] = []
         self._renderer: Renderer | None = None
+        self.hud: Hud | None = Hud()
 
     def reset(self, world, mission: Mission, priorities=None) -> None:
         """A new episode of ``world`` (a world view) on ``mission`` (its requirements)."""
@@ -211,11 +281,12 @@ class EnvRenderer:
             self.render(world, mission, priorities)
 
     def render(self, world, mission: Mission, priorities=None) -> np.ndarray | None:
-        """The frame (``rgb_array``) or None after showing it (``human``)."""
+        """The frame (``rgb_array``) or None after showing it (``human``); with the heads-up
+        display unless :attr:`hud` is None."""
         if self._renderer is None or self._renderer.mission is not mission:
             self.close()
             self._renderer = Renderer(mission, risk_radius_m=world.config.risk_radius_m)
-        frame = self._renderer.frame(world, self.trails, priorities)
+        frame = self._renderer.frame(world, self.trails, priorities, hud=self.hud)
         if self.render_mode == "human":
             self._renderer.show(frame, fps=self.fps)
             return None
@@ -279,6 +350,7 @@ class BatchRenderer:
 
     def __init__(self, core, width: int = 640) -> None:
         self.core, self.width = core, width
+        self.label = ""  # the heads-up display's label
         b, n = core.b, core.n
         self._ring = np.zeros((TRAIL_LENGTH, b, n, 2))
         self._start = np.zeros(b, np.int64)  # the tick of each world's first position
@@ -308,24 +380,67 @@ class BatchRenderer:
                 self._renderers.clear()
             renderer = self._renderers[id(mission)] = Renderer(mission, self.width,
                                                                 core.settings.world.risk_radius_m)
-        return renderer.frame(core.world.view(b), self.trails(b), core.priorities[b])
+        hud = Hud(self.label, int(core.metrics.risk_events[b].sum()))
+        return renderer.frame(core.world.view(b), self.trails(b), core.priorities[b], hud=hud)
 
 
-def save_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int = 10) -> Path:
-    """Write frames as a GIF (Pillow, always available) or MP4 (needs imageio with ffmpeg). The
-    file is written whole beside ``path`` and renamed over it: a link or special file planted at
-    the name is replaced, its target untouched."""
+PLAYBACK_FPS = 20  # frames per second of playback, at most
+PLAYBACK_SPEED = 2.0  # simulated seconds per second of playback
+
+
+class Recording:
+    """Frames timed by simulated time: :meth:`add` keeps a frame when at least ``speed / fps``
+    simulated seconds have passed since the last one kept, and :meth:`save` shows each for the
+    simulated time until the next over ``speed`` (so playback runs ``speed`` times faster than the
+    mission, whatever the decision period: a model deciding once a second gets one frame a second,
+    shown for ``1 / speed`` s)."""
+
+    def __init__(self, speed: float = PLAYBACK_SPEED, fps: int = PLAYBACK_FPS) -> None:
+        if not (isinstance(speed, (int, float)) and np.isfinite(speed) and speed > 0):
+            raise ValueError(f"the playback speed must be a positive number of simulated seconds per second, "
+                             f"got {speed!r}")
+        self.speed, self.fps = float(speed), int(fps)
+        self.frames: list[np.ndarray] = []
+        self.times: list[float] = []
+
+    def add(self, frame: np.ndarray, time_s: float) -> None:
+        if not self.times or time_s - self.times[-1] >= self.speed / self.fps - 1e-9:
+            self.frames.append(frame)
+            self.times.append(float(time_s))
+
+    def durations_s(self) -> list[float]:
+        """Each frame's playback time (the last one's: one frame interval)."""
+        gaps = np.diff(self.times, append=self.times[-1] + self.speed / self.fps) if self.times else []
+        return [float(g) / self.speed for g in gaps]
+
+    @property
+    def playback_s(self) -> float:
+        return float(sum(self.durations_s()))
+
+    def save(self, path: str | os.PathLike) -> Path:
+        return save_animation(self.frames, path, fps=self.fps, durations_s=self.durations_s())
+
+
+def save_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: int = 10,
+                   durations_s: Sequence[float] | None = None) -> Path:
+    """Write frames as a GIF (Pillow, always available) or MP4 (needs imageio with ffmpeg), each
+    frame shown ``1 / fps`` s or its own ``durations_s`` (an MP4 repeats a frame to last as long).
+    The file is written whole beside ``path`` and renamed over it: a link or special file planted
+    at the name is replaced, its target untouched."""
     path = Path(path)
     if not frames:
         raise ValueError("no frames to save")
+    if durations_s is not None and len(durations_s) != len(frames):
+        raise ValueError(f"{len(durations_s)} durations for {len(frames)} frames")
     suffix = path.suffix.lower()
     if suffix == ".gif":
         from PIL import Image
 
         images = [Image.fromarray(np.asarray(f, np.uint8)) for f in frames]
+        ms = [max(int(round(1000 * d)), 20) for d in durations_s] if durations_s is not None \
+            else max(int(1000 / fps), 20)
         with atomic_output(path) as tmp:  # the temporary name keeps the suffix the writers go by
-            images[0].save(tmp, save_all=True, append_images=images[1:], duration=max(int(1000 / fps), 20),
-                           loop=0, optimize=False)
+            images[0].save(tmp, save_all=True, append_images=images[1:], duration=ms, loop=0, optimize=False)
         return path
     if suffix == ".mp4":
         try:
@@ -333,7 +448,8 @@ def save_animation(frames: Sequence[np.ndarray], path: str | os.PathLike, fps: i
         except ImportError as exc:
             raise ImportError("MP4 export needs imageio and imageio-ffmpeg; use a .gif path "
                               "or pip install imageio imageio-ffmpeg") from exc
+        repeats = [max(1, int(round(d * fps))) for d in durations_s] if durations_s is not None else [1] * len(frames)
         with atomic_output(path) as tmp:
-            imageio.mimsave(tmp, [np.asarray(f, np.uint8) for f in frames], fps=fps)
+            imageio.mimsave(tmp, [np.asarray(f, np.uint8) for f, k in zip(frames, repeats) for _ in range(k)], fps=fps)
         return path
     raise ValueError(f"unsupported animation format {suffix!r}; use .gif or .mp4")
