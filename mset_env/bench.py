@@ -1310,16 +1310,21 @@ def plot_figure(rows: Iterable[dict], path: str | os.PathLike, mission: str | No
     ns = sorted({int(r["n_drones"]) for r in rows})
     fig, axes = plt.subplots(2, 2, figsize=(10, 7.5))
     panels = [(ax, key, label) for ax, (key, label) in zip((axes[0, 0], axes[0, 1], axes[1, 1]), spec["curves"])]
+    markers = "osD^vPX*<>"
+    # Methods that coincide (equal medians) stay visible: each has its marker and a small offset in N.
+    spread = 0.25 * (min(np.diff(ns)) if len(ns) > 1 else 1.0)
+    offsets = {m: spread * (k - (len(methods) - 1) / 2) / max(len(methods) - 1, 1) for k, m in enumerate(methods)}
     for ax, key, label in panels:
-        for method in methods:
+        for k, method in enumerate(methods):
             med, lo, hi = [], [], []
             for n in ns:
                 v = np.array([float(r[key]) for r in rows if r["method"] == method and int(r["n_drones"]) == n])
                 med.append(np.median(v) if len(v) else np.nan)
                 lo.append(np.percentile(v, 25) if len(v) else np.nan)
                 hi.append(np.percentile(v, 75) if len(v) else np.nan)
-            ax.plot(ns, med, marker="o", label=method)
-            ax.fill_between(ns, lo, hi, alpha=0.2)
+            x = np.asarray(ns, dtype=np.float64) + offsets[method]
+            ax.plot(x, med, marker=markers[k % len(markers)], label=method)
+            ax.fill_between(x, lo, hi, alpha=0.2)
         ax.set_xlabel("number of drones")
         ax.set_ylabel(label)
         ax.set_xticks(ns)
@@ -1336,6 +1341,7 @@ def plot_figure(rows: Iterable[dict], path: str | os.PathLike, mission: str | No
     ax.set_xticks(np.arange(len(kinds)) + width * (len(methods) - 1) / 2)
     ax.set_xticklabels([label for _, label in kinds])
     ax.set_ylabel(f"{spec['bars']} (N = {n_top})")
+    ax.legend(fontsize=8)
     ax.grid(alpha=0.3, axis="y")
     fig.suptitle(f"{spec['title']}{' - ' + mission if mission else ''}: medians, shaded 25-75 %")
     fig.tight_layout()
