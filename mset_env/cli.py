@@ -120,10 +120,11 @@ def _out_folder(text: str) -> Path:
 
 def _training_env_args(parser: argparse.ArgumentParser) -> None:
     """The environment a training run uses (shared by every framework)."""
-    parser.add_argument("--mission", default="testbed")
+    parser.add_argument("--mission", default="testbed", help="the mission to train on (default testbed)")
     parser.add_argument("--drones", type=_positive_int, nargs="+", default=None,
                         help="drones per env; sb3 takes several counts to train one policy on all of them")
-    parser.add_argument("--action-mode", choices=["waypoint", "velocity"], default="waypoint")
+    parser.add_argument("--action-mode", choices=["waypoint", "velocity"], default="waypoint",
+                        help="the env's action mode (default waypoint)")
     parser.add_argument("--max-cycles", type=_positive_int, default=None,
                         help="decisions per episode (default: the task's own; the recipe's whole mission "
                              "ends when the battery's hover time has passed: 420 decisions)")
@@ -157,7 +158,8 @@ def _build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--maps", default=None,
                        help="seeded maps: a count (40: maps 0-39), a range (1000-1039) or a list (3,7,9)")
     bench.add_argument("--seeds", type=int, nargs="+", default=None, help="episode seeds (>= 0)")
-    bench.add_argument("--missions", nargs="+", default=None)
+    bench.add_argument("--missions", nargs="+", default=None,
+                       help="built-in missions or M-SET mission CSVs (default: the preset's; paper: testbed)")
     bench.add_argument("--action-mode", choices=["velocity", "waypoint"], default=None,
                        help="one action mode for every method (default: each method's own: velocity for the "
                             "paper's methods, a trained model's own mode, decision period and task)")
@@ -175,7 +177,7 @@ def _build_parser() -> argparse.ArgumentParser:
     run.add_argument("--mission", default="testbed",
                      help="built-in name (testbed, grid5x5, grid5x5-gaussian, ...) or an M-SET mission CSV")
     run.add_argument("--mission-seed", type=int, default=None, help="seed of generated requirements")
-    run.add_argument("--drones", type=_positive_int, default=4)
+    run.add_argument("--drones", type=_positive_int, default=4, help="drones of the swarm (default 4)")
     run.add_argument("--action-mode", choices=["velocity", "waypoint"], default=None,
                      help="the env's action mode (default: the policy's own; the paper's methods fly in velocity "
                           "mode, a trained model in the mode it was trained in)")
@@ -236,12 +238,15 @@ def _build_parser() -> argparse.ArgumentParser:
     sb3.add_argument("--out", type=Path, default=Path("mset-train"), help="output folder (default ./mset-train)")
     rl = tsub.add_parser("rllib", help="RLlib multi-agent PPO with a shared policy (local or a Ray cluster)")
     _training_env_args(rl)
-    rl.add_argument("--iterations", type=_positive_int, default=50)
-    rl.add_argument("--train-batch-size", type=_positive_int, default=2000)
-    rl.add_argument("--num-env-runners", type=int, default=0)
+    rl.add_argument("--iterations", type=_positive_int, default=50, help="PPO iterations (default 50)")
+    rl.add_argument("--train-batch-size", type=_positive_int, default=2000,
+                    help="agent steps per PPO iteration (default 2000)")
+    rl.add_argument("--num-env-runners", type=int, default=0,
+                    help="RLlib env-runner processes (default 0: sample in the learner's process)")
     rl.add_argument("--address", default=None, help="Ray cluster address (default: a local Ray)")
-    rl.add_argument("--seed", type=int, default=0)
-    rl.add_argument("--out", type=Path, default=Path("mset-train-rllib"))
+    rl.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
+    rl.add_argument("--out", type=Path, default=Path("mset-train-rllib"),
+                    help="output folder (default ./mset-train-rllib)")
     bm = tsub.add_parser("benchmarl", help="BenchMARL's MAPPO, IPPO, QMIX, MASAC, ... on an mset task "
                                            "(the benchmarl extra, in its own environment)",
                          description="The arguments are BenchMARL's Hydra overrides, e.g. algorithm=mappo "
@@ -270,8 +275,8 @@ def _build_parser() -> argparse.ArgumentParser:
                      help="compressed go_to legs, or the recorded velocity commands as setpoints")
     fly.add_argument("--tolerance", type=float, default=0.02, help="waypoint compression tolerance (m)")
     fly.add_argument("--smooth", action="store_true", help="smooth (non-linear) go_to legs")
-    fly.add_argument("--takeoff-s", type=float, default=2.0)
-    fly.add_argument("--land-s", type=float, default=2.0)
+    fly.add_argument("--takeoff-s", type=float, default=2.0, help="seconds of the take-off to the flight height (default 2)")
+    fly.add_argument("--land-s", type=float, default=2.0, help="seconds of the landing (default 2)")
     fly.add_argument("--lab", type=Path, default=None,
                      help="the lab configuration, a JSON object of settings (default: the M-SET testbed)")
     fly.add_argument("--margin", type=float, default=None, help="geofence margin around the lab's arena (m)")
@@ -286,13 +291,14 @@ def _build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--max-deviation", type=float, default=None,
                      help="how far the flight may stray from the recorded positions (m)")
     fly.add_argument("--low-battery-v", type=float, default=3.0, help="land a drone below this vbat (V, 2.8 to 4.2)")
-    fly.add_argument("--on-link-lost", choices=["land", "continue"], default="land")
+    fly.add_argument("--on-link-lost", choices=["land", "continue"], default="land",
+                     help="what a drone does when its radio link is lost (default land)")
     fly.add_argument("--log", type=Path, default=Path("mset-flight"),
                      help="folder for the flight logs (refused if it holds files, unless --overwrite-log)")
     fly.add_argument("--overwrite-log", action="store_true", help="overwrite the logs of an earlier flight")
     energy = sub.add_parser("energy", help="energy per drone from a pm.vbat log, against the power model")
     energy.add_argument("log", type=Path, help="M-SET's executor log or a telemetry.csv of `mset fly`")
-    energy.add_argument("--json", action="store_true")
+    energy.add_argument("--json", action="store_true", help="print the energies as JSON")
     export = sub.add_parser("export-model", help="write a trusted SB3 zip, RLlib checkpoint or BenchMARL "
                                                  "checkpoint as a weights-only model")
     export.add_argument("source", type=Path, help="an SB3 model .zip, an RLlib checkpoint folder, or a BenchMARL "

@@ -102,3 +102,22 @@ def test_progress_off_a_terminal_is_plain_lines_with_rate_and_time_left(tmp_path
     assert "\r" not in out.stderr and lines[0].startswith("0/10 runs") and lines[-1].startswith("10/10 runs")
     assert any("runs/s" in line and "s left" in line for line in lines)
     assert len(lines) <= 11  # one line per tenth at most
+
+
+def test_every_option_of_every_subcommand_has_help():
+    import argparse
+
+    from mset_env.cli import _build_parser
+
+    missing = []
+
+    def walk(parser, path):
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    walk(sub, [*path, name])
+            elif action.option_strings and not action.help:
+                missing.append(f"{' '.join(path)} {action.option_strings[0]}")
+
+    walk(_build_parser(), ["mset"])
+    assert missing == []
