@@ -335,8 +335,7 @@ class SweepConfig:
             object.__setattr__(self, key, value)  # the checked, normalised form
         sizes = {"methods": len(self.methods), "missions": len(self.missions), "drone counts": len(self.drones),
                  "maps": len(self.maps), "seeds": len(self.seeds)}
-        n_runs = len(self.methods) * len(self.seeds) * sum(
-            len(self.drones_of(m)) * len(self.maps_of(m)) for m in self.missions)
+        n_runs = self.n_runs
         if n_runs == 0:
             raise SweepConfigError(f"the sweep has no runs: per_mission leaves none of the drone counts "
                                    f"{list(self.drones)} or maps of its missions")
@@ -344,6 +343,12 @@ class SweepConfig:
             raise SweepConfigError(f"the sweep has {n_runs} runs ({'at most ' if self.per_mission else ''}"
                                    f"{' x '.join(f'{n} {k}' for k, n in sizes.items())}), "
                                    f"more than the limit of {LIMITS.max_runs}; split it into several sweeps")
+
+    @property
+    def n_runs(self) -> int:
+        """The sweep's number of runs (methods x seeds x, per mission, drone counts x maps)."""
+        return len(self.methods) * len(self.seeds) * sum(
+            len(self.drones_of(m)) * len(self.maps_of(m)) for m in self.missions)
 
     def drones_of(self, mission: str) -> tuple[int, ...]:
         """The drone counts ``mission`` is flown with (see ``per_mission``)."""

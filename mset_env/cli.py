@@ -156,7 +156,8 @@ def _build_parser() -> argparse.ArgumentParser:
                        help="let trained models fly drone counts or missions outside their training range (warned)")
     bench.add_argument("--drones", type=int, nargs="+", default=None, help="drone counts (1..256)")
     bench.add_argument("--maps", default=None,
-                       help="seeded maps: a count (40: maps 0-39), a range (1000-1039) or a list (3,7,9)")
+                       help="seeded maps: a range (1000-1039) or a list (3,7,9); a bare count (40: maps 0-39) is "
+                            "deprecated (default: the preset's, paper: 0-39)")
     bench.add_argument("--seeds", type=int, nargs="+", default=None, help="episode seeds (>= 0)")
     bench.add_argument("--missions", nargs="+", default=None,
                        help="built-in missions or M-SET mission CSVs (default: the preset's; paper: testbed)")
@@ -652,9 +653,22 @@ def _bench_config(args):
         options["env"] = {**settings["env"], **_env_options(args)}
     settings.update(check_settings(options))
     try:
-        return SweepConfig.from_dict(settings)
+        config = SweepConfig.from_dict(settings)
     except ValueError as exc:  # every setting is valid: the sweep as a whole is refused (its size)
         raise ValueError(f"{args.config}: {exc}" if args.config is not None else str(exc)) from None
+    _warn_bare_count(args.maps, f"{config.n_runs} runs")
+    return config
+
+
+def _warn_bare_count(maps: str | None, what: str) -> None:
+    """A deprecation warning on stderr for ``--maps N`` (a bare count, read as maps 0 to N-1),
+    naming both spellings and what the sweep will run."""
+    text = (maps or "").strip()
+    if text.isdigit():
+        count = int(text)
+        print(f"mset bench: warning: --maps {text} is read as a count, maps 0-{count - 1} ({what}); a bare count "
+              f"is deprecated and will go: write --maps 0-{count - 1} for these maps, or --maps {count}-{count} "
+              f"for map {count} alone", file=sys.stderr)
 
 
 def _bench(args) -> int:
@@ -697,6 +711,7 @@ def _mset_results(args) -> int:
         settings = {}
         if args.maps is not None:
             settings["maps"] = bench.parse_maps(args.maps)
+            _warn_bare_count(args.maps, f"{len(settings['maps'])} maps per size and drone count")
         if args.drones is not None:
             settings["drones"] = tuple(args.drones)
         config = mset_results.MsetResultsConfig(**settings)

@@ -121,3 +121,14 @@ def test_every_option_of_every_subcommand_has_help():
 
     walk(_build_parser(), ["mset"])
     assert missing == []
+
+
+def test_a_bare_map_count_warns_with_both_spellings_and_the_run_count(capsys, tmp_path):
+    assert main(["bench", "--methods", "epos", "--drones", "1", "--maps", "1000", "--missions", "nowhere",
+                 "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    assert "--maps 1000 is read as a count, maps 0-999 (1000 runs)" in err
+    assert "write --maps 0-999 for these maps, or --maps 1000-1000 for map 1000 alone" in err
+    assert main(["bench", "--methods", "epos", "--drones", "1", "--maps", "0-999", "--missions", "nowhere",
+                 "--out", str(tmp_path / "c")]) == 2
+    assert "deprecated" not in capsys.readouterr().err
