@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Sequence
@@ -316,7 +319,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _build_parser().parse_args(argv)
     commands = {"demo": _demo, "bench": _bench, "epos": _epos, "run": _run, "train": _train, "fly": _fly,
                 "energy": _energy, "ids": _ids, "export-model": _export_model}
-    return commands[args.command](args)
+    with _sigterm_as_interrupt():
+        return commands[args.command](args)
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt():
+    """SIGTERM ends a command as Ctrl-C does (a ``KeyboardInterrupt``): sweeps keep their finished
+    runs and shut their worker pools down, so nothing is left behind (processes, semaphores).
+    Only in the main thread; the previous handler is restored afterwards."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _ids(args) -> int:

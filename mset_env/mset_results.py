@@ -148,7 +148,7 @@ def run(config: MsetResultsConfig, out_dir: str | os.PathLike, *, workers: int |
 
 def _execute(todo: list[tuple[str, int, int]], constants: MsetConstants, workers: int):
     """Finished ``(key, rows)`` as they come: in this process for one worker, else in ``workers``
-    processes, the cases of one size and drone count in chunks."""
+    processes, two cases at a time (the largest swarms first)."""
     if not todo:
         return
     if workers <= 1:
@@ -158,7 +158,8 @@ def _execute(todo: list[tuple[str, int, int]], constants: MsetConstants, workers
     import concurrent.futures as cf
     import multiprocessing
 
-    chunks = [todo[i:i + 10] for i in range(0, len(todo), 10)]
+    # small chunks: an interrupted run waits for the chunks already running (a few seconds)
+    chunks = [todo[i:i + 2] for i in range(0, len(todo), 2)]
     chunks.sort(key=lambda chunk: -chunk[0][1])  # the largest swarms (the slowest) first
     pool = cf.ProcessPoolExecutor(max_workers=min(workers, len(chunks)),
                                   mp_context=multiprocessing.get_context("spawn"), initializer=_end_with_parent)

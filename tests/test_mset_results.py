@@ -88,3 +88,40 @@ def test_the_cli_runs_the_preset_and_refuses_what_it_does_not_take(tmp_path):
     assert bad.returncode == 2 and "takes only --maps, --drones, --out and --workers, not --methods" in bad.stderr
     bad = subprocess.run(cmd[:-4] + ["--drones", "0"], capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "drone counts" in bad.stderr
+
+
+@pytest.mark.slow
+def test_sigterm_keeps_the_finished_maps_and_leaves_nothing_behind(tmp_path):
+    import os
+    import signal
+    import time
+
+    out = tmp_path / "r"
+    proc = subprocess.Popen([sys.executable, "-m", "mset_env.cli", "bench", "--preset", "mset-results", "--out", str(out),
+                             "--workers", "2"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    store = out / "runs.jsonl"
+    deadline = time.monotonic() + 120
+    while not (store.exists() and store.read_text().count("\n") >= 2) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    children = subprocess.run(["ps", "--ppid", str(proc.pid), "-o", "pid="], capture_output=True,
+                              text=True).stdout.split()
+    assert children, "the sweep runs in worker processes"
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=90)
+    assert proc.returncode == 130, err
+    assert "interrupted; the finished maps are kept" in err and "leaked" not in err and "Traceback" not in err
+    kept = store.read_text().count("\n")
+    assert kept >= 2
+    def alive(pid: int) -> bool:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            return False
+        return True
+
+    deadline = time.monotonic() + 10
+    while any(alive(int(pid)) for pid in children) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not [pid for pid in children if alive(int(pid))]  # the workers ended with the sweep
+    rows = run(MsetResultsConfig(sizes=("2x3",), drones=(16,), maps=(0,)), out, workers=1, progress=False)
+    assert len(rows) == 3
