@@ -679,7 +679,6 @@ def _bench_config(args):
         config = SweepConfig.from_dict(settings)
     except ValueError as exc:  # every setting is valid: the sweep as a whole is refused (its size)
         raise ValueError(f"{args.config}: {exc}" if args.config is not None else str(exc)) from None
-    _warn_bare_count(args.maps, f"{config.n_runs} runs")
     return config
 
 
@@ -709,6 +708,7 @@ def _bench(args) -> int:
     except (ValueError, TypeError) as exc:
         print(f"mset bench: {exc}", file=sys.stderr)
         return 2
+    _warn_bare_count(args.maps, f"{config.n_runs} runs")  # once the sweep is sure to start
     return _sweep_and_report("bench", config, Path(args.out), workers=args.workers, use_ray=args.ray,
                              ray_address=args.address, trust=args.trust_model, insist=args.insist)
 

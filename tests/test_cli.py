@@ -124,11 +124,12 @@ def test_every_option_of_every_subcommand_has_help():
 
 
 def test_a_bare_map_count_warns_with_both_spellings_and_the_run_count(capsys, tmp_path):
-    assert main(["bench", "--methods", "epos", "--drones", "1", "--maps", "1000", "--missions", "nowhere",
-                 "--out", str(tmp_path / "b")]) == 2
+    run = ["bench", "--methods", "random", "--drones", "1", "--max-cycles", "3", "--workers", "1"]
+    assert main([*run, "--maps", "2", "--out", str(tmp_path / "b")]) == 0
     err = capsys.readouterr().err
-    assert "--maps 1000 is read as a count, maps 0-999 (1000 runs)" in err
-    assert "write --maps 0-999 for these maps, or --maps 1000-1000 for map 1000 alone" in err
-    assert main(["bench", "--methods", "epos", "--drones", "1", "--maps", "0-999", "--missions", "nowhere",
-                 "--out", str(tmp_path / "c")]) == 2
+    assert "--maps 2 is read as a count, maps 0-1 (2 runs)" in err
+    assert "write --maps 0-1 for these maps, or --maps 2-2 for map 2 alone" in err
+    assert main([*run, "--maps", "0-1", "--out", str(tmp_path / "c")]) == 0
     assert "deprecated" not in capsys.readouterr().err
+    assert main([*run, "--maps", "2", "--missions", "nowhere", "--out", str(tmp_path / "d")]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1  # an error stays one line
