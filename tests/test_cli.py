@@ -86,6 +86,8 @@ def test_a_mistyped_name_gets_a_suggestion(argv, hint, capsys, tmp_path):
 
 @pytest.mark.parametrize("command", [["run"], ["bench", "--maps", "0-1"], ["train", "sb3", "--timesteps", "10"]])
 def test_a_mistyped_env_setting_is_one_line_with_a_suggestion(command, capsys, tmp_path):
+    if command[0] == "train":
+        pytest.importorskip("stable_baselines3")  # without the rl extra, training says so first
     out = ["--out", str(tmp_path / "o")] if command[0] != "run" else []
     assert main([*command, *out, "--env", "reward_mod=individual"]) == 2
     err = capsys.readouterr().err.strip()
