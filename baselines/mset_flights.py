@@ -56,11 +56,13 @@ from __future__ import annotations
 
 import math
 import re
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from mset_env.missions import Mission
+from mset_env.sim.checks import check_count, check_real
 
 from .plans import PlanSet
 
@@ -90,13 +92,10 @@ class MsetConstants:
 
     def __post_init__(self) -> None:
         for key in ("speed_mps", "time_step_s", "min_distance_m", "detour_factor"):
-            value = getattr(self, key)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not (math.isfinite(value) and value > 0):
-                raise ValueError(f"MsetConstants.{key} must be a positive number, got {value!r}")
+            check_real(f"MsetConstants.{key}", getattr(self, key), 0.0, sys.float_info.max, low_open=True,
+                       kind="a positive finite number")
         for key in ("parallel_points", "ca_limit"):
-            value = getattr(self, key)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"MsetConstants.{key} must be an integer >= 1, got {value!r}")
+            check_count(f"MsetConstants.{key}", getattr(self, key), 1)
         if self.yields not in ("earlier", "later"):
             raise ValueError(f"MsetConstants.yields must be 'earlier' or 'later', got {self.yields!r}")
 

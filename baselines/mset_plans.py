@@ -43,11 +43,13 @@ from __future__ import annotations
 import math
 import random
 import statistics
+import sys
 from dataclasses import dataclass
 
 import numpy as np
 
 from mset_env.missions import Mission
+from mset_env.sim.checks import check_count, check_real
 
 from .epos import solve
 from .plans import PlanSet, Route
@@ -85,11 +87,9 @@ class MsetPower:
     def __post_init__(self) -> None:
         for name in ("battery_j", "body_kg", "rotor_diameter_m", "efficiency", "ground_speed_mps",
                      "air_density"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"MsetPower.{name} must be a positive number, got {value!r}")
-        if not (isinstance(self.rotors, int) and not isinstance(self.rotors, bool) and self.rotors >= 1):
-            raise ValueError(f"MsetPower.rotors must be an integer >= 1, got {self.rotors!r}")
+            check_real(f"MsetPower.{name}", getattr(self, name), 0.0, sys.float_info.max, low_open=True,
+                       kind="a positive finite number")
+        check_count("MsetPower.rotors", self.rotors, 1)
 
     @property
     def drag_n(self) -> float:
@@ -239,10 +239,7 @@ def generate_mset_plans(mission: Mission, n_drones: int, *, n_plans: int = MSET_
         ValueError: a base covers no cell, or its tour alone takes more than the battery (where
             M-SET would loop for ever), or a bad argument.
     """
-    if isinstance(n_drones, bool) or not isinstance(n_drones, (int, np.integer)) or n_drones < 1:
-        raise ValueError(f"n_drones must be an integer >= 1, got {n_drones!r}")
-    if isinstance(n_plans, bool) or not isinstance(n_plans, (int, np.integer)) or n_plans < 1:
-        raise ValueError(f"n_plans must be an integer >= 1, got {n_plans!r}")
+    n_drones, n_plans = check_count("n_drones", n_drones, 1), check_count("n_plans", n_plans, 1)
     if path_mode not in PATH_MODES:
         raise ValueError(f"path_mode must be one of {', '.join(PATH_MODES)}, got {path_mode!r}")
     if tie_break not in TIE_BREAKS:

@@ -22,6 +22,7 @@ mismatch is above the "none" row's.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -38,6 +39,7 @@ from mset_env.baselines.mset_plans import generate_mset_plans, mset_selection
 from mset_env.bench import OutputError, _end_with_parent, _prepare_folder, _Progress, _sweep_lock
 from mset_env.files import atomic_output, open_output
 from mset_env.missions import mset_random
+from mset_env.sim.checks import check_count
 
 __all__ = ["MsetResultsConfig", "committed_means", "run_case", "run", "summary", "summary_markdown", "plot",
            "SIZES", "DRONES", "METHODS", "CLOSE_POINTS", "CLOSE_FRACTION"]
@@ -66,11 +68,12 @@ class MsetResultsConfig:
             rows, _, cols = str(size).partition("x")
             if not (rows.isdigit() and cols.isdigit() and int(rows) >= 1 and int(cols) >= 1):
                 raise ValueError(f"mset-results: a map size is RxC (e.g. 2x3), got {size!r}")
-        if not self.drones or any(isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= 256
-                                  for n in self.drones):
-            raise ValueError(f"mset-results: drone counts must be integers 1..256, got {self.drones!r}")
-        if not self.maps or any(isinstance(m, bool) or not isinstance(m, int) or m < 0 for m in self.maps):
-            raise ValueError(f"mset-results: maps must be integers >= 0, got {self.maps!r}")
+        if not self.drones or not self.maps:
+            raise ValueError(f"mset-results: no drone counts or no maps (drones {self.drones!r}, maps {self.maps!r})")
+        for n in self.drones:
+            check_count("mset-results: drone counts", n, 1, 256)
+        for m in self.maps:
+            check_count("mset-results: maps", m, 0)
 
     def cases(self) -> list[tuple[str, int, int]]:
         return [(size, n, m) for size in self.sizes for n in self.drones for m in self.maps]
@@ -80,10 +83,12 @@ class MsetResultsConfig:
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+@functools.cache
 def committed_means() -> dict:
     """M-SET's committed means (``mset_env/data/mset_committed_results.json``, made by
     ``scripts/mset_committed_means.py``): ``{"commit", "tables": {size: {"file", "added_by",
-    "rows": [{"method", "n_drones", "maps", "mismatch_pct", "risk", "collisions", ...}]}}}``."""
+    "rows": [{"method", "n_drones", "maps", "mismatch_pct", "risk", "collisions", ...}]}}}``, read
+    once per process (do not modify it)."""
     return json.loads(resources.files("mset_env").joinpath("data/mset_committed_results.json").read_text())
 
 
@@ -262,20 +267,21 @@ def _write_outputs(out: Path, rows: list[dict], config: MsetResultsConfig) -> No
             path.write_text(json.dumps({"config": {"sizes": list(config.sizes), "drones": list(config.drones),
                                                    "maps": list(config.maps), "constants": asdict(config.constants)},
                                         "mset_commit": committed["commit"], "table": table}, indent=1) + "\n")
-        plot(rows, out / "mset-results.png")
+        plot(rows, out / "mset-results.png", table)
     except OSError as exc:
         raise OutputError(f"{out}: cannot write the results: {exc.strerror or exc}") from None
 
 
-def plot(rows: list[dict], path: str | os.PathLike) -> Path:
+def plot(rows: list[dict], path: str | os.PathLike, table: list[dict] | None = None) -> Path:
     """M-SET's figures: drones against mean sensing mismatch, risk of collision and collisions,
-    one row of panels per map size, one line per method, M-SET's committed means dashed."""
+    one row of panels per map size, one line per method, M-SET's committed means dashed
+    (``table``: the rows' :func:`summary`, when the caller has it)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    table = summary(rows)
+    table = summary(rows) if table is None else table
     sizes = sorted({e["size"] for e in table})
     panels = (("mismatch_pct", "mset_mismatch_pct", "sensing mismatch (%)"), ("risk", "mset_risk", "risk of collision"),
               ("collisions", "mset_collisions", "collisions per mission"))

@@ -31,7 +31,8 @@ def test_one_case_runs_msets_three_methods_at_plan_level():
     rows = run_case("3x3", 4, 2)
     assert [r["method"] for r in rows] == ["none", "ca", "pf"]
     none, ca, pf = rows
-    assert none["avoidance_steps"] == 0 and ca["avoidance_steps"] >= 0 and pf["avoidance_steps"] > 0
+    assert none["avoidance_steps"] == 0 and pf["avoidance_steps"] > 0
+    assert ca["avoidance_steps"] > 0 and ca["resolved"]  # this map's plans meet: CA changes them, then none are left
     assert ca["mismatch_pct"] >= none["mismatch_pct"]  # CA waits over cells
     assert ca["collisions"] <= none["collisions"]
     assert run_case("3x3", 4, 2) == rows  # seeded
