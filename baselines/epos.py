@@ -117,7 +117,8 @@ def solve(plans, target=None, *, local_costs=None, iterations: int = 40, childre
         local_costs: ``(N, P)`` local cost of each plan (overrides ``local_cost``/``scores``).
         iterations: learning iterations (iteration 0 is the greedy pass).
         children: tree fan-out k.
-        alpha, beta: weights of unfairness and local cost (``alpha + beta <= 1``).
+        alpha: weight of the unfairness (``alpha + beta <= 1``).
+        beta: weight of the local cost.
         cost: ``var``, ``rss``, ``rmse``, ``xcorr`` or ``sqr``.
         scaling: ``unit-length``, ``std`` or ``min-max`` (for ``rss``).
         simulations: independent runs, each with a reshuffled agent-to-vertex mapping.

@@ -69,13 +69,11 @@ import numpy as np
 
 from .sim.checks import is_integer, is_json_number
 from .sim.settings import per_run_names
+from .progress import Progress
 from .files import (atomic_output, check_replaceable, load_json, open_output, parse_json, read_bounded,
                     remove_temporaries, shown)
 
-try:
-    import fcntl
-except ImportError:  # Windows: msvcrt locks instead
-    fcntl = None
+import filelock
 
 __all__ = ["SweepConfig", "SweepLimits", "LIMITS", "PRESETS", "Run", "RunError", "SweepConfigError",
            "OutputError", "SweepBusyError", "parse_maps", "check_settings", "read_config_file", "model_digest",
@@ -762,10 +760,10 @@ def _prepare_folder(out: Path) -> None:
 
 @contextlib.contextmanager
 def _sweep_lock(out: Path) -> Iterator[None]:
-    """Hold ``out/.lock`` (with this process's pid in it) for the block; the operating system drops
-    the lock when the process ends, however it ends. The file is opened in place, refused if it is
-    a link, a special file or a file of several names, and emptied only once the lock is held (the
-    pid of a sweep that holds it stays readable)."""
+    """Hold ``out/.lock`` (with this process's pid in it) for the block: filelock's lock, which the
+    operating system drops when the process ends, however it ends, and which never follows a link.
+    The file is first opened in place (refused if it is a link, a special file or a file of several
+    names) and emptied only once the lock is held (the pid of a sweep that holds it stays readable)."""
     path = out / ".lock"
     try:
         handle = open_output(path, "ab", buffering=0)
@@ -774,27 +772,25 @@ def _sweep_lock(out: Path) -> Iterator[None]:
             raise OutputError(f"{path}: cannot lock the output folder: {exc.strerror}; remove it or choose "
                               f"another output folder") from None
         raise OutputError(f"{out}: cannot write in the output folder: {exc.strerror or exc}") from None
+    lock = filelock.FileLock(path, timeout=0)
     with handle:
-        fd = handle.fileno()
         try:
-            if fcntl is not None:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            else:
-                import msvcrt
-
-                msvcrt.locking(fd, msvcrt.LK_NBLCK, 1)
-        except OSError as exc:
-            if exc.errno not in (errno.EAGAIN, errno.EACCES, errno.EWOULDBLOCK, errno.EDEADLK):
-                raise OutputError(f"{path}: cannot lock the output folder: {exc.strerror or exc}") from None
+            lock.acquire()
+        except filelock.Timeout:
             holder = _lock_holder(path)
             raise SweepBusyError(f"{out} is in use by another sweep ({f'pid {holder}' if holder else 'pid unknown'}); "
                                  f"wait for it to end or choose another output folder") from None
-        try:
-            os.ftruncate(fd, 0)
-            handle.write(f"{os.getpid()}\n".encode())
         except OSError as exc:
-            raise OutputError(f"{path}: cannot write the sweep's pid: {exc.strerror or exc}") from None
-        yield
+            raise OutputError(f"{path}: cannot lock the output folder: {exc.strerror or exc}") from None
+        try:
+            try:
+                os.ftruncate(handle.fileno(), 0)
+                handle.write(f"{os.getpid()}\n".encode())
+            except OSError as exc:
+                raise OutputError(f"{path}: cannot write the sweep's pid: {exc.strerror or exc}") from None
+            yield
+        finally:
+            lock.release()
 
 
 def _lock_holder(path: Path) -> str | None:
@@ -946,48 +942,33 @@ def _kept(store: _RunStore) -> str:
             f"resumes from them")
 
 
-class _Progress:
-    """A bar redrawn in place on a terminal; elsewhere (a log, a pipe) a plain line per tenth done."""
+LARGE_SWEEP_RUNS = 200
+"""A sweep of at least this many runs to fly states their number and its expected time first."""
+# The paper preset (640 testbed runs of 1 to 4 drones, 4.8 CPU-minutes): about 0.18 CPU-seconds per
+# drone and run; larger maps take longer missions, roughly with the square root of their cells.
+_SECONDS_PER_DRONE_RUN = 0.18
+_TESTBED_CELLS = 6
 
-    def __init__(self, total: int, already: int, stream=None) -> None:
-        # sys.stderr now, not when the module was imported (it may have been replaced since)
-        self.total, self.done, self.stream = total, already, stream or sys.stderr
-        isatty = getattr(self.stream, "isatty", None)
-        self.terminal = bool(isatty and isatty())
-        self.tenths = -1
-        self.already = already
-        self.start = time.perf_counter()
-        self.show()
 
-    def step(self) -> None:
-        self.done += 1
-        self.show()
+def expected_seconds(runs: Iterable[Run]) -> float:
+    """A rough estimate of the CPU-seconds ``runs`` take (see :data:`LARGE_SWEEP_RUNS`)."""
+    from .missions import resolve_mission
 
-    def interrupted(self) -> None:
-        if self.terminal and self.done < self.total:  # end the bar's line before the error's
-            self.stream.write("\n")
+    cells: dict[str, int] = {}
+    total = 0.0
+    for run in runs:
+        if run.mission not in cells:
+            try:
+                cells[run.mission] = len(resolve_mission(run.mission).requirements)
+            except (OSError, ValueError):  # its runs will say what is wrong
+                cells[run.mission] = _TESTBED_CELLS
+        total += _SECONDS_PER_DRONE_RUN * run.n_drones * math.sqrt(cells[run.mission] / _TESTBED_CELLS)
+    return total
 
-    def show(self) -> None:
-        if not self.total:
-            return
-        frac = self.done / self.total
-        elapsed = time.perf_counter() - self.start
-        ran = self.done - self.already
-        pace = f", {ran / elapsed:.2f} runs/s, {(self.total - self.done) * elapsed / ran:.0f} s left" \
-            if ran and elapsed > 0 and self.done < self.total else ""
-        line = f"{self.done}/{self.total} runs, {elapsed:.0f} s{pace}"
-        if not self.terminal:
-            tenths = int(10 * frac)
-            if tenths > self.tenths:
-                self.tenths = tenths
-                self.stream.write(line + "\n")
-                self.stream.flush()
-            return
-        bar = "#" * int(30 * frac)
-        self.stream.write(f"\r[{bar:<30}] {line}\033[K")
-        if self.done >= self.total:
-            self.stream.write("\n")
-        self.stream.flush()
+
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.0f} minutes" if seconds < 5400 else \
+        f"{seconds / 3600:.1f} hours"
 
 
 def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | None = None, use_ray: bool = False,
@@ -1031,7 +1012,13 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
             runs, flown = _plan(config, trust, insist)
             missing = [r for r in runs if r.key not in store.rows]
             todo = missing if limit is None else missing[:limit]
-            bar = _Progress(len(runs), len(runs) - len(missing)) if progress else None
+            pool = workers or os.cpu_count() or 1
+            if len(todo) >= LARGE_SWEEP_RUNS:
+                note(f"{len(todo):,} runs to fly ({len(runs) - len(missing):,} of {len(runs):,} already done): "
+                     f"about {_duration(expected_seconds(todo) / (1 if use_ray else pool))} on "
+                     f"{'Ray' if use_ray else f'{pool} worker' + ('s' if pool > 1 else '')} (a rough estimate; "
+                     f"the progress shows the rate as it goes)")
+            bar = Progress(len(runs), len(runs) - len(missing), desc="sweep", unit="runs") if progress else None
 
             def keep(row: dict) -> None:
                 try:
@@ -1040,16 +1027,18 @@ def sweep(config: SweepConfig, out_dir: str | os.PathLike, *, workers: int | Non
                     raise OutputError(f"{store.path}: cannot append the run {row['key']}: {exc.strerror or exc}; "
                                       + _kept(store)) from None
                 if bar:
-                    bar.step()
+                    bar.update()
 
             try:
-                _execute(todo, keep, workers or os.cpu_count() or 1, use_ray, ray_address)
+                _execute(todo, keep, pool, use_ray, ray_address)
             except BaseException:  # the finished runs are written even when a run or a write fails
                 if bar:
-                    bar.interrupted()
+                    bar.close()
                 with contextlib.suppress(OSError):  # if this fails too, results.csv keeps its last version
                     _write_results(out, store.rows_of(runs), config, flown)
                 raise
+            if bar:
+                bar.close()
             rows = store.rows_of(runs)
             try:
                 _write_results(out, rows, config, flown)

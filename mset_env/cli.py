@@ -95,7 +95,7 @@ def _env_options(args) -> dict:
     for key in env:
         if key not in SETTINGS.names():
             raise ValueError(f"--env {key}=...: {key!r} is no env setting{did_you_mean(key, SETTINGS.names())} "
-                             f"(README, 'Settings and their bounds')")
+                             f"(docs/environment.md, 'Settings and their bounds')")
     return env
 
 
@@ -320,7 +320,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     commands = {"demo": _demo, "bench": _bench, "epos": _epos, "run": _run, "train": _train, "fly": _fly,
                 "energy": _energy, "ids": _ids, "export-model": _export_model}
     with _sigterm_as_interrupt():
-        return commands[args.command](args)
+        try:
+            return commands[args.command](args)
+        except BrokenPipeError:  # the reader went away (`mset ids | head`): stop quietly, as Unix tools do
+            with contextlib.suppress(OSError, ValueError):
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+            return 1
 
 
 @contextlib.contextmanager
@@ -360,7 +365,7 @@ def _train_benchmarl(overrides: list[str]) -> int:
         from mset_env.train.benchmarl_task import main as benchmarl_main
     except ImportError as exc:
         print(f"mset train benchmarl: {exc}; install the benchmarl extra in its own environment "
-              f"(README, \"Training with BenchMARL\")", file=sys.stderr)
+              f"(docs/training.md, \"Training with BenchMARL\")", file=sys.stderr)
         return 2
     try:
         benchmarl_main(overrides)

@@ -36,7 +36,8 @@ import numpy as np
 from mset_env.baselines.mset_flights import (PAPER_ERA, MsetConstants, mset_potential_fields, mset_schedule,
                                              mset_stops, planned_mismatch_pct, planned_stats)
 from mset_env.baselines.mset_plans import generate_mset_plans, mset_selection
-from mset_env.bench import OutputError, _end_with_parent, _prepare_folder, _Progress, _sweep_lock
+from mset_env.bench import OutputError, _end_with_parent, _prepare_folder, _sweep_lock
+from mset_env.progress import Progress
 from mset_env.files import atomic_output, open_output
 from mset_env.missions import mset_random
 from mset_env.sim.checks import check_count
@@ -129,7 +130,8 @@ def run(config: MsetResultsConfig, out_dir: str | os.PathLike, *, workers: int |
         store = out / "runs.jsonl"
         done = _read_store(store, config.digest())
         todo = [case for case in config.cases() if _key(case) not in done]
-        bar = _Progress(len(config.cases()), len(config.cases()) - len(todo)) if progress else None
+        bar = Progress(len(config.cases()), len(config.cases()) - len(todo), desc="mset-results", unit="runs") \
+            if progress else None
         try:
             with open_output(store, "a") as handle:
                 if store.stat().st_size and not store.read_bytes().endswith(b"\n"):
@@ -139,13 +141,15 @@ def run(config: MsetResultsConfig, out_dir: str | os.PathLike, *, workers: int |
                     handle.flush()
                     done[key] = rows
                     if bar:
-                        bar.step()
+                        bar.update()
         except OSError as exc:
             raise OutputError(f"{store}: cannot record the finished maps: {exc.strerror or exc}") from None
         except BaseException:
             if bar:
-                bar.interrupted()
+                bar.close()
             raise
+        if bar:
+            bar.close()
         rows = [row for case in config.cases() for row in done[_key(case)]]
         _write_outputs(out, rows, config)
     return rows

@@ -3,7 +3,7 @@
     python scripts/bench_benchmarl.py [--task testbed] [--frames 300000] [--algorithms mappo ippo]
                                       [--seeds 0] [--worlds 60] [--epochs 45] [--out bench-benchmarl]
 
-Needs the benchmarl extra (its own environment; README, "Training with BenchMARL"). Each
+Needs the benchmarl extra (its own environment; docs/training.md, "Training with BenchMARL"). Each
 (algorithm, seed) trains BenchMARL's algorithm with its own yaml defaults (MLP 256x256 actor and
 critic, 6,000 frames per iteration, ``--epochs`` passes over them (BenchMARL's default 45) in
 minibatches of 400, lr 5e-5) on ``--worlds`` worlds of the task's

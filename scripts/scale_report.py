@@ -2,13 +2,13 @@
 
     python scripts/scale_report.py SWEEP_FOLDER [--figures docs] [--mset-results DIR]
 
-Prints the README's "Swarm scale" table (means over the maps of each map size and N: mismatch of
+Prints the "Swarm scale" table of docs/fidelity.md (means over the maps of each map size and N: mismatch of
 the four methods, EPOS-PF / EPOS, completion, EPOS-PF's contacts, risk ratios) and writes one
 four-panel figure per map size, ``scale-<R>x<C>.png`` (mismatch, risk ratio, contacts and completion
 against N). With ``--mset-results``, a folder of M-SET's own committed results
 (``random_<R>x<C>_results.csv``, e.g. its ``experiments/results/0.25 with pf improvements``), it
 prints M-SET's means for the same map sizes and N beside ours (M-SET scores its runs on planned
-paths; see the README's "Fidelity to M-SET").
+paths; see docs/fidelity.md).
 """
 
 from __future__ import annotations

@@ -622,3 +622,25 @@ def test_a_sweep_generates_each_maps_plans_once_for_all_the_methods_that_fly_the
     assert len(rows) == 6
     by_map = {m: sum(r["plans_generated"] for r in rows if r["map"] == m) for m in (0, 1)}
     assert by_map == {0: 1, 1: 1}
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_a_large_sweep_states_its_run_count_and_expected_time_before_it_starts(tmp_path, capsys, monkeypatch):
+    def stop(*args):
+        raise _Stop
+
+    monkeypatch.setattr(bench, "_execute", stop)  # the note comes before any run is flown
+    large = bench.SweepConfig(methods=("greedy-pf",), drones=(1, 2), maps=tuple(range(100)), max_cycles=20)
+    with pytest.raises(_Stop):
+        bench.sweep(large, tmp_path / "a", workers=2)
+    err = capsys.readouterr().err
+    expected = bench.expected_seconds(bench.plan_runs(large)) / 2
+    assert "note: 200 runs to fly (0 of 200 already done): about " in err and " on 2 workers" in err
+    assert f"about {expected:.0f} s on" in err  # 200 runs x 1.5 drones x 0.18 s / 2 workers
+    small = dataclasses.replace(large, maps=tuple(range(99)))  # 198 runs: under the threshold
+    with pytest.raises(_Stop):
+        bench.sweep(small, tmp_path / "b", workers=2)
+    assert "runs to fly" not in capsys.readouterr().err

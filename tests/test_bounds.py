@@ -94,9 +94,9 @@ def test_the_tables_of_the_settings_are_derived_from_their_declarations():
 
     from mset_env.sim.settings import ENV_SETTINGS, WORLD_SETTINGS, markdown_table
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    page = (Path(__file__).resolve().parents[1] / "docs" / "environment.md").read_text(encoding="utf-8")
     for table in (ENV_SETTINGS, WORLD_SETTINGS):
-        assert markdown_table(table) in readme, "regenerate the README's tables: python -m mset_env.sim.settings"
+        assert markdown_table(table) in page, "regenerate the tables of docs/environment.md: python -m mset_env.sim.settings"
     doc = "\n".join(line.strip() for line in WorldConfig.__doc__.splitlines())
     assert markdown_table(WORLD_SETTINGS) in doc
     assert "\n".join(line.strip() for line in markdown_table(ENV_SETTINGS).splitlines()) in \

@@ -95,14 +95,16 @@ def test_a_mistyped_env_setting_is_one_line_with_a_suggestion(command, capsys, t
     assert len(err.splitlines()) == 1 and "TypeError" not in err
 
 
+@pytest.mark.slow
 def test_progress_off_a_terminal_is_plain_lines_with_rate_and_time_left(tmp_path):
     cmd = [sys.executable, "-m", "mset_env.cli", "bench", "--preset", "mset-results", "--maps", "0-4",
            "--drones", "2", "--out", str(tmp_path / "r"), "--workers", "1"]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    lines = [line for line in out.stderr.splitlines() if " runs, " in line]
-    assert "\r" not in out.stderr and lines[0].startswith("0/10 runs") and lines[-1].startswith("10/10 runs")
-    assert any("runs/s" in line and "s left" in line for line in lines)
+    lines = [line for line in out.stderr.splitlines() if " runs (" in line]
+    assert "\r" not in out.stderr and lines[0].startswith("mset-results: 0/10 runs (0%)")
+    assert lines[-1].startswith("mset-results: 10/10 runs (100%)")
+    assert any("runs/s" in line and " left" in line and " elapsed" in line for line in lines)
     assert len(lines) <= 11  # one line per tenth at most
 
 
@@ -135,3 +137,10 @@ def test_a_bare_map_count_warns_with_both_spellings_and_the_run_count(capsys, tm
     assert "deprecated" not in capsys.readouterr().err
     assert main([*run, "--maps", "2", "--missions", "nowhere", "--out", str(tmp_path / "d")]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1  # an error stays one line
+
+
+def test_a_reader_that_goes_away_ends_the_command_quietly():
+    proc = subprocess.Popen([sys.executable, "-m", "mset_env.cli", "ids"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE)
+    proc.stdout.close()  # as `mset ids | head -0` does
+    assert proc.wait(timeout=60) == 1 and proc.stderr.read() == b""

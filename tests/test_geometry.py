@@ -130,7 +130,8 @@ def test_hex_lattice_is_the_reference_one(rings):
     assert np.array_equal(geometry.hex_lattice(rings), reference_hex_lattice(rings))
 
 
-@pytest.mark.parametrize("name, make, sizes", CASES, ids=[c[0] for c in CASES])
+@pytest.mark.parametrize("name, make, sizes", [pytest.param(*c, marks=pytest.mark.slow) if len(c[2]) > 40 else c
+                                               for c in CASES], ids=[c[0] for c in CASES])
 def test_start_positions_are_bit_identical_to_the_reference(name, make, sizes):
     mission = make()
     for n in sizes:

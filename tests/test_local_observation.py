@@ -81,7 +81,7 @@ def test_a_vector_env_in_the_local_observation_equals_single_envs_and_workers(tm
     sharded.close()
 
 
-@pytest.mark.parametrize("action_mode", ["velocity", "waypoint"])
+@pytest.mark.parametrize("action_mode", ["velocity", pytest.param("waypoint", marks=pytest.mark.slow)])
 def test_pettingzoo_api_and_seed_tests_in_the_local_observation(action_mode):
     with warnings.catch_warnings():
         warnings.simplefilter("error")

@@ -71,6 +71,7 @@ def test_msets_methods_fly_its_stops_after_its_own_avoidance():
         make_policy("mset-epos", constants={"min_distance_m": 0.25})
 
 
+@pytest.mark.slow
 def test_every_planned_method_reports_the_planned_view_and_others_none():
     for method in ("epos", "epos-ca", "epos-pf", "greedy-pf", "mset-epos"):
         policy, _ = _fly(method)
@@ -83,6 +84,7 @@ def test_every_planned_method_reports_the_planned_view_and_others_none():
     assert epos.planned_view() == pf.planned_view()  # online avoidance: the plan is EPOS's
 
 
+@pytest.mark.slow
 def test_the_benchmark_rows_carry_both_views_and_a_planned_figure(tmp_path):
     config = bench.SweepConfig(methods=("epos", "mset-epos-ca", "random"), drones=(2,), maps=(0, 1))
     rows = bench.sweep(config, tmp_path, workers=1, progress=False, report=True)

@@ -78,6 +78,7 @@ def test_bad_settings_are_named():
         MsetResultsConfig(maps=(-1,))
 
 
+@pytest.mark.slow
 def test_the_cli_runs_the_preset_and_refuses_what_it_does_not_take(tmp_path):
     cmd = [sys.executable, "-m", "mset_env.cli", "bench", "--preset", "mset-results", "--maps", "0-1",
            "--drones", "1", "2", "--out", str(tmp_path / "r"), "--workers", "1"]

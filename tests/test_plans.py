@@ -191,7 +191,7 @@ def _digest(plan_sets) -> str:
 @pytest.mark.slow
 def test_plans_are_the_ones_the_benchmark_tables_were_made_with():
     """Golden digests of routes, hovers and energies (to 1e-6): the testbed's maps 0..39 at N = 1..4
-    (exact tours; the README's tables), 5x5 grids with tours of up to 25 cells, and an 8x8 grid
+    (exact tours; the tables of docs/methods.md), 5x5 grids with tours of up to 25 cells, and an 8x8 grid
     with 1 m cells whose long routes are cut to fit the battery."""
     testbed = (generate_plans(mset_env.testbed(seed=m), n, seed=m) for n in (1, 2, 3, 4) for m in range(40))
     assert _digest(testbed) == "29765e41ec6e49cd"

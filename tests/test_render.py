@@ -127,7 +127,7 @@ def test_recordings_are_timed_by_simulated_time(tmp_path):
         Recording(speed=0)
 
 
-@pytest.mark.parametrize("policy", ["ppo-testbed", "epos-pf"])
+@pytest.mark.parametrize("policy", ["ppo-testbed", pytest.param("epos-pf", marks=pytest.mark.slow)])
 def test_mset_run_renders_at_least_ten_seconds_of_playback(policy, tmp_path):
     from PIL import Image
 

@@ -120,7 +120,7 @@ def test_seeds_budget_checkpoints_evaluation_resume_and_tensorboard_from_the_com
                  "--checkpoint-every", "512", "--eval-every", "512", "--seeds", "0", "1", "--log", "tensorboard",
                  "--reward-weight", "risk=4", "--out", str(out)]) == 0
     err = capsys.readouterr().err
-    assert "training: 1,024/1,024 timesteps (100%)" in err and "ETA" in err  # plain lines off a terminal
+    assert "training: 1024/1024 timesteps (100%)" in err and " left" in err  # plain lines off a terminal
     weights = {}
     for seed in (0, 1):
         run = out / f"seed-{seed}"

@@ -1,4 +1,4 @@
-"""Rendering: RGB frames drawn with NumPy (headless), a pygame-ce window, GIF/MP4 export.
+"""Rendering: RGB frames drawn with Pillow (headless), a pygame-ce window, GIF/MP4 export.
 
 Frames show the cells (shade = requirement, green fill from the bottom = sensing progress, capped
 at the cell's top; over-sensed cells get a red frame), the bases, each drone with its risk radius
@@ -55,6 +55,10 @@ _HUD_DRONES_PER_ROW = 4
 _HUD_TEXT = (30, 30, 30)
 
 
+def _rgb(colour) -> tuple[int, int, int]:
+    return tuple(int(v) for v in colour)
+
+
 def _font(size: int):
     from PIL import ImageFont
 
@@ -68,7 +72,13 @@ def _drone_state(world, i: int) -> str:
 
 
 class Renderer:
-    """Draws frames of a world on a fixed canvas (``width`` pixels wide, aspect from the arena)."""
+    """Draws frames of a world on a fixed canvas (``width`` pixels wide, aspect from the arena),
+    with Pillow's ``ImageDraw``.
+
+    Frames are drawn only when recording, never in training's steps: a 640-pixel map of the
+    testbed with 4 drones takes 2.3 ms (as the NumPy-mask drawing it replaced), of a 10x10 grid
+    with 16 drones 4.6 ms (2.2 ms with the masks; Pillow's copy and array export of the canvas are
+    most of the difference); the heads-up display's text adds about 5 ms either way."""
 
     def __init__(self, mission: Mission, width: int = 640, risk_radius_m: float = 0.25) -> None:
         self.mission = mission
@@ -78,7 +88,7 @@ class Renderer:
         self.height = int(round((ymax - ymin) * self.scale))
         self.origin = (xmin, ymax)
         self.risk_radius_m = risk_radius_m
-        self._yy, self._xx = np.mgrid[0:self.height, 0:self.width]
+        self._cells = np.asarray(mission.cell_bounds(), np.float64).reshape(-1, 4)  # x0, y0, x1, y1
         self._background = self._draw_background()
         self._window = None
         self._clock = None
@@ -88,52 +98,31 @@ class Renderer:
         return np.stack([(xy[..., 0] - self.origin[0]) * self.scale,
                          (self.origin[1] - xy[..., 1]) * self.scale], axis=-1)
 
-    def _rect(self, img, lo, hi, colour, outline: int = 0) -> None:
-        (x0, y1), (x1, y0) = self.to_px(lo), self.to_px(hi)
-        x0, x1 = int(np.clip(round(x0), 0, self.width)), int(np.clip(round(x1), 0, self.width))
-        y0, y1 = int(np.clip(round(y0), 0, self.height)), int(np.clip(round(y1), 0, self.height))
-        if outline:
-            img[y0:y0 + outline, x0:x1] = colour
-            img[max(y1 - outline, 0):y1, x0:x1] = colour
-            img[y0:y1, x0:x0 + outline] = colour
-            img[y0:y1, max(x1 - outline, 0):x1] = colour
-        else:
-            img[y0:y1, x0:x1] = colour
+    def _boxes(self, lo, hi) -> np.ndarray:
+        """The pixel boxes ``(..., 4)`` (left, top, right, bottom) of the world rectangles ``lo``..``hi``."""
+        lo_px, hi_px = self.to_px(lo), self.to_px(hi)
+        return np.stack([lo_px[..., 0], hi_px[..., 1], hi_px[..., 0] - 1, lo_px[..., 1] - 1], axis=-1)
 
-    def _disc(self, img, centre_px, radius_px, colour, ring: float = 0.0) -> None:
+    def _circle(self, draw, centre_px, radius_px: float, **style) -> None:
         cx, cy = centre_px
-        r = radius_px + 1
-        x0, x1 = int(max(cx - r, 0)), int(min(cx + r + 1, self.width))
-        y0, y1 = int(max(cy - r, 0)), int(min(cy + r + 1, self.height))
-        if x0 >= x1 or y0 >= y1:
-            return
-        d = np.hypot(self._xx[y0:y1, x0:x1] - cx, self._yy[y0:y1, x0:x1] - cy)
-        mask = np.abs(d - radius_px) <= ring if ring else d <= radius_px
-        img[y0:y1, x0:x1][mask] = colour
+        draw.ellipse((cx - radius_px, cy - radius_px, cx + radius_px, cy + radius_px), **style)
 
-    def _draw_background(self) -> np.ndarray:
-        img = np.empty((self.height, self.width, 3), np.uint8)
-        img[:] = _BACKGROUND
+    def _draw_background(self):
+        from PIL import Image, ImageDraw
+
+        img = Image.new("RGB", (self.width, self.height), _rgb(_BACKGROUND))
+        draw = ImageDraw.Draw(img)
         m = self.mission
         req = m.requirements
         level = req / req.max() if req.max() > 0 else np.zeros_like(req)
-        bounds = m.cell_bounds()
-        for (x0, y0, x1, y1), lv in zip(bounds, level):
-            colour = (_CELL_LOW + (_CELL_HIGH - _CELL_LOW) * lv).astype(np.uint8)
-            self._rect(img, (x0, y0), (x1, y1), colour)
-            self._rect(img, (x0, y0), (x1, y1), _RING, outline=1)
-        if m.obstacles:
-            from matplotlib.path import Path as _Path
-
-            pts = np.column_stack([self._xx.ravel() / self.scale + self.origin[0],
-                                   self.origin[1] - self._yy.ravel() / self.scale])
-            for poly in m.obstacles:
-                inside = _Path(poly).contains_points(pts).reshape(self.height, self.width)
-                img[inside] = _OBSTACLE
+        for box, lv in zip(self._boxes(self._cells[:, :2], self._cells[:, 2:]).tolist(), level):
+            draw.rectangle(box, fill=_rgb(_CELL_LOW + (_CELL_HIGH - _CELL_LOW) * lv), outline=_rgb(_RING))
+        for poly in m.obstacles:
+            draw.polygon([tuple(p) for p in self.to_px(np.asarray(poly))], fill=_rgb(_OBSTACLE))
         half = 0.04
         for b in m.bases:
-            self._rect(img, b - half, b + half, _BASE, outline=2)
-        img[:2], img[-2:], img[:, :2], img[:, -2:] = _WALL, _WALL, _WALL, _WALL
+            draw.rectangle(self._boxes(b - half, b + half).tolist(), outline=_rgb(_BASE), width=2)
+        draw.rectangle((0, 0, self.width - 1, self.height - 1), outline=_rgb(_WALL), width=2)
         return img
 
     def frame(self, world, trails: Sequence[Sequence[tuple[float, float]]] = (),
@@ -159,7 +148,7 @@ class Renderer:
         from PIL import Image, ImageDraw
 
         n = world.n
-        panel = Image.new("RGB", (self.width, self.hud_height(n)), tuple(int(v) for v in _BACKGROUND))
+        panel = Image.new("RGB", (self.width, self.hud_height(n)), _rgb(_BACKGROUND))
         draw = ImageDraw.Draw(panel)
         font = _font(12)
         m = self.mission
@@ -177,54 +166,54 @@ class Renderer:
         for i in range(n):
             row, col = divmod(i, _HUD_DRONES_PER_ROW)
             x, y = 6 + col * column, 4 + (2 + row) * _HUD_LINE_PX
-            colour = tuple(int(v) for v in _PALETTE[i % len(_PALETTE)])
+            colour = _rgb(_PALETTE[i % len(_PALETTE)])
             draw.rectangle((x, y + 2, x + 9, y + 11), fill=colour)
             draw.text((x + 14, y), f"{i}: {battery[i] * 100:3.0f} % {_drone_state(world, i)}", fill=_HUD_TEXT,
                       font=font)
         return np.asarray(panel, np.uint8)
 
     def _map(self, world, trails, arrows) -> np.ndarray:
+        from PIL import ImageDraw
+
         img = self._background.copy()
+        draw = ImageDraw.Draw(img)
         m = self.mission
-        bounds = m.cell_bounds()
         sensed = world.sensing_s / m.seconds_per_unit
-        for (x0, y0, x1, y1), s, r in zip(bounds, sensed, m.requirements):
-            if s <= 0:
-                continue
-            frac = min(s / r, 1.0) if r > 0 else 1.0
-            self._rect(img, (x0 + 0.01, y0 + 0.01), (x1 - 0.01, y0 + 0.01 + (y1 - y0 - 0.02) * frac), _SENSED)
-            if r > 0 and s > r * 1.0001:
-                self._rect(img, (x0, y0), (x1, y1), _OVER, outline=2)
+        req = m.requirements
+        shown = np.flatnonzero(sensed > 0)
+        if shown.size:
+            x0, y0, x1, y1 = self._cells[shown].T
+            frac = np.where(req[shown] > 0, np.minimum(sensed[shown] / np.where(req[shown] > 0, req[shown], 1), 1), 1)
+            lo = np.column_stack([x0 + 0.01, y0 + 0.01])
+            hi = np.column_stack([x1 - 0.01, y0 + 0.01 + (y1 - y0 - 0.02) * frac])
+            for box in self._boxes(lo, hi).tolist():
+                draw.rectangle(box, fill=_rgb(_SENSED))
+            over = (req[shown] > 0) & (sensed[shown] > req[shown] * 1.0001)
+            for box in self._boxes(self._cells[shown[over], :2], self._cells[shown[over], 2:]).tolist():
+                draw.rectangle(box, outline=_rgb(_OVER), width=2)
         for k, trail in enumerate(trails):
             if len(trail) > 1:
-                px = np.round(self.to_px(np.asarray(trail))).astype(int)
-                ok = (px[:, 0] >= 0) & (px[:, 0] < self.width) & (px[:, 1] >= 0) & (px[:, 1] < self.height)
-                px = px[ok]
-                img[px[:, 1], px[:, 0]] = _PALETTE[k % len(_PALETTE)] // 2 + 100
+                draw.line(self.to_px(np.asarray(trail)).ravel().tolist(),
+                          fill=_rgb(_PALETTE[k % len(_PALETTE)] // 2 + 100), width=1)
         for pts, vecs in arrows:
-            self._arrows(img, np.asarray(pts), np.asarray(vecs))
+            pts = np.asarray(pts, np.float64)
+            ends = np.concatenate([self.to_px(pts), self.to_px(pts + np.asarray(vecs, np.float64) * 0.05)], axis=1)
+            for segment in ends.tolist():
+                draw.line(segment, fill=_rgb(_ARROW), width=1)
         at_risk = np.zeros(world.n, bool)
         ri, rj, _ = world.pairs_within(world.config.risk_radius_m)
         at_risk[ri] = True
         at_risk[rj] = True
-        radius_px = world.preset.radius_m * self.scale
+        radius_px = max(world.preset.radius_m * self.scale, 2.0)
         risk_px = self.risk_radius_m * self.scale
-        for i, p in enumerate(self.to_px(world.pos)):
+        for i, p in enumerate(self.to_px(world.pos).tolist()):
             if not world.landed[i]:
-                self._disc(img, p, risk_px, _RISK if at_risk[i] else _RING, ring=0.6)
+                self._circle(draw, p, risk_px, outline=_rgb(_RISK if at_risk[i] else _RING), width=1)
             colour = _PALETTE[i % len(_PALETTE)]
             if world.landed[i]:
-                colour = (colour // 2 + 90).astype(np.uint8)
-            self._disc(img, p, max(radius_px, 2.0), colour)
-        return img
-
-    def _arrows(self, img, pts: np.ndarray, vecs: np.ndarray) -> None:
-        steps = np.linspace(0.0, 1.0, 8)
-        for p, v in zip(pts, vecs):
-            seg = p[None] + steps[:, None] * v[None] * 0.05
-            px = np.round(self.to_px(seg)).astype(int)
-            ok = (px[:, 0] >= 0) & (px[:, 0] < self.width) & (px[:, 1] >= 0) & (px[:, 1] < self.height)
-            img[px[ok, 1], px[ok, 0]] = _ARROW
+                colour = colour // 2 + 90
+            self._circle(draw, p, radius_px, fill=_rgb(colour))
+        return np.asarray(img, np.uint8)
 
     def show(self, frame: np.ndarray, fps: int = 10) -> None:
         """Show a frame in a pygame-ce window (the ``render`` extra)."""

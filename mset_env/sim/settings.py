@@ -5,7 +5,7 @@
 wind) are the one place a setting is written. From them come the constructors' checks
 (:func:`~mset_env.sim.core.make_settings`, ``WorldConfig``), their signatures and argument tables,
 ``--env KEY=VALUE`` names, the benchmark's per-run arguments (``per_run``), the settings a trained
-model flies in (``flight``) and the README's table (:func:`markdown_table`). Adding a setting is
+model flies in (``flight``) and the table of docs/environment.md (:func:`markdown_table`). Adding a setting is
 one :class:`Setting` here, plus the code that uses it.
 
 The checks are a few shared validators (:func:`count`, :func:`real`, :func:`choice`, ...): a
@@ -337,7 +337,7 @@ def check_all(table, values: Mapping[str, Any]) -> dict[str, Any]:
     return {s.name: s.check(s.name, values[s.name]) if s.name in values else s.default for s in table}
 
 
-if __name__ == "__main__":  # the README's tables: python -m mset_env.sim.settings
+if __name__ == "__main__":  # the tables of docs/environment.md: python -m mset_env.sim.settings
     print(markdown_table(ENV_SETTINGS))
     print()
     print(markdown_table(WORLD_SETTINGS))

@@ -4,7 +4,7 @@ its checkpoints and its held-out evaluation (stable-baselines3 callbacks).
 - :func:`mission_logger`: per rollout, the missions that ended (mismatch, completion, risk ratio,
   contacts, return per drone) and the episode cost per drone; under a cost budget the Lagrange
   multiplier's dual-ascent step (:mod:`mset_env.train.constraint`).
-- :func:`progress_bar`: timesteps with rate and ETA (tqdm on a terminal, plain lines elsewhere).
+- :func:`progress_bar`: timesteps with rate and time left (tqdm on a terminal, plain lines elsewhere).
 - :func:`checkpoints`: every K timesteps the SB3 zip (to resume from), its ``config.json`` (so the
   zip flies) and a weights-only model (``.npz`` + ``.json``, flown, exported and judged like a
   final model).
@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import json
 import re
-import sys
-import time
 from pathlib import Path
 from typing import Any, Callable
 
@@ -93,69 +91,38 @@ def mission_logger(costs):
     return MissionLogger()
 
 
-def _eta(seconds: float) -> str:
-    seconds = int(max(0, seconds))
-    return f"{seconds // 3600}:{seconds // 60 % 60:02d}:{seconds % 60:02d}"
-
-
 def progress_bar(total: int, stream=None, every_s: float = 30.0):
-    """Timesteps done of ``total`` with rate and ETA, and the last rollout's mismatch and cost:
-    a tqdm bar when ``stream`` (stderr) is a terminal, else a plain line every ``every_s`` seconds
-    and at the end."""
+    """Timesteps done of ``total`` with rate and time left, and the last rollout's mismatch and cost
+    (:class:`mset_env.progress.Progress`: a tqdm bar on a terminal, else a plain line at most every
+    ``every_s`` seconds and at the end)."""
+    from ..progress import Progress
 
-    class Progress(_base()):
+    class ProgressCallback(_base()):
         def _on_training_start(self) -> None:
-            self.stream = stream or sys.stderr
-            self.first = self.last = self.num_timesteps
-            self.start = self.shown = time.perf_counter()
-            self.bar = None
-            if self.stream.isatty():
-                from tqdm import tqdm
-
-                self.bar = tqdm(total=total, initial=self.first, unit="step", unit_scale=True, file=self.stream,
-                                dynamic_ncols=True, desc="training")
+            self.bar = Progress(total, min(self.num_timesteps, total), desc="training", unit="timesteps",
+                                stream=stream, every_s=every_s)
+            self.last = self.num_timesteps
 
         def _on_step(self) -> bool:
-            now = time.perf_counter()
-            if self.bar is not None:
-                self.bar.update(self.num_timesteps - self.last)
-            elif now - self.shown >= every_s:
-                self._line(now)
-            self.last = self.num_timesteps
+            at = min(self.num_timesteps, total)  # the last rollout ends past the total
+            if at > self.last:
+                self.bar.update(at - self.last)
+                self.last = at
             return True
 
         def _on_rollout_end(self) -> None:
-            if self.bar is not None:
-                self.bar.set_postfix(self._latest(), refresh=False)
-
-        def _latest(self) -> dict[str, str]:
             values = self.logger.name_to_value
             shown = {}
             for key, label, fmt in (("rollout/mismatch_pct", "mismatch", "{:.1f}%"), ("rollout/cost", "cost", "{:.4f}"),
                                     ("train/lagrange_multiplier", "lambda", "{:.2f}")):
                 if key in values:
                     shown[label] = fmt.format(values[key])
-            return shown
-
-        def _line(self, now: float) -> None:
-            done = self.num_timesteps - self.first
-            at = min(self.num_timesteps, total)  # the last rollout ends past the total
-            rate = done / max(now - self.start, 1e-9)
-            left = (total - at) / rate if rate > 0 else float("inf")
-            extra = "".join(f", {k} {v}" for k, v in self._latest().items())
-            eta = _eta(left) if left != float("inf") else "?"
-            self.stream.write(f"training: {at:,}/{total:,} timesteps ({100 * at / total:.0f}%), {rate:,.0f}/s, "
-                              f"ETA {eta}{extra}\n")
-            self.stream.flush()
-            self.shown = now
+            self.bar.set_postfix(shown)
 
         def _on_training_end(self) -> None:
-            if self.bar is not None:
-                self.bar.close()
-            else:
-                self._line(time.perf_counter())
+            self.bar.close()
 
-    return Progress()
+    return ProgressCallback()
 
 
 def checkpoints(every: int, folder: Path, save_weights: Callable[[Any, Path, dict], Path], state: Callable[[], dict]):

@@ -2,7 +2,7 @@
 
 The problem is ``max E[return]`` subject to ``E[episode cost per drone] <= budget``, where a step's
 cost is ``infos["cost"]`` (the drone's risk distance below D_min plus its new contacts, see the
-README's safety section). Its Lagrangian relaxation trains on the penalised reward
+docs/training.md, the safe recipe). Its Lagrangian relaxation trains on the penalised reward
 ``r - lambda * c``; between updates ``lambda`` climbs while the episodes of the last rollout cost
 more than the budget and falls (never below 0) while they cost less::
 

@@ -470,7 +470,7 @@ def train(config: SB3Config, out_dir: str | os.PathLike, progress: bool = False,
     zip with ``checkpoints/config.json``, and a weights-only model; see
     :mod:`mset_env.train.callbacks`). Returns the path of ``model.npz``.
 
-    ``progress`` shows timesteps with rate and ETA on stderr. ``resume`` continues from the newest
+    ``progress`` shows timesteps with rate and time left on stderr. ``resume`` continues from the newest
     checkpoint in ``out_dir`` (its weights, optimiser state, timesteps and Lagrange multiplier; the
     worlds start new episodes, so a resumed run is not the uninterrupted one bit for bit), up to
     ``config.timesteps`` in all. No file is written through a link planted at its name: the log
