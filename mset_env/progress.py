@@ -10,6 +10,7 @@ rate and time left (tqdm's own meter, so both read alike)::
 
 from __future__ import annotations
 
+import re
 import sys
 import time
 from typing import IO
@@ -18,7 +19,7 @@ from tqdm import tqdm
 
 __all__ = ["Progress"]
 
-_PLAIN = "{desc}: {n_fmt}/{total_fmt} {unit} ({percentage:.0f}%), {elapsed} elapsed, {rate_fmt}, {remaining} left{postfix}"
+_PLAIN = "{desc}: {n_fmt}/{total_fmt} {unit} ({percentage:.0f}%), {elapsed} elapsed, {rate_noinv_fmt}, {remaining} left{postfix}"
 
 
 class Progress:
@@ -80,5 +81,5 @@ class Progress:
         line = tqdm.format_meter(min(self.n, self.total), self.total, now - self.start, unit=f" {self.unit}",
                                  initial=self.initial, prefix=self.desc, bar_format=_PLAIN.replace(
                                      "{unit}", self.unit).replace("{postfix}", postfix))
-        self.stream.write(line + "\n")
+        self.stream.write(re.sub(" {2,}", " ", line) + "\n")  # tqdm pads the rate to 5 characters
         self.stream.flush()
