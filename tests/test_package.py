@@ -158,3 +158,12 @@ def test_a_non_editable_install_ships_and_imports_every_module(tmp_path):
     assert (target / "hydra_plugins" / "mset_env_benchmarl" / "__init__.py").is_file()
     tasks = sorted(p.name for p in (target / "mset_env" / "train" / "benchmarl_conf" / "task" / "mset").glob("*.yaml"))
     assert tasks == ["swarm.yaml", "testbed.yaml"]
+
+
+def test_every_case_the_fast_tier_leaves_to_the_slow_one_names_a_collected_test(request):
+    from conftest import COLLECTED, SLOW_CASES
+
+    collected = request.config.stash[COLLECTED]
+    if not {"test_package.py", "test_plans.py", "test_docs.py"} <= {name.split("::")[0] for name in collected}:
+        pytest.skip("only part of the suite was collected")
+    assert SLOW_CASES <= collected, sorted(SLOW_CASES - collected)

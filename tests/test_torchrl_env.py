@@ -5,13 +5,21 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
-pytest.importorskip("torchrl")
+import mset_env
 
-from torchrl.envs.utils import check_env_specs  # noqa: E402
+# The slow tier: importing TorchRL takes about 9 s, which the fast tier's collection would pay even
+# for deselected tests; so it is imported by the fixture, when a test of this module runs.
+pytestmark = pytest.mark.slow
 
-import mset_env  # noqa: E402
-from mset_env.train.torchrl_env import MsetTorchEnv  # noqa: E402
+
+@pytest.fixture(autouse=True, scope="module")
+def _torchrl():
+    global torch, check_env_specs, MsetTorchEnv
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("torchrl")
+    from torchrl.envs.utils import check_env_specs
+
+    from mset_env.train.torchrl_env import MsetTorchEnv
 
 
 def test_the_torchrl_env_is_the_vector_env_world_by_world():
