@@ -41,7 +41,6 @@ validation:
     unrecognized_links: warn
 markdown_extensions:
   - admonition
-  - attr_list
   - tables
   - toc:
       permalink: true
@@ -61,6 +60,7 @@ plugins:
           options:
             extensions:
               - docs/hooks/installed_subpackages.py:InstalledSubpackages
+              - docs/hooks/installed_subpackages.py:PlainRoles
             docstring_style: google
             docstring_options:
               warn_missing_types: false
