@@ -50,7 +50,7 @@ markdown_extensions:
       base_path: ["."]
       check_paths: true
 hooks:
-  - docs/hooks/readme.py
+  - docs/hooks/pages.py
 plugins:
   - search
   - mkdocstrings:
@@ -59,8 +59,8 @@ plugins:
         python:
           options:
             extensions:
-              - docs/hooks/installed_subpackages.py:InstalledSubpackages
-              - docs/hooks/installed_subpackages.py:PlainRoles
+              - docs/hooks/pages.py:InstalledSubpackages
+              - docs/hooks/pages.py:PlainRoles
             docstring_style: google
             docstring_options:
               warn_missing_types: false

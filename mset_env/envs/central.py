@@ -14,7 +14,7 @@ from gymnasium.vector.utils import batch_space
 
 from .workers import make_batch
 from ..sim.core import EnvSettings, SwarmCore, action_array, check_seed, make_settings
-from .parallel import VERSION_HISTORY, drone_spaces
+from .parallel import drone_spaces, with_version_history
 from .render import EnvRenderer, Frames
 from ..sim.report import MissionReport
 from .vector import RENDER_MODES, autoreset_value, batch_frames, check_render_mode, vector_infos
@@ -64,7 +64,7 @@ class MsetCentralEnv(gymnasium.Env):
     ## Version History
     """
 
-    __doc__ += "\n".join("    " + line if line else line for line in VERSION_HISTORY.splitlines()) + "\n"
+    __doc__ = with_version_history(__doc__)
 
     metadata = {"render_modes": ["rgb_array", "human"], "render_fps": 10}
 

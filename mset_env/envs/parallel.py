@@ -20,7 +20,7 @@ from ..sim.settings import ENV_SETTINGS, arguments_line, markdown_table, signatu
 from ..sim.task import DEFAULT_REWARD_WEIGHTS, ObservationLayout, settings_bounds, waypoint_actions
 
 __all__ = ["MsetParallelEnv", "drone_spaces", "parallel_env", "env", "raw_env", "DEFAULT_REWARD_WEIGHTS", "ACTION_MODES",
-           "ObservationLayout", "VERSION_HISTORY"]
+           "ObservationLayout", "VERSION_HISTORY", "with_version_history"]
 
 VERSION_HISTORY = """\
 - v2, later: in waypoint mode the state's command of a drone whose flight has ended is its own
@@ -47,6 +47,12 @@ VERSION_HISTORY = """\
   `env.unwrapped.report()`); wind gusts draw from their own seeded stream; unknown keywords raise
   Python's standard `TypeError`, bad values a `ValueError` naming the argument.
 - v0: first release."""
+
+
+def with_version_history(doc: str) -> str:
+    """``doc`` (a class docstring ending in its "## Version History" heading) with
+    :data:`VERSION_HISTORY` below the heading, at the docstring's indentation."""
+    return doc.rstrip(" ") + "".join(f"    {line}\n" if line else "\n" for line in VERSION_HISTORY.splitlines())
 
 
 def drone_spaces(settings: EnvSettings) -> tuple[spaces.Box, spaces.Space]:
@@ -204,7 +210,7 @@ class MsetParallelEnv(ParallelEnv):
     ## Version History
     """
 
-    __doc__ += "\n".join("    " + line if line else line for line in VERSION_HISTORY.splitlines()) + "\n"
+    __doc__ = with_version_history(__doc__)
     __doc__ = __doc__.replace("{arguments}", arguments_line("parallel_env", "render_mode=None").replace("\n", "\n    "))
     __doc__ = __doc__.replace("{settings}", markdown_table(ENV_SETTINGS).replace("\n", "\n    "))
 

@@ -21,7 +21,7 @@ from gymnasium.vector.utils import batch_space
 from .workers import make_batch
 from ..sim.core import make_settings
 from ..missions import Mission
-from .parallel import VERSION_HISTORY, drone_spaces
+from .parallel import drone_spaces, with_version_history
 from .render import Frames
 from ..sim.report import MissionReport
 
@@ -99,8 +99,9 @@ class MsetVectorEnv(VectorEnv):
     and reports are the same bytes for every P. A worker that dies raises
     `mset_env.envs.workers.WorkerError` in the parent and closes the env; `close()` stops the workers,
     and workers whose parent died exit by themselves. Workers are fresh interpreters, so scripts
-    need no `if __name__ == "__main__"` guard. It pays from a few hundred worlds (per step each
-    worker still pays the core's fixed cost of its NumPy calls).
+    need no `if __name__ == "__main__"` guard. It pays most from about a thousand worlds (two
+    workers: 1.4x to 1.9x at B = 1024, 1.2x to 1.6x at B = 256, on 2 cores; per step each worker
+    still pays the core's fixed cost of its NumPy calls).
 
     ## Seeding and autoreset
     `reset(seed=s)` seeds env `i` with `s + i` (a list gives one seed per env; None draws fresh
@@ -135,7 +136,7 @@ class MsetVectorEnv(VectorEnv):
     ## Version History
     """
 
-    __doc__ += "\n".join("    " + line if line else line for line in VERSION_HISTORY.splitlines()) + "\n"
+    __doc__ = with_version_history(__doc__)
 
     metadata = {"render_modes": list(RENDER_MODES), "render_fps": 10, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
