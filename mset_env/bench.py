@@ -65,6 +65,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Mapping
 
+import filelock
 import numpy as np
 
 from .sim.checks import is_integer, is_json_number
@@ -72,8 +73,6 @@ from .sim.settings import per_run_names
 from .progress import Progress
 from .files import (atomic_output, check_replaceable, load_json, open_output, parse_json, read_bounded,
                     remove_temporaries, shown)
-
-import filelock
 
 __all__ = ["SweepConfig", "SweepLimits", "LIMITS", "PRESETS", "Run", "RunError", "SweepConfigError",
            "OutputError", "SweepBusyError", "parse_maps", "check_settings", "read_config_file", "model_digest",
@@ -945,7 +944,9 @@ def _kept(store: _RunStore) -> str:
 LARGE_SWEEP_RUNS = 200
 """A sweep of at least this many runs to fly states their number and its expected time first."""
 # The paper preset (640 testbed runs of 1 to 4 drones, 4.8 CPU-minutes): about 0.18 CPU-seconds per
-# drone and run; larger maps take longer missions, roughly with the square root of their cells.
+# drone and run, in proportion to the map's cells. Measured per drone and run: 0.02 to 0.04 s for
+# weights-only models and 0.27 to 0.31 s for EPOS-PF on the testbed, 0.51 s for EPOS-PF on
+# mset-random3x3 with 16 drones; so the estimate is rough, and the progress line corrects it.
 _SECONDS_PER_DRONE_RUN = 0.18
 _TESTBED_CELLS = 6
 
@@ -962,7 +963,7 @@ def expected_seconds(runs: Iterable[Run]) -> float:
                 cells[run.mission] = len(resolve_mission(run.mission).requirements)
             except (OSError, ValueError):  # its runs will say what is wrong
                 cells[run.mission] = _TESTBED_CELLS
-        total += _SECONDS_PER_DRONE_RUN * run.n_drones * math.sqrt(cells[run.mission] / _TESTBED_CELLS)
+        total += _SECONDS_PER_DRONE_RUN * run.n_drones * cells[run.mission] / _TESTBED_CELLS
     return total
 
 
