@@ -164,6 +164,11 @@ def test_every_case_the_fast_tier_leaves_to_the_slow_one_names_a_collected_test(
     from conftest import COLLECTED, SLOW_CASES
 
     collected = request.config.stash[COLLECTED]
-    if not {"test_package.py", "test_plans.py", "test_docs.py"} <= {name.split("::")[0] for name in collected}:
+    if not {case.split("::")[0] for case in SLOW_CASES} <= {name.split("::")[0] for name in collected}:
         pytest.skip("only part of the suite was collected")
-    assert SLOW_CASES <= collected, sorted(SLOW_CASES - collected)
+    for case in SLOW_CASES:
+        base = case.split("[")[0]
+        cases = {name for name in collected if name.split("[")[0] == base}
+        assert cases, f"{case}: no such test"
+        # A case list that comes from ../shared is empty without it (pytest's one NOTSET case).
+        assert case in cases or cases == {f"{base}[NOTSET]"}, f"{case}: not a case of {base}"
