@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 __all__ = ["Progress"]
 
-_PLAIN = "{desc}: {n_fmt}/{total_fmt} {unit} ({percentage:.0f}%), {elapsed} elapsed, {rate_noinv_fmt}, {remaining} left{postfix}"
+_PLAIN = "{desc}: {n_fmt}/{total_fmt}{unit} ({percentage:.0f}%), {elapsed} elapsed, {rate_noinv_fmt}, {remaining} left{postfix}"
 
 
 class Progress:
@@ -77,9 +77,8 @@ class Progress:
         if not (force or tenth > self._tenth or now - self._shown_at >= self.every_s):
             return
         self._tenth, self._shown_at, self._shown_n = max(tenth, self._tenth), now, self.n
-        postfix = "".join(f", {k} {v}" for k, v in self.postfix.items())
         line = tqdm.format_meter(min(self.n, self.total), self.total, now - self.start, unit=f" {self.unit}",
-                                 initial=self.initial, prefix=self.desc, bar_format=_PLAIN.replace(
-                                     "{unit}", self.unit).replace("{postfix}", postfix))
+                                 initial=self.initial, prefix=self.desc, bar_format=_PLAIN,
+                                 postfix=", ".join(f"{k} {v}" for k, v in self.postfix.items()) or None)
         self.stream.write(re.sub(" {2,}", " ", line) + "\n")  # tqdm pads the rate to 5 characters
         self.stream.flush()

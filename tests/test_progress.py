@@ -26,12 +26,12 @@ def test_a_job_stopped_early_ends_with_a_line_of_where_it_stopped_and_its_facts(
     out = io.StringIO()
     bar = Progress(1000, desc="training", unit="timesteps", stream=out, every_s=3600)
     bar.update(5)
-    bar.set_postfix({"mismatch": "12.5%"})
+    bar.set_postfix({"mismatch": "12.5% {of 1}"})  # braces are text, not a field
     bar.update(5)
     bar.close()
     lines = out.getvalue().splitlines()
     assert len(lines) == 2 and lines[-1].startswith("training: 10/1000 timesteps (1%)")
-    assert lines[-1].endswith("left, mismatch 12.5%")
+    assert lines[-1].endswith("left, mismatch 12.5% {of 1}")
 
 
 def test_on_a_terminal_it_is_a_bar_redrawn_in_place():
