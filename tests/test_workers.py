@@ -228,3 +228,16 @@ def test_workers_run_blas_on_one_thread_unless_the_user_chose(monkeypatch):
         workers._start_worker(((),), -1)
     assert seen["OPENBLAS_NUM_THREADS"] == "1" and seen["MKL_NUM_THREADS"] == "1"
     assert seen["OMP_NUM_THREADS"] == "3"  # the user's choice stands
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="Linux's SCHED_BATCH policy is not on this platform")
+def test_workers_run_under_the_batch_policy_and_the_parent_keeps_its_own():
+    # Waking a batch-policy worker does not preempt the parent, which goes on to wake the others.
+    parent_policy = os.sched_getscheduler(0)
+    venv = mset_env.vector_env("testbed", n_drones=2, num_envs=4, num_workers=2)
+    try:
+        venv.reset(seed=0)
+        assert [os.sched_getscheduler(p) for p in venv.batch.pids] == [os.SCHED_BATCH] * 2
+        assert os.sched_getscheduler(0) == parent_policy
+    finally:
+        venv.close()

@@ -18,6 +18,11 @@ A step wakes each worker through an eventfd of its own where the platform has th
 write to a socket wakes its reader as the writer's successor on the writer's core, which holds
 the parent back from waking the next worker for up to a millisecond; an eventfd's wake-up sends
 the worker to an idle core instead. Elsewhere the step goes over the socket like every command.
+The workers run under Linux's ``SCHED_BATCH`` policy: a woken worker that would still preempt the
+parent (the eventfd write took 0.48 ms on average at B = 1024 with 2 workers on 2 cores, the
+parent preempted by the worker it had just woken) waits for the parent's time slice instead, so
+every worker starts its step at once. The policy changes when a process runs, never what it
+computes.
 
 Each worker runs NumPy's BLAS on one thread (``OPENBLAS_NUM_THREADS``, ``OMP_NUM_THREADS`` and
 ``MKL_NUM_THREADS`` set to 1 in its environment, unless the user has set them), so that P workers
@@ -117,9 +122,21 @@ def _main(fd: int, go: int) -> None:
     """A worker process: its first message says what to build, then it serves commands (``go``:
     the eventfd that starts a step, -1 for none)."""
     conn = Connection(fd)
+    _batch_scheduling()
     try:
         _work(conn, go, *conn.recv())
     except (EOFError, OSError, KeyboardInterrupt):  # the parent is gone, or stopped us
+        pass
+
+
+def _batch_scheduling() -> None:
+    """Schedule this worker as the CPU-bound batch process it is (Linux's ``SCHED_BATCH``, which
+    any user may choose): a batch process that wakes up does not preempt the process that woke it,
+    so the parent wakes every worker of a step before any of them takes its core. Where the
+    policy does not exist the worker keeps the default one."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_BATCH, os.sched_param(0))
+    except (AttributeError, OSError):
         pass
 
 
