@@ -100,8 +100,9 @@ class MsetVectorEnv(VectorEnv):
     `mset_env.envs.workers.WorkerError` in the parent and closes the env; `close()` stops the workers,
     and workers whose parent died exit by themselves. Workers are fresh interpreters, so scripts
     need no `if __name__ == "__main__"` guard. It pays most from about a thousand worlds (two
-    workers: 1.4x to 1.9x at B = 1024, 1.2x to 1.6x at B = 256, on 2 cores; per step each worker
-    still pays the core's fixed cost of its NumPy calls).
+    workers: 1.8x to 1.9x at B = 1024, 1.6x to 1.7x at B = 256, on 2 cores; per step each worker
+    still pays the core's fixed cost of its NumPy calls). Workers run under Linux's `SCHED_BATCH`
+    scheduling policy, so that waking one does not hold the parent back from waking the next.
 
     ## Seeding and autoreset
     `reset(seed=s)` seeds env `i` with `s + i` (a list gives one seed per env; None draws fresh
