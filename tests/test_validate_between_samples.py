@@ -11,7 +11,7 @@ import re
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 import mset_env
 from mset_env import hardware as hw
@@ -157,12 +157,17 @@ def _truth(plan, step_s: float) -> tuple[np.ndarray, np.ndarray]:
        at_meeting=st.tuples(st.floats(-0.4, 0.4), st.floats(-0.4, 0.4)), moving_steps=st.integers(8, 12),
        dt_s=st.sampled_from([0.05, 0.1]), mode=st.sampled_from(["waypoints", "smooth", "setpoints"]),
        sample_hz=st.floats(20.0, 100.0))
+# Side by side at exactly the separation: the sampled truth rounds to 0.24999999999999997 m.
+@example(speeds=(0.75, 0.75), heading=0.0, at_meeting=(0.25, 0.0), moving_steps=8, dt_s=0.05, mode="waypoints",
+         sample_hz=20.0)
 def test_any_pass_closer_than_the_separation_is_refused_and_any_farther_is_accepted(
         speeds, heading, at_meeting, moving_steps, dt_s, mode, sample_hz):
     # Two drones cross on straight lines at up to the lab's top speed (8/15 of it for smooth legs,
     # whose peak speed is 15/8 of their mean), drone_1 at at_meeting from drone_0 when both are
     # halfway. The truth is the flown trajectory sampled every 0.5 ms: it errs by at most the
-    # relative speed (6 m/s) times 0.25 ms, 1.5 mm.
+    # relative speed (6 m/s) times 0.25 ms, 1.5 mm, and only upwards (a sampled minimum is never
+    # below the true one). Within a nanometre of the separation (two drones flying side by side at
+    # exactly that distance) the rounding of either computation decides, so neither answer is wrong.
     top = 3.0 * (8 / 15 if mode == "smooth" else 1.0)
     moving_s = 0.1 * moving_steps  # long enough for a smooth leg to keep the lab's acceleration
     t = np.clip(dt_s * np.arange(int(round((moving_s + 1.0) / dt_s)) + 1), 0.5, 0.5 + moving_s) - 0.5 - moving_s / 2
@@ -178,7 +183,7 @@ def test_any_pass_closer_than_the_separation_is_refused_and_any_farther_is_accep
     distance, _ = _truth(plan, 5e-4)
     truth = float(distance.min())
     sep = lab.min_separation_m
-    if truth < sep:
+    if truth < sep - 1e-9:
         [v] = violations
         assert v.check == "separation" and v.message.startswith("drone_0 and drone_1 are ")
         found = float(re.search(r"are (\d+\.\d+) m apart at their closest", v.message).group(1))
