@@ -233,6 +233,10 @@ def test_workers_run_blas_on_one_thread_unless_the_user_chose(monkeypatch):
 @pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="Linux's SCHED_BATCH policy is not on this platform")
 def test_workers_run_under_the_batch_policy_and_the_parent_keeps_its_own():
     # Waking a batch-policy worker does not preempt the parent, which goes on to wake the others.
+    allowed = subprocess.run([sys.executable, "-c", "import os; os.sched_setscheduler(0, os.SCHED_BATCH, "
+                              "os.sched_param(0))"], capture_output=True).returncode == 0
+    if not allowed:  # a sandbox that refuses the call: the workers keep the default policy
+        pytest.skip("this system refuses sched_setscheduler(SCHED_BATCH)")
     parent_policy = os.sched_getscheduler(0)
     venv = mset_env.vector_env("testbed", n_drones=2, num_envs=4, num_workers=2)
     try:
