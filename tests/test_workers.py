@@ -245,3 +245,101 @@ def test_workers_run_under_the_batch_policy_and_the_parent_keeps_its_own():
         assert os.sched_getscheduler(0) == parent_policy
     finally:
         venv.close()
+
+
+def test_a_refused_action_of_one_swarm_size_steps_no_world_of_any_size():
+    # Every size's actions are checked before any shard is woken, so a refused step changes
+    # nothing: one worker and two give the same bytes after it.
+    pytest.importorskip("stable_baselines3")
+    from mset_env.sim.core import make_settings
+    from mset_env.train.sb3 import DroneSlotVecEnv
+
+    settings = [make_settings("test", n_drones=n, max_cycles=5) for n in (1, 2)]
+    one, two = DroneSlotVecEnv(settings, 3), DroneSlotVecEnv(settings, 3, num_workers=2)
+    for venv in (one, two):
+        venv.seed(0)
+        venv.reset()
+    rng = np.random.default_rng(0)
+    for t in range(8):
+        actions = rng.uniform(-1, 1, (one.num_envs, 2))
+        if t == 2:
+            bad = actions.copy()
+            bad[-1] = np.nan  # the last slot belongs to the second size
+            for venv in (one, two):
+                with pytest.raises(ValueError, match="not finite"):
+                    venv.step(bad)
+        assert pickle.dumps(one.step(actions)) == pickle.dumps(two.step(actions)), f"step {t}"
+    for venv in (one, two):
+        venv.close()
+        with pytest.raises(RuntimeError, match="closed"):
+            venv.step(np.zeros((venv.num_envs, 2)))
+
+
+def test_an_interrupted_step_closes_the_env_with_the_reason_and_stops_the_workers(monkeypatch):
+    from mset_env.envs import workers
+
+    venv = mset_env.vector_env(n_drones=2, num_envs=4, num_workers=2)
+    venv.reset(seed=0)
+    pids = venv.batch.pids
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(workers, "wait", interrupted)  # Ctrl-C while the parent waits for the replies
+    with pytest.raises(KeyboardInterrupt):
+        venv.step(np.zeros((4, 2, 2)))
+    monkeypatch.undo()
+    for call in (lambda: venv.reset(seed=0), lambda: venv.step(np.zeros((4, 2, 2))), venv.state):
+        with pytest.raises(RuntimeError, match=r"closed \('step' was interrupted before every worker had answered\)"):
+            call()
+    assert not any(_alive(p) for p in pids)
+    venv.close()
+
+
+def test_a_dead_worker_is_reported_within_5_s_while_the_others_are_stopped():
+    venv = mset_env.vector_env(n_drones=2, num_envs=6, num_workers=3)
+    venv.reset(seed=0)
+    pids = venv.batch.pids
+    os.kill(pids[0], signal.SIGSTOP)
+    os.kill(pids[1], signal.SIGSTOP)
+    os.kill(pids[2], signal.SIGKILL)
+    start = time.monotonic()
+    with pytest.raises(WorkerError, match="worker 2"):
+        venv.step(np.zeros((6, 2, 2)))
+    assert time.monotonic() - start < 5.0
+    assert not any(_alive(p) for p in pids)
+
+
+def test_an_env_with_workers_refuses_to_be_pickled_or_copied_and_stays_usable():
+    import copy
+
+    venv = mset_env.vector_env(n_drones=2, num_envs=4, num_workers=2)
+    venv.reset(seed=0)
+    for attempt in (pickle.dumps, copy.deepcopy):
+        with pytest.raises(TypeError, match="worker processes cannot be pickled or copied.*num_workers=1"):
+            attempt(venv)
+    venv.step(np.zeros((4, 2, 2)))
+    venv.close()
+
+
+def test_settings_that_do_not_reach_a_worker_are_explained_in_the_parent(tmp_path):
+    # A class defined in a script's __main__ does not exist in a worker's fresh interpreter.
+    script = tmp_path / "main_class.py"
+    script.write_text(textwrap.dedent("""
+        import dataclasses
+        import mset_env
+
+        class MyMission(mset_env.Mission):
+            pass
+
+        base = mset_env.testbed()
+        mission = MyMission(**{f.name: getattr(base, f.name) for f in dataclasses.fields(base)})
+        mset_env.vector_env(mission, num_envs=2).reset(seed=0)  # in this process: fine
+        try:
+            mset_env.vector_env(mission, num_envs=2, num_workers=2)
+        except RuntimeError as exc:
+            print(exc)
+    """))
+    out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert "could not load the env's settings (AttributeError" in out.stdout, out.stdout + out.stderr
+    assert "define them in an importable module, or use num_workers=1" in out.stdout

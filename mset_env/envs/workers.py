@@ -38,6 +38,7 @@ import select
 import socket
 import subprocess
 import sys
+import time
 import traceback
 import weakref
 from multiprocessing import resource_tracker, shared_memory
@@ -124,7 +125,17 @@ def _main(fd: int, go: int) -> None:
     conn = Connection(fd)
     _batch_scheduling()
     try:
-        _work(conn, go, *conn.recv())
+        try:
+            args = conn.recv()
+        except (EOFError, OSError, KeyboardInterrupt):
+            raise
+        except Exception as exc:  # the settings do not unpickle here: tell the parent why
+            conn.send(("error", RuntimeError(
+                f"a worker process could not load the env's settings ({type(exc).__name__}: {exc}); worker "
+                f"processes are fresh interpreters, where classes defined in __main__ or in a notebook do not "
+                f"exist: define them in an importable module, or use num_workers=1"), traceback.format_exc()))
+            return
+        _work(conn, go, *args)
     except (EOFError, OSError, KeyboardInterrupt):  # the parent is gone, or stopped us
         pass
 
@@ -217,9 +228,10 @@ def _shut_down(procs: list, conns: list, shared: _Shared, go: list) -> None:
                 conn.send(("close", ()))
             except (OSError, ValueError):
                 pass
+    deadline = time.monotonic() + JOIN_TIMEOUT_S  # one deadline for all of them
     for proc in procs:
         try:
-            proc.wait(JOIN_TIMEOUT_S)
+            proc.wait(max(deadline - time.monotonic(), 0.0))
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
@@ -274,6 +286,7 @@ class ShardedBatch:
         self._conns: list[Connection] = []
         self._go: list[int] = []  # each worker's eventfd that starts a step
         self._closed = False
+        self._closed_why = ""
         self._finalizer = weakref.finalize(self, _shut_down, self._procs, self._conns, self._shared, self._go)
         for lo, hi in self.bounds:
             go = os.eventfd(0, os.EFD_CLOEXEC) if _EVENTFD else -1
@@ -282,7 +295,11 @@ class ShardedBatch:
             proc, conn = _start_worker((settings, lo, hi, autoreset_mode, render, self._shared.shm.name, specs), go)
             self._procs.append(proc)
             self._conns.append(conn)
-        self._all("ping")
+        try:
+            self._all("ping")
+        except BaseException:
+            self.close()
+            raise
 
     @property
     def num_workers(self) -> int:
@@ -294,9 +311,13 @@ class ShardedBatch:
 
     # ------------------------------------------------------------------ the workers
 
-    def _send(self, k: int, command: str, args: tuple = ()) -> None:
+    def _check_open(self) -> None:
         if self._closed:
-            raise RuntimeError("the vector env is closed")
+            why = f" ({self._closed_why})" if self._closed_why else ""
+            raise RuntimeError(f"the vector env is closed{why}")
+
+    def _send(self, k: int, command: str, args: tuple = ()) -> None:
+        self._check_open()
         try:
             self._conns[k].send((command, args))
         except (OSError, ValueError):
@@ -308,16 +329,20 @@ class ShardedBatch:
         replies: dict[int, Any] = {}
         pending = {self._conns[k]: k for k in workers}
         failure = None
-        while pending:
-            for ready in wait(list(pending)):  # readable: a reply, or the end of a dead worker's socket
-                k = pending.pop(ready)
-                try:
-                    status, *payload = ready.recv()
-                except (EOFError, OSError):
-                    self._died(k, command)
-                if status == "error" and failure is None:
-                    failure = payload
-                replies[k] = payload[0] if status == "ok" else None
+        try:
+            while pending:
+                for ready in wait(list(pending)):  # readable: a reply, or the end of a dead worker's socket
+                    k = pending.pop(ready)
+                    try:
+                        status, *payload = ready.recv()
+                    except (EOFError, OSError):
+                        self._died(k, command)
+                    if status == "error" and failure is None:
+                        failure = payload
+                    replies[k] = payload[0] if status == "ok" else None
+        except BaseException:  # interrupted (KeyboardInterrupt) with replies outstanding
+            self._interrupted(command)
+            raise
         if failure is not None:
             exc, remote = failure
             raise exc from RuntimeError(f"in a worker process:\n{remote}")
@@ -336,6 +361,14 @@ class ShardedBatch:
         self._send(k, command, (b - self.bounds[k][0], *args))
         return self._receive([k], command)[0]
 
+    def _interrupted(self, command: str) -> None:
+        """Close the env after ``command`` was interrupted before every worker answered: the
+        workers' worlds may be a step ahead of this process, and their replies would answer the
+        next command."""
+        if not self._closed:
+            self._closed_why = f"{command!r} was interrupted before every worker had answered"
+            self.close()
+
     def _died(self, k: int, command: str):
         proc = self._procs[k]
         try:
@@ -343,6 +376,9 @@ class ShardedBatch:
         except subprocess.TimeoutExpired:
             code = None
         lo, hi = self.bounds[k]
+        for other in self._procs:  # the env is lost: the others are stopped now, not asked
+            if other.poll() is None:
+                other.kill()
         self.close()
         raise WorkerError(f"worker {k} (pid {proc.pid}, envs {lo}..{hi - 1}) died during {command!r} "
                           f"(exit code {code}); the vector env is closed")
@@ -372,11 +408,11 @@ class ShardedBatch:
         self.tick += 1
 
     def observe(self) -> np.ndarray:
+        self._check_open()
         return self._arrays["obs"].copy()
 
     def active(self) -> np.ndarray:
-        if self._closed:
-            raise RuntimeError("the vector env is closed")
+        self._check_open()
         return self.rules.active(self.started)
 
     def step(self, actions: np.ndarray, active: np.ndarray) -> BatchStep:
@@ -385,16 +421,19 @@ class ShardedBatch:
 
     def step_async(self, actions: np.ndarray, active: np.ndarray) -> None:
         """Hand the checked actions to the workers and let them step (see :meth:`step_wait`)."""
+        self._check_open()
         a = self._arrays
         a["actions"][...] = actions
         a["active"][...] = active
-        if self._closed:
-            raise RuntimeError("the vector env is closed")
-        for k in range(len(self.bounds)):
-            if self._go:
-                os.eventfd_write(self._go[k], 1)
-            else:
-                self._send(k, "step")
+        try:
+            for k in range(len(self.bounds)):
+                if self._go:
+                    os.eventfd_write(self._go[k], 1)
+                else:
+                    self._send(k, "step")
+        except KeyboardInterrupt:  # some workers woken, others not
+            self._interrupted("step")
+            raise
 
     def step_wait(self) -> BatchStep:
         a = self._arrays
@@ -435,6 +474,10 @@ class ShardedBatch:
             self._closed = True
             self._arrays = {}
             self._finalizer()
+
+    def __reduce__(self):
+        raise TypeError("a vector env with worker processes cannot be pickled or copied (its worlds live in "
+                        "the workers); make it with num_workers=1 to pickle or copy it")
 
 
 def make_batch(settings: EnvSettings, num_envs: int, autoreset_mode: str = "NextStep", render: bool = False,

@@ -265,6 +265,7 @@ class DroneSlotVecEnv(VecEnv):
         self._all_worlds = [np.ones(b.num_envs, bool) for b in self.batches]
         self._next_seeds: list[int | None] = [None] * len(drones_per_world)
         self._actions: np.ndarray | None = None
+        self._closed = False
         self.action_mode = first.action_mode
         observation_space, action_space = drone_spaces(first)
         self._obs_dim = observation_space.shape[0]
@@ -278,6 +279,7 @@ class DroneSlotVecEnv(VecEnv):
 
     def reset(self) -> np.ndarray:
         """Start a new episode in every world; ``(num_envs, D)`` observations."""
+        self._check_open()
         j = 0
         for batch in self.batches:
             batch.reset_worlds(self._next_seeds[j:j + batch.num_envs], np.ones(batch.num_envs, bool))
@@ -286,7 +288,12 @@ class DroneSlotVecEnv(VecEnv):
         self.reset_infos = [{} for _ in range(self.num_envs)]
         return np.concatenate([batch.observe().reshape(-1, self._obs_dim) for batch in self.batches])
 
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError("the vector env is closed")
+
     def step_async(self, actions: np.ndarray) -> None:
+        self._check_open()
         actions = np.asarray(actions)
         shape = (self.num_envs, 2) if self.action_mode == "velocity" else (self.num_envs,)
         if actions.shape != shape:
@@ -298,9 +305,13 @@ class DroneSlotVecEnv(VecEnv):
         step at once (with worker processes, in parallel)."""
         if self._actions is None:
             raise RuntimeError("call step_async(actions) before step_wait()")
-        for batch, slots, every in zip(self.batches, self.slots, self._all_worlds):
-            actions = self._actions[slots].reshape(batch.num_envs, batch.n, *self.action_space.shape)
-            batch.step_async(batch.check_actions(actions, every), every)
+        # Every swarm size's actions are checked before any of them steps: a refused action
+        # leaves every world as it was (with workers, no shard has been woken yet).
+        checked = [batch.check_actions(self._actions[slots].reshape(batch.num_envs, batch.n, *self.action_space.shape),
+                                       every)
+                   for batch, slots, every in zip(self.batches, self.slots, self._all_worlds)]
+        for batch, actions, every in zip(self.batches, checked, self._all_worlds):
+            batch.step_async(actions, every)
         self._actions = None
         dim = self._obs_dim
         obs = np.empty((self.num_envs, dim), np.float32)
@@ -335,6 +346,7 @@ class DroneSlotVecEnv(VecEnv):
         return obs, rewards, dones, infos
 
     def close(self) -> None:
+        self._closed = True
         for batch in self.batches:
             batch.close()
 
