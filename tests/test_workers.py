@@ -186,15 +186,21 @@ def test_shards_and_bad_worker_counts():
     venv.close()
 
 
-def test_the_drone_slot_vec_env_with_workers_is_the_in_process_one():
+def _slot_envs(sizes: tuple[int, ...], max_cycles: int, seed: int):
+    """The drone-slot VecEnv of 3 worlds per swarm size, in this process and over 2 workers, seeded."""
     pytest.importorskip("stable_baselines3")
     from mset_env.sim.core import make_settings
     from mset_env.train.sb3 import DroneSlotVecEnv
 
-    settings = [make_settings("test", n_drones=n, max_cycles=20) for n in (2, 3)]
-    one, two = DroneSlotVecEnv(settings, 3), DroneSlotVecEnv(settings, 3, num_workers=2)
-    for venv in (one, two):
-        venv.seed(5)
+    settings = [make_settings("test", n_drones=n, max_cycles=max_cycles) for n in sizes]
+    pair = DroneSlotVecEnv(settings, 3), DroneSlotVecEnv(settings, 3, num_workers=2)
+    for venv in pair:
+        venv.seed(seed)
+    return pair
+
+
+def test_the_drone_slot_vec_env_with_workers_is_the_in_process_one():
+    one, two = _slot_envs((2, 3), max_cycles=20, seed=5)
     np.testing.assert_array_equal(one.reset(), two.reset())
     rng = np.random.default_rng(1)
     ends = 0
@@ -250,14 +256,8 @@ def test_workers_run_under_the_batch_policy_and_the_parent_keeps_its_own():
 def test_a_refused_action_of_one_swarm_size_steps_no_world_of_any_size():
     # Every size's actions are checked before any shard is woken, so a refused step changes
     # nothing: one worker and two give the same bytes after it.
-    pytest.importorskip("stable_baselines3")
-    from mset_env.sim.core import make_settings
-    from mset_env.train.sb3 import DroneSlotVecEnv
-
-    settings = [make_settings("test", n_drones=n, max_cycles=5) for n in (1, 2)]
-    one, two = DroneSlotVecEnv(settings, 3), DroneSlotVecEnv(settings, 3, num_workers=2)
+    one, two = _slot_envs((1, 2), max_cycles=5, seed=0)
     for venv in (one, two):
-        venv.seed(0)
         venv.reset()
     rng = np.random.default_rng(0)
     for t in range(8):
