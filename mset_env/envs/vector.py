@@ -102,10 +102,11 @@ class MsetVectorEnv(VectorEnv):
     answering (Ctrl-C in a notebook during a step) closes the env, and later calls say so. Workers
     are fresh interpreters, so scripts need no `if __name__ == "__main__"` guard, and classes the
     env's settings hold must be importable (one defined in `__main__` or a notebook is refused with
-    that reason); an env with workers cannot be pickled or copied. It pays most from about a thousand worlds (two
-    workers: 1.8x to 1.9x at B = 1024, 1.6x to 1.7x at B = 256, on 2 cores; per step each worker
-    still pays the core's fixed cost of its NumPy calls). Workers run under Linux's `SCHED_BATCH`
-    scheduling policy, so that waking one does not hold the parent back from waking the next.
+    that reason); an env with workers cannot be pickled or copied. It pays most from about a
+    thousand worlds (two workers: 1.8x to 1.9x at B = 1024, 1.6x to 1.7x at B = 256, on 2 cores;
+    per step each worker still pays the core's fixed cost of its NumPy calls). Workers run under
+    Linux's `SCHED_BATCH` scheduling policy, so that waking one does not hold the parent back from
+    waking the next.
 
     ## Seeding and autoreset
     `reset(seed=s)` seeds env `i` with `s + i` (a list gives one seed per env; None draws fresh
