@@ -343,3 +343,13 @@ def test_settings_that_do_not_reach_a_worker_are_explained_in_the_parent(tmp_pat
     out = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
     assert "could not load the env's settings (AttributeError" in out.stdout, out.stdout + out.stderr
     assert "define them in an importable module, or use num_workers=1" in out.stdout
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_closed_vector_env_refuses_to_step_reset_or_observe_in_process_or_over_workers(workers):
+    venv = mset_env.vector_env(n_drones=2, num_envs=2, num_workers=workers)
+    venv.reset(seed=0)
+    venv.close()
+    for call in (lambda: venv.step(np.zeros((2, 2, 2))), lambda: venv.reset(seed=0), venv.batch.observe):
+        with pytest.raises(RuntimeError, match="the vector env is closed"):
+            call()

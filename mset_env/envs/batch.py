@@ -19,7 +19,7 @@ from ..sim.actions import ActionCheck
 from ..sim.core import EnvSettings, SwarmCore, check_seed, env_and_drone
 from ..sim.report import MissionReport
 
-__all__ = ["AUTORESET_MODES", "Batch", "BatchStep", "EpisodeRules", "world_seeds", "reset_mask"]
+__all__ = ["AUTORESET_MODES", "Batch", "BatchStep", "Closable", "EpisodeRules", "world_seeds", "reset_mask"]
 
 # Gymnasium's AutoresetMode values (the enum's .value), the first the default.
 AUTORESET_MODES = ("NextStep", "SameStep", "Disabled")
@@ -103,7 +103,20 @@ class EpisodeRules:
         self.ended = np.zeros_like(ended) if self.autoreset_mode == "SameStep" else ended.copy()
 
 
-class Batch:
+class Closable:
+    """A batch's closed state, one rule for both kinds of batch: once closed, stepping, resetting
+    and observing raise, with the reason when there is one."""
+
+    _closed = False
+    _closed_why = ""
+
+    def _check_open(self) -> None:
+        if self._closed:
+            why = f" ({self._closed_why})" if self._closed_why else ""
+            raise RuntimeError(f"the vector env is closed{why}")
+
+
+class Batch(Closable):
     """``B`` worlds of one env's settings in this process, with a vector env's episode rules.
 
     - ``reset(seed=s)`` seeds world ``i`` with ``s + i`` (a list: one seed per world; None
@@ -153,20 +166,24 @@ class Batch:
         return mask
 
     def reset_worlds(self, seeds: list[int | None], mask: np.ndarray) -> None:
+        self._check_open()
         worlds = np.flatnonzero(mask)
         self.core.reset(worlds, [seeds[w] for w in worlds])
         self.rules.ended[mask] = False
         self._record(mask)
 
     def observe(self) -> np.ndarray:
+        self._check_open()
         return self.core.observe()
 
     def active(self) -> np.ndarray:
         """``(B,)`` the worlds whose actions the next step takes (their actions are checked)."""
+        self._check_open()
         return self.rules.active(self.started)
 
     def step_async(self, actions: np.ndarray, active: np.ndarray) -> None:
         """Start :meth:`step` (in this process: kept for :meth:`step_wait`)."""
+        self._check_open()
         self._pending = (actions, active)
 
     def step_wait(self) -> BatchStep:
@@ -227,4 +244,5 @@ class Batch:
         return self._renderer.frame(b)
 
     def close(self) -> None:
+        self._closed = True
         self._renderer = None

@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 
 from ..sim.actions import ActionCheck
-from .batch import Batch, BatchStep, EpisodeRules, reset_mask, world_seeds
+from .batch import Batch, BatchStep, Closable, EpisodeRules, reset_mask, world_seeds
 from ..sim.core import EnvSettings, check_observation_size, env_and_drone, state_bounds
 from ..sim.report import MissionReport
 from ..sim.task import settings_bounds, waypoint_actions
@@ -125,18 +125,18 @@ def _main(fd: int, go: int) -> None:
     conn = Connection(fd)
     _batch_scheduling()
     try:
-        try:
-            args = conn.recv()
-        except (EOFError, OSError, KeyboardInterrupt):
-            raise
-        except Exception as exc:  # the settings do not unpickle here: tell the parent why
-            conn.send(("error", RuntimeError(
-                f"a worker process could not load the env's settings ({type(exc).__name__}: {exc}); worker "
-                f"processes are fresh interpreters, where classes defined in __main__ or in a notebook do not "
-                f"exist: define them in an importable module, or use num_workers=1"), traceback.format_exc()))
-            return
-        _work(conn, go, *args)
+        args = conn.recv()
     except (EOFError, OSError, KeyboardInterrupt):  # the parent is gone, or stopped us
+        return
+    except Exception as exc:  # the settings do not unpickle here: tell the parent why
+        conn.send(("error", RuntimeError(
+            f"a worker process could not load the env's settings ({type(exc).__name__}: {exc}); worker "
+            f"processes are fresh interpreters, where classes defined in __main__ or in a notebook do not "
+            f"exist: define them in an importable module, or use num_workers=1"), traceback.format_exc()))
+        return
+    try:
+        _work(conn, go, *args)
+    except (EOFError, OSError, KeyboardInterrupt):
         pass
 
 
@@ -262,7 +262,7 @@ def _start_worker(args: tuple, go: int) -> tuple[subprocess.Popen, Connection]:
     return proc, conn
 
 
-class ShardedBatch:
+class ShardedBatch(Closable):
     """``B`` worlds over ``num_workers`` worker processes (at most one per world), with the
     interface and the numbers of :class:`~.batch.Batch`."""
 
@@ -285,8 +285,6 @@ class ShardedBatch:
         self._procs: list[subprocess.Popen] = []
         self._conns: list[Connection] = []
         self._go: list[int] = []  # each worker's eventfd that starts a step
-        self._closed = False
-        self._closed_why = ""
         self._finalizer = weakref.finalize(self, _shut_down, self._procs, self._conns, self._shared, self._go)
         for lo, hi in self.bounds:
             go = os.eventfd(0, os.EFD_CLOEXEC) if _EVENTFD else -1
@@ -310,11 +308,6 @@ class ShardedBatch:
         return [p.pid for p in self._procs]
 
     # ------------------------------------------------------------------ the workers
-
-    def _check_open(self) -> None:
-        if self._closed:
-            why = f" ({self._closed_why})" if self._closed_why else ""
-            raise RuntimeError(f"the vector env is closed{why}")
 
     def _send(self, k: int, command: str, args: tuple = ()) -> None:
         self._check_open()

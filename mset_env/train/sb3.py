@@ -265,7 +265,6 @@ class DroneSlotVecEnv(VecEnv):
         self._all_worlds = [np.ones(b.num_envs, bool) for b in self.batches]
         self._next_seeds: list[int | None] = [None] * len(drones_per_world)
         self._actions: np.ndarray | None = None
-        self._closed = False
         self.action_mode = first.action_mode
         observation_space, action_space = drone_spaces(first)
         self._obs_dim = observation_space.shape[0]
@@ -279,7 +278,6 @@ class DroneSlotVecEnv(VecEnv):
 
     def reset(self) -> np.ndarray:
         """Start a new episode in every world; ``(num_envs, D)`` observations."""
-        self._check_open()
         j = 0
         for batch in self.batches:
             batch.reset_worlds(self._next_seeds[j:j + batch.num_envs], np.ones(batch.num_envs, bool))
@@ -288,12 +286,7 @@ class DroneSlotVecEnv(VecEnv):
         self.reset_infos = [{} for _ in range(self.num_envs)]
         return np.concatenate([batch.observe().reshape(-1, self._obs_dim) for batch in self.batches])
 
-    def _check_open(self) -> None:
-        if self._closed:
-            raise RuntimeError("the vector env is closed")
-
     def step_async(self, actions: np.ndarray) -> None:
-        self._check_open()
         actions = np.asarray(actions)
         shape = (self.num_envs, 2) if self.action_mode == "velocity" else (self.num_envs,)
         if actions.shape != shape:
@@ -346,7 +339,6 @@ class DroneSlotVecEnv(VecEnv):
         return obs, rewards, dones, infos
 
     def close(self) -> None:
-        self._closed = True
         for batch in self.batches:
             batch.close()
 
